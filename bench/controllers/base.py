@@ -1,0 +1,109 @@
+"""The controller interface shared by every controller, and input bounds."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from bench.plants.base import Plant
+
+
+@dataclass(frozen=True)
+class InputBounds:
+    """Input constraints ``u_min <= u <= u_max`` (Eq. 16); infinite entries are absent.
+
+    Attributes
+    ----------
+    u_min, u_max : tuple of float
+        One entry per input [the input's unit, N m for the paper's plants].
+    """
+
+    u_min: tuple[float, ...]
+    u_max: tuple[float, ...]
+
+    @classmethod
+    def none(cls, n_u: int) -> InputBounds:
+        """Return the absence of bounds for ``n_u`` inputs."""
+        return cls((-math.inf,) * n_u, (math.inf,) * n_u)
+
+    @property
+    def active(self) -> bool:
+        """Whether any bound is finite."""
+        return any(math.isfinite(v) for v in self.u_min + self.u_max)
+
+    @property
+    def label(self) -> str:
+        """Label used in CSV files and legends: ``none``, ``±4.5``, ``[-1, 2]`` or per input."""
+        if not self.active:
+            return "none"
+        parts = []
+        for lo, hi in zip(self.u_min, self.u_max):
+            parts.append(f"±{_g(hi)}" if lo == -hi else f"[{_g(lo)}, {_g(hi)}]")
+        return "/".join(parts)
+
+    @property
+    def slug(self) -> str:
+        """File-name-safe form of :attr:`label`."""
+        return (self.label.replace("±", "pm").replace("/", "_").replace("[", "")
+                .replace("]", "").replace(", ", "to").replace("inf", "inf"))
+
+    def clip(self, u: Sequence[float]) -> tuple[float, ...]:
+        """Return ``u`` clipped to the bounds."""
+        return tuple(min(max(ui, lo), hi) for ui, lo, hi in zip(u, self.u_min, self.u_max))
+
+
+def _g(v: float) -> str:
+    return f"{v:g}"
+
+
+@dataclass
+class StepResult:
+    """What a controller returns at a sample.
+
+    Attributes
+    ----------
+    u : (n_u,) array
+        Input to apply, within the bounds for the constrained controllers.
+    v : (n_u,) array or None
+        The new input ``v`` of a feedback-linearizing controller, so that the loop
+        can realise ``u = alpha(x) + beta(x) v`` between samples; ``None`` otherwise.
+    qp_iterations : int
+        Iterations of the QP solved at this sample (0 if none).
+    qp_converged : bool
+        Whether that QP met its back end's stopping test.
+    """
+
+    u: np.ndarray
+    v: np.ndarray | None = None
+    qp_iterations: int = 0
+    qp_converged: bool = True
+
+
+class Controller(Protocol):
+    """A sampled controller: set up once per run by ``reset``, called at each sample."""
+
+    name: str
+
+    def reset(self, plant: Plant, dt: float, bounds: InputBounds) -> None:
+        """Prepare a run on ``plant`` at control interval ``dt`` [s] within ``bounds``."""
+
+    def step(self, t: float, x: np.ndarray, r: np.ndarray) -> StepResult:
+        """Return the input at time ``t`` for state ``x`` and reference ``r``."""
+
+
+def weight_matrix(w: float | Sequence[float] | Sequence[Sequence[float]], n: int,
+                  what: str) -> np.ndarray:
+    """Return an ``n x n`` weight from a scalar (times identity), a diagonal or a full matrix."""
+    a = np.asarray(w, dtype=float)
+    if a.ndim == 0:
+        return float(a) * np.eye(n)
+    if a.ndim == 1 and a.shape == (n,):
+        return np.diag(a)
+    if a.shape == (n, n):
+        return a
+    raise ValueError(f"{what} must be a scalar, {n} diagonal entries or an {n}x{n} matrix; "
+                     f"got shape {a.shape}")

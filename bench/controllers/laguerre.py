@@ -1,0 +1,227 @@
+r"""Laguerre networks and the prediction matrices of continuous-time MPC.
+
+The control-rate trajectory over the prediction horizon is expanded in
+orthonormal Laguerre functions (Eqs. 18-19, 27): ``v_i'(tau) = L_i(tau)^T eta_i``
+with ``L_i(tau) = expm(A_l tau) L_i(0)``, the *Laguerre network* of input ``i``
+with scaling factor ``p_i`` (the decay rate) and ``N_i`` functions.
+
+For the augmented model ``chi' = A_g chi + B_g v'`` (Eq. 24) the cost (Eq. 26)
+over the horizon ``Tp`` is a quadratic form in ``(eta, chi)``::
+
+    J = eta^T Omega eta + 2 eta^T Psi chi + chi^T G_chichi chi
+
+with ``Omega`` and ``Psi`` of Eq. (34); ``R_L`` in ``Omega`` is taken as the exact
+``int_0^Tp L R L^T``, equal to the paper's ``R`` times the identity once the
+functions have decayed (to 1e-12 for both of the paper's settings).
+
+How they are computed
+---------------------
+Write ``xi(tau) = expm(A_l^T tau) eta`` so that ``v' = L(0)^T xi``; then
+``s = [xi; chi]`` obeys the linear ODE ``s' = F s`` and
+``J = s(0)^T G s(0)`` with the Gramian ``G = int_0^Tp expm(F^T t) Qbar expm(F t) dt``.
+The chains of integrators in ``A_g`` make ``G`` span many decades (with the
+paper's joint settings ``Omega`` has a condition number near 3e11), and Van
+Loan's one-shot block exponential loses all accuracy at ``Tp = 100`` (it needs
+``expm(+p Tp)``). Here ``G`` is built in *square-root form*: an exact Gauss-
+Legendre rule gives a factor of the Gramian over a short interval ``h``, and
+``G(2T) = G(T) + expm(F^T T) G(T) expm(F T)`` doubles it, each time re-
+triangularised by a QR factorization. The result is an upper-triangular ``S``
+with ``G = S^T S``; its leading block ``R11`` is a Cholesky-like factor of
+``Omega``, and ``Omega^{-1} Psi = R11^{-1} R12`` is obtained by one triangular
+solve, with an error near ``cond(R11) eps = sqrt(cond(Omega)) eps`` instead of
+``cond(Omega) eps`` for a Cholesky solve on ``Omega`` itself.
+``tests/test_laguerre.py`` checks the gain against an 80-digit computation.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import scipy.linalg as sla
+
+_GAUSS_NODES = 12  # exact for polynomials of degree 23 on each short interval
+_STEP_NORM = 0.5  # ||F|| h at most this on the starting interval
+
+
+@dataclass(frozen=True)
+class LaguerreNetwork:
+    """``N`` continuous-time Laguerre functions with scaling factor ``p`` (Eq. 19).
+
+    Parameters
+    ----------
+    p
+        Scaling factor, the functions' decay rate [1/s]; positive.
+    N
+        Number of functions (and of coefficients ``eta``); at least one.
+    """
+
+    p: float
+    N: int
+
+    def __post_init__(self):
+        if not self.p > 0:
+            raise ValueError(f"Laguerre scaling factor p must be positive, got {self.p}")
+        if self.N < 1:
+            raise ValueError(f"number of Laguerre functions N must be >= 1, got {self.N}")
+
+    @cached_property
+    def A_l(self) -> np.ndarray:
+        """``A_l`` of Eq. (19): ``-p`` on the diagonal, ``-2p`` below it."""
+        n = self.N
+        return -self.p * np.eye(n) - 2.0 * self.p * np.tril(np.ones((n, n)), -1)
+
+    @cached_property
+    def L0(self) -> np.ndarray:
+        """``L(0) = sqrt(2p) [1 ... 1]^T`` of Eq. (19)."""
+        return math.sqrt(2.0 * self.p) * np.ones(self.N)
+
+    def L(self, t: float | np.ndarray) -> np.ndarray:
+        """Return ``L(t) = expm(A_l t) L(0)`` (Eq. 18); shape ``(N,)`` or ``(len(t), N)``."""
+        ts = np.atleast_1d(np.asarray(t, dtype=float))
+        out = np.array([sla.expm(self.A_l * ti) @ self.L0 for ti in ts])
+        return out[0] if np.ndim(t) == 0 else out
+
+
+def stack_networks(networks: Sequence[LaguerreNetwork]) -> tuple[np.ndarray, np.ndarray]:
+    """Return the block-diagonal ``A_l`` and the ``(sum N_i, n_in)`` matrix of the ``L_i(0)``.
+
+    With several inputs (Eq. 27) each input has its own network; ``eta`` stacks
+    the ``eta_i`` and ``v' = L0_block^T xi``.
+    """
+    A = sla.block_diag(*[n.A_l for n in networks])
+    L0 = sla.block_diag(*[n.L0[:, None] for n in networks])
+    return A, L0
+
+
+def augmented_model(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``(A_g, B_g)`` of Eq. (25) for ``chi = [z'; e]``, ``chi' = A_g chi + B_g v'``."""
+    n, m = B.shape
+    q = C.shape[0]
+    A_g = np.block([[A, np.zeros((n, q))], [C, np.zeros((q, q))]])
+    B_g = np.vstack([B, np.zeros((q, m))])
+    return A_g, B_g
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Prediction matrices of Eq. (34) and their accurate factorization.
+
+    Attributes
+    ----------
+    Omega : (n_eta, n_eta) array
+        Hessian of the cost in ``eta`` (Eq. 34), symmetric positive definite.
+    Psi : (n_eta, n_chi) array
+        Coupling of ``eta`` and ``chi`` (Eq. 34).
+    R11 : (n_eta, n_eta) array
+        Upper triangular, ``Omega = R11^T R11``.
+    R12 : (n_eta, n_chi) array
+        ``Psi = R11^T R12``.
+    K_eta : (n_eta, n_chi) array
+        ``Omega^{-1} Psi = R11^{-1} R12``: the unconstrained optimum is ``-K_eta chi``.
+    L0 : (n_eta, n_in) array
+        The stacked ``L_i(0)``; ``v'(0) = L0^T eta``.
+    """
+
+    Omega: np.ndarray
+    Psi: np.ndarray
+    R11: np.ndarray
+    R12: np.ndarray
+    K_eta: np.ndarray
+    L0: np.ndarray
+
+    @property
+    def K_mpc(self) -> np.ndarray:
+        """Unconstrained state feedback ``v' = -K_mpc chi`` (Eqs. 40-41)."""
+        return self.L0.T @ self.K_eta
+
+
+def _psd_sqrt(M: np.ndarray) -> np.ndarray:
+    """Return ``S`` with ``S^T S = M`` for a symmetric positive semidefinite ``M``."""
+    w, V = np.linalg.eigh((M + M.T) / 2)
+    if w.min() < -1e-12 * max(1.0, abs(w).max()):
+        raise ValueError("weighting matrix is not positive semidefinite")
+    return (V * np.sqrt(np.clip(w, 0.0, None))).T
+
+
+def gramian_factor(F: np.ndarray, Qh: np.ndarray, T: float) -> np.ndarray:
+    """Return upper-triangular ``S`` with ``S^T S = int_0^T expm(F^T t) Qh^T Qh expm(F t) dt``.
+
+    Square-root doubling from an exact Gauss-Legendre rule on ``[0, T/2^m]``, see the
+    module docstring.
+    """
+    n = F.shape[0]
+    norm = max(np.linalg.norm(F, 2), 1.0 / T)
+    m = max(2, math.ceil(math.log2(T * norm / _STEP_NORM)))
+    h = T / 2**m
+    xg, wg = np.polynomial.legendre.leggauss(_GAUSS_NODES)
+    tau, w = (xg + 1.0) * h / 2.0, wg * h / 2.0
+    rows = [math.sqrt(wi) * (Qh @ sla.expm(F * ti)) for ti, wi in zip(tau, w)]
+    S = _triangularise(np.vstack(rows), n)
+    span = h
+    for _ in range(m):
+        S = _triangularise(np.vstack([S, S @ sla.expm(F * span)]), n)
+        span *= 2.0
+    return S
+
+
+def _triangularise(W: np.ndarray, n: int) -> np.ndarray:
+    if W.shape[0] < n:
+        W = np.vstack([W, np.zeros((n - W.shape[0], n))])
+    return sla.qr(W, mode="r")[0][:n]
+
+
+def prediction_matrices(A_g: np.ndarray, B_g: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                        networks: Sequence[LaguerreNetwork], Tp: float) -> Prediction:
+    """Return ``Omega``, ``Psi`` (Eq. 34) and their factorization for the augmented model.
+
+    Parameters
+    ----------
+    A_g, B_g
+        Augmented model (Eq. 25), shapes ``(n_chi, n_chi)`` and ``(n_chi, n_in)``.
+    Q
+        State weight, ``(n_chi, n_chi)``, positive semidefinite.
+    R
+        Input-rate weight, ``(n_in, n_in)``, positive definite.
+    networks
+        One Laguerre network per input.
+    Tp
+        Prediction horizon [s].
+    """
+    n_chi, n_in = B_g.shape
+    if len(networks) != n_in:
+        raise ValueError(f"need one Laguerre network per input ({n_in}), got {len(networks)}")
+    Al, L0 = stack_networks(networks)
+    n_eta = Al.shape[0]
+    n = n_eta + n_chi
+    F = np.zeros((n, n))
+    F[:n_eta, :n_eta] = Al.T
+    F[n_eta:, :n_eta] = B_g @ L0.T
+    F[n_eta:, n_eta:] = A_g
+    Qh = np.zeros((n_chi + n_in, n))
+    Qh[:n_chi, n_eta:] = _psd_sqrt(np.asarray(Q, float))
+    Qh[n_chi:, :n_eta] = np.linalg.cholesky(np.asarray(R, float)).T @ L0.T
+    S = gramian_factor(F, Qh, float(Tp))
+    R11, R12 = S[:n_eta, :n_eta], S[:n_eta, n_eta:]
+    Omega = R11.T @ R11
+    return Prediction(Omega=(Omega + Omega.T) / 2, Psi=R11.T @ R12, R11=R11, R12=R12,
+                      K_eta=sla.solve_triangular(R11, R12), L0=L0)
+
+
+def phi_transpose(A_g: np.ndarray, B_g: np.ndarray, networks: Sequence[LaguerreNetwork],
+                  tau: float) -> np.ndarray:
+    """Return ``Phi^T(tau)`` of Eq. (32), shape ``(n_chi, n_eta)``.
+
+    ``chi(t_i + tau) = expm(A_g tau) chi(t_i) + Phi^T(tau) eta`` (Eq. 29).
+    """
+    n_chi = A_g.shape[0]
+    Al, L0 = stack_networks(networks)
+    n_eta = Al.shape[0]
+    F = np.zeros((n_eta + n_chi,) * 2)
+    F[:n_eta, :n_eta] = Al.T
+    F[n_eta:, :n_eta] = B_g @ L0.T
+    F[n_eta:, n_eta:] = A_g
+    return sla.expm(F * tau)[n_eta:, :n_eta]

@@ -1,0 +1,94 @@
+"""The continuous-time Laguerre MPC shared by MPC-FL and MPC-TSF (Eqs. 20-41).
+
+Given a linear model ``z' = A z + B v``, ``y = C z`` it forms the augmented
+model in ``chi = [z'; e]`` (Eqs. 20-25), the prediction matrices (Eq. 34) and
+the constraint on the first sample (Eqs. 28-31): with ``v`` obtained from the
+optimal rate by ``v(t_i) = v(t_i - dt) + dt L(0)^T eta``, the bounds
+``v_min <= v(t_i) <= v_max`` read::
+
+    dt L(0)^T eta <= v_max - v(t_i - dt)
+   -dt L(0)^T eta <= v(t_i - dt) - v_min
+
+one pair of rows per input. MPC-FL hands it the Brunovsky model once; MPC-TSF
+will hand it a blended model at every sample.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from bench import qp as qp_backends
+from bench.controllers.laguerre import (
+    LaguerreNetwork,
+    Prediction,
+    augmented_model,
+    prediction_matrices,
+)
+
+
+class LaguerreMPC:
+    """Laguerre MPC on a fixed linear model, with bounds on the first-sample input.
+
+    Parameters
+    ----------
+    A, B, C
+        Linear model ``z' = A z + B v``, ``y = C z``.
+    Q, R
+        Weights on ``chi`` and on ``v'`` (Eq. 26).
+    networks
+        One Laguerre network per input.
+    Tp
+        Prediction horizon [s].
+    dt
+        Control interval [s].
+    bounded
+        Per input, whether it has finite bounds (rows are built only for those).
+    qp
+        QP back end name, and its options in ``qp_options``.
+    """
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, Q: np.ndarray,
+                 R: np.ndarray, networks: Sequence[LaguerreNetwork], Tp: float, dt: float,
+                 bounded: Sequence[bool], qp: str = "hildreth", qp_options: dict | None = None):
+        self.A, self.B, self.C = A, B, C
+        self.A_g, self.B_g = augmented_model(A, B, C)
+        self.pred: Prediction = prediction_matrices(self.A_g, self.B_g, Q, R, networks, Tp)
+        self.dt = dt
+        L0 = self.pred.L0  # (n_eta, n_in)
+        rows, self._row_input, self._row_sign = [], [], []
+        for i, b in enumerate(bounded):
+            if b:
+                rows += [dt * L0[:, i], -dt * L0[:, i]]
+                self._row_input += [i, i]
+                self._row_sign += [1.0, -1.0]
+        n_eta = L0.shape[0]
+        self.M_bar = np.array(rows).reshape(-1, n_eta)  # Eq. (30)
+        self.workspace = qp_backends.setup(qp, self.pred.Omega, self.M_bar, self.pred.R11,
+                                           **(qp_options or {}))
+        self.K_mpc = self.pred.K_mpc
+        self._L0T = L0.T.copy()
+
+    @property
+    def n_constraints(self) -> int:
+        """Number of inequality rows."""
+        return self.M_bar.shape[0]
+
+    def gamma(self, v_prev, v_min, v_max) -> np.ndarray:
+        """Right-hand side ``gamma_bar`` of Eq. (31), rows ordered as :attr:`M_bar`."""
+        return np.array([v_max[i] - v_prev[i] if s > 0 else v_prev[i] - v_min[i]
+                         for i, s in zip(self._row_input, self._row_sign)])
+
+    def rate_unconstrained(self, chi: np.ndarray) -> np.ndarray:
+        """Return ``v'(0) = -K_mpc chi`` (Eq. 40), the closed form without constraints."""
+        return -(self.K_mpc @ chi)
+
+    def rate(self, chi: np.ndarray, v_prev, v_min, v_max):
+        """Solve the constrained problem (Eqs. 28, 33) and return ``(v'(0), QPResult)``.
+
+        ``v_prev``, ``v_min`` and ``v_max`` are sequences with one entry per input.
+        """
+        res = self.workspace.solve(self.pred.Psi @ chi, self.gamma(v_prev, v_min, v_max),
+                                   x_unc=-(self.pred.K_eta @ chi))
+        return self._L0T @ res.x, res

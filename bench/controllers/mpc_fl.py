@@ -1,0 +1,119 @@
+"""MPC-FL, the paper's proposed controller (Section 3).
+
+Input-state feedback linearization turns the plant into a chain of integrators
+per output, ``z' = A z + B v`` (Eqs. 2, 5-7). A continuous-time Laguerre MPC
+(:mod:`bench.controllers.laguerre_mpc`) on that fixed model gives the optimal
+rate ``v'``; ``v`` is advanced by one control interval, kept within the
+state-dependent v-bounds (Eq. 17) of the current state through the QP's
+first-sample constraint (Eqs. 28-31), and mapped back to the plant input by
+``u = alpha(x) + beta(x) v`` (Eq. 6). The QP is solved by Hildreth's
+procedure (Eqs. 35-39) unless the config names another back end.
+
+Everything that does not depend on the state (the Laguerre network, ``Omega``,
+``Psi``, the factor of ``Omega``, the QP's ``H``) is computed once per run, in
+:meth:`MpcFl.reset`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bench.controllers.base import InputBounds, StepResult, weight_matrix
+from bench.controllers.feedback_linearization import brunovsky, v_bounds
+from bench.controllers.laguerre import LaguerreNetwork
+from bench.controllers.laguerre_mpc import LaguerreMPC
+from bench.plants.base import FeedbackLinearizable
+
+
+@dataclass(frozen=True)
+class MpcFlParams:
+    """MPC-FL settings; defaults are the joint's Eq. (43).
+
+    Attributes
+    ----------
+    p : Laguerre scaling factor [1/s], one for all inputs or one per input
+    N : number of Laguerre functions, one for all inputs or one per input
+    Tp : prediction horizon [s] (Eq. 43 prints it as ``T_v``)
+    Q : weight on ``chi = [z'; e]``: a scalar times the identity, a diagonal or a matrix
+    R : weight on ``v'``: likewise (the paper's ``r``)
+    """
+
+    p: float | list[float] = 0.5
+    N: int | list[int] = 5
+    Tp: float = 100.0
+    Q: float | list[float] | list[list[float]] = 1.0
+    R: float | list[float] | list[list[float]] = 1.0
+
+
+def _per_input(value, n: int, what: str) -> list:
+    if isinstance(value, (list, tuple)):
+        if len(value) != n:
+            raise ValueError(f"{what} has {len(value)} entries for {n} inputs")
+        return list(value)
+    return [value] * n
+
+
+@dataclass
+class MpcFl:
+    """MPC-FL (Section 3 of Kuo & Pongpanyaporn, 2022).
+
+    Parameters
+    ----------
+    params
+        Laguerre and weighting settings.
+    qp
+        QP back end name.
+    qp_options
+        Options of that back end.
+    """
+
+    params: MpcFlParams = field(default_factory=MpcFlParams)
+    qp: str = "hildreth"
+    qp_options: dict = field(default_factory=dict)
+    name = "mpc_fl"
+
+    def reset(self, plant: FeedbackLinearizable, dt: float, bounds: InputBounds) -> None:
+        """Build the Brunovsky model, the Laguerre MPC and the QP workspace for a run."""
+        if not hasattr(plant, "linearizing_law"):
+            raise TypeError(f"plant {plant.name!r} has no feedback linearization for mpc_fl")
+        self.plant, self.dt, self.bounds = plant, float(dt), bounds
+        A, B, C = brunovsky(plant.relative_degrees)
+        n_in, n_chi = B.shape[1], A.shape[0] + C.shape[0]
+        prm = self.params
+        ps, Ns = _per_input(prm.p, n_in, "p"), _per_input(prm.N, n_in, "N")
+        nets = [LaguerreNetwork(float(p), int(n)) for p, n in zip(ps, Ns)]
+        bounded = [math.isfinite(lo) or math.isfinite(hi)
+                   for lo, hi in zip(bounds.u_min, bounds.u_max)]
+        self.mpc = LaguerreMPC(A, B, C, weight_matrix(prm.Q, n_chi, "Q"),
+                               weight_matrix(prm.R, n_in, "R"), nets, prm.Tp, dt, bounded,
+                               self.qp, self.qp_options)
+        self._constrained = self.mpc.n_constraints > 0
+        # z' = A z + B v for the Brunovsky chains is a shift: each z'_j is z_{j+1} within
+        # its chain and v_i at the chain's end. chi is gathered from [z, v] by index.
+        n_z = A.shape[0]
+        self._zdot_src = [int(np.flatnonzero(np.hstack([A[j], B[j]]))[0]) for j in range(n_z)]
+        self._y_src = [int(np.flatnonzero(C[i])[0]) for i in range(C.shape[0])]
+        self.v = np.zeros(n_in)  # v(t_0 - dt): the plant starts at rest, z' = 0
+
+    def chi(self, x, r: np.ndarray) -> np.ndarray:
+        """Return ``chi = [z'; y - r]`` (Eq. 20), with ``z' = A z + B v(t_i - dt)``."""
+        zv = list(self.plant.fl_state(x))
+        zv += self.v.tolist()
+        e = [zv[j] - ri for j, ri in zip(self._y_src, r.tolist())]
+        return np.array([zv[j] for j in self._zdot_src] + e)
+
+    def step(self, t: float, x, r: np.ndarray) -> StepResult:
+        """Return ``u`` and ``v`` at this sample."""
+        chi = self.chi(x, r)
+        if self._constrained:
+            alpha, beta = self.plant.linearizing_law(x)
+            v_min, v_max = v_bounds(alpha.tolist(), beta.tolist(), self.bounds.u_min,
+                                    self.bounds.u_max)
+            vdot, res = self.mpc.rate(chi, self.v.tolist(), v_min, v_max)
+            self.v = self.v + self.dt * vdot
+            return StepResult(alpha + beta @ self.v, self.v, res.iterations, res.converged)
+        self.v = self.v + self.dt * self.mpc.rate_unconstrained(chi)
+        return StepResult(np.array(self.plant.fl_input(x, self.v)), self.v)

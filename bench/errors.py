@@ -1,0 +1,44 @@
+"""Exceptions raised by bench.
+
+Library code raises these; only :mod:`bench.cli` catches :class:`BenchError`,
+prints its one-line message and exits with code 2.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class BenchError(Exception):
+    """Base class for bench errors."""
+
+
+class ConfigError(BenchError, ValueError):
+    """A configuration file is unreadable or holds a value of the wrong kind.
+
+    Parameters
+    ----------
+    file
+        The configuration file.
+    key
+        Dotted key path, e.g. ``controller[0].N``.
+    expected
+        What was expected, in words.
+    got
+        What was found (omitted from the message when ``None`` and ``show_got`` is false).
+    """
+
+    def __init__(self, file: Path | str, key: str, expected: str, got: object = None,
+                 *, show_got: bool = True):
+        self.file, self.key, self.expected, self.got = str(file), key, expected, got
+        tail = f", got {got!r}" if show_got else ""
+        where = f"{file}: {key}: " if key else f"{file}: "
+        super().__init__(f"{where}expected {expected}{tail}")
+
+
+class SolverError(BenchError, RuntimeError):
+    """A QP back end failed in a way that is not a result (e.g. it raised)."""
+
+
+class Diverged(BenchError, ArithmeticError):
+    """A closed-loop run left the region where the plant model is meaningful."""

@@ -1,0 +1,72 @@
+"""What a controller may know of a plant: two small protocols.
+
+A plant is a nonlinear ODE ``x' = f(t, x, u)`` with output ``y = h(x)`` in the
+shape of python-control's ``updfcn(t, x, u, params)``, its parameters living on
+the plant object. ``dynamics`` and ``output`` take sequences of floats (a list,
+a tuple or a 1-D array) and return tuples: the closed loop integrates them many
+thousand times per run, and plain floats are several times faster than small
+NumPy arrays.
+
+A plant that supports input-state feedback linearization (Section 2.2 of Kuo &
+Pongpanyaporn, 2022) also offers the transformation to Brunovsky coordinates
+``z(x)`` (Eq. 5) and the linearizing law ``u = alpha(x) + beta(x) v`` (Eqs. 6-7),
+under which ``z`` obeys a chain of integrators per output.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+Vector = Sequence[float]
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """A nonlinear plant ``x' = f(t, x, u)``, ``y = h(x)``."""
+
+    name: str
+    n_x: int
+    n_u: int
+    n_y: int
+    state_names: tuple[str, ...]
+    input_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+
+    def initial_state(self) -> tuple[float, ...]:
+        """Return the initial state ``x(0)``."""
+
+    def dynamics(self, t: float, x: Vector, u: Vector) -> tuple[float, ...]:
+        """Return ``x' = f(t, x, u)``."""
+
+    def output(self, x: Vector) -> tuple[float, ...]:
+        """Return the output ``y = h(x)``."""
+
+    def equilibrium(self, y_ref: Vector) -> tuple[np.ndarray, np.ndarray]:
+        """Return the state and input ``(x_e, u_e)`` that hold ``y = y_ref`` at rest."""
+
+
+@runtime_checkable
+class FeedbackLinearizable(Plant, Protocol):
+    """A plant with an input-state feedback linearization (Eqs. 4-7).
+
+    ``relative_degrees[i]`` is the length of the integrator chain of output ``i``;
+    they add up to ``n_x``. The Brunovsky state ``z`` stacks, per output, the
+    output and its first ``r_i - 1`` derivatives, and ``v_i = y_i^(r_i)``.
+    """
+
+    relative_degrees: tuple[int, ...]
+
+    def fl_state(self, x: Vector) -> tuple[float, ...]:
+        """Return the Brunovsky coordinates ``z(x)`` (Eq. 5)."""
+
+    def linearizing_law(self, x: Vector) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(alpha(x), beta(x))`` with ``u = alpha + beta v`` (Eqs. 6-7).
+
+        ``alpha`` has shape ``(n_u,)`` and ``beta`` shape ``(n_u, n_u)``.
+        """
+
+    def fl_input(self, x: Vector, v: Vector) -> tuple[float, ...]:
+        """Return ``u = alpha(x) + beta(x) v`` (Eq. 6), as fast scalar code."""

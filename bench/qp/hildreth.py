@@ -1,0 +1,146 @@
+"""Hildreth's quadratic programming procedure (Eqs. 35-39).
+
+Hildreth's method solves the dual of ::
+
+    minimise 1/2 x^T P x + q^T x   subject to  G x <= h
+
+by coordinate ascent: one *sweep* updates every multiplier in turn (Eq. 38),
+
+    lam_i <- max(0, -(K_i + sum_{j != i} H_ij lam_j) / H_ii)        (Eq. 37)
+
+with ``H = G P^-1 G^T`` and ``K = h + G P^-1 q`` (Eq. 39), and the primal
+solution is ``x = -P^-1 (q + G^T lam)`` (Eq. 35). It needs no matrix
+factorization at solve time and, with ``lam = 0`` to start, returns the
+unconstrained optimum exactly after one sweep when no constraint is active.
+When the constraints are infeasible the dual is unbounded and the multipliers
+grow without end: the procedure then stops at its iteration cap with
+``converged = False``.
+
+The stopping test is the textbook's (Wang 2009, whose code uses 38 sweeps): the
+largest change of a multiplier in one sweep is at most ``tol`` times
+``max(1, max lam)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as sla
+
+from bench.qp.problem import QP, QPResult
+
+MAX_ITER = 38
+TOL = 1e-10
+
+
+def hildreth_dual(H: list[list[float]], K: list[float], max_iter: int = MAX_ITER,
+                  tol: float = TOL, lam0: list[float] | None = None
+                  ) -> tuple[list[float], int, bool]:
+    """Run Hildreth's sweeps (Eqs. 37-38) on the dual data ``H``, ``K``.
+
+    Parameters
+    ----------
+    H
+        ``G P^-1 G^T`` as nested lists (rows), ``m x m``.
+    K
+        ``h + G P^-1 q``, length ``m``.
+    max_iter
+        Iteration cap (sweeps).
+    tol
+        Relative stopping tolerance on the change of the multipliers.
+    lam0
+        Starting multipliers; zero by default.
+
+    Returns
+    -------
+    lam : list of float
+        The multipliers.
+    iterations : int
+        Sweeps used.
+    converged : bool
+        Whether the stopping test was met before the cap.
+    """
+    m = len(K)
+    lam = [0.0] * m if lam0 is None else [max(0.0, float(v)) for v in lam0]
+    rng = range(m)
+    for it in range(1, max_iter + 1):
+        change, scale = 0.0, 1.0
+        for i in rng:
+            row = H[i]
+            hii = row[i]
+            old = lam[i]
+            if hii <= 0.0:  # a zero row of G: the constraint does not involve x
+                new = 0.0
+            else:
+                w = K[i] - hii * old
+                for j in rng:
+                    w += row[j] * lam[j]
+                new = -w / hii
+                if new < 0.0:
+                    new = 0.0
+            lam[i] = new
+            d = abs(new - old)
+            if d > change:
+                change = d
+            if new > scale:
+                scale = new
+        if change <= tol * scale:
+            return lam, it, True
+    return lam, max_iter, False
+
+
+class HildrethWorkspace:
+    """Hildreth's procedure set up for a fixed ``(P, G)``.
+
+    Everything that does not depend on ``(q, h)`` is computed here once:
+    the factor of ``P`` (``R`` if given, else a Cholesky factor), ``P^-1 G^T`` and
+    ``H = G P^-1 G^T``.
+
+    Parameters
+    ----------
+    P, G
+        Hessian and constraint matrix.
+    R
+        Optional upper-triangular factor, ``P = R^T R``.
+    max_iter, tol
+        See :func:`hildreth_dual`.
+    """
+
+    def __init__(self, P: np.ndarray, G: np.ndarray, R: np.ndarray | None = None,
+                 max_iter: int = MAX_ITER, tol: float = TOL):
+        if R is None:
+            R = sla.cholesky((P + P.T) / 2, lower=False)
+        self.max_iter, self.tol = int(max_iter), float(tol)
+        self._Rinv = sla.solve_triangular(R, np.eye(R.shape[0]))  # upper triangular
+        self.G = np.asarray(G, float).reshape(-1, R.shape[0])
+        Y = self._Rinv.T @ self.G.T  # R^-T G^T
+        self._PinvGt = self._Rinv @ Y
+        self._H = (Y.T @ Y).tolist()
+        self._lam = None
+
+    def unconstrained(self, q: np.ndarray) -> np.ndarray:
+        """Return ``-P^-1 q`` through the triangular factor."""
+        return -(self._Rinv @ (self._Rinv.T @ q))
+
+    def solve(self, q: np.ndarray, h: np.ndarray, x_unc: np.ndarray | None = None) -> QPResult:
+        """Solve for this ``(q, h)`` from ``lam = 0``.
+
+        ``x_unc``, the unconstrained minimiser ``-P^-1 q``, may be passed by a caller
+        that has it already (an MPC has it as ``-K_eta chi``).
+        """
+        x0 = self.unconstrained(q) if x_unc is None else x_unc
+        m = self.G.shape[0]
+        if m == 0:
+            return QPResult(x0, np.zeros(0), True, 0, "solved")
+        K = (h - self.G @ x0).tolist()  # Eq. (39): gamma + M Omega^-1 Psi chi
+        if min(K) >= 0.0:  # the unconstrained optimum is feasible: one sweep, lam = 0
+            return QPResult(x0, np.zeros(m), True, 1, "solved")
+        lam, it, ok = hildreth_dual(self._H, K, self.max_iter, self.tol)
+        lam_a = np.array(lam)
+        x = x0 - self._PinvGt @ lam_a  # Eq. (35)
+        return QPResult(x, lam_a, ok, it, "solved" if ok else "max_iter")
+
+
+def solve_qp(qp: QP, max_iter: int = MAX_ITER, tol: float = TOL) -> QPResult:
+    """Solve one QP with Hildreth's procedure (set up and solve in one call)."""
+    return HildrethWorkspace(qp.P, qp.G, qp.R, max_iter, tol).solve(
+        np.asarray(qp.q, float), np.asarray(qp.h, float))

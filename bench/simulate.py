@@ -1,0 +1,183 @@
+"""The sampled closed loop: the plant integrated between samples, the controller at samples.
+
+At each sample ``t_k = k dt`` the controller sees the state and returns ``u``
+(and, if it linearizes by feedback, ``v``). Between samples one of two things
+is held, the config's ``simulation.fl_hold``:
+
+``"u"``
+    ``u_k`` computed at the sample and held (a zero-order hold on the torque),
+    as any digital controller applies its output. Every controller runs so.
+``"v"``
+    for feedback-linearizing controllers, ``v_k`` held and the law
+    ``u(t) = alpha(x(t)) + beta(x(t)) v_k`` evaluated continuously inside the
+    plant integration: an inner loop much faster than the MPC, under which
+    ``z`` follows the linear chain exactly.
+
+Either way the applied input is the commanded one clipped to the bounds: the
+actuator saturates. Clipping is recorded (``u_cmd`` beside ``u``, and per
+interval the share of the integration's evaluations at which it acted). The
+controller's wall time is measured with ``perf_counter_ns`` around its
+``step`` call only, so that plant integration is not counted as compute time.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from bench.controllers.base import Controller, InputBounds
+from bench.integrate import rk4, substeps
+from bench.plants.base import Plant
+
+#: A state entry beyond this magnitude ends the run as diverged.
+STATE_LIMIT = 1e6
+
+
+@dataclass
+class Trajectory:
+    """A closed-loop run, sampled at the control instants.
+
+    Arrays have one row per sample ``k = 0 .. n-1`` (states also at ``t_n``, the end).
+
+    Attributes
+    ----------
+    t : (n + 1,) sample times [s]
+    x : (n + 1, n_x) states
+    y : (n + 1, n_y) outputs
+    r : (n_y,) reference
+    u_cmd : (n, n_u) input returned by the controller
+    u : (n, n_u) input applied at the sample (``u_cmd`` clipped)
+    u_lo, u_hi : (n, n_u) least and greatest applied input over each interval
+    clip_share : (n,) share of the interval's input evaluations that were clipped
+    v : (n, n_u) the new input ``v`` (NaN for controllers without one)
+    compute_s : (n,) controller wall time per sample [s]
+    qp_iterations : (n,) QP iterations per sample
+    qp_converged : (n,) whether each QP met its stopping test
+    status : ``"ok"``, or why the run ended early
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    r: np.ndarray
+    u_cmd: np.ndarray
+    u: np.ndarray
+    u_lo: np.ndarray
+    u_hi: np.ndarray
+    clip_share: np.ndarray
+    v: np.ndarray
+    compute_s: np.ndarray
+    qp_iterations: np.ndarray
+    qp_converged: np.ndarray
+    status: str = "ok"
+
+
+class _InnerLoop:
+    """Right-hand side with ``u = clip(alpha(x) + beta(x) v)`` evaluated at every stage."""
+
+    def __init__(self, plant, bounds: InputBounds):
+        self.plant, self.bounds = plant, bounds
+        self.v = None
+        self.reset_stats()
+
+    def reset_stats(self):
+        self.n_eval = self.n_clip = 0
+        self.lo = [math.inf] * self.plant.n_u
+        self.hi = [-math.inf] * self.plant.n_u
+
+    def __call__(self, t, x):
+        u = self.plant.fl_input(x, self.v)
+        ua = self.bounds.clip(u)
+        self.n_eval += 1
+        if ua != u:
+            self.n_clip += 1
+        for i, ui in enumerate(ua):
+            if ui < self.lo[i]:
+                self.lo[i] = ui
+            if ui > self.hi[i]:
+                self.hi[i] = ui
+        return self.plant.dynamics(t, x, ua)
+
+
+def simulate(plant: Plant, controller: Controller, bounds: InputBounds, reference,
+             dt: float, t_final: float, max_step: float, fl_hold: str = "u") -> Trajectory:
+    """Run ``controller`` on ``plant`` in closed loop from ``t = 0`` to ``t_final``.
+
+    Parameters
+    ----------
+    plant, controller
+        The plant and a controller not yet reset for this run.
+    bounds
+        Input bounds, applied by the controller and by the actuator (clipping).
+    reference
+        Constant output reference ``r``, one entry per output.
+    dt
+        Control interval [s].
+    t_final
+        End time [s]; the run has ``round(t_final / dt)`` samples.
+    max_step
+        Largest RK4 sub-step inside an interval [s].
+    fl_hold
+        ``"u"`` or ``"v"``, see the module docstring.
+
+    Returns
+    -------
+    Trajectory
+        With ``status`` other than ``"ok"`` if the run diverged or the controller
+        failed; the arrays then stop at that sample.
+    """
+    if fl_hold not in ("u", "v"):
+        raise ValueError(f"fl_hold must be 'u' or 'v', got {fl_hold!r}")
+    n = int(round(t_final / dt))
+    nsub = substeps(dt, max_step)
+    r = np.asarray(reference, float).reshape(plant.n_y)
+    nx, nu = plant.n_x, plant.n_u
+    t = np.arange(n + 1) * dt
+    X = np.full((n + 1, nx), np.nan)
+    U_cmd, U, U_lo, U_hi, V = (np.full((n, nu), np.nan) for _ in range(5))
+    clip_share, comp = np.zeros(n), np.zeros(n)
+    qp_it, qp_ok = np.zeros(n, dtype=np.int64), np.ones(n, dtype=bool)
+    controller.reset(plant, dt, bounds)
+    inner = _InnerLoop(plant, bounds) if fl_hold == "v" else None
+    x = list(plant.initial_state())
+    X[0] = x
+    status, k_end = "ok", n
+    dyn = plant.dynamics
+    perf = time.perf_counter_ns
+    for k in range(n):
+        xa = X[k]
+        try:
+            t0 = perf()
+            res = controller.step(t[k], xa, r)
+            comp[k] = (perf() - t0) * 1e-9
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError, RuntimeError) as exc:
+            status, k_end = f"controller failed at t={t[k]:g}: {exc}", k
+            break
+        u_cmd = tuple(float(ui) for ui in res.u)
+        U_cmd[k] = u_cmd
+        qp_it[k], qp_ok[k] = res.qp_iterations, res.qp_converged
+        if res.v is not None:
+            V[k] = res.v
+        if inner is not None and res.v is not None:
+            inner.v = tuple(float(vi) for vi in res.v)
+            inner.reset_stats()
+            U[k] = bounds.clip(plant.fl_input(x, inner.v))
+            x = rk4(inner, t[k], x, dt, nsub)
+            U_lo[k], U_hi[k] = inner.lo, inner.hi
+            clip_share[k] = inner.n_clip / inner.n_eval
+        else:
+            ua = bounds.clip(u_cmd)
+            U[k] = U_lo[k] = U_hi[k] = ua
+            clip_share[k] = float(ua != u_cmd)
+            x = rk4(lambda tt, xx, ua=ua: dyn(tt, xx, ua), t[k], x, dt, nsub)
+        X[k + 1] = x
+        if not all(math.isfinite(xi) and abs(xi) < STATE_LIMIT for xi in x):
+            status, k_end = f"diverged at t={t[k + 1]:g}", k + 1
+            break
+    m = k_end
+    Y = np.array([plant.output(xi) for xi in X[: m + 1]]).reshape(m + 1, plant.n_y)
+    return Trajectory(t[: m + 1], X[: m + 1], Y, r, U_cmd[:m], U[:m], U_lo[:m], U_hi[:m],
+                      clip_share[:m], V[:m], comp[:m], qp_it[:m], qp_ok[:m], status)
