@@ -51,7 +51,9 @@ class Trajectory:
     u_cmd : (n, n_u) input returned by the controller
     u : (n, n_u) input applied at the sample (``u_cmd`` clipped)
     u_lo, u_hi : (n, n_u) least and greatest applied input over each interval
-    clip_share : (n,) share of the interval's input evaluations that were clipped
+    clip_share : (n, n_u) share of the interval's input evaluations that were clipped
+    bound_share : (n, n_u) share of them at which the applied input sat on a bound
+        (clipped, or within 1e-9 of the bound)
     v : (n, n_u) the new input ``v`` (NaN for controllers without one)
     compute_s : (n,) controller wall time per sample [s]
     qp_iterations : (n,) QP iterations per sample
@@ -68,6 +70,7 @@ class Trajectory:
     u_lo: np.ndarray
     u_hi: np.ndarray
     clip_share: np.ndarray
+    bound_share: np.ndarray
     v: np.ndarray
     compute_s: np.ndarray
     qp_iterations: np.ndarray
@@ -75,31 +78,74 @@ class Trajectory:
     status: str = "ok"
 
 
+_ON_BOUND = 1e-9
+
+
+def _on_bound(ui: float, lo: float, hi: float) -> bool:
+    return abs(ui - lo) <= _ON_BOUND * max(1.0, abs(lo)) or \
+        abs(ui - hi) <= _ON_BOUND * max(1.0, abs(hi))
+
+
 class _InnerLoop:
-    """Right-hand side with ``u = clip(alpha(x) + beta(x) v)`` evaluated at every stage."""
+    """Right-hand side with ``u = clip(alpha(x) + beta(x) v)`` evaluated at every stage.
+
+    It also records, per input, how often the clip acted or the input sat on a
+    bound, and the least and greatest applied input over the interval.
+    """
 
     def __init__(self, plant, bounds: InputBounds):
         self.plant, self.bounds = plant, bounds
         self.v = None
+        m = plant.n_u
+        self._lo_b, self._hi_b = list(bounds.u_min), list(bounds.u_max)
+        self._tol_lo = [_ON_BOUND * max(1.0, abs(b)) for b in bounds.u_min]
+        self._tol_hi = [_ON_BOUND * max(1.0, abs(b)) for b in bounds.u_max]
+        self._rng = range(m)
+        self.__call__ = self._bounded if bounds.active else self._free
         self.reset_stats()
 
     def reset_stats(self):
-        self.n_eval = self.n_clip = 0
-        self.lo = [math.inf] * self.plant.n_u
-        self.hi = [-math.inf] * self.plant.n_u
+        m = self.plant.n_u
+        self.n_eval = 0
+        self.n_clip, self.n_bound = [0] * m, [0] * m
+        self.lo, self.hi = [math.inf] * m, [-math.inf] * m
 
-    def __call__(self, t, x):
+    def __call__(self, t, x):  # replaced per instance in __init__
+        raise NotImplementedError
+
+    def _free(self, t, x):
         u = self.plant.fl_input(x, self.v)
-        ua = self.bounds.clip(u)
         self.n_eval += 1
-        if ua != u:
-            self.n_clip += 1
-        for i, ui in enumerate(ua):
-            if ui < self.lo[i]:
-                self.lo[i] = ui
-            if ui > self.hi[i]:
-                self.hi[i] = ui
-        return self.plant.dynamics(t, x, ua)
+        lo, hi = self.lo, self.hi
+        for i in self._rng:
+            ui = u[i]
+            if ui < lo[i]:
+                lo[i] = ui
+            if ui > hi[i]:
+                hi[i] = ui
+        return self.plant.dynamics(t, x, u)
+
+    def _bounded(self, t, x):
+        u = list(self.plant.fl_input(x, self.v))
+        self.n_eval += 1
+        lo, hi = self.lo, self.hi
+        for i in self._rng:
+            ui = u[i]
+            if ui <= self._lo_b[i] + self._tol_lo[i]:
+                if ui < self._lo_b[i]:
+                    self.n_clip[i] += 1
+                    u[i] = ui = self._lo_b[i]
+                self.n_bound[i] += 1
+            elif ui >= self._hi_b[i] - self._tol_hi[i]:
+                if ui > self._hi_b[i]:
+                    self.n_clip[i] += 1
+                    u[i] = ui = self._hi_b[i]
+                self.n_bound[i] += 1
+            if ui < lo[i]:
+                lo[i] = ui
+            if ui > hi[i]:
+                hi[i] = ui
+        return self.plant.dynamics(t, x, u)
 
 
 def simulate(plant: Plant, controller: Controller, bounds: InputBounds, reference,
@@ -138,7 +184,8 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     t = np.arange(n + 1) * dt
     X = np.full((n + 1, nx), np.nan)
     U_cmd, U, U_lo, U_hi, V = (np.full((n, nu), np.nan) for _ in range(5))
-    clip_share, comp = np.zeros(n), np.zeros(n)
+    clip_share, bound_share = np.zeros((n, nu)), np.zeros((n, nu))
+    comp = np.zeros(n)
     qp_it, qp_ok = np.zeros(n, dtype=np.int64), np.ones(n, dtype=bool)
     controller.reset(plant, dt, bounds)
     inner = _InnerLoop(plant, bounds) if fl_hold == "v" else None
@@ -165,13 +212,17 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
             inner.v = tuple(float(vi) for vi in res.v)
             inner.reset_stats()
             U[k] = bounds.clip(plant.fl_input(x, inner.v))
-            x = rk4(inner, t[k], x, dt, nsub)
+            x = rk4(inner.__call__, t[k], x, dt, nsub)
             U_lo[k], U_hi[k] = inner.lo, inner.hi
-            clip_share[k] = inner.n_clip / inner.n_eval
+            clip_share[k] = np.array(inner.n_clip) / inner.n_eval
+            bound_share[k] = np.array(inner.n_bound) / inner.n_eval
         else:
             ua = bounds.clip(u_cmd)
             U[k] = U_lo[k] = U_hi[k] = ua
-            clip_share[k] = float(ua != u_cmd)
+            for i, (a, c) in enumerate(zip(ua, u_cmd)):
+                clip_share[k, i] = float(a != c)
+                bound_share[k, i] = float(a != c or _on_bound(a, bounds.u_min[i],
+                                                               bounds.u_max[i]))
             x = rk4(lambda tt, xx, ua=ua: dyn(tt, xx, ua), t[k], x, dt, nsub)
         X[k + 1] = x
         if not all(math.isfinite(xi) and abs(xi) < STATE_LIMIT for xi in x):
@@ -180,4 +231,4 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     m = k_end
     Y = np.array([plant.output(xi) for xi in X[: m + 1]]).reshape(m + 1, plant.n_y)
     return Trajectory(t[: m + 1], X[: m + 1], Y, r, U_cmd[:m], U[:m], U_lo[:m], U_hi[:m],
-                      clip_share[:m], V[:m], comp[:m], qp_it[:m], qp_ok[:m], status)
+                      clip_share[:m], bound_share[:m], V[:m], comp[:m], qp_it[:m], qp_ok[:m], status)

@@ -47,6 +47,16 @@ class MpcFlParams:
     Q: float | list[float] | list[list[float]] = 1.0
     R: float | list[float] | list[list[float]] = 1.0
 
+    def __post_init__(self):
+        for p in self.p if isinstance(self.p, list) else [self.p]:
+            if not p > 0:
+                raise ValueError("p", "a positive Laguerre scaling factor", p)
+        for n in self.N if isinstance(self.N, list) else [self.N]:
+            if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+                raise ValueError("N", "a positive integer number of Laguerre functions", n)
+        if not self.Tp > 0:
+            raise ValueError("Tp", "a positive prediction horizon [s]", self.Tp)
+
 
 def _per_input(value, n: int, what: str) -> list:
     if isinstance(value, (list, tuple)):

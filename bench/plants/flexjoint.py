@@ -41,6 +41,14 @@ class FlexJointParams:
     K: float = 100.0
     g: float = 9.81
 
+    def __post_init__(self):
+        for key in ("I", "J", "K"):
+            if not getattr(self, key) > 0:
+                raise ValueError(key, "a positive number", getattr(self, key))
+        for key in ("M", "L", "g"):
+            if not getattr(self, key) >= 0:
+                raise ValueError(key, "a non-negative number", getattr(self, key))
+
 
 class FlexJoint:
     """Flexible-joint mechanism, Eq. (42) and Table 2 of Kuo & Pongpanyaporn (2022).

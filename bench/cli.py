@@ -1,0 +1,139 @@
+"""The ``bench`` command line: the only module that prints, exits or reads argv."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from bench.errors import BenchError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Benchmark harness for nonlinear MPC tracking control with input "
+                       "constraints (Kuo & Pongpanyaporn 2022, reproduced).")
+out = Console()
+err = Console(stderr=True)
+
+
+def _fail(exc: BenchError) -> None:
+    print(str(exc).splitlines()[0], file=sys.stderr)
+    raise typer.Exit(code=2)
+
+
+def _fmt(v, digits=4) -> str:
+    if isinstance(v, float):
+        return "—" if math.isnan(v) else f"{v:.{digits}f}"
+    return str(v)
+
+
+ConfigArg = Annotated[Path, typer.Argument(help="Experiment config (TOML).")]
+
+
+@app.command()
+def run(config: ConfigArg,
+        out_dir: Annotated[Path | None, typer.Option("--out", help="Output folder "
+                           "(default: the config's experiment.output).")] = None,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False):
+    """Run every controller at every constraint level of CONFIG and write the results."""
+    from bench import config as cfg_mod
+    from bench import experiments
+
+    try:
+        cfg = cfg_mod.load(config)
+        experiments.check(cfg)
+    except BenchError as exc:
+        _fail(exc)
+    specs = experiments.plan(cfg)
+    t0 = time.perf_counter()
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), console=err, disable=quiet, transient=True) as bar:
+        task = bar.add_task(f"{cfg.name}", total=len(specs))
+
+        def tick(spec, res):
+            bar.update(task, advance=1,
+                       description=f"{cfg.name}: {spec.controller.label} {spec.bounds.label}")
+
+        results = experiments.run_experiment(cfg, tick)
+    wall = time.perf_counter() - t0
+    written = experiments.write_outputs(cfg, results, out_dir, wall)
+    table = Table(title=f"{cfg.name} ({len(results)} runs, {wall:.2f} s)")
+    cols = ["controller", "constraint", "output", "rise_time_s", "settling_time_s",
+            "overshoot", "u_min", "u_max", "rmse", "compute_per_step_us", "status"]
+    for c in cols:
+        table.add_column(c.replace("_s", " [s]") if c.endswith("_s") else c,
+                         overflow="fold")
+    for r in results:
+        for row in r.rows:
+            table.add_row(*[_fmt(row.get(c, math.nan), 1 if c.endswith("_us") else 4)
+                            for c in cols])
+    out.print(table)
+    out.print(f"wrote {written['metrics']} and {len(written) - 1} more file(s) under "
+              f"{written['metrics'].parent}")
+
+
+@app.command()
+def speed(config: ConfigArg,
+          repeats: Annotated[int, typer.Option(help="Whole-run repeats (median).")] = 3):
+    """Time the MPC-FL step against the closed-form floor (Eq. 40), and whole runs."""
+    from bench import config as cfg_mod
+    from bench import studies
+
+    try:
+        cfg = cfg_mod.load(config)
+    except BenchError as exc:
+        _fail(exc)
+    table = Table(title=f"MPC-FL speed, {cfg.name}: dt = {cfg.dt} s, t_final = {cfg.t_final} s, "
+                        f"fl_hold = {cfg.fl_hold}")
+    for c in ("constraint", "samples", "active share", "run wall [s]", "step QP [µs]",
+              "step closed form [µs]", "ratio", "K chi matvec [µs]"):
+        table.add_column(c)
+    for b in cfg.levels:
+        s = studies.speed(cfg, b, repeats)
+        table.add_row(b.label, str(s["samples"]), f"{s['active_share']:.2f}",
+                      f"{s['run_wall_s']:.3f}", f"{s['step_qp_us']:.1f}",
+                      f"{s['step_closed_form_us']:.1f}",
+                      f"{s['step_qp_us'] / s['step_closed_form_us']:.2f}",
+                      f"{s['matvec_us']:.2f}")
+    out.print(table)
+
+
+@app.command("hold-study")
+def hold_study(config: ConfigArg,
+               dt: Annotated[list[float] | None, typer.Option(help="Control intervals [s].")]
+               = None,
+               csv: Annotated[Path | None, typer.Option(help="Also write the table here.")]
+               = None):
+    """Compare holding u and holding v (FL law in the integration) at several dt."""
+    from bench import config as cfg_mod
+    from bench import results as res_io
+    from bench import studies
+
+    try:
+        cfg = cfg_mod.load(config)
+    except BenchError as exc:
+        _fail(exc)
+    rows = studies.hold_study(cfg, tuple(dt or (0.01, 0.005, 0.001)))
+    table = Table(title=f"FL hold study, {cfg.name}")
+    cols = list(rows[0])
+    for c in cols:
+        table.add_column(c)
+    for row in rows:
+        table.add_row(*[_fmt(row[c], 6 if c == "chain_drift" else 4) for c in cols])
+    out.print(table)
+    if csv is not None:
+        import pandas as pd
+
+        df = pd.DataFrame(rows)
+        res_io.atomic_write(csv, lambda p: df.to_csv(p, index=False, float_format="%.6g"))
+
+
+def main() -> None:  # pragma: no cover - console entry point alias
+    """Run the app."""
+    app()

@@ -1,0 +1,421 @@
+"""Experiment configuration: TOML in, typed and frozen objects out.
+
+All checking happens here, once. The file is read with :mod:`tomllib`, checked
+by pydantic models that forbid unknown keys, and turned into an
+:class:`ExperimentConfig`; any problem becomes a :class:`~bench.errors.ConfigError`
+whose one-line message names the file, the key path and what was expected
+(with a "did you mean" for a mistyped key or name). Nothing downstream sees a
+raw dict.
+
+Plant and controller parameters are the fields of each plant's and controller's
+parameter dataclass (``FlexJointParams``, ``MpcFlParams``); their types are
+checked here and their ranges by the dataclasses themselves.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
+
+from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS, InputBounds
+from bench.errors import ConfigError
+from bench.plants import PLANTS
+from bench.qp import QP_BACKENDS, backend_options
+
+_STRICT = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
+
+
+class _Section(BaseModel):
+    model_config = _STRICT
+
+
+class ExperimentSection(_Section):
+    """``[experiment]``: what to call the experiment, how to sample it, where to write."""
+
+    name: str = Field(min_length=1)
+    dt: float = Field(gt=0)
+    t_final: float = Field(gt=0)
+    output: str | None = None
+    max_step: float = Field(default=0.0025, gt=0)
+    fl_hold: Literal["u", "v"] = "v"
+    timeseries: bool = True
+    plots: bool = True
+
+
+class PlantSection(_Section):
+    """``[plant]``: which plant, its parameters and initial state."""
+
+    name: str
+    params: dict[str, Any] = Field(default_factory=dict)
+    x0: list[float] | None = None
+
+
+class ReferenceSection(_Section):
+    """``[reference]``: the constant output set point."""
+
+    y: float | list[float]
+
+
+class QPSection(_Section):
+    """``[qp]``: the default QP back end and its options."""
+
+    backend: str = "hildreth"
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class ControllerSection(BaseModel):
+    """``[[controller]]``: a controller name, its QP back end and its own parameters."""
+
+    model_config = ConfigDict(extra="allow", strict=True, frozen=True, allow_inf_nan=False)
+    name: str
+    label: str | None = None
+    qp: str | None = None
+    qp_options: dict[str, Any] | None = None
+
+
+Level = Literal["none"] | float | list[float] | dict[str, list[float]]
+
+
+class ConstraintsSection(_Section):
+    """``[constraints]``: the input-constraint sweep."""
+
+    levels: list[Level] = Field(default_factory=lambda: ["none"], min_length=1)
+
+
+class MetricsSection(_Section):
+    """``[metrics]``: the metric definitions that are choices."""
+
+    settling_band: float = Field(default=0.02, gt=0, lt=1)
+    rise_limits: list[float] = Field(default_factory=lambda: [0.1, 0.9])
+
+
+class RawConfig(_Section):
+    """The whole file."""
+
+    experiment: ExperimentSection
+    plant: PlantSection
+    reference: ReferenceSection
+    controller: list[ControllerSection] = Field(min_length=1)
+    constraints: ConstraintsSection = Field(default_factory=ConstraintsSection)
+    qp: QPSection = Field(default_factory=QPSection)
+    metrics: MetricsSection = Field(default_factory=MetricsSection)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """A resolved controller entry."""
+
+    name: str
+    label: str
+    params: Any
+    qp: str
+    qp_options: dict
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """A resolved, validated experiment."""
+
+    source: Path
+    name: str
+    dt: float
+    t_final: float
+    max_step: float
+    fl_hold: str
+    output: Path
+    timeseries: bool
+    plots: bool
+    plant: str
+    plant_params: Any
+    x0: tuple[float, ...] | None
+    reference: tuple[float, ...]
+    controllers: tuple[ControllerConfig, ...]
+    levels: tuple[InputBounds, ...]
+    settling_band: float
+    rise_limits: tuple[float, float]
+    raw: dict
+
+    def make_plant(self):
+        """Return a fresh plant object."""
+        return PLANTS[self.plant](self.plant_params, self.x0)
+
+
+# --- reading -------------------------------------------------------------------------------
+def load(path: str | Path) -> ExperimentConfig:
+    """Read, check and resolve a config file.
+
+    Raises
+    ------
+    ConfigError
+        On any problem, with a one-line message.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(path, "", "an existing config file", show_got=False) from None
+    except IsADirectoryError:
+        raise ConfigError(path, "", "a TOML file, not a folder", show_got=False) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, "", f"UTF-8 text ({exc.reason} at byte {exc.start})",
+                          show_got=False) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(path, "", f"valid TOML ({exc})", show_got=False) from None
+    except OSError as exc:
+        raise ConfigError(path, "", f"a readable file ({exc.strerror})", show_got=False) from None
+    return resolve(data, path)
+
+
+def resolve(data: dict, path: Path) -> ExperimentConfig:
+    """Check a parsed TOML document and resolve it into an :class:`ExperimentConfig`."""
+    try:
+        raw = RawConfig.model_validate(data)
+    except ValidationError as exc:
+        raise _from_validation(exc, path, RawConfig) from None
+
+    plant_cls = _lookup(PLANTS, raw.plant.name, path, "plant.name", "plant")
+    plant_params = _dataclass_from(plant_cls.Params, raw.plant.params, path, "plant.params")
+    x0 = None
+    if raw.plant.x0 is not None:
+        if len(raw.plant.x0) != plant_cls.n_x:
+            raise ConfigError(path, "plant.x0", f"{plant_cls.n_x} numbers "
+                              f"({', '.join(plant_cls.state_names)})", raw.plant.x0)
+        x0 = tuple(raw.plant.x0)
+    ref = raw.reference.y if isinstance(raw.reference.y, list) else [raw.reference.y]
+    if len(ref) != plant_cls.n_y:
+        raise ConfigError(path, "reference.y", f"{plant_cls.n_y} number(s), one per output "
+                          f"({', '.join(plant_cls.output_names)})", raw.reference.y)
+
+    e = raw.experiment
+    if e.t_final < e.dt:
+        raise ConfigError(path, "experiment.t_final", f"at least dt = {e.dt}", e.t_final)
+    if e.max_step > e.dt:
+        raise ConfigError(path, "experiment.max_step", f"at most dt = {e.dt}", e.max_step)
+    _lookup(QP_BACKENDS, raw.qp.backend, path, "qp.backend", "QP back end")
+    _check_options(raw.qp.backend, raw.qp.options, path, "qp.options")
+
+    controllers = []
+    for i, c in enumerate(raw.controller):
+        key = f"controller[{i}]"
+        _lookup(CONTROLLERS, c.name, path, f"{key}.name", "controller")
+        qp = c.qp or raw.qp.backend
+        _lookup(QP_BACKENDS, qp, path, f"{key}.qp", "QP back end")
+        opts = dict(raw.qp.options if c.qp is None else {})
+        opts.update(c.qp_options or {})
+        _check_options(qp, opts, path, f"{key}.qp_options")
+        params = _dataclass_from(CONTROLLER_PARAMS[c.name], dict(c.model_extra or {}), path,
+                                 key, extra_keys=("name", "label", "qp", "qp_options"))
+        controllers.append(ControllerConfig(c.name, c.label or c.name, params, qp, opts))
+    labels = [c.label for c in controllers]
+    for i, lab in enumerate(labels):
+        if labels.index(lab) != i:
+            raise ConfigError(path, f"controller[{i}].label", "a label not used by another "
+                              "controller (set `label` to tell them apart)", lab)
+
+    levels = tuple(_level(lv, plant_cls.n_u, path, f"constraints.levels[{i}]")
+                   for i, lv in enumerate(raw.constraints.levels))
+    limits = raw.metrics.rise_limits
+    lo, hi = (limits + [math.nan, math.nan])[:2]
+    if len(limits) != 2 or not 0 <= lo < hi <= 1:
+        raise ConfigError(path, "metrics.rise_limits", "two fractions 0 <= lo < hi <= 1",
+                          [lo, hi])
+    output = Path(e.output) if e.output else Path("results") / e.name
+    return ExperimentConfig(
+        source=path, name=e.name, dt=e.dt, t_final=e.t_final, max_step=e.max_step,
+        fl_hold=e.fl_hold, output=output, timeseries=e.timeseries, plots=e.plots,
+        plant=raw.plant.name, plant_params=plant_params, x0=x0, reference=tuple(ref),
+        controllers=tuple(controllers), levels=levels,
+        settling_band=raw.metrics.settling_band, rise_limits=(lo, hi),
+        raw=raw.model_dump(mode="json"))
+
+
+# --- helpers -------------------------------------------------------------------------------
+def _did_you_mean(word: str, options) -> str:
+    close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _lookup(registry: dict, name: str, path: Path, key: str, what: str):
+    if name not in registry:
+        raise ConfigError(path, key, f"a {what} name, one of {', '.join(sorted(registry))}"
+                          f"{_did_you_mean(name, registry)}", name)
+    return registry[name]
+
+
+def _check_options(backend: str, options: dict, path: Path, key: str) -> None:
+    known = backend_options(backend)
+    for k, v in options.items():
+        if k not in known:
+            raise ConfigError(path, f"{key}.{k}", f"an option of {backend!r}, one of "
+                              f"{', '.join(sorted(known))}{_did_you_mean(k, known)}", v)
+        default = known[k]
+        if isinstance(default, (int, float)) and (isinstance(v, bool) or not isinstance(
+                v, (int, float)) or not v > 0 or (isinstance(default, int) and
+                                                  not isinstance(v, int))):
+            kind = "a positive integer" if isinstance(default, int) else "a positive number"
+            raise ConfigError(path, f"{key}.{k}", kind, v)
+
+
+def _dataclass_from(cls, values: dict, path: Path, key: str, extra_keys=()):
+    """Check ``values`` against the fields of dataclass ``cls`` and build it."""
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in fields(cls)]
+    for k in values:
+        if k not in names:
+            raise ConfigError(path, f"{key}.{k}", f"a parameter of {cls.__name__}, one of "
+                              f"{', '.join(names)}{_did_you_mean(k, list(names) + list(extra_keys))}",
+                              values[k])
+    model = create_model(f"{cls.__name__}Check", __config__=_STRICT,
+                         **{n: (hints[n], None) for n in names})
+    try:
+        checked = model.model_validate(values)
+    except ValidationError as exc:
+        raise _from_validation(exc, path, model, prefix=key) from None
+    kwargs = {n: getattr(checked, n) for n in values}
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:
+        if len(exc.args) == 3:
+            k, expected, got = exc.args
+            raise ConfigError(path, f"{key}.{k}", expected, got) from None
+        raise ConfigError(path, key, str(exc), show_got=False) from None
+
+
+def _level(level, n_u: int, path: Path, key: str) -> InputBounds:
+    """Turn one constraint level into :class:`InputBounds`."""
+    if level == "none":
+        return InputBounds.none(n_u)
+    if isinstance(level, float):
+        if not level > 0:
+            raise ConfigError(path, key, "a positive bound a (meaning ±a)", level)
+        return InputBounds((-level,) * n_u, (level,) * n_u)
+    if isinstance(level, list):
+        if len(level) != 2 or not level[0] < level[1]:
+            raise ConfigError(path, key, "[lo, hi] with lo < hi", level)
+        return InputBounds((level[0],) * n_u, (level[1],) * n_u)
+    # a table: per-input bounds
+    allowed = {"pm", "lo", "hi"}
+    for k in level:
+        if k not in allowed:
+            raise ConfigError(path, f"{key}.{k}", "a key pm (symmetric) or lo and hi"
+                              f"{_did_you_mean(k, allowed)}", level[k])
+    if "pm" in level:
+        if set(level) != {"pm"}:
+            raise ConfigError(path, key, "either pm or lo and hi, not both", level)
+        pm = level["pm"]
+        if len(pm) != n_u or not all(a > 0 for a in pm):
+            raise ConfigError(path, f"{key}.pm", f"{n_u} positive bound(s), one per input", pm)
+        return InputBounds(tuple(-a for a in pm), tuple(pm))
+    lo, hi = level.get("lo"), level.get("hi")
+    if lo is None or hi is None:
+        raise ConfigError(path, key, "both lo and hi", level)
+    if len(lo) != n_u or len(hi) != n_u or not all(a < b for a, b in zip(lo, hi)):
+        raise ConfigError(path, key, f"lo and hi with {n_u} entries each, lo < hi", level)
+    return InputBounds(tuple(lo), tuple(hi))
+
+
+_KIND = {float: "a number", int: "an integer", str: "a string", bool: "true or false",
+         dict: "a table", Any: "a value"}
+
+
+def _describe(tp) -> str:
+    """Describe a type annotation in words."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in typing.get_args(tp) if a is not type(None))
+    if origin is Literal:
+        return " or ".join(repr(a) for a in typing.get_args(tp))
+    if origin is list:
+        (inner,) = typing.get_args(tp) or (Any,)
+        return f"a list of {_plural(_describe(inner))}"
+    if origin is tuple:
+        return f"a list of {len(typing.get_args(tp))} {_plural(_describe(typing.get_args(tp)[0]))}"
+    if origin is dict:
+        return "a table"
+    if isinstance(tp, type) and issubclass(tp, BaseModel):
+        return "a table"
+    return _KIND.get(tp, getattr(tp, "__name__", str(tp)))
+
+
+def _plural(words: str) -> str:
+    for a, b in (("a number", "numbers"), ("an integer", "integers"), ("a string", "strings"),
+                 ("a list of", "lists of"), ("a table", "tables")):
+        words = words.replace(a, b)
+    return words
+
+
+def _annotation_at(model, loc):
+    """Return the annotation and the field names at ``loc`` of a pydantic model, if known."""
+    tp, names = model, list(model.model_fields)
+    for part in loc:
+        if isinstance(tp, type) and issubclass(tp, BaseModel):
+            if part not in tp.model_fields:
+                return None, names
+            names = list(tp.model_fields)
+            tp = tp.model_fields[part].annotation
+            continue
+        origin = typing.get_origin(tp)
+        if isinstance(part, int) and origin is list:
+            tp = typing.get_args(tp)[0]
+            continue
+        if origin in (typing.Union, types.UnionType):
+            for a in typing.get_args(tp):
+                if isinstance(a, type) and issubclass(a, BaseModel) and part in a.model_fields:
+                    names, tp = list(a.model_fields), a.model_fields[part].annotation
+                    break
+            else:
+                return tp, names
+            continue
+        return tp, names
+    return tp, names
+
+
+def _format_loc(loc) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def _from_validation(exc: ValidationError, path: Path, model, prefix: str = "") -> ConfigError:
+    """Turn the first problem of a pydantic ``ValidationError`` into a ConfigError."""
+    err = exc.errors()[0]
+    loc = list(err["loc"])
+    # pydantic tags union members in the location ('y', 'float'); keep only real keys.
+    field_loc = []
+    for part in loc:
+        tp, _ = _annotation_at(model, field_loc)
+        if isinstance(part, str) and tp is not None and typing.get_origin(tp) in (
+                typing.Union, types.UnionType, Literal) or part in ("function-after",):
+            break
+        field_loc.append(part)
+    key = _format_loc(field_loc)
+    key = f"{prefix}.{key}" if prefix and key else (prefix or key)
+    kind = err["type"]
+    if kind == "extra_forbidden":
+        _, names = _annotation_at(model, field_loc[:-1])
+        return ConfigError(path, key, f"no such key; known keys here: {', '.join(names)}"
+                           f"{_did_you_mean(str(field_loc[-1]), names)}", show_got=False)
+    if kind == "missing":
+        tp, _ = _annotation_at(model, field_loc)
+        what = _describe(tp) if tp is not None else "a value"
+        return ConfigError(path, key, f"{what} (this key is required)", show_got=False)
+    tp, _ = _annotation_at(model, field_loc)
+    if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal",
+                "too_short", "finite_number", "string_too_short"):
+        what = err["msg"].replace("Input should be ", "").replace("Value should have ", "")
+        what = {"finite_number": "a finite number"}.get(kind, what)
+        return ConfigError(path, key, what, err.get("input"))
+    what = _describe(tp) if tp is not None else err["msg"]
+    got = err.get("input")
+    if isinstance(got, float) and not math.isfinite(got):
+        what = "a finite number"
+    return ConfigError(path, key, what, got)

@@ -1,0 +1,159 @@
+"""From a resolved config to a sweep of closed-loop runs, result rows and files.
+
+A run is one controller at one constraint level. Runs are independent; each
+builds its own plant and controller. A run that diverges, or whose controller
+fails, is data: its rows carry the status and the sweep goes on.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bench.config import ControllerConfig, ExperimentConfig
+from bench.controllers import CONTROLLERS, InputBounds
+from bench.errors import ConfigError
+from bench.metrics import output_metrics
+from bench.simulate import Trajectory, simulate
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One controller at one constraint level."""
+
+    controller: ControllerConfig
+    bounds: InputBounds
+
+    @property
+    def slug(self) -> str:
+        """File-name stem of this run."""
+        return f"{self.controller.label}__{self.bounds.slug}"
+
+
+@dataclass
+class RunResult:
+    """A finished run: its trajectory (if it got one), its metric rows and wall time."""
+
+    spec: RunSpec
+    trajectory: Trajectory | None
+    rows: list[dict] = field(default_factory=list)
+    status: str = "ok"
+    wall_s: float = 0.0
+    traceback: str = ""
+
+
+def build_controller(cc: ControllerConfig):
+    """Return a new controller object for a config entry."""
+    return CONTROLLERS[cc.name](params=cc.params, qp=cc.qp, qp_options=dict(cc.qp_options))
+
+
+def plan(cfg: ExperimentConfig) -> list[RunSpec]:
+    """Return the runs of the sweep: every controller at every constraint level."""
+    return [RunSpec(c, b) for b in cfg.levels for c in cfg.controllers]
+
+
+def check(cfg: ExperimentConfig) -> None:
+    """Build every controller on the plant once, so that a bad setting fails before any run.
+
+    Raises
+    ------
+    ConfigError
+        Naming the controller entry whose settings the plant rejects.
+    """
+    plant = cfg.make_plant()
+    for i, cc in enumerate(cfg.controllers):
+        for b in {b.label: b for b in cfg.levels}.values():
+            try:
+                build_controller(cc).reset(plant, cfg.dt, b)
+            except (ValueError, TypeError, np.linalg.LinAlgError) as exc:
+                raise ConfigError(cfg.source, f"controller[{i}]",
+                                  f"settings that fit plant {cfg.plant!r} ({exc})",
+                                  show_got=False) from None
+
+
+def run_one(cfg: ExperimentConfig, spec: RunSpec) -> RunResult:
+    """Run one closed loop and compute its metric rows; failures become a status."""
+    t0 = time.perf_counter()
+    plant = cfg.make_plant()
+    try:
+        traj = simulate(plant, build_controller(spec.controller), spec.bounds, cfg.reference,
+                        cfg.dt, cfg.t_final, cfg.max_step, cfg.fl_hold)
+    except Exception as exc:  # the sweep boundary: record and go on
+        msg = f"failed: {type(exc).__name__}: {exc}".splitlines()[0]
+        res = RunResult(spec, None, status=msg, wall_s=time.perf_counter() - t0)
+        res.rows = _rows(cfg, spec, plant, None, msg)
+        res.traceback = traceback.format_exc()
+        return res
+    wall = time.perf_counter() - t0
+    return RunResult(spec, traj, _rows(cfg, spec, plant, traj, traj.status), traj.status, wall)
+
+
+def _rows(cfg, spec, plant, traj, status) -> list[dict]:
+    rows = []
+    for i, out in enumerate(plant.output_names):
+        row = {"experiment": cfg.name, "plant": cfg.plant, "controller": spec.controller.label,
+               "qp": spec.controller.qp, "constraint": spec.bounds.label, "output": out,
+               "fl_hold": cfg.fl_hold, "dt": cfg.dt, "qp_cap_hits": 0, "status": status,
+               "timeseries": f"timeseries/{spec.slug}.csv" if cfg.timeseries and traj else ""}
+        if traj is not None and len(traj.t) > 1:
+            j = min(i, plant.n_u - 1)  # the input paired with this output
+            m = output_metrics(traj.t, traj.y[:, i], cfg.reference[i], traj.u_lo[:, j],
+                               traj.u_hi[:, j], traj.bound_share[:, j], traj.compute_s,
+                               cfg.settling_band, cfg.rise_limits)
+            reasons = m.pop("reasons")
+            row.update(m)
+            row["qp_cap_hits"] = int(np.sum(~traj.qp_converged))
+            if reasons:
+                row["status"] = f"{status}: {'; '.join(reasons)}"
+        rows.append(row)
+    return rows
+
+
+def run_experiment(cfg: ExperimentConfig,
+                   progress: Callable[[RunSpec, RunResult], None] | None = None
+                   ) -> list[RunResult]:
+    """Run the whole sweep in order, calling ``progress`` after each run."""
+    results = []
+    for spec in plan(cfg):
+        res = run_one(cfg, spec)
+        results.append(res)
+        if progress is not None:
+            progress(spec, res)
+    return results
+
+
+def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | None = None,
+                  wall_s: float | None = None) -> dict[str, Path]:
+    """Write ``metrics.csv``, time series, figures and metadata under the output folder."""
+    from bench import plots, results as res_io  # plotting is imported only when writing
+
+    out = Path(out or cfg.output)
+    written = {}
+    plant = cfg.make_plant()
+    if cfg.timeseries:
+        for r in results:
+            if r.trajectory is not None:
+                res_io.write_timeseries(out / "timeseries" / f"{r.spec.slug}.csv",
+                                        r.trajectory, plant)
+    if cfg.plots:
+        for b in cfg.levels:
+            runs = [(r.spec.controller.label, r.trajectory) for r in results
+                    if r.spec.bounds == b and r.trajectory is not None]
+            if runs:
+                p = out / f"{cfg.name}__{b.slug}.png"
+                title = f"{cfg.name}: {plant.name}, input constraint {b.label}"
+                plots.plot_level(p, runs, plant, b, cfg.reference, title)
+                written[f"figure {b.label}"] = p
+    rows = [row for r in results for row in r.rows]
+    written["metrics"] = out / "metrics.csv"
+    res_io.write_metrics(written["metrics"], rows)
+    written["metadata"] = out / "metrics.meta.json"
+    res_io.write_metadata(written["metadata"], cfg.raw, {
+        "source": str(cfg.source), "wall_time_s": wall_s,
+        "runs": [{"run": r.spec.slug, "status": r.status, "wall_s": r.wall_s} for r in results]})
+    return written

@@ -1,0 +1,61 @@
+"""Figures like the paper's (Figures 3-8): outputs and inputs against time.
+
+The only module that imports pyplot; it uses the non-interactive Agg back end.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from bench.results import atomic_write  # noqa: E402
+
+
+def plot_level(path: Path, runs: list, plant, bounds, reference, title: str) -> None:
+    """Write a PNG with, per output, the output and its input for every controller.
+
+    Parameters
+    ----------
+    path
+        Destination PNG.
+    runs
+        ``(label, Trajectory)`` pairs, all at the same constraint level.
+    plant
+        The plant (for names and sizes).
+    bounds
+        The constraint level (drawn as dashed lines).
+    reference
+        Output reference (drawn dashed).
+    title
+        Figure title.
+    """
+    n_y = plant.n_y
+    fig, axes = plt.subplots(2, n_y, figsize=(7.5 * n_y, 6.5), squeeze=False, sharex=True)
+    for i in range(n_y):
+        ay, au = axes[0, i], axes[1, i]
+        for label, tr in runs:
+            ay.plot(tr.t, tr.y[:, i], label=label, lw=1.2)
+            if len(tr.u):
+                au.step(tr.t[:-1], tr.u[:, i], where="post", label=label, lw=1.0)
+        ay.axhline(reference[i], color="k", ls="--", lw=0.8, label="reference")
+        j = min(i, plant.n_u - 1)
+        for b in (bounds.u_min[j], bounds.u_max[j]):
+            if math.isfinite(b):
+                au.axhline(b, color="r", ls="--", lw=0.8)
+        ay.set_ylabel(f"{plant.output_names[i]} [rad]")
+        au.set_ylabel(f"{plant.input_names[j]} [N m]")
+        au.set_xlabel("time [s]")
+        ay.grid(alpha=0.3)
+        au.grid(alpha=0.3)
+        ay.legend(loc="best", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    try:
+        atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
+    finally:
+        plt.close(fig)

@@ -1,0 +1,138 @@
+"""Result files: one column schema, and writes that never leave half a file behind.
+
+Every file is written to a temporary name in its destination folder and moved
+into place with :func:`os.replace`, which is atomic on POSIX and Windows: an
+interrupted run leaves either the old file or the new one, never a torn one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import tempfile
+from collections.abc import Callable
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+#: Columns of ``metrics.csv``, one row per (run, output), and their dtypes.
+METRIC_COLUMNS: dict[str, str] = {
+    "experiment": "string",
+    "plant": "string",
+    "controller": "string",
+    "qp": "string",
+    "constraint": "string",
+    "output": "string",
+    "fl_hold": "string",
+    "dt": "float64",
+    "rise_time_s": "float64",
+    "settling_time_s": "float64",
+    "overshoot": "float64",  # in the output's unit (rad), as in the paper's tables
+    "u_min": "float64",
+    "u_max": "float64",
+    "u_bound_share": "float64",
+    "rmse": "float64",
+    "y_final": "float64",
+    "qp_cap_hits": "int64",
+    "compute_time_s": "float64",
+    "compute_per_step_us": "float64",
+    "status": "string",
+    "timeseries": "string",
+}
+
+PACKAGES = ("bench", "numpy", "scipy", "control", "qpsolvers", "osqp", "proxsuite", "pandas",
+            "matplotlib", "typer", "pydantic")
+
+
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then move it into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp_path, 0o666 & ~umask)  # mkstemp makes it private; results are for sharing
+    try:
+        write(tmp_path)
+        os.replace(tmp_path, path)
+    except BaseException:
+        tmp_path.unlink(missing_ok=True)
+        raise
+
+
+def metrics_frame(rows: list[dict]) -> pd.DataFrame:
+    """Return ``rows`` as a frame with exactly the schema's columns and dtypes."""
+    df = pd.DataFrame(rows, columns=list(METRIC_COLUMNS))
+    return df.astype(METRIC_COLUMNS)
+
+
+def write_metrics(path: Path, rows: list[dict]) -> pd.DataFrame:
+    """Write ``metrics.csv`` atomically and return the frame."""
+    df = metrics_frame(rows)
+    atomic_write(path, lambda p: df.to_csv(p, index=False, float_format="%.10g"))
+    return df
+
+
+def read_metrics(path: Path) -> pd.DataFrame:
+    """Read a ``metrics.csv`` with the schema's dtypes."""
+    return pd.read_csv(path, dtype={k: v for k, v in METRIC_COLUMNS.items()
+                                    if v == "string"}).astype(METRIC_COLUMNS)
+
+
+def write_timeseries(path: Path, traj, plant) -> None:
+    """Write one run's trajectory as CSV: a row per sample, inputs NaN on the last row."""
+    n = len(traj.t)
+    cols = {"t": traj.t}
+    for i, s in enumerate(plant.state_names):
+        cols[s] = traj.x[:, i]
+    for i, s in enumerate(plant.output_names):
+        cols[f"y_{s}"] = traj.y[:, i]
+    pad = np.full(n - len(traj.u), np.nan)
+    for i, s in enumerate(plant.input_names):
+        cols[f"{s}_cmd"] = np.concatenate([traj.u_cmd[:, i], pad])
+        cols[s] = np.concatenate([traj.u[:, i], pad])
+        cols[f"v_{s}"] = np.concatenate([traj.v[:, i], pad])
+    cols["compute_us"] = np.concatenate([traj.compute_s * 1e6, pad])
+    cols["qp_iterations"] = np.concatenate([traj.qp_iterations.astype(float), pad])
+    df = pd.DataFrame(cols)
+    atomic_write(path, lambda p: df.to_csv(p, index=False, float_format="%.10g"))
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=5, cwd=Path(__file__).parent)
+        return out.stdout.strip() or None if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def versions() -> dict[str, str | None]:
+    """Return the installed versions of the packages that shape the results."""
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def write_metadata(path: Path, config: dict, extra: dict | None = None) -> None:
+    """Write the run's metadata: machine, versions, git commit, UTC time, resolved config."""
+    meta = {
+        "utc_time": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "git_commit": _git_commit(),
+        "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                    "python": platform.python_version(), "cpu_count": os.cpu_count()},
+        "versions": versions(),
+        "config": config,
+    }
+    meta.update(extra or {})
+    atomic_write(path, lambda p: p.write_text(json.dumps(meta, indent=2, default=str) + "\n"))

@@ -1,0 +1,133 @@
+"""Measurements behind the README's numbers: controller speed and the FL hold choice.
+
+``speed`` replays the states of a recorded constrained run through three
+things, interleaved sample by sample in one process so that they see the same
+inputs and the same machine load:
+
+1. the MPC-FL step with its constraints (v-bounds, Hildreth's QP);
+2. the MPC-FL step without constraints, by the closed form ``v' = -K_MPC chi``
+   (Eq. 40): the floor the QP is to be compared with;
+3. the bare matrix-vector product ``K_MPC chi``.
+
+``hold_study`` runs MPC-FL with the FL law realised both ways between samples
+(``fl_hold = "u"`` and ``"v"``, see :mod:`bench.simulate`) at several control
+intervals, and measures how far the Brunovsky state drifts from the linear
+chain the MPC assumes over one interval.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import scipy.linalg as sla
+
+from bench.config import ExperimentConfig
+from bench.controllers import InputBounds
+from bench.controllers.feedback_linearization import brunovsky
+from bench.experiments import build_controller
+from bench.metrics import output_metrics
+from bench.simulate import simulate
+
+
+def _mpc_fl(cfg: ExperimentConfig):
+    for cc in cfg.controllers:
+        if cc.name == "mpc_fl":
+            return cc
+    raise ValueError(f"{cfg.source}: no mpc_fl controller to study")
+
+
+def speed(cfg: ExperimentConfig, bounds: InputBounds, repeats: int = 3) -> dict:
+    """Time the MPC-FL step against its closed-form floor, and whole runs.
+
+    Returns
+    -------
+    dict
+        ``run_wall_s`` (median wall time of the whole closed loop, integration
+        included), ``samples``, and the medians per sample in microseconds:
+        ``step_qp_us``, ``step_closed_form_us``, ``matvec_us``, with
+        ``active_share`` (share of samples with an active constraint).
+    """
+    cc = _mpc_fl(cfg)
+    walls = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        traj = simulate(cfg.make_plant(), build_controller(cc), bounds, cfg.reference, cfg.dt,
+                        cfg.t_final, cfg.max_step, cfg.fl_hold)
+        walls.append(time.perf_counter() - t0)
+    plant = cfg.make_plant()
+    ctrl_qp, ctrl_cf = build_controller(cc), build_controller(cc)
+    ctrl_qp.reset(plant, cfg.dt, bounds)
+    ctrl_cf.reset(plant, cfg.dt, InputBounds.none(plant.n_u))
+    r = np.asarray(cfg.reference, float)
+    K, chi0 = ctrl_cf.mpc.K_mpc, ctrl_cf.chi(traj.x[0], r)
+    perf = time.perf_counter_ns
+    n = len(traj.u)
+    t_qp, t_cf, t_mv = np.empty(n), np.empty(n), np.empty(n)
+    active = 0
+    v_prev = np.zeros(plant.n_u)
+    for k in range(n):
+        x = traj.x[k]
+        ctrl_qp.v = v_prev.copy()
+        t0 = perf()
+        res = ctrl_qp.step(0.0, x, r)
+        t_qp[k] = perf() - t0
+        ctrl_cf.v = v_prev.copy()
+        t0 = perf()
+        ctrl_cf.step(0.0, x, r)
+        t_cf[k] = perf() - t0
+        t0 = perf()
+        K @ chi0
+        t_mv[k] = perf() - t0
+        active += res.qp_iterations > 1
+        v_prev = traj.v[k]
+    return {"run_wall_s": float(np.median(walls)), "samples": n,
+            "step_qp_us": float(np.median(t_qp) / 1e3),
+            "step_closed_form_us": float(np.median(t_cf) / 1e3),
+            "matvec_us": float(np.median(t_mv) / 1e3), "active_share": active / max(n, 1)}
+
+
+def chain_drift(traj, plant, dt: float) -> float:
+    """Return the largest one-interval error of ``z`` against the linear chain.
+
+    ``z(t_{k+1})`` is compared with ``expm(A dt) z(t_k) + int_0^dt expm(A s) B ds v_k``,
+    what the MPC's model predicts for ``v`` held; the error is scaled by the size
+    of ``z`` over the run, so that 1e-3 means 0.1 % of its range.
+    """
+    A, B, _ = brunovsky(plant.relative_degrees)
+    n, m = B.shape
+    E = sla.expm(np.block([[A, B], [np.zeros((m, n + m))]]) * dt)
+    Ad, Bd = E[:n, :n], E[:n, n:]
+    Z = np.array([plant.fl_state(x) for x in traj.x])
+    V = traj.v
+    pred = Z[:-1] @ Ad.T + V @ Bd.T
+    scale = np.maximum(np.abs(Z).max(axis=0), 1e-12)
+    return float(np.max(np.abs(Z[1:] - pred) / scale))
+
+
+def hold_study(cfg: ExperimentConfig, dts=(0.01, 0.005, 0.001),
+               holds=("u", "v")) -> list[dict]:
+    """Run MPC-FL for each ``(dt, fl_hold)`` at every constraint level of ``cfg``."""
+    cc = _mpc_fl(cfg)
+    rows = []
+    for bounds in cfg.levels:
+        for dt in dts:
+            for hold in holds:
+                c = dataclasses.replace(cfg, dt=dt, fl_hold=hold,
+                                        max_step=min(cfg.max_step, dt))
+                plant = c.make_plant()
+                t0 = time.perf_counter()
+                tr = simulate(plant, build_controller(cc), bounds, c.reference, dt,
+                              c.t_final, c.max_step, hold)
+                wall = time.perf_counter() - t0
+                m = output_metrics(tr.t, tr.y[:, 0], c.reference[0], tr.u_lo[:, 0],
+                                   tr.u_hi[:, 0], tr.bound_share[:, 0], tr.compute_s,
+                                   c.settling_band, c.rise_limits)
+                rows.append({"constraint": bounds.label, "dt": dt, "fl_hold": hold,
+                             "status": tr.status, "rise_time_s": m["rise_time_s"],
+                             "settling_time_s": m["settling_time_s"],
+                             "overshoot": m["overshoot"], "u_min": m["u_min"],
+                             "u_max": m["u_max"], "rmse": m["rmse"], "y_final": m["y_final"],
+                             "chain_drift": chain_drift(tr, plant, dt), "wall_s": wall})
+    return rows

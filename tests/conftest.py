@@ -1,0 +1,76 @@
+"""Shared small problems and helpers."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+import pytest
+
+matplotlib.use("Agg")
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "configs"
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    yield
+    import matplotlib.pyplot as plt
+
+    plt.close("all")
+
+
+def random_qp(rng: np.random.Generator, n: int, m: int, active: str):
+    """Return a random strictly convex QP (P, q, G, h) with none, some or all rows active.
+
+    ``active`` is ``"none"`` (the unconstrained optimum is strictly feasible), ``"all"``
+    (``m <= n`` independent rows, each violated by the unconstrained optimum and active at
+    the solution) or ``"some"``.
+    """
+    A = rng.standard_normal((n, n))
+    P = A @ A.T + n * np.eye(n)
+    q = rng.standard_normal(n)
+    G = rng.standard_normal((m, n))
+    x_unc = -np.linalg.solve(P, q)
+    g = G @ x_unc
+    if active == "none":
+        h = g + rng.uniform(0.5, 1.0, m)
+    elif active == "some":
+        h = g + rng.uniform(-1.0, 1.0, m)
+    elif active == "all":
+        # choose the solution x* on all faces with positive multipliers: KKT by construction
+        lam = rng.uniform(0.5, 1.5, m)
+        x_star = -np.linalg.solve(P, q + G.T @ lam)
+        h = G @ x_star
+    else:
+        raise ValueError(active)
+    return P, q, G, h
+
+
+def active_set_reference(P, q, G, h, tol=1e-10):
+    """Solve a small QP exactly by enumerating active sets (KKT)."""
+    n, m = len(q), len(h)
+    best = None
+    for k in range(m + 1):
+        for S in itertools.combinations(range(m), k):
+            S = list(S)
+            Gs = G[S]
+            K = np.block([[P, Gs.T], [Gs, np.zeros((k, k))]])
+            rhs = np.concatenate([-q, h[S]])
+            try:
+                sol = np.linalg.solve(K, rhs)
+            except np.linalg.LinAlgError:
+                continue
+            x, lam_s = sol[:n], sol[n:]
+            if np.all(lam_s >= -tol) and np.all(G @ x <= h + tol):
+                lam = np.zeros(m)
+                lam[S] = lam_s
+                f = 0.5 * x @ P @ x + q @ x
+                if best is None or f < best[2] - 1e-12:
+                    best = (x, lam, f)
+    if best is None:
+        raise ValueError("infeasible")
+    return best[0], best[1]

@@ -1,0 +1,68 @@
+"""The fixed-step integrator against solve_ivp at rtol = 1e-10, over whole 100 s runs."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from bench.controllers import InputBounds, MpcFl
+from bench.integrate import rk4, substeps
+from bench.plants import FlexJoint
+from bench.simulate import simulate
+
+
+def _reference(f_of_k, t, x0):
+    x, X = np.array(x0, float), [np.array(x0, float)]
+    for k in range(len(t) - 1):
+        s = solve_ivp(f_of_k(k), (t[k], t[k + 1]), x, method="DOP853", rtol=1e-10, atol=1e-12)
+        x = s.y[:, -1]
+        X.append(x)
+    return np.array(X)
+
+
+@pytest.fixture(scope="module")
+def case_a_run():
+    return simulate(FlexJoint(), MpcFl(), InputBounds.none(1), [0.6], 0.01, 100.0, 0.0025, "v")
+
+
+def test_closed_loop_with_fl_law_inside_matches_solve_ivp(case_a_run):
+    p, tr = FlexJoint(), case_a_run
+    ref = _reference(lambda k: (lambda t, x: p.dynamics(t, x, p.fl_input(x, tr.v[k]))),
+                     tr.t, tr.x[0])
+    assert np.abs(tr.x[:, 0] - ref[:, 0]).max() < 1e-6
+    assert np.abs(tr.x - ref).max() < 1e-6
+
+
+def test_held_torque_matches_solve_ivp(case_a_run):
+    # the recorded torque plus a 3 rad/s excitation of the spring, held over each interval
+    p, tr = FlexJoint(), case_a_run
+    U = tr.u[:, 0] + 0.3 * np.sin(3.0 * tr.t[:-1])
+    ref = _reference(lambda k: (lambda t, x: p.dynamics(t, x, (U[k],))), tr.t, tr.x[0])
+    x, X = list(tr.x[0]), [list(tr.x[0])]
+    for k in range(len(U)):
+        x = rk4(lambda t, xx, u=(U[k],): p.dynamics(t, xx, u), tr.t[k], x, 0.01,
+                substeps(0.01, 0.0025))
+        X.append(x)
+    X = np.array(X)
+    assert np.abs(X[:, 0] - ref[:, 0]).max() < 1e-6
+    # and fourth order: halving the step divides the error by about 16
+    x1, x2 = list(tr.x[0]), list(tr.x[0])
+    for k in range(500):
+        f = (lambda t, xx, u=(U[k],): p.dynamics(t, xx, u))
+        x1 = rk4(f, tr.t[k], x1, 0.01, 1)
+        x2 = rk4(f, tr.t[k], x2, 0.01, 2)
+    e1, e2 = abs(x1[0] - ref[500, 0]), abs(x2[0] - ref[500, 0])
+    assert 8 < e1 / e2 < 32
+
+
+def test_rk4_is_exact_for_cubic_polynomials():
+    x = rk4(lambda t, x: [3 * t * t], 0.0, [0.0], 2.0, 1)
+    assert x[0] == pytest.approx(8.0, rel=1e-14)
+
+
+@pytest.mark.parametrize("dt,max_step,n", [(0.01, 0.0025, 4), (0.01, 0.01, 1), (0.005, 0.0025, 2),
+                                            (0.001, 0.0025, 1), (0.01, 0.003, 4)])
+def test_substeps(dt, max_step, n):
+    assert substeps(dt, max_step) == n
+    assert dt / n <= max_step * (1 + 1e-9) or n == 1 and math.isclose(dt, max_step)
