@@ -18,7 +18,8 @@ from bench.errors import BenchError
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Benchmark harness for nonlinear MPC tracking control with input "
                        "constraints (Kuo & Pongpanyaporn 2022, reproduced).")
-out = Console()
+# Rich falls back to 80 columns when not on a terminal (CI logs, pipes): too narrow for tables.
+out = Console(width=None if sys.stdout.isatty() else 150)
 err = Console(stderr=True)
 
 
@@ -64,11 +65,12 @@ def run(config: ConfigArg,
     wall = time.perf_counter() - t0
     written = experiments.write_outputs(cfg, results, out_dir, wall)
     table = Table(title=f"{cfg.name} ({len(results)} runs, {wall:.2f} s)")
-    cols = ["controller", "constraint", "output", "rise_time_s", "settling_time_s",
-            "overshoot", "u_min", "u_max", "rmse", "compute_per_step_us", "status"]
-    for c in cols:
-        table.add_column(c.replace("_s", " [s]") if c.endswith("_s") else c,
-                         overflow="fold")
+    cols = {"controller": "controller", "constraint": "bound", "output": "output",
+            "rise_time_s": "rise [s]", "settling_time_s": "settle [s]",
+            "overshoot": "overshoot", "u_min": "u min", "u_max": "u max", "rmse": "RMSE",
+            "y_final": "y end", "compute_per_step_us": "µs/step", "status": "status"}
+    for c, head in cols.items():
+        table.add_column(head, overflow="fold", max_width=60 if c == "status" else None)
     for r in results:
         for row in r.rows:
             table.add_row(*[_fmt(row.get(c, math.nan), 1 if c.endswith("_us") else 4)
@@ -91,8 +93,8 @@ def speed(config: ConfigArg,
         _fail(exc)
     table = Table(title=f"MPC-FL speed, {cfg.name}: dt = {cfg.dt} s, t_final = {cfg.t_final} s, "
                         f"fl_hold = {cfg.fl_hold}")
-    for c in ("constraint", "samples", "active share", "run wall [s]", "step QP [µs]",
-              "step closed form [µs]", "ratio", "K chi matvec [µs]"):
+    for c in ("bound", "samples", "QP active share", "run wall [s]", "step as configured [µs]",
+              "step closed form (Eq. 40) [µs]", "ratio", "K_MPC chi alone [µs]"):
         table.add_column(c)
     for b in cfg.levels:
         s = studies.speed(cfg, b, repeats)

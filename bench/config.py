@@ -254,8 +254,8 @@ def _check_options(backend: str, options: dict, path: Path, key: str) -> None:
     known = backend_options(backend)
     for k, v in options.items():
         if k not in known:
-            raise ConfigError(path, f"{key}.{k}", f"an option of {backend!r}, one of "
-                              f"{', '.join(sorted(known))}{_did_you_mean(k, known)}", v)
+            raise ConfigError(path, f"{key}.{k}", f"{_did_you_mean(k, known)}; options of "
+                              f"{backend!r}: {', '.join(sorted(known))}", unknown=True)
         default = known[k]
         if isinstance(default, (int, float)) and (isinstance(v, bool) or not isinstance(
                 v, (int, float)) or not v > 0 or (isinstance(default, int) and
@@ -270,9 +270,9 @@ def _dataclass_from(cls, values: dict, path: Path, key: str, extra_keys=()):
     names = [f.name for f in fields(cls)]
     for k in values:
         if k not in names:
-            raise ConfigError(path, f"{key}.{k}", f"a parameter of {cls.__name__}, one of "
-                              f"{', '.join(names)}{_did_you_mean(k, list(names) + list(extra_keys))}",
-                              values[k])
+            raise ConfigError(path, f"{key}.{k}", f"{_did_you_mean(k, names + list(extra_keys))}"
+                              f"; parameters of {cls.__name__}: {', '.join(names)}",
+                              unknown=True)
     model = create_model(f"{cls.__name__}Check", __config__=_STRICT,
                          **{n: (hints[n], None) for n in names})
     try:
@@ -305,8 +305,8 @@ def _level(level, n_u: int, path: Path, key: str) -> InputBounds:
     allowed = {"pm", "lo", "hi"}
     for k in level:
         if k not in allowed:
-            raise ConfigError(path, f"{key}.{k}", "a key pm (symmetric) or lo and hi"
-                              f"{_did_you_mean(k, allowed)}", level[k])
+            raise ConfigError(path, f"{key}.{k}", f"{_did_you_mean(k, allowed)}; a per-input "
+                              "level has pm (symmetric) or lo and hi", unknown=True)
     if "pm" in level:
         if set(level) != {"pm"}:
             raise ConfigError(path, key, "either pm or lo and hi, not both", level)
@@ -359,12 +359,15 @@ def _annotation_at(model, loc):
         if isinstance(tp, type) and issubclass(tp, BaseModel):
             if part not in tp.model_fields:
                 return None, names
-            names = list(tp.model_fields)
             tp = tp.model_fields[part].annotation
+            if isinstance(tp, type) and issubclass(tp, BaseModel):
+                names = list(tp.model_fields)
             continue
         origin = typing.get_origin(tp)
         if isinstance(part, int) and origin is list:
             tp = typing.get_args(tp)[0]
+            if isinstance(tp, type) and issubclass(tp, BaseModel):
+                names = list(tp.model_fields)
             continue
         if origin in (typing.Union, types.UnionType):
             for a in typing.get_args(tp):
@@ -387,7 +390,10 @@ def _format_loc(loc) -> str:
 
 def _from_validation(exc: ValidationError, path: Path, model, prefix: str = "") -> ConfigError:
     """Turn the first problem of a pydantic ``ValidationError`` into a ConfigError."""
-    err = exc.errors()[0]
+    errors = exc.errors()
+    # A mistyped key shows up twice, as an unknown key and as a missing one: the unknown
+    # key, with its "did you mean", says more.
+    err = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
     loc = list(err["loc"])
     # pydantic tags union members in the location ('y', 'float'); keep only real keys.
     field_loc = []
@@ -402,8 +408,8 @@ def _from_validation(exc: ValidationError, path: Path, model, prefix: str = "") 
     kind = err["type"]
     if kind == "extra_forbidden":
         _, names = _annotation_at(model, field_loc[:-1])
-        return ConfigError(path, key, f"no such key; known keys here: {', '.join(names)}"
-                           f"{_did_you_mean(str(field_loc[-1]), names)}", show_got=False)
+        return ConfigError(path, key, f"{_did_you_mean(str(field_loc[-1]), names)}; known keys "
+                           f"here: {', '.join(names)}", unknown=True)
     if kind == "missing":
         tp, _ = _annotation_at(model, field_loc)
         what = _describe(tp) if tp is not None else "a value"

@@ -25,15 +25,18 @@ class ConfigError(BenchError, ValueError):
     expected
         What was expected, in words.
     got
-        What was found (omitted from the message when ``None`` and ``show_got`` is false).
+        What was found (left out of the message when ``show_got`` is false).
+    unknown
+        The key is not known: ``expected`` is then the tail of "unknown key...".
     """
 
     def __init__(self, file: Path | str, key: str, expected: str, got: object = None,
-                 *, show_got: bool = True):
+                 *, show_got: bool = True, unknown: bool = False):
         self.file, self.key, self.expected, self.got = str(file), key, expected, got
         tail = f", got {got!r}" if show_got else ""
         where = f"{file}: {key}: " if key else f"{file}: "
-        super().__init__(f"{where}expected {expected}{tail}")
+        what = f"unknown key{expected}" if unknown else f"expected {expected}{tail}"
+        super().__init__(f"{where}{what}")
 
 
 class SolverError(BenchError, RuntimeError):

@@ -130,7 +130,8 @@ def run_experiment(cfg: ExperimentConfig,
 def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | None = None,
                   wall_s: float | None = None) -> dict[str, Path]:
     """Write ``metrics.csv``, time series, figures and metadata under the output folder."""
-    from bench import plots, results as res_io  # plotting is imported only when writing
+    from bench import plots  # plotting is imported only when writing
+    from bench import results as res_io
 
     out = Path(out or cfg.output)
     written = {}

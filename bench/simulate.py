@@ -231,4 +231,5 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     m = k_end
     Y = np.array([plant.output(xi) for xi in X[: m + 1]]).reshape(m + 1, plant.n_y)
     return Trajectory(t[: m + 1], X[: m + 1], Y, r, U_cmd[:m], U[:m], U_lo[:m], U_hi[:m],
-                      clip_share[:m], bound_share[:m], V[:m], comp[:m], qp_it[:m], qp_ok[:m], status)
+                      clip_share[:m], bound_share[:m], V[:m], comp[:m], qp_it[:m], qp_ok[:m],
+                      status)

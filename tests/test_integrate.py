@@ -49,7 +49,9 @@ def test_held_torque_matches_solve_ivp(case_a_run):
     # and fourth order: halving the step divides the error by about 16
     x1, x2 = list(tr.x[0]), list(tr.x[0])
     for k in range(500):
-        f = (lambda t, xx, u=(U[k],): p.dynamics(t, xx, u))
+        def f(t, xx, u=(U[k],)):
+            return p.dynamics(t, xx, u)
+
         x1 = rk4(f, tr.t[k], x1, 0.01, 1)
         x2 = rk4(f, tr.t[k], x2, 0.01, 2)
     e1, e2 = abs(x1[0] - ref[500, 0]), abs(x2[0] - ref[500, 0])

@@ -1,0 +1,56 @@
+"""Automation: tests, lint, a smoke run, and the benchmarks quoted in the README.
+
+Run ``nox -l`` to list the sessions, ``nox -s speed`` for one of them.
+"""
+
+import nox
+
+nox.options.sessions = ["lint", "tests", "smoke"]
+PY = "3.11"
+
+
+@nox.session(python=PY)
+def tests(session):
+    session.install("-e", ".[test]")
+    session.run("python", "-m", "pytest", "-q", *session.posargs)
+
+
+@nox.session(python=PY)
+def lint(session):
+    session.install("ruff")
+    session.run("ruff", "check", "bench", "tests", "noxfile.py")
+
+
+@nox.session(python=PY)
+def smoke(session):
+    """A short bench run: Case B cut to 5 s, written to a temporary folder."""
+    session.install("-e", ".")
+    tmp = session.create_tmp()
+    src = open("configs/flexjoint_caseB.toml").read()
+    cfg = src.replace("t_final = 100.0", "t_final = 5.0").replace(
+        'output = "results/flexjoint_caseB"', f'output = "{tmp}/smoke"')
+    path = f"{tmp}/smoke.toml"
+    with open(path, "w") as fh:
+        fh.write(cfg)
+    session.run("bench", "run", path)
+
+
+@nox.session(python=PY)
+def speed(session):
+    """The README's speed figures: whole runs, and MPC-FL's step against the closed form."""
+    session.install("-e", ".")
+    session.run("python", "-c", "import time, subprocess; t = time.perf_counter(); "
+                "subprocess.run(['bench', 'run', '-q', 'configs/flexjoint_caseA.toml'], "
+                "check=True, stdout=subprocess.DEVNULL); "
+                "print(f'bench run configs/flexjoint_caseA.toml: {time.perf_counter() - t:.2f} s "
+                "wall, start-up and file writing included')")
+    session.run("bench", "speed", "configs/flexjoint_caseA.toml")
+    session.run("bench", "speed", "configs/flexjoint_caseB.toml")
+
+
+@nox.session(python=PY)
+def hold_study(session):
+    """The README's table on holding u or v between samples, at dt = 0.01, 0.005, 0.001."""
+    session.install("-e", ".")
+    session.run("bench", "hold-study", "configs/flexjoint_caseA.toml", "--csv",
+                "results/hold_study_caseA.csv")
