@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import math
+import os
 import sys
+
+# The matrices here are tiny (at most 20 x 20): BLAS threads only fight over the cores,
+# the more so when runs go to separate processes. Pin them before numpy is imported.
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 import time
 from pathlib import Path
 from typing import Annotated
@@ -78,6 +84,33 @@ def run(config: ConfigArg,
     out.print(table)
     out.print(f"wrote {written['metrics']} and {len(written) - 1} more file(s) under "
               f"{written['metrics'].parent}")
+
+
+@app.command()
+def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's configs.")]
+            = Path("configs"),
+            out_dir: Annotated[Path, typer.Option("--out", help="Output folder.")]
+            = Path("results/paper"),
+            jobs: Annotated[int, typer.Option(min=1, help="Processes.")] = 2,
+            reuse: Annotated[bool, typer.Option(help="Reuse cached runs whose code and "
+                                                     "config are unchanged.")] = True):
+    """Regenerate the paper's Tables 3 and 4, its claims and Figures 3-8 beside its values."""
+    from bench import compare as cmp
+
+    t0 = time.perf_counter()
+    try:
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                      TimeElapsedColumn(), console=err, transient=True) as bar:
+            task = bar.add_task("bench compare", total=None)
+            written = cmp.compare(configs, out_dir, jobs, reuse,
+                                  lambda i, n: bar.update(task, completed=i, total=n))
+    except BenchError as exc:
+        _fail(exc)
+    wall = time.perf_counter() - t0
+    for name in ("table3.md", "table4.md", "claims.md", "timing.md"):
+        out.print(written[name].read_text())
+    out.print(f"bench compare: {wall:.1f} s with {jobs} process(es); wrote {len(written)} files "
+              f"under {out_dir}")
 
 
 @app.command()

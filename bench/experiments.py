@@ -7,9 +7,11 @@ fails, is data: its rows carry the status and the sweep goes on.
 
 from __future__ import annotations
 
+import os
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -114,17 +116,48 @@ def _rows(cfg, spec, plant, traj, status) -> list[dict]:
     return rows
 
 
-def run_experiment(cfg: ExperimentConfig,
-                   progress: Callable[[RunSpec, RunResult], None] | None = None
-                   ) -> list[RunResult]:
-    """Run the whole sweep in order, calling ``progress`` after each run."""
-    results = []
-    for spec in plan(cfg):
-        res = run_one(cfg, spec)
-        results.append(res)
-        if progress is not None:
-            progress(spec, res)
+def _pin_blas_threads() -> None:
+    # one BLAS thread per process, so that processes do not fight over the cores
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return
+    threadpool_limits(1)
+
+
+def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 1,
+             progress: Callable[[RunSpec, RunResult], None] | None = None
+             ) -> list[RunResult]:
+    """Run ``(config, spec)`` pairs, in ``jobs`` processes when ``jobs > 1``.
+
+    Results come back in the order of ``jobs_list`` whatever order the runs finish in.
+    """
+    if jobs <= 1 or len(jobs_list) <= 1:
+        out = []
+        for cfg, spec in jobs_list:
+            res = run_one(cfg, spec)
+            out.append(res)
+            if progress is not None:
+                progress(spec, res)
+        return out
+    results: list[RunResult | None] = [None] * len(jobs_list)
+    with ProcessPoolExecutor(max_workers=jobs, initializer=_pin_blas_threads) as pool:
+        futures = {pool.submit(run_one, cfg, spec): i for i, (cfg, spec) in enumerate(jobs_list)}
+        for fut in as_completed(futures):
+            i = futures[fut]
+            results[i] = fut.result()
+            if progress is not None:
+                progress(jobs_list[i][1], results[i])
     return results
+
+
+def run_experiment(cfg: ExperimentConfig,
+                   progress: Callable[[RunSpec, RunResult], None] | None = None,
+                   jobs: int = 1) -> list[RunResult]:
+    """Run the whole sweep, calling ``progress`` after each run."""
+    return run_many([(cfg, spec) for spec in plan(cfg)], jobs, progress)
 
 
 def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | None = None,

@@ -1,16 +1,26 @@
 """Controllers by the lowercase name used in configs, CSV files and plot legends."""
 
-from bench.controllers.base import Controller, InputBounds, StepResult
+from bench.controllers.base import Controller, InputBounds, StepResult, saturate
+from bench.controllers.lqt_fl import LqtFl, LqtFlParams
 from bench.controllers.mpc_fl import MpcFl, MpcFlParams
+from bench.controllers.mpc_tsf import MpcTsf, MpcTsfParams
+from bench.controllers.sdre import Sdre, SdreParams
 
 CONTROLLERS: dict[str, type] = {
     "mpc_fl": MpcFl,
+    "lqt_fl": LqtFl,
+    "mpc_tsf": MpcTsf,
+    "sdre": Sdre,
 }
 
 #: Parameter dataclass of each controller, for config validation.
 CONTROLLER_PARAMS: dict[str, type] = {
     "mpc_fl": MpcFlParams,
+    "lqt_fl": LqtFlParams,
+    "mpc_tsf": MpcTsfParams,
+    "sdre": SdreParams,
 }
 
-__all__ = ["CONTROLLERS", "CONTROLLER_PARAMS", "Controller", "InputBounds", "MpcFl",
-           "MpcFlParams", "StepResult"]
+__all__ = ["CONTROLLERS", "CONTROLLER_PARAMS", "Controller", "InputBounds", "LqtFl",
+           "LqtFlParams", "MpcFl", "MpcFlParams", "MpcTsf", "MpcTsfParams", "Sdre", "SdreParams",
+           "StepResult", "saturate"]

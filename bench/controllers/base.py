@@ -56,6 +56,16 @@ class InputBounds:
         return tuple(min(max(ui, lo), hi) for ui, lo, hi in zip(u, self.u_min, self.u_max))
 
 
+def saturate(u, bounds: InputBounds) -> np.ndarray:
+    """Return ``u`` clipped to the bounds: the saturation applied by LQT-FL, MPC-TSF and SDRE.
+
+    The paper (Section 4) applies "a saturation function ... to the three compared
+    control schemes in order to satisfy the input constraints"; this is that function,
+    shared by all three.
+    """
+    return np.clip(np.asarray(u, float), bounds.u_min, bounds.u_max)
+
+
 def _g(v: float) -> str:
     return f"{v:g}"
 

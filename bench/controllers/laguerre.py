@@ -42,6 +42,7 @@ from functools import cached_property
 
 import numpy as np
 import scipy.linalg as sla
+from scipy.linalg.lapack import dpotrf, dtrtrs
 
 _GAUSS_NODES = 12  # exact for polynomials of degree 23 on each short interval
 _STEP_NORM = 0.5  # ||F|| h at most this on the starting interval
@@ -174,14 +175,14 @@ def _triangularise(W: np.ndarray, n: int) -> np.ndarray:
     return sla.qr(W, mode="r")[0][:n]
 
 
-def prediction_matrices(A_g: np.ndarray, B_g: np.ndarray, Q: np.ndarray, R: np.ndarray,
-                        networks: Sequence[LaguerreNetwork], Tp: float) -> Prediction:
-    """Return ``Omega``, ``Psi`` (Eq. 34) and their factorization for the augmented model.
+class PredictionBuilder:
+    """Computes :class:`Prediction` for one set of weights, networks and horizon.
+
+    Everything that does not depend on the model is prepared here once, so that a
+    controller whose model changes at every sample (MPC-TSF) pays only for what does.
 
     Parameters
     ----------
-    A_g, B_g
-        Augmented model (Eq. 25), shapes ``(n_chi, n_chi)`` and ``(n_chi, n_in)``.
     Q
         State weight, ``(n_chi, n_chi)``, positive semidefinite.
     R
@@ -190,25 +191,96 @@ def prediction_matrices(A_g: np.ndarray, B_g: np.ndarray, Q: np.ndarray, R: np.n
         One Laguerre network per input.
     Tp
         Prediction horizon [s].
+    method
+        ``"square-root"`` (default): the square-root doubling of the module docstring,
+        accurate however badly ``Omega`` is conditioned, about 2-10 ms.
+        ``"van-loan"``: Van Loan's block exponential on ``[0, Tp/2^m]`` (``p h <= 1``)
+        doubled without re-triangularisation, then a Cholesky solve: about 70 µs, and
+        as accurate as the square-root form while ``Omega`` is well conditioned (for the
+        joint's Takagi-Sugeno models ``cond(Omega)`` is near 30 and the two agree to
+        1e-7 or better; for the Brunovsky chain it is 2.5e11 and only the square-root form will do).
     """
-    n_chi, n_in = B_g.shape
-    if len(networks) != n_in:
-        raise ValueError(f"need one Laguerre network per input ({n_in}), got {len(networks)}")
-    Al, L0 = stack_networks(networks)
-    n_eta = Al.shape[0]
-    n = n_eta + n_chi
-    F = np.zeros((n, n))
-    F[:n_eta, :n_eta] = Al.T
-    F[n_eta:, :n_eta] = B_g @ L0.T
-    F[n_eta:, n_eta:] = A_g
-    Qh = np.zeros((n_chi + n_in, n))
-    Qh[:n_chi, n_eta:] = _psd_sqrt(np.asarray(Q, float))
-    Qh[n_chi:, :n_eta] = np.linalg.cholesky(np.asarray(R, float)).T @ L0.T
-    S = gramian_factor(F, Qh, float(Tp))
-    R11, R12 = S[:n_eta, :n_eta], S[:n_eta, n_eta:]
-    Omega = R11.T @ R11
-    return Prediction(Omega=(Omega + Omega.T) / 2, Psi=R11.T @ R12, R11=R11, R12=R12,
-                      K_eta=sla.solve_triangular(R11, R12), L0=L0)
+
+    def __init__(self, Q: np.ndarray, R: np.ndarray, networks: Sequence[LaguerreNetwork],
+                 Tp: float, method: str = "square-root"):
+        if method not in ("square-root", "van-loan"):
+            raise ValueError(f"unknown Gramian method {method!r}")
+        self.method, self.Tp = method, float(Tp)
+        self.Al, self.L0 = stack_networks(networks)
+        self.n_eta, self.n_in = self.L0.shape
+        Q, R = np.asarray(Q, float), np.asarray(R, float)
+        self.n_chi = Q.shape[0]
+        n = self.n_eta + self.n_chi
+        self.n = n
+        self._Qh = np.zeros((self.n_chi + self.n_in, n))
+        self._Qh[:self.n_chi, self.n_eta:] = _psd_sqrt(Q)
+        self._Qh[self.n_chi:, :self.n_eta] = np.linalg.cholesky(R).T @ self.L0.T
+        self._Qbar = self._Qh.T @ self._Qh
+        self._F = np.zeros((n, n))
+        self._F[:self.n_eta, :self.n_eta] = self.Al.T
+        p_max = max(n.p for n in networks)
+        self._m_vl = max(0, math.ceil(math.log2(max(self.Tp * p_max, 1.0))))
+        self._M = np.zeros((2 * n, 2 * n))
+        self._M[:n, n:] = self._Qbar
+
+    def F(self, A_g: np.ndarray, B_g: np.ndarray) -> np.ndarray:
+        """Return the matrix of ``s = [xi; chi]``, ``s' = F s``."""
+        F = self._F.copy()
+        F[self.n_eta:, :self.n_eta] = B_g @ self.L0.T
+        F[self.n_eta:, self.n_eta:] = A_g
+        return F
+
+    def __call__(self, A_g: np.ndarray, B_g: np.ndarray) -> Prediction:
+        """Return the prediction matrices for the augmented model ``(A_g, B_g)``."""
+        n_chi, n_in = B_g.shape
+        if n_in != self.n_in or n_chi != self.n_chi:
+            raise ValueError(f"model has {n_in} input(s) and {n_chi} augmented states; the "
+                             f"weights and networks are for {self.n_in} and {self.n_chi}")
+        F = self.F(A_g, B_g)
+        ne = self.n_eta
+        if self.method == "square-root":
+            S = gramian_factor(F, self._Qh, self.Tp)
+            R11, R12 = S[:ne, :ne], S[:ne, ne:]
+            Omega = R11.T @ R11
+            return Prediction(Omega=(Omega + Omega.T) / 2, Psi=R11.T @ R12, R11=R11, R12=R12,
+                              K_eta=sla.solve_triangular(R11, R12), L0=self.L0)
+        n, m = self.n, self._m_vl
+        h = self.Tp / 2**m
+        M = self._M.copy()
+        M[:n, :n] = -F.T
+        M[n:, n:] = F
+        E = sla.expm(M * h)
+        Phi = E[n:, n:]
+        G = Phi.T @ E[:n, n:]
+        for _ in range(m):
+            G = G + Phi.T @ G @ Phi
+            Phi = Phi @ Phi
+        Omega = (G[:ne, :ne] + G[:ne, :ne].T) / 2
+        Psi = G[:ne, ne:]
+        R11, info = dpotrf(Omega, lower=0, clean=1)  # upper Cholesky factor, Omega = R11^T R11
+        if info != 0:
+            raise np.linalg.LinAlgError("Omega is not positive definite")
+        R12 = dtrtrs(R11, Psi, lower=0, trans=1)[0]  # R11^-T Psi
+        return Prediction(Omega=Omega, Psi=Psi, R11=R11, R12=R12,
+                          K_eta=dtrtrs(R11, R12, lower=0)[0], L0=self.L0)
+
+
+def prediction_matrices(A_g: np.ndarray, B_g: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                        networks: Sequence[LaguerreNetwork], Tp: float,
+                        method: str = "square-root") -> Prediction:
+    """Return ``Omega``, ``Psi`` (Eq. 34) and their factorization for the augmented model.
+
+    Parameters
+    ----------
+    A_g, B_g
+        Augmented model (Eq. 25), shapes ``(n_chi, n_chi)`` and ``(n_chi, n_in)``.
+    Q, R, networks, Tp, method
+        See :class:`PredictionBuilder`.
+    """
+    if len(networks) != B_g.shape[1]:
+        raise ValueError(f"need one Laguerre network per input ({B_g.shape[1]}), "
+                         f"got {len(networks)}")
+    return PredictionBuilder(Q, R, networks, Tp, method)(A_g, B_g)
 
 
 def phi_transpose(A_g: np.ndarray, B_g: np.ndarray, networks: Sequence[LaguerreNetwork],

@@ -10,7 +10,7 @@ optimal rate by ``v(t_i) = v(t_i - dt) + dt L(0)^T eta``, the bounds
    -dt L(0)^T eta <= v(t_i - dt) - v_min
 
 one pair of rows per input. MPC-FL hands it the Brunovsky model once; MPC-TSF
-will hand it a blended model at every sample.
+hands it a blended model at every sample, with ``v`` standing for ``u`` itself.
 """
 
 from __future__ import annotations
@@ -23,18 +23,16 @@ from bench import qp as qp_backends
 from bench.controllers.laguerre import (
     LaguerreNetwork,
     Prediction,
+    PredictionBuilder,
     augmented_model,
-    prediction_matrices,
 )
 
 
 class LaguerreMPC:
-    """Laguerre MPC on a fixed linear model, with bounds on the first-sample input.
+    """Laguerre MPC on a linear model, with bounds on the first-sample input.
 
     Parameters
     ----------
-    A, B, C
-        Linear model ``z' = A z + B v``, ``y = C z``.
     Q, R
         Weights on ``chi`` and on ``v'`` (Eq. 26).
     networks
@@ -45,30 +43,42 @@ class LaguerreMPC:
         Control interval [s].
     bounded
         Per input, whether it has finite bounds (rows are built only for those).
-    qp
-        QP back end name, and its options in ``qp_options``.
+    qp, qp_options
+        QP back end name and its options.
+    gramian
+        How ``Omega`` and ``Psi`` are computed, see
+        :class:`~bench.controllers.laguerre.PredictionBuilder`.
+
+    Notes
+    -----
+    :meth:`set_model` hands it the model; MPC-FL does so once per run, MPC-TSF at
+    every sample. The constraint rows ``M_bar`` depend only on the networks and ``dt``.
     """
 
-    def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, Q: np.ndarray,
-                 R: np.ndarray, networks: Sequence[LaguerreNetwork], Tp: float, dt: float,
-                 bounded: Sequence[bool], qp: str = "hildreth", qp_options: dict | None = None):
-        self.A, self.B, self.C = A, B, C
-        self.A_g, self.B_g = augmented_model(A, B, C)
-        self.pred: Prediction = prediction_matrices(self.A_g, self.B_g, Q, R, networks, Tp)
+    def __init__(self, Q: np.ndarray, R: np.ndarray, networks: Sequence[LaguerreNetwork],
+                 Tp: float, dt: float, bounded: Sequence[bool], qp: str = "hildreth",
+                 qp_options: dict | None = None, gramian: str = "square-root"):
+        self.build = PredictionBuilder(Q, R, networks, Tp, gramian)
         self.dt = dt
-        L0 = self.pred.L0  # (n_eta, n_in)
+        self.qp, self.qp_options = qp, dict(qp_options or {})
+        L0 = self.build.L0  # (n_eta, n_in)
         rows, self._row_input, self._row_sign = [], [], []
         for i, b in enumerate(bounded):
             if b:
                 rows += [dt * L0[:, i], -dt * L0[:, i]]
                 self._row_input += [i, i]
                 self._row_sign += [1.0, -1.0]
-        n_eta = L0.shape[0]
-        self.M_bar = np.array(rows).reshape(-1, n_eta)  # Eq. (30)
-        self.workspace = qp_backends.setup(qp, self.pred.Omega, self.M_bar, self.pred.R11,
-                                           **(qp_options or {}))
-        self.K_mpc = self.pred.K_mpc
+        self.M_bar = np.array(rows).reshape(-1, L0.shape[0])  # Eq. (30)
         self._L0T = L0.T.copy()
+        self.pred: Prediction | None = None
+
+    def set_model(self, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> None:
+        """Use the model ``z' = A z + B v``, ``y = C z`` from now on (Eqs. 24-25, 34)."""
+        self.A_g, self.B_g = augmented_model(A, B, C)
+        self.pred = self.build(self.A_g, self.B_g)
+        self.K_mpc = self.pred.K_mpc
+        self.workspace = qp_backends.setup(self.qp, self.pred.Omega, self.M_bar, self.pred.R11,
+                                           **self.qp_options)
 
     @property
     def n_constraints(self) -> int:

@@ -97,9 +97,9 @@ class MpcFl:
         nets = [LaguerreNetwork(float(p), int(n)) for p, n in zip(ps, Ns)]
         bounded = [math.isfinite(lo) or math.isfinite(hi)
                    for lo, hi in zip(bounds.u_min, bounds.u_max)]
-        self.mpc = LaguerreMPC(A, B, C, weight_matrix(prm.Q, n_chi, "Q"),
-                               weight_matrix(prm.R, n_in, "R"), nets, prm.Tp, dt, bounded,
-                               self.qp, self.qp_options)
+        self.mpc = LaguerreMPC(weight_matrix(prm.Q, n_chi, "Q"), weight_matrix(prm.R, n_in, "R"),
+                               nets, prm.Tp, dt, bounded, self.qp, self.qp_options)
+        self.mpc.set_model(A, B, C)
         self._constrained = self.mpc.n_constraints > 0
         # z' = A z + B v for the Brunovsky chains is a shift: each z'_j is z_{j+1} within
         # its chain and v_i at the chain's end. chi is gathered from [z, v] by index.

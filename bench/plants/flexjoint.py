@@ -18,6 +18,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.plants.base import Vector
+from bench.plants.fuzzy import TSModel
+
+
+def sinc(a: float) -> float:
+    """Return ``sin(a)/a``, with its limit 1 at ``a = 0``."""
+    return math.sin(a) / a if abs(a) > 1e-8 else 1.0 - a * a / 6.0
+
+
+def _sin_difference_ratio(r: float, e: float) -> float:
+    """Return ``(sin(r + e) - sin(r)) / e``, with its limit ``cos(r)`` at ``e = 0``.
+
+    Written as ``2 cos(r + e/2) sin(e/2) / e = cos(r + e/2) sinc(e/2)``, which has no
+    cancellation for small ``e``.
+    """
+    return math.cos(r + 0.5 * e) * sinc(0.5 * e)
 
 
 @dataclass(frozen=True)
@@ -104,6 +119,59 @@ class FlexJoint:
         r = float(y_ref[0])
         tau = p.M * p.g * p.L * math.sin(r)
         return np.array([r, 0.0, r + tau / p.K, 0.0]), np.array([tau])
+
+    # --- state-dependent coefficients (Section 2.3) ---------------------------
+    def sdc_error(self, x: Vector, x_ref: Vector, u_ref: Vector) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(A(x), B)`` of the error dynamics, for SDRE tracking.
+
+        With ``e = x - x_ref`` and ``f(x_ref) + B u_ref = 0`` (an equilibrium),
+        ``x' = A(x) e + B (u - u_ref)`` holds exactly. The one nonlinear term is
+        factorized as ``sin(q1) - sin(r) = [(sin(r + e1) - sin(r)) / e1] e1``, whose
+        coefficient tends to ``cos(r)`` as ``e1 -> 0``: at the reference ``A`` is the
+        Jacobian. A factorization of the plant's own ``f(x) = A(x) x``
+        (``sin(q1) = (sin(q1)/q1) q1``) cannot hold the link against gravity: its
+        regulator drives ``x`` to zero, not to ``x_ref``.
+        """
+        p = self.params
+        r = float(x_ref[0])
+        a = self._mgl_i * _sin_difference_ratio(r, float(x[0]) - r)
+        A = np.array([[0.0, 1.0, 0.0, 0.0],
+                      [-a - self._k_i, 0.0, self._k_i, 0.0],
+                      [0.0, 0.0, 0.0, 1.0],
+                      [self._k_j, 0.0, -self._k_j, 0.0]])
+        return A, np.array([[0.0], [0.0], [0.0], [1.0 / p.J]])
+
+    # --- Takagi-Sugeno fuzzy model (Section 2.4) ------------------------------
+    def ts_model(self, premise_range: float = math.pi) -> TSModel:
+        """Return a two-rule Takagi-Sugeno model by the sector nonlinearity of ``sin(q1)``.
+
+        Premise variable: ``q1``. Write ``sin(q1) = w(q1) q1`` with ``w = sin(q1)/q1``; on
+        ``|q1| <= premise_range`` the weight lies in ``[w_min, 1]``,
+        ``w_min = sin(premise_range)/premise_range``. Rule 1: *if* ``w(q1)`` is "large"
+        then the gravity coefficient is ``-MgL/I`` (``w = 1``); rule 2: *if* it is "small"
+        then ``-MgL/I w_min``. Memberships ``h1 = (w - w_min)/(1 - w_min)``, ``h2 = 1 - h1``
+        (clipped to ``[0, 1]`` outside the range). The blend reproduces ``f(x) + g(x) u``
+        exactly wherever ``|q1| <= premise_range``.
+        """
+        if not 0 < premise_range <= math.pi:
+            raise ValueError("premise_range", "a range in (0, pi] [rad]", premise_range)
+        w_min = sinc(premise_range)
+        B = np.array([[0.0], [0.0], [0.0], [1.0 / self.params.J]])
+        C = np.array([[1.0, 0.0, 0.0, 0.0]])
+
+        def A_of(w):
+            return np.array([[0.0, 1.0, 0.0, 0.0],
+                             [-self._mgl_i * w - self._k_i, 0.0, self._k_i, 0.0],
+                             [0.0, 0.0, 0.0, 1.0],
+                             [self._k_j, 0.0, -self._k_j, 0.0]])
+
+        def memberships(x):
+            h1 = min(1.0, max(0.0, (sinc(float(x[0])) - w_min) / (1.0 - w_min)))
+            return np.array([h1, 1.0 - h1])
+
+        return TSModel((A_of(1.0), A_of(w_min)), (B, B), (C, C), memberships,
+                       f"premise q1; sector sin(q1) = w q1, w in [{w_min:.4f}, 1] on "
+                       f"|q1| <= {premise_range:.4f} rad; two rules")
 
     # --- input-state feedback linearization (Eqs. 4-7) -------------------------
     def fl_state(self, x: Vector) -> tuple[float, ...]:

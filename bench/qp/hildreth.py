@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg as sla
+from scipy.linalg.lapack import dtrtri
 
 from bench.qp.problem import QP, QPResult
 
@@ -110,7 +111,10 @@ class HildrethWorkspace:
         if R is None:
             R = sla.cholesky((P + P.T) / 2, lower=False)
         self.max_iter, self.tol = int(max_iter), float(tol)
-        self._Rinv = sla.solve_triangular(R, np.eye(R.shape[0]))  # upper triangular
+        Rinv, info = dtrtri(R, lower=0)  # upper triangular inverse, LAPACK without wrappers
+        if info != 0:
+            raise np.linalg.LinAlgError("the factor of P is singular")
+        self._Rinv = Rinv
         self.G = np.asarray(G, float).reshape(-1, R.shape[0])
         Y = self._Rinv.T @ self.G.T  # R^-T G^T
         self._PinvGt = self._Rinv @ Y

@@ -1,0 +1,98 @@
+"""MPC-TSF: the Laguerre MPC on a Takagi-Sugeno fuzzy model (Section 2.4; Section 4, item 2).
+
+The plant supplies a Takagi-Sugeno model (its rules, premise variables and
+memberships; for the joint see :meth:`bench.plants.flexjoint.FlexJoint.ts_model`).
+At every sample the rules are blended at the current state (Eqs. 13-15), giving
+``x' = A x + B u``, ``y = C x``, and the same continuous-time Laguerre MPC as
+MPC-FL (:class:`~bench.controllers.laguerre_mpc.LaguerreMPC`, Eq. 45) is built on
+it, with ``chi = [x'; e]`` and the rate ``u'`` expanded in Laguerre functions. The
+bounds apply to ``u`` itself (``u(t_i) = u(t_i - dt) + dt L(0)^T eta``), so the QP,
+solved by Hildreth, keeps ``u`` within them; the shared saturation is then a no-op
+kept for uniformity with the other baselines.
+
+The difference from MPC-FL is only the model the MPC is handed and that its
+matrices are rebuilt at every sample; because they are, ``Omega`` and ``Psi`` are
+computed by the fast Van Loan method (about 70 µs), which for these models agrees
+with the square-root method to 1e-7 or better (``tests/test_baselines.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bench.controllers.base import InputBounds, StepResult, saturate, weight_matrix
+from bench.controllers.laguerre import LaguerreNetwork
+from bench.controllers.laguerre_mpc import LaguerreMPC
+from bench.controllers.mpc_fl import _per_input
+
+
+@dataclass(frozen=True)
+class MpcTsfParams:
+    """MPC-TSF settings; defaults are the joint's Eq. (45).
+
+    Attributes
+    ----------
+    p, N, Tp, Q, R : as for MPC-FL; ``Q`` weighs ``chi = [x'; e]`` and ``R`` weighs ``u'``
+    premise_range : the range of the premise variables over which the fuzzy model is
+        exact, handed to the plant's ``ts_model`` [rad]
+    gramian : ``"van-loan"`` (default) or ``"square-root"``, see ``PredictionBuilder``
+    """
+
+    p: float | list[float] = 0.5
+    N: int | list[int] = 5
+    Tp: float = 100.0
+    Q: float | list[float] | list[list[float]] = 1.0
+    R: float | list[float] | list[list[float]] = 1.0
+    premise_range: float = math.pi
+    gramian: str = "van-loan"
+
+    def __post_init__(self):
+        if self.gramian not in ("van-loan", "square-root"):
+            raise ValueError("gramian", "'van-loan' or 'square-root'", self.gramian)
+        if not self.Tp > 0:
+            raise ValueError("Tp", "a positive prediction horizon [s]", self.Tp)
+
+
+@dataclass
+class MpcTsf:
+    """MPC-TSF (Section 4, item 2 of Kuo & Pongpanyaporn, 2022)."""
+
+    params: MpcTsfParams = field(default_factory=MpcTsfParams)
+    qp: str = "hildreth"
+    qp_options: dict = field(default_factory=dict)
+    name = "mpc_tsf"
+
+    def reset(self, plant, dt: float, bounds: InputBounds) -> None:
+        """Build the fuzzy model and the Laguerre MPC's state-independent parts."""
+        if not hasattr(plant, "ts_model"):
+            raise TypeError(f"plant {plant.name!r} has no Takagi-Sugeno model for mpc_tsf")
+        prm = self.params
+        self.plant, self.dt, self.bounds = plant, float(dt), bounds
+        self.ts = plant.ts_model(prm.premise_range)
+        n_in, n_chi = plant.n_u, plant.n_x + plant.n_y
+        nets = [LaguerreNetwork(float(p), int(n)) for p, n in
+                zip(_per_input(prm.p, n_in, "p"), _per_input(prm.N, n_in, "N"))]
+        bounded = [math.isfinite(lo) or math.isfinite(hi)
+                   for lo, hi in zip(bounds.u_min, bounds.u_max)]
+        self.mpc = LaguerreMPC(weight_matrix(prm.Q, n_chi, "Q"), weight_matrix(prm.R, n_in, "R"),
+                               nets, prm.Tp, dt, bounded, self.qp, self.qp_options, prm.gramian)
+        self._constrained = self.mpc.n_constraints > 0
+        self.u = np.zeros(n_in)  # u(t_0 - dt): the plant starts at rest
+
+    def step(self, t: float, x, r: np.ndarray) -> StepResult:
+        """Blend the rules at ``x``, rebuild the MPC and return ``u``."""
+        xa = np.asarray(x, float)
+        A, B, C = self.ts.blend(xa)
+        self.mpc.set_model(A, B, C)
+        chi = np.concatenate((A @ xa + B @ self.u, C @ xa - r))
+        if self._constrained:
+            udot, res = self.mpc.rate(chi, self.u.tolist(), self.bounds.u_min,
+                                      self.bounds.u_max)
+            it, ok = res.iterations, res.converged
+        else:
+            udot, it, ok = self.mpc.rate_unconstrained(chi), 0, True
+        self.u = saturate(self.u + self.dt * udot, self.bounds)
+        return StepResult(self.u.copy(), None, it, ok)

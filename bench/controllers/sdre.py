@@ -1,0 +1,138 @@
+"""SDRE: state-dependent Riccati equation control (Section 2.3; Section 4, item 3).
+
+The plant supplies a state-dependent coefficient (SDC) factorization of its
+*error* dynamics about the reference equilibrium ``(x_ref, u_ref)``::
+
+    x' = A(x) (x - x_ref) + B(x) (u - u_ref)          (exact)
+
+(for the joint: ``sin(q1) - sin(r) = [(sin(q1) - sin(r))/(q1 - r)] (q1 - r)``, see
+:meth:`bench.plants.flexjoint.FlexJoint.sdc_error`). At every sample the
+continuous algebraic Riccati equation of ``(A(x), B(x), Q, R)`` is solved and
+``u = u_ref - R^-1 B^T P (x - x_ref)`` is saturated to the bounds. The
+steady-state input ``u_ref`` is what holds the link against gravity at the
+reference; a regulator on the plant's own factorization ``f(x) = A(x) x`` would
+drive the state to zero instead.
+
+The Riccati solve dominates the cost. It is done by Newton-Kleinman iteration
+started from the previous sample's solution (one or two Lyapunov solves when
+the state moved little), each Lyapunov equation solved through its Kronecker
+form, with ``scipy.linalg.solve_continuous_are`` as the start and the fallback
+when the iteration does not converge or its start is not stabilizing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+
+from bench.controllers.base import InputBounds, StepResult, saturate, weight_matrix
+
+NK_TOL = 1e-11
+NK_MAX_ITER = 20
+
+
+def newton_kleinman(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                    P0: np.ndarray, tol: float = NK_TOL, max_iter: int = NK_MAX_ITER):
+    """Solve ``A^T P + P A - P B R^-1 B^T P + Q = 0`` by Newton-Kleinman from ``P0``.
+
+    Each step solves the Lyapunov equation ``Ak^T P + P Ak = -(Q + Kk^T R Kk)`` with
+    ``Ak = A - B Kk``, ``Kk = R^-1 B^T P_k``.
+
+    Returns
+    -------
+    P : array or None
+        The stabilizing solution, or ``None`` if the iteration failed (the start was not
+        stabilizing, or it did not converge within ``max_iter``).
+    iterations : int
+    """
+    n = A.shape[0]
+    eye = np.eye(n)
+    Rinv_Bt = np.linalg.solve(R, B.T)
+    P = P0
+    for it in range(1, max_iter + 1):
+        K = Rinv_Bt @ P
+        Ak = A - B @ K
+        rhs = -(Q + K.T @ R @ K)
+        # Kronecker form of Ak^T P + P Ak on vec(P) (row-major): kron(Ak^T, I) + kron(I, Ak^T),
+        # built by broadcasting, which is several times faster than np.kron at this size.
+        AkT = Ak.T
+        L = ((AkT[:, None, :, None] * eye[None, :, None, :])
+             + (eye[:, None, :, None] * AkT[None, :, None, :])).reshape(n * n, n * n)
+        try:
+            P_new = np.linalg.solve(L, rhs.reshape(-1)).reshape(n, n)
+        except np.linalg.LinAlgError:
+            return None, it
+        P_new = (P_new + P_new.T) / 2
+        try:  # positive definite exactly when the start was stabilizing
+            np.linalg.cholesky(P_new)
+        except np.linalg.LinAlgError:
+            return None, it
+        if np.abs(P_new - P).max() <= tol * max(1.0, np.abs(P_new).max()):
+            return P_new, it
+        P = P_new
+    return None, max_iter
+
+
+@dataclass(frozen=True)
+class SdreParams:
+    """SDRE settings; defaults are the joint's Eq. (44).
+
+    Attributes
+    ----------
+    Q : weight on the error state ``x - x_ref``
+    R : weight on ``u - u_ref``
+    riccati : ``"newton-kleinman"`` (warm-started, default) or ``"care"`` (a fresh
+        ``solve_continuous_are`` at every sample)
+    """
+
+    Q: float | list[float] | list[list[float]] = 1.0
+    R: float | list[float] | list[list[float]] = 1.0
+    riccati: str = "newton-kleinman"
+
+    def __post_init__(self):
+        if self.riccati not in ("newton-kleinman", "care"):
+            raise ValueError("riccati", "'newton-kleinman' or 'care'", self.riccati)
+
+
+@dataclass
+class Sdre:
+    """SDRE tracking control (Sections 2.3 and 4 of Kuo & Pongpanyaporn, 2022)."""
+
+    params: SdreParams = field(default_factory=SdreParams)
+    qp: str = "hildreth"  # unused: SDRE solves no QP
+    qp_options: dict = field(default_factory=dict)
+    name = "sdre"
+
+    def reset(self, plant, dt: float, bounds: InputBounds) -> None:
+        """Prepare the weights; the reference equilibrium is found at the first sample."""
+        if not hasattr(plant, "sdc_error"):
+            raise TypeError(f"plant {plant.name!r} has no SDC factorization for sdre")
+        self.plant, self.bounds = plant, bounds
+        self.Q = weight_matrix(self.params.Q, plant.n_x, "Q")
+        self.R = weight_matrix(self.params.R, plant.n_u, "R")
+        self.P = None
+        self._ref = None
+        self.nk_fallbacks = 0
+
+    def _riccati(self, A, B) -> np.ndarray:
+        if self.P is not None and self.params.riccati == "newton-kleinman":
+            P, _ = newton_kleinman(A, B, self.Q, self.R, self.P)
+            if P is not None:
+                return P
+            self.nk_fallbacks += 1
+        return sla.solve_continuous_are(A, B, self.Q, self.R)
+
+    def step(self, t: float, x, r: np.ndarray) -> StepResult:
+        """Return the saturated SDRE input."""
+        key = tuple(r.tolist())
+        if self._ref is None or self._ref[0] != key:
+            x_ref, u_ref = self.plant.equilibrium(r)
+            self._ref = (key, x_ref, u_ref)
+        _, x_ref, u_ref = self._ref
+        A, B = self.plant.sdc_error(x, x_ref, u_ref)
+        self.P = self._riccati(A, B)
+        K = np.linalg.solve(self.R, B.T @ self.P)
+        u = u_ref - K @ (np.asarray(x, float) - x_ref)
+        return StepResult(saturate(u, self.bounds))
