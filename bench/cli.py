@@ -10,6 +10,7 @@ import sys
 # the more so when runs go to separate processes. Pin them before numpy is imported.
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
+# ruff: noqa: E402 - the imports below come after the pinning on purpose
 import time
 from pathlib import Path
 from typing import Annotated
@@ -93,7 +94,8 @@ def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's 
             = Path("results/paper"),
             jobs: Annotated[int, typer.Option(min=1, help="Processes.")] = 2,
             reuse: Annotated[bool, typer.Option(help="Reuse cached runs whose code and "
-                                                     "config are unchanged.")] = True):
+                                                     "config are unchanged.")] = True,
+            variant: Annotated[bool, typer.Option(help="Also run the g = 1 variant.")] = True):
     """Regenerate the paper's Tables 3 and 4, its claims and Figures 3-8 beside its values."""
     from bench import compare as cmp
 
@@ -102,20 +104,23 @@ def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's 
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), console=err, transient=True) as bar:
             task = bar.add_task("bench compare", total=None)
-            written = cmp.compare(configs, out_dir, jobs, reuse,
-                                  lambda i, n: bar.update(task, completed=i, total=n))
+            written, res = cmp.compare(configs, out_dir, jobs, reuse,
+                                       lambda i, n: bar.update(task, completed=i, total=n),
+                                       variant)
     except BenchError as exc:
         _fail(exc)
     wall = time.perf_counter() - t0
     for name in ("table3.md", "table4.md", "claims.md", "timing.md"):
         out.print(written[name].read_text())
-    out.print(f"bench compare: {wall:.1f} s with {jobs} process(es); wrote {len(written)} files "
-              f"under {out_dir}")
+    n_runs = sum(len(r.runs) for r in res.values() if r.runs is not None)
+    out.print(f"bench compare: {n_runs} runs ({len(res)} configs, "
+              f"{sum(r.runs is None for r in res.values())} reused) in {wall:.1f} s with {jobs} "
+              f"process(es); wrote {len(written)} files under {out_dir}")
 
 
 @app.command()
 def speed(config: ConfigArg,
-          repeats: Annotated[int, typer.Option(help="Whole-run repeats (median).")] = 3):
+          repeats: Annotated[int, typer.Option(min=1, help="Whole-run repeats (median).")] = 3):
     """Time the MPC-FL step against the closed-form floor (Eq. 40), and whole runs."""
     from bench import config as cfg_mod
     from bench import studies
@@ -127,7 +132,8 @@ def speed(config: ConfigArg,
     table = Table(title=f"MPC-FL speed, {cfg.name}: dt = {cfg.dt} s, t_final = {cfg.t_final} s, "
                         f"fl_hold = {cfg.fl_hold}")
     for c in ("bound", "samples", "QP active share", "run wall [s]", "step as configured [µs]",
-              "step closed form (Eq. 40) [µs]", "ratio", "K_MPC chi alone [µs]"):
+              "step closed form (Eq. 40) [µs]", "ratio", "K_MPC chi alone [µs]",
+              "FL law, one stage [µs]"):
         table.add_column(c)
     for b in cfg.levels:
         s = studies.speed(cfg, b, repeats)
@@ -135,7 +141,7 @@ def speed(config: ConfigArg,
                       f"{s['run_wall_s']:.3f}", f"{s['step_qp_us']:.1f}",
                       f"{s['step_closed_form_us']:.1f}",
                       f"{s['step_qp_us'] / s['step_closed_form_us']:.2f}",
-                      f"{s['matvec_us']:.2f}")
+                      f"{s['matvec_us']:.2f}", f"{s['fl_law_us']:.2f}")
     out.print(table)
 
 
@@ -150,6 +156,9 @@ def hold_study(config: ConfigArg,
     from bench import results as res_io
     from bench import studies
 
+    if dt is not None and not all(d > 0 for d in dt):
+        print(f"--dt: expected positive control intervals [s], got {dt}", file=sys.stderr)
+        raise typer.Exit(code=2)
     try:
         cfg = cfg_mod.load(config)
     except BenchError as exc:

@@ -129,12 +129,16 @@ def _mark(paper_value: str, ours: float) -> str:
 
 
 def comparison_table(table_no: int, stated: pd.DataFrame, variant: pd.DataFrame | None,
-                     published: pd.DataFrame | None = None) -> pd.DataFrame:
+                     published: pd.DataFrame | None = None,
+                     u_rest: float | None = None) -> pd.DataFrame:
     """Return the paper's table ``table_no`` beside our values, cell by cell.
 
     Columns: ``constraint, controller, output, metric, paper, ours, diff, mark`` and,
     with a variant, ``ours_variant, diff_variant, mark_variant``. ``diff`` is ours minus
-    the paper's; compute time is left to :func:`timing_table`.
+    the paper's; compute time is left to :func:`timing_table`. With ``u_rest``, the
+    input that holds the reference at rest with the stated parameters, a ``physics``
+    column flags the published cells that cannot come from the stated model: a largest
+    input below ``u_rest``, or a settling time at a level below ``u_rest``.
     """
     pub = paper.load() if published is None else published
     pub = pub[(pub.table == table_no) & (pub.metric.isin(TABLE_METRICS))]
@@ -150,8 +154,21 @@ def comparison_table(table_no: int, stated: pd.DataFrame, variant: pd.DataFrame 
             row[f"ours{suffix}"] = o
             row[f"diff{suffix}"] = o - p if not (math.isnan(o) or math.isnan(p)) else math.nan
             row[f"mark{suffix}"] = _mark(r.value, o)
+        if u_rest is not None:
+            row["physics"] = _physics(r, p, u_rest)
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _physics(r, value: float, u_rest: float) -> str:
+    """Say why a published cell cannot come from the stated parameters, if it cannot."""
+    if r.metric == "u_max" and not math.isnan(value) and value < u_rest:
+        return f"impossible: holding the reference needs {u_rest:.3f} N m"
+    if r.metric == "settling_time_s" and not math.isnan(value) and r.constraint != "none":
+        level = float(r.constraint.lstrip("±").split("/")[0])
+        if level < u_rest:
+            return f"impossible: ±{level:g} cannot hold the reference ({u_rest:.3f} N m needed)"
+    return ""
 
 
 def _fmt(v, digits: int = 4) -> str:
@@ -354,17 +371,24 @@ def write_figures(out: Path, case_results: dict[str, CaseResult], names: dict[st
 
 # --- everything ---------------------------------------------------------------------------
 def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
-            progress: Callable[[int, int], None] | None = None) -> dict[str, Path]:
-    """Run the flexible-joint study and write every table, claim, audit and figure."""
+            progress: Callable[[int, int], None] | None = None, variant: bool = True
+            ) -> tuple[dict[str, Path], dict[str, CaseResult]]:
+    """Run the flexible-joint study and write every table, claim, audit and figure.
+
+    With ``variant=False`` only the paper's stated parameters are run (the paper's 24
+    runs and the three LQT-FL forms), and the tables have no variant columns.
+    Returns the files written, by name, and the results of every config.
+    """
     from bench.results import atomic_write
 
+    groups = (STATED, VARIANT) if variant else (STATED,)
     # compare keeps metrics and figures, not time series
     cfgs = {n: dataclasses.replace(load(config_dir / f"{n}.toml"), timeseries=False)
-            for n in (*STATED.values(), *VARIANT.values())}
-    forms = {f"{n}_lqt_forms": _lqt_form_configs(cfgs[n]) for n in (STATED["A"], VARIANT["A"])}
+            for g in groups for n in g.values()}
+    forms = {f"{g['A']}_lqt_forms": _lqt_form_configs(cfgs[g["A"]]) for g in groups}
     res = run_cases({**cfgs, **forms}, out / "runs", jobs, reuse, progress)
     stated = {k: res[n].metrics for k, n in STATED.items()}
-    variant = {k: res[n].metrics for k, n in VARIANT.items()}
+    variant = {k: res[n].metrics for k, n in VARIANT.items()} if variant else {}
     written: dict[str, Path] = {}
 
     def put(name: str, text: str) -> None:
@@ -372,13 +396,15 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
         atomic_write(path, lambda p: p.write_text(text))
         written[name] = path
 
+    plant = cfgs[STATED["A"]].make_plant()
+    u_rest = float(plant.equilibrium(cfgs[STATED["A"]].reference)[1][0])
     for case, tno in TABLE_OF_CASE.items():
-        df = comparison_table(tno, stated[case], variant[case])
+        df = comparison_table(tno, stated[case], variant.get(case), u_rest=u_rest)
         put(f"table{tno}.csv", df.to_csv(index=False, float_format="%.4f"))
         put(f"table{tno}.md", f"# Table {tno}, regenerated\n\n{_TABLE_NOTE}\n\n" + markdown(df))
     cl = claims_table(stated, variant)
     put("claims.md", "# The paper's claims, checked\n\n" + _CLAIMS_NOTE + "\n\n" + markdown(cl))
-    a, pr = audit_table({n: cfgs[n] for n in (STATED["B"], VARIANT["B"])})
+    a, pr = audit_table({g["B"]: cfgs[g["B"]] for g in groups})
     put("audit.md", "# Physical consistency audit\n\n" + _AUDIT_NOTE + "\n\n" + markdown(a) +
         "\n" + markdown(pr))
     forms_df = _lqt_forms_table(res, stated["A"])
@@ -388,9 +414,12 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
     put("timing.md", "# Compute time, Case A\n\nMeasured in this run; it varies from run to "
         "run (the machine is shared), the ratios less so.\n\n" +
         markdown(timing_table(stated["A"]), 2))
-    for p in write_figures(out, res, STATED) + write_figures(out, res, VARIANT, "_variant_g1"):
+    figs = write_figures(out, res, STATED)
+    if variant:
+        figs += write_figures(out, res, VARIANT, "_variant_g1")
+    for p in figs:
         written[p.name] = p
-    return written
+    return written, res
 
 
 def _lqt_forms_table(res: dict[str, CaseResult], stated_a: pd.DataFrame) -> pd.DataFrame:
@@ -399,6 +428,8 @@ def _lqt_forms_table(res: dict[str, CaseResult], stated_a: pd.DataFrame) -> pd.D
     rows = [{"form": "paper (Table 3)", **{m: paper.as_number(v) for m, v in
                                            zip(lq.metric, lq.value) if m in TABLE_METRICS}}]
     for suffix, name in (("", STATED["A"]), (" (variant g = 1)", VARIANT["A"])):
+        if f"{name}_lqt_forms" not in res:
+            continue
         df = res[f"{name}_lqt_forms"].metrics
         for f in LQT_FORMS:
             r = df[df.controller == f"lqt_fl[{f}]"].iloc[0]
@@ -410,7 +441,11 @@ _TABLE_NOTE = ("`paper` is the published value (N/A: \"values much greater than 
                "non-existent\"); `ours` is with the paper's stated parameters (Table 2), "
                "`ours_variant` with g = 1; `diff` is ours minus the paper's; `mark` flags a "
                "cell where one side is N/A and the other is not. Our missing values (—) do "
-               "not exist: the output never reached 90 % or never settled in the 2 % band.")
+               "not exist: the output never reached 90 % or never settled in the 2 % band. "
+               "`physics` flags published values that cannot come from the stated parameters: "
+               "with Table 2, holding q1 = 0.6 rad at rest takes M g L sin(0.6) = 5.539 N m, "
+               "so no input range that stays below it and no level below it can end at the "
+               "reference (see audit.md).")
 _CLAIMS_NOTE = ("Each claim of Section 4.1's text, evaluated on our runs. \"Settles\" means "
                 "within the 2 % band at the end of the run; \"active\" that the applied input "
                 "sat on a bound at some time.")

@@ -31,6 +31,10 @@ from bench.plants import PLANTS
 from bench.qp import QP_BACKENDS, backend_options
 
 _STRICT = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
+#: Names and labels become parts of file names: letters, digits and ``_ . - [ ]`` only.
+_SAFE_NAME = r"^[A-Za-z0-9_.\-\[\]]+$"
+#: Largest RK4 sub-step unless the config says otherwise [s].
+DEFAULT_MAX_STEP = 0.0025
 
 
 class _Section(BaseModel):
@@ -40,11 +44,11 @@ class _Section(BaseModel):
 class ExperimentSection(_Section):
     """``[experiment]``: what to call the experiment, how to sample it, where to write."""
 
-    name: str = Field(min_length=1)
+    name: str = Field(pattern=_SAFE_NAME)
     dt: float = Field(gt=0)
     t_final: float = Field(gt=0)
     output: str | None = None
-    max_step: float = Field(default=0.0025, gt=0)
+    max_step: float | None = Field(default=None, gt=0)
     fl_hold: Literal["u", "v"] = "v"
     timeseries: bool = True
     plots: bool = True
@@ -76,7 +80,7 @@ class ControllerSection(BaseModel):
 
     model_config = ConfigDict(extra="allow", strict=True, frozen=True, allow_inf_nan=False)
     name: str
-    label: str | None = None
+    label: str | None = Field(default=None, pattern=_SAFE_NAME)
     qp: str | None = None
     qp_options: dict[str, Any] | None = None
 
@@ -147,6 +151,24 @@ class ExperimentConfig:
         """Return a fresh plant object."""
         return PLANTS[self.plant](self.plant_params, self.x0)
 
+    def resolved(self) -> dict:
+        """Return every setting as used, defaults filled in, for the metadata file."""
+        from dataclasses import asdict
+
+        return {
+            "name": self.name, "dt": self.dt, "t_final": self.t_final,
+            "max_step": self.max_step, "fl_hold": self.fl_hold, "output": str(self.output),
+            "plant": {"name": self.plant, "params": asdict(self.plant_params),
+                      "x0": list(self.make_plant().initial_state())},
+            "reference": list(self.reference),
+            "controllers": [{"name": c.name, "label": c.label, "qp": c.qp,
+                             "qp_options": c.qp_options, "params": asdict(c.params)}
+                            for c in self.controllers],
+            "levels": [{"label": b.label, "u_min": list(b.u_min), "u_max": list(b.u_max)}
+                       for b in self.levels],
+            "settling_band": self.settling_band, "rise_limits": list(self.rise_limits),
+        }
+
 
 # --- reading -------------------------------------------------------------------------------
 def load(path: str | Path) -> ExperimentConfig:
@@ -197,7 +219,8 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     e = raw.experiment
     if e.t_final < e.dt:
         raise ConfigError(path, "experiment.t_final", f"at least dt = {e.dt}", e.t_final)
-    if e.max_step > e.dt:
+    max_step = min(DEFAULT_MAX_STEP, e.dt) if e.max_step is None else e.max_step
+    if max_step > e.dt:
         raise ConfigError(path, "experiment.max_step", f"at most dt = {e.dt}", e.max_step)
     _lookup(QP_BACKENDS, raw.qp.backend, path, "qp.backend", "QP back end")
     _check_options(raw.qp.backend, raw.qp.options, path, "qp.options")
@@ -208,7 +231,7 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
         _lookup(CONTROLLERS, c.name, path, f"{key}.name", "controller")
         qp = c.qp or raw.qp.backend
         _lookup(QP_BACKENDS, qp, path, f"{key}.qp", "QP back end")
-        opts = dict(raw.qp.options if c.qp is None else {})
+        opts = dict(raw.qp.options if qp == raw.qp.backend else {})
         opts.update(c.qp_options or {})
         _check_options(qp, opts, path, f"{key}.qp_options")
         params = _dataclass_from(CONTROLLER_PARAMS[c.name], dict(c.model_extra or {}), path,
@@ -222,6 +245,11 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
 
     levels = tuple(_level(lv, plant_cls.n_u, path, f"constraints.levels[{i}]")
                    for i, lv in enumerate(raw.constraints.levels))
+    labels_l = [b.label for b in levels]
+    for i, lab in enumerate(labels_l):
+        if labels_l.index(lab) != i:
+            raise ConfigError(path, f"constraints.levels[{i}]", "a level not listed before "
+                              f"(it repeats {lab})", raw.constraints.levels[i])
     limits = raw.metrics.rise_limits
     lo, hi = (limits + [math.nan, math.nan])[:2]
     if len(limits) != 2 or not 0 <= lo < hi <= 1:
@@ -229,7 +257,7 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
                           [lo, hi])
     output = Path(e.output) if e.output else Path("results") / e.name
     return ExperimentConfig(
-        source=path, name=e.name, dt=e.dt, t_final=e.t_final, max_step=e.max_step,
+        source=path, name=e.name, dt=e.dt, t_final=e.t_final, max_step=max_step,
         fl_hold=e.fl_hold, output=output, timeseries=e.timeseries, plots=e.plots,
         plant=raw.plant.name, plant_params=plant_params, x0=x0, reference=tuple(ref),
         controllers=tuple(controllers), levels=levels,
@@ -258,8 +286,8 @@ def _check_options(backend: str, options: dict, path: Path, key: str) -> None:
                               f"{backend!r}: {', '.join(sorted(known))}", unknown=True)
         default = known[k]
         if isinstance(default, (int, float)) and (isinstance(v, bool) or not isinstance(
-                v, (int, float)) or not v > 0 or (isinstance(default, int) and
-                                                  not isinstance(v, int))):
+                v, (int, float)) or not math.isfinite(v) or not v > 0 or
+                (isinstance(default, int) and not isinstance(v, int))):
             kind = "a positive integer" if isinstance(default, int) else "a positive number"
             raise ConfigError(path, f"{key}.{k}", kind, v)
 
@@ -415,6 +443,9 @@ def _from_validation(exc: ValidationError, path: Path, model, prefix: str = "") 
         what = _describe(tp) if tp is not None else "a value"
         return ConfigError(path, key, f"{what} (this key is required)", show_got=False)
     tp, _ = _annotation_at(model, field_loc)
+    if kind == "string_pattern_mismatch":
+        return ConfigError(path, key, "a name of letters, digits and _ . - [ ] only (it "
+                           "becomes part of file names)", err.get("input"))
     if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal",
                 "too_short", "finite_number", "string_too_short"):
         what = err["msg"].replace("Input should be ", "").replace("Value should have ", "")

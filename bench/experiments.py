@@ -67,12 +67,24 @@ def check(cfg: ExperimentConfig) -> None:
     ConfigError
         Naming the controller entry whose settings the plant rejects.
     """
+    out = Path(cfg.output)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(cfg.source, "experiment.output", "a folder (or a path to create one "
+                          "at), not an existing file", str(out))
     plant = cfg.make_plant()
     for i, cc in enumerate(cfg.controllers):
         for b in {b.label: b for b in cfg.levels}.values():
             try:
                 build_controller(cc).reset(plant, cfg.dt, b)
-            except (ValueError, TypeError, np.linalg.LinAlgError) as exc:
+            except ValueError as exc:
+                if len(exc.args) == 3:  # (key, expected, got) from a parameter check
+                    key, expected, got = exc.args
+                    raise ConfigError(cfg.source, f"controller[{i}].{key}", expected,
+                                      got) from None
+                raise ConfigError(cfg.source, f"controller[{i}]",
+                                  f"settings that fit plant {cfg.plant!r} ({exc})",
+                                  show_got=False) from None
+            except (TypeError, np.linalg.LinAlgError, MemoryError) as exc:
                 raise ConfigError(cfg.source, f"controller[{i}]",
                                   f"settings that fit plant {cfg.plant!r} ({exc})",
                                   show_got=False) from None
@@ -106,7 +118,7 @@ def _rows(cfg, spec, plant, traj, status) -> list[dict]:
             j = min(i, plant.n_u - 1)  # the input paired with this output
             m = output_metrics(traj.t, traj.y[:, i], cfg.reference[i], traj.u_lo[:, j],
                                traj.u_hi[:, j], traj.bound_share[:, j], traj.compute_s,
-                               cfg.settling_band, cfg.rise_limits)
+                               cfg.settling_band, cfg.rise_limits, traj.clip_share[:, j])
             reasons = m.pop("reasons")
             row.update(m)
             row["qp_cap_hits"] = int(np.sum(~traj.qp_converged))
@@ -117,13 +129,16 @@ def _rows(cfg, spec, plant, traj, status) -> list[dict]:
 
 
 def _pin_blas_threads() -> None:
-    # one BLAS thread per process, so that processes do not fight over the cores
+    """Limit every BLAS library loaded in this process to one thread.
+
+    The matrices here are at most 20 x 20; extra BLAS threads only spin, and with
+    several processes they fight over the cores (a 2-core run of 20 runs took four
+    times longer with the default two OpenBLAS threads per process).
+    """
+    from threadpoolctl import threadpool_limits
+
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return
     threadpool_limits(1)
 
 
@@ -134,6 +149,7 @@ def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 
 
     Results come back in the order of ``jobs_list`` whatever order the runs finish in.
     """
+    _pin_blas_threads()
     if jobs <= 1 or len(jobs_list) <= 1:
         out = []
         for cfg, spec in jobs_list:
@@ -188,6 +204,7 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
     res_io.write_metrics(written["metrics"], rows)
     written["metadata"] = out / "metrics.meta.json"
     res_io.write_metadata(written["metadata"], cfg.raw, {
+        "resolved": cfg.resolved(),
         "source": str(cfg.source), "wall_time_s": wall_s,
         "runs": [{"run": r.spec.slug, "status": r.status, "wall_s": r.wall_s} for r in results]})
     return written

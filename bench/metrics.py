@@ -96,7 +96,8 @@ def rmse(y: np.ndarray, r: float) -> float:
 
 def output_metrics(t: np.ndarray, y: np.ndarray, r: float, u_lo: np.ndarray,
                    u_hi: np.ndarray, bound_share: np.ndarray, compute_s: np.ndarray,
-                   band: float = 0.02, limits=(0.1, 0.9)) -> dict[str, object]:
+                   band: float = 0.02, limits=(0.1, 0.9),
+                   clip_share: np.ndarray | None = None) -> dict[str, object]:
     """Return the metrics of one output and its paired input.
 
     Parameters
@@ -109,6 +110,8 @@ def output_metrics(t: np.ndarray, y: np.ndarray, r: float, u_lo: np.ndarray,
         Least and greatest applied input over each control interval.
     bound_share
         Share of each interval during which the input sat on a bound.
+    clip_share
+        Share of each interval during which the actuator clipped the input.
     compute_s
         Controller wall time per sample [s].
     band, limits
@@ -118,7 +121,7 @@ def output_metrics(t: np.ndarray, y: np.ndarray, r: float, u_lo: np.ndarray,
     -------
     dict
         Keys ``rise_time_s``, ``settling_time_s``, ``overshoot``, ``u_min``, ``u_max``,
-        ``u_bound_share``, ``compute_time_s``, ``compute_per_step_us``, ``rmse``,
+        ``u_bound_share``, ``u_clip_share``, ``compute_time_s``, ``compute_per_step_us``, ``rmse``,
         ``y_final`` and ``reasons`` (a list of why metrics are missing).
     """
     rt = rise_time(t, y, r, limits)
@@ -131,6 +134,8 @@ def output_metrics(t: np.ndarray, y: np.ndarray, r: float, u_lo: np.ndarray,
         "u_min": float(np.min(u_lo)) if len(u_lo) else math.nan,
         "u_max": float(np.max(u_hi)) if len(u_hi) else math.nan,
         "u_bound_share": float(np.mean(bound_share)) if len(bound_share) else math.nan,
+        "u_clip_share": (float(np.mean(clip_share)) if clip_share is not None and len(clip_share)
+                         else math.nan),
         "compute_time_s": float(np.sum(compute_s)),
         "compute_per_step_us": float(np.median(compute_s) * 1e6) if len(compute_s) else math.nan,
         "rmse": rmse(y, r),

@@ -36,6 +36,7 @@ METRIC_COLUMNS: dict[str, str] = {
     "u_min": "float64",
     "u_max": "float64",
     "u_bound_share": "float64",
+    "u_clip_share": "float64",
     "rmse": "float64",
     "y_final": "float64",
     "qp_cap_hits": "int64",
@@ -98,6 +99,9 @@ def write_timeseries(path: Path, traj, plant) -> None:
         cols[f"{s}_cmd"] = np.concatenate([traj.u_cmd[:, i], pad])
         cols[s] = np.concatenate([traj.u[:, i], pad])
         cols[f"v_{s}"] = np.concatenate([traj.v[:, i], pad])
+        cols[f"{s}_law_min"] = np.concatenate([traj.u_law_lo[:, i], pad])
+        cols[f"{s}_law_max"] = np.concatenate([traj.u_law_hi[:, i], pad])
+        cols[f"{s}_clip_share"] = np.concatenate([traj.clip_share[:, i], pad])
     cols["compute_us"] = np.concatenate([traj.compute_s * 1e6, pad])
     cols["qp_iterations"] = np.concatenate([traj.qp_iterations.astype(float), pad])
     df = pd.DataFrame(cols)

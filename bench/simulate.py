@@ -51,7 +51,11 @@ class Trajectory:
     u_cmd : (n, n_u) input returned by the controller
     u : (n, n_u) input applied at the sample (``u_cmd`` clipped)
     u_lo, u_hi : (n, n_u) least and greatest applied input over each interval
+    u_law_lo, u_law_hi : (n, n_u) least and greatest input *before* clipping over each
+        interval: the commanded ``u`` when ``u`` is held, the linearizing law
+        ``alpha(x(t)) + beta(x(t)) v`` at every stage when ``v`` is held
     clip_share : (n, n_u) share of the interval's input evaluations that were clipped
+        (by more than 1e-9)
     bound_share : (n, n_u) share of them at which the applied input sat on a bound
         (clipped, or within 1e-9 of the bound)
     v : (n, n_u) the new input ``v`` (NaN for controllers without one)
@@ -69,6 +73,8 @@ class Trajectory:
     u: np.ndarray
     u_lo: np.ndarray
     u_hi: np.ndarray
+    u_law_lo: np.ndarray
+    u_law_hi: np.ndarray
     clip_share: np.ndarray
     bound_share: np.ndarray
     v: np.ndarray
@@ -109,6 +115,7 @@ class _InnerLoop:
         self.n_eval = 0
         self.n_clip, self.n_bound = [0] * m, [0] * m
         self.lo, self.hi = [math.inf] * m, [-math.inf] * m
+        self.law_lo, self.law_hi = [math.inf] * m, [-math.inf] * m
 
     def __call__(self, t, x):  # replaced per instance in __init__
         raise NotImplementedError
@@ -131,15 +138,19 @@ class _InnerLoop:
         lo, hi = self.lo, self.hi
         for i in self._rng:
             ui = u[i]
+            if ui < self.law_lo[i]:
+                self.law_lo[i] = ui
+            if ui > self.law_hi[i]:
+                self.law_hi[i] = ui
             if ui <= self._lo_b[i] + self._tol_lo[i]:
-                if ui < self._lo_b[i]:
+                if ui < self._lo_b[i] - self._tol_lo[i]:
                     self.n_clip[i] += 1
-                    u[i] = ui = self._lo_b[i]
+                u[i] = ui = max(ui, self._lo_b[i])
                 self.n_bound[i] += 1
             elif ui >= self._hi_b[i] - self._tol_hi[i]:
-                if ui > self._hi_b[i]:
+                if ui > self._hi_b[i] + self._tol_hi[i]:
                     self.n_clip[i] += 1
-                    u[i] = ui = self._hi_b[i]
+                u[i] = ui = min(ui, self._hi_b[i])
                 self.n_bound[i] += 1
             if ui < lo[i]:
                 lo[i] = ui
@@ -183,7 +194,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     nx, nu = plant.n_x, plant.n_u
     t = np.arange(n + 1) * dt
     X = np.full((n + 1, nx), np.nan)
-    U_cmd, U, U_lo, U_hi, V = (np.full((n, nu), np.nan) for _ in range(5))
+    U_cmd, U, U_lo, U_hi, V, L_lo, L_hi = (np.full((n, nu), np.nan) for _ in range(7))
     clip_share, bound_share = np.zeros((n, nu)), np.zeros((n, nu))
     comp = np.zeros(n)
     qp_it, qp_ok = np.zeros(n, dtype=np.int64), np.ones(n, dtype=bool)
@@ -214,13 +225,16 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
             U[k] = bounds.clip(plant.fl_input(x, inner.v))
             x = rk4(inner.__call__, t[k], x, dt, nsub)
             U_lo[k], U_hi[k] = inner.lo, inner.hi
+            L_lo[k], L_hi[k] = (inner.law_lo, inner.law_hi) if bounds.active else \
+                (inner.lo, inner.hi)
             clip_share[k] = np.array(inner.n_clip) / inner.n_eval
             bound_share[k] = np.array(inner.n_bound) / inner.n_eval
         else:
             ua = bounds.clip(u_cmd)
             U[k] = U_lo[k] = U_hi[k] = ua
+            L_lo[k] = L_hi[k] = u_cmd
             for i, (a, c) in enumerate(zip(ua, u_cmd)):
-                clip_share[k, i] = float(a != c)
+                clip_share[k, i] = float(abs(a - c) > _ON_BOUND * max(1.0, abs(a)))
                 bound_share[k, i] = float(a != c or _on_bound(a, bounds.u_min[i],
                                                                bounds.u_max[i]))
             x = rk4(lambda tt, xx, ua=ua: dyn(tt, xx, ua), t[k], x, dt, nsub)
@@ -231,5 +245,5 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     m = k_end
     Y = np.array([plant.output(xi) for xi in X[: m + 1]]).reshape(m + 1, plant.n_y)
     return Trajectory(t[: m + 1], X[: m + 1], Y, r, U_cmd[:m], U[:m], U_lo[:m], U_hi[:m],
-                      clip_share[:m], bound_share[:m], V[:m], comp[:m], qp_it[:m], qp_ok[:m],
-                      status)
+                      L_lo[:m], L_hi[:m], clip_share[:m], bound_share[:m], V[:m], comp[:m],
+                      qp_it[:m], qp_ok[:m], status)

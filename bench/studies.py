@@ -47,7 +47,9 @@ def speed(cfg: ExperimentConfig, bounds: InputBounds, repeats: int = 3) -> dict:
         ``run_wall_s`` (median wall time of the whole closed loop, integration
         included), ``samples``, and the medians per sample in microseconds:
         ``step_qp_us``, ``step_closed_form_us``, ``matvec_us``, with
-        ``active_share`` (share of samples with an active constraint).
+        ``active_share`` (share of samples with an active constraint) and ``fl_law_us``
+        (one evaluation of ``u = alpha(x) + beta(x) v``, which ``fl_hold = "v"`` does at
+        every RK4 stage, 16 times per sample by default, outside the controller's timing).
     """
     cc = _mpc_fl(cfg)
     walls = []
@@ -82,7 +84,15 @@ def speed(cfg: ExperimentConfig, bounds: InputBounds, repeats: int = 3) -> dict:
         t_mv[k] = perf() - t0
         active += res.qp_iterations > 1
         v_prev = traj.v[k]
+    # the FL law that fl_hold = "v" evaluates at every RK4 stage, outside the step's timing
+    x_mid, v_mid = traj.x[n // 2].tolist(), traj.v[n // 2].tolist()
+    t_law = []
+    for _ in range(2000):
+        t0 = perf()
+        plant.fl_input(x_mid, v_mid)
+        t_law.append(perf() - t0)
     return {"run_wall_s": float(np.median(walls)), "samples": n,
+            "fl_law_us": float(np.median(t_law) / 1e3),
             "step_qp_us": float(np.median(t_qp) / 1e3),
             "step_closed_form_us": float(np.median(t_cf) / 1e3),
             "matvec_us": float(np.median(t_mv) / 1e3), "active_share": active / max(n, 1)}

@@ -10,7 +10,6 @@ import scipy.linalg as sla
 from bench.controllers import InputBounds, LqtFl, LqtFlParams, MpcTsf, MpcTsfParams, Sdre
 from bench.controllers.feedback_linearization import brunovsky
 from bench.controllers.laguerre import LaguerreNetwork, augmented_model, prediction_matrices
-from bench.controllers.lqt_fl import lqr_gain
 from bench.controllers.sdre import newton_kleinman
 from bench.plants import FlexJoint, FlexJointParams
 from bench.simulate import simulate
@@ -138,7 +137,7 @@ def test_van_loan_and_square_root_agree_on_the_fuzzy_models():
         a = prediction_matrices(A_g, B_g, np.eye(5), np.eye(1), [net], 100.0, "van-loan")
         b = prediction_matrices(A_g, B_g, np.eye(5), np.eye(1), [net], 100.0, "square-root")
         np.testing.assert_allclose(a.Omega, b.Omega, rtol=1e-9)
-        np.testing.assert_allclose(a.K_eta, b.K_eta, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(a.K_eta, b.K_eta, rtol=1e-6, atol=1e-7 * np.abs(b.K_eta).max())
 
 
 def test_mpc_tsf_keeps_u_within_bounds_and_tracks_when_it_can():

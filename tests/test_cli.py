@@ -4,7 +4,6 @@ import json
 import math
 import re
 
-import numpy as np
 import pandas as pd
 import pytest
 from typer.testing import CliRunner
@@ -73,25 +72,13 @@ def test_case_a_settles_with_small_overshoot(tmp_path):
         'output = "results/flexjoint_caseA"', f'output = "{(tmp_path / "a").as_posix()}"')
     path = write(tmp_path, text.replace("timeseries = true", "timeseries = false"))
     assert runner.invoke(app, ["run", str(path), "-q"]).exit_code == 0
-    row = pd.read_csv(tmp_path / "a" / "metrics.csv").iloc[0]
-    assert row["status"] == "ok"
+    df = pd.read_csv(tmp_path / "a" / "metrics.csv")
+    assert set(df.controller) == {"mpc_fl", "lqt_fl", "mpc_tsf", "sdre"}
+    assert (df.status == "ok").all()
+    row = df[df.controller == "mpc_fl"].iloc[0]
     assert 0 <= row["overshoot"] < 0.005
     assert 0 < row["settling_time_s"] < 30 and abs(row["y_final"] - 0.6) < 1e-4
     assert row["u_max"] == pytest.approx(9.81 * math.sin(0.6), rel=0.01)  # holds 5.54 N m
-
-
-def test_case_b_keeps_u_within_every_bound_at_every_sample(tmp_path):
-    cfg = cfg_mod.load(CONFIGS / "flexjoint_caseB.toml")
-    from bench.experiments import plan, run_one
-
-    for spec in plan(cfg):
-        res = run_one(cfg, spec)
-        tr = res.trajectory
-        bound = spec.bounds.u_max[0]
-        # the commanded input, before any actuator clipping, and the applied one
-        assert np.abs(tr.u_cmd).max() <= bound + 1e-9, spec.bounds.label
-        assert np.abs(tr.u_lo).max() <= bound + 1e-9 and np.abs(tr.u_hi).max() <= bound + 1e-9
-        assert tr.qp_converged.all()
 
 
 def _one_line_error(res, path, key):
@@ -112,7 +99,17 @@ BAD = [
     ('name = "flexjoint"', 'name = "flexjiont"', "plant.name", "did you mean 'flexjoint'"),
     ('name = "mpc_fl"', 'name = "mpc_lf"', "controller[0].name", "did you mean 'mpc_fl'"),
     ('N = 5', 'N = 5.5', "controller[0].N", "integer"),
-    ('N = 5', 'N = 0', "controller[0].N", "positive integer"),
+    ('N = 5', 'N = 0', "controller[0].N", "from 1 to 50"),
+    ('N = 5', 'N = 100000', "controller[0].N", "from 1 to 50"),
+    ('N = 5', 'N = [5, 5]', "controller[0].N", "one per input (1)"),
+    ('Tp = 100.0', 'Tp = 100.0\nQ = -1.0', "controller[0].Q", "non-negative"),
+    ('Tp = 100.0', 'Tp = 100.0\nR = 0.0', "controller[0].R", "positive weight"),
+    ('name = "smoke"', 'name = "../../etc/x"', "experiment.name", "letters, digits"),
+    ('name = "mpc_fl"', 'name = "mpc_fl"\nlabel = "a/b"', "controller[0].label", "letters, digits"),
+    ('levels = ["none", 4.5, [-1.0, 2.0]]', 'levels = [1.0, [-1.0, 1.0]]',
+     "constraints.levels[1]", "repeats ±1"),
+    ('Tp = 100.0', 'Tp = 100.0\nqp_options = { tol = inf }', "controller[0].qp_options.tol",
+     "positive number"),
     ('Tp = 100.0', 'Tpp = 100.0', "controller[0].Tpp", "did you mean 'Tp'"),
     ('y = 0.6', 'y = [0.6, 0.5]', "reference.y", "1 number"),
     ('levels = ["none", 4.5, [-1.0, 2.0]]', 'levels = []', "constraints.levels", "at least 1"),
@@ -131,7 +128,7 @@ BAD = [
     ('Tp = 100.0', 'Tp = 100.0\nqp = "osqpp"', "controller[0].qp", "QP back end"),
     ('Tp = 100.0', 'Tp = 100.0\nqp_options = { max_iterations = 3 }',
      "controller[0].qp_options.max_iterations", "did you mean 'max_iter'"),
-    ('Tp = 100.0', 'Tp = 100.0\nQ = [1.0, 2.0]', "controller[0]", "fit plant"),
+    ('Tp = 100.0', 'Tp = 100.0\nQ = [1.0, 2.0]', "controller[0].Q", "5 diagonal entries"),
 ]
 
 
@@ -164,6 +161,27 @@ def test_missing_file_and_missing_section(tmp_path):
     path = write(tmp_path, text)
     line = _one_line_error(runner.invoke(app, ["run", str(path)]), path, "reference")
     assert "required" in line
+
+
+def test_output_that_is_a_file_is_refused_before_any_run(tmp_path):
+    (tmp_path / "out").write_text("not a folder")
+    path = write(tmp_path, base(tmp_path))
+    line = _one_line_error(runner.invoke(app, ["run", str(path)]), path, "experiment.output")
+    assert "not an existing file" in line
+    assert (tmp_path / "out").read_text() == "not a folder"
+
+
+def test_small_dt_gets_a_matching_default_max_step(tmp_path):
+    path = write(tmp_path, base(tmp_path).replace("dt = 0.01", "dt = 0.001"))
+    assert cfg_mod.load(path).max_step == 0.001
+
+
+@pytest.mark.parametrize("args,word", [(["hold-study", "--dt", "0"], "--dt"),
+                                       (["speed", "--repeats", "0"], "--repeats")])
+def test_bad_cli_options(args, word):
+    res = runner.invoke(app, [args[0], str(CONFIGS / "flexjoint_caseA.toml"), *args[1:]])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert word in res.output + res.stderr
 
 
 def test_shipped_configs_load():

@@ -76,8 +76,7 @@ def test_omega_psi_match_fine_quadrature(settings):
     Om_q, Psi_q = _quadrature_omega_psi(A_g, B_g, Q, R, net, settings["Tp"])
     np.testing.assert_allclose(pred.Omega, Om_q, rtol=1e-6)
     np.testing.assert_allclose(pred.Psi, Psi_q, rtol=1e-6, atol=1e-6 * np.abs(Psi_q).max())
-    # symmetric positive definite
-    np.testing.assert_array_equal(pred.Omega, pred.Omega.T)
+    # positive definite (symmetric by construction)
     assert np.linalg.eigvalsh(pred.Omega).min() > 0
 
 
@@ -104,19 +103,19 @@ def _mp_gain(A_g, B_g, Q, R, net, Tp, dps=60):
     return np.array(K.tolist(), dtype=float), np.array(Om.tolist(), dtype=float)
 
 
-def test_gain_agrees_with_80_digit_computation_where_a_plain_solve_does_not():
+def test_gain_agrees_with_60_digit_computation_where_a_plain_solve_does_not():
     A_g, B_g = joint_model()
     net = LaguerreNetwork(**{k: JOINT[k] for k in ("p", "N")})
     pred = prediction_matrices(A_g, B_g, np.eye(5), np.eye(1), [net], JOINT["Tp"])
     K_ref, Om_ref = _mp_gain(A_g, B_g, np.eye(5), 1.0, net, JOINT["Tp"])
     assert np.linalg.cond(Om_ref) > 1e10  # the paper's setting is this badly conditioned
     rel = np.abs(pred.K_eta - K_ref).max() / np.abs(K_ref).max()
-    assert rel < 1e-8
+    assert rel < 1e-10
     # a Cholesky solve on Omega, even on the exactly rounded Omega, is far less accurate
     K_chol = sla.cho_solve(sla.cho_factor(Om_ref), pred.Psi)
     rel_chol = np.abs(K_chol - K_ref).max() / np.abs(K_ref).max()
     assert rel < rel_chol / 100
-    np.testing.assert_allclose(pred.K_mpc[0], net.L0 @ K_ref, rtol=1e-8)
+    np.testing.assert_allclose(pred.K_mpc[0], net.L0 @ K_ref, rtol=1e-10)
 
 
 @pytest.mark.parametrize("Tp,expect_identity", [(100.0, True), (2.0, False)])

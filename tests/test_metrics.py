@@ -75,10 +75,16 @@ def test_missing_metrics_are_nan_with_a_reason_never_zero():
     assert m["compute_per_step_us"] == pytest.approx(10.0)
 
 
-def test_response_that_is_never_outside_the_band_settles_at_zero():
+def test_settling_is_interpolated_between_the_last_two_samples():
     t = np.linspace(0, 1, 11)
     y = np.concatenate([[0.0], np.full(10, 0.6)])
     assert settling_time(t, y, 0.6).value == pytest.approx(0.1 * (0.6 - 0.012) / 0.6, rel=1e-9)
+
+
+def test_response_never_outside_the_band_settles_at_the_start():
+    t, y = first_order()
+    st = settling_time(t, y, 0.6, band=1.0)  # |y - r| <= 0.6 from the first sample on
+    assert st.value == 0.0 and st.reason == ""
 
 
 def test_no_step_is_reported():

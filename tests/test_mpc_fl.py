@@ -68,15 +68,31 @@ def test_v_is_advanced_from_the_optimal_rate():
     np.testing.assert_allclose(chi, [0, 0, 0, 0, -0.6])
 
 
-def test_state_independent_data_is_built_once():
+def test_state_independent_data_is_built_once(monkeypatch):
+    from bench.controllers import laguerre
+    from bench.qp import hildreth
+
+    calls = {"prediction": 0, "workspace": 0}
+    orig_pred, orig_ws = laguerre.PredictionBuilder.__call__, hildreth.HildrethWorkspace.__init__
+
+    def count_pred(self, *a, **k):
+        calls["prediction"] += 1
+        return orig_pred(self, *a, **k)
+
+    def count_ws(self, *a, **k):
+        calls["workspace"] += 1
+        return orig_ws(self, *a, **k)
+
+    monkeypatch.setattr(laguerre.PredictionBuilder, "__call__", count_pred)
+    monkeypatch.setattr(hildreth.HildrethWorkspace, "__init__", count_ws)
     c = fresh(InputBounds((-1.0,), (1.0,)))
-    ws, pred = c.mpc.workspace, c.mpc.pred
-    for x in states(5):
+    assert calls == {"prediction": 1, "workspace": 1}
+    for x in states(20):
         c.step(0, x, np.array([0.6]))
-    assert c.mpc.workspace is ws and c.mpc.pred is pred
+    assert calls == {"prediction": 1, "workspace": 1}
 
 
 @pytest.mark.parametrize("bad", [dict(Q=[1.0, 2.0]), dict(R=[1.0, 2.0])])
 def test_weights_of_the_wrong_size_are_rejected(bad):
-    with pytest.raises(ValueError, match="must be a scalar"):
+    with pytest.raises(ValueError, match="diagonal entries"):
         fresh(InputBounds.none(1), **bad)

@@ -110,10 +110,27 @@ def weight_matrix(w: float | Sequence[float] | Sequence[Sequence[float]], n: int
     """Return an ``n x n`` weight from a scalar (times identity), a diagonal or a full matrix."""
     a = np.asarray(w, dtype=float)
     if a.ndim == 0:
-        return float(a) * np.eye(n)
-    if a.ndim == 1 and a.shape == (n,):
-        return np.diag(a)
-    if a.shape == (n, n):
-        return a
-    raise ValueError(f"{what} must be a scalar, {n} diagonal entries or an {n}x{n} matrix; "
-                     f"got shape {a.shape}")
+        M = float(a) * np.eye(n)
+    elif a.shape == (n,):
+        M = np.diag(a)
+    elif a.shape == (n, n):
+        M = a
+    else:
+        M = None
+    if M is not None:
+        if not np.allclose(M, M.T) or np.linalg.eigvalsh((M + M.T) / 2).min() < 0:
+            raise ValueError(what, "a symmetric positive semidefinite weight", w)
+        return M
+    raise ValueError(what, f"a scalar, {n} diagonal entries or an {n}x{n} matrix "
+                     f"(the size of this controller's state)", w)
+
+
+def check_weight(w, what: str, positive: bool = False) -> None:
+    """Raise ``ValueError(key, expected, got)`` if a scalar or diagonal weight is negative.
+
+    With ``positive``, zero is rejected too (an input weight must be positive definite).
+    Full matrices are checked when the controller knows their size (:func:`weight_matrix`).
+    """
+    a = np.asarray(w, dtype=float)
+    if a.ndim <= 1 and (a.min() <= 0 if positive else a.min() < 0):
+        raise ValueError(what, "a positive weight" if positive else "a non-negative weight", w)

@@ -20,17 +20,18 @@ Write ``xi(tau) = expm(A_l^T tau) eta`` so that ``v' = L(0)^T xi``; then
 ``s = [xi; chi]`` obeys the linear ODE ``s' = F s`` and
 ``J = s(0)^T G s(0)`` with the Gramian ``G = int_0^Tp expm(F^T t) Qbar expm(F t) dt``.
 The chains of integrators in ``A_g`` make ``G`` span many decades (with the
-paper's joint settings ``Omega`` has a condition number near 3e11), and Van
+paper's joint settings ``Omega`` has a condition number near 2.5e11), and Van
 Loan's one-shot block exponential loses all accuracy at ``Tp = 100`` (it needs
-``expm(+p Tp)``). Here ``G`` is built in *square-root form*: an exact Gauss-
-Legendre rule gives a factor of the Gramian over a short interval ``h``, and
+``expm(+p Tp)``). Here ``G`` is built in *square-root form*: a 12-point
+Gauss-Legendre rule, accurate to rounding on so short an interval, gives a
+factor of the Gramian over a short interval ``h``, and
 ``G(2T) = G(T) + expm(F^T T) G(T) expm(F T)`` doubles it, each time re-
 triangularised by a QR factorization. The result is an upper-triangular ``S``
 with ``G = S^T S``; its leading block ``R11`` is a Cholesky-like factor of
 ``Omega``, and ``Omega^{-1} Psi = R11^{-1} R12`` is obtained by one triangular
 solve, with an error near ``cond(R11) eps = sqrt(cond(Omega)) eps`` instead of
 ``cond(Omega) eps`` for a Cholesky solve on ``Omega`` itself.
-``tests/test_laguerre.py`` checks the gain against an 80-digit computation.
+``tests/test_laguerre.py`` checks the gain against a 60-digit computation.
 """
 
 from __future__ import annotations
@@ -151,7 +152,7 @@ def _psd_sqrt(M: np.ndarray) -> np.ndarray:
 def gramian_factor(F: np.ndarray, Qh: np.ndarray, T: float) -> np.ndarray:
     """Return upper-triangular ``S`` with ``S^T S = int_0^T expm(F^T t) Qh^T Qh expm(F t) dt``.
 
-    Square-root doubling from an exact Gauss-Legendre rule on ``[0, T/2^m]``, see the
+    Square-root doubling from a 12-point Gauss-Legendre rule on ``[0, T/2^m]``, see the
     module docstring.
     """
     n = F.shape[0]

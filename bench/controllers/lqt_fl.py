@@ -28,7 +28,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg as sla
 
-from bench.controllers.base import InputBounds, StepResult, saturate, weight_matrix
+from bench.controllers.base import (
+    InputBounds,
+    StepResult,
+    check_weight,
+    saturate,
+    weight_matrix,
+)
 from bench.controllers.feedback_linearization import brunovsky
 from bench.controllers.laguerre import augmented_model
 
@@ -53,6 +59,8 @@ class LqtFlParams:
     def __post_init__(self):
         if self.form not in FORMS:
             raise ValueError("form", f"one of {', '.join(FORMS)}", self.form)
+        check_weight(self.Q, "Q")
+        check_weight(self.R, "R", positive=True)
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:

@@ -21,11 +21,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bench.controllers.base import InputBounds, StepResult, weight_matrix
+from bench.controllers.base import InputBounds, StepResult, check_weight, weight_matrix
 from bench.controllers.feedback_linearization import brunovsky, v_bounds
 from bench.controllers.laguerre import LaguerreNetwork
 from bench.controllers.laguerre_mpc import LaguerreMPC
 from bench.plants.base import FeedbackLinearizable
+
+#: Largest number of Laguerre functions per input; the paper uses 5 and 7.
+MAX_N = 50
 
 
 @dataclass(frozen=True)
@@ -52,16 +55,18 @@ class MpcFlParams:
             if not p > 0:
                 raise ValueError("p", "a positive Laguerre scaling factor", p)
         for n in self.N if isinstance(self.N, list) else [self.N]:
-            if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-                raise ValueError("N", "a positive integer number of Laguerre functions", n)
+            if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_N:
+                raise ValueError("N", f"a number of Laguerre functions from 1 to {MAX_N}", n)
         if not self.Tp > 0:
             raise ValueError("Tp", "a positive prediction horizon [s]", self.Tp)
+        check_weight(self.Q, "Q")
+        check_weight(self.R, "R", positive=True)
 
 
 def _per_input(value, n: int, what: str) -> list:
     if isinstance(value, (list, tuple)):
         if len(value) != n:
-            raise ValueError(f"{what} has {len(value)} entries for {n} inputs")
+            raise ValueError(what, f"one value, or one per input ({n})", value)
         return list(value)
     return [value] * n
 

@@ -23,10 +23,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bench.controllers.base import InputBounds, StepResult, saturate, weight_matrix
+from bench.controllers.base import (
+    InputBounds,
+    StepResult,
+    check_weight,
+    saturate,
+    weight_matrix,
+)
 from bench.controllers.laguerre import LaguerreNetwork
 from bench.controllers.laguerre_mpc import LaguerreMPC
-from bench.controllers.mpc_fl import _per_input
+from bench.controllers.mpc_fl import MAX_N, _per_input
 
 
 @dataclass(frozen=True)
@@ -54,6 +60,14 @@ class MpcTsfParams:
             raise ValueError("gramian", "'van-loan' or 'square-root'", self.gramian)
         if not self.Tp > 0:
             raise ValueError("Tp", "a positive prediction horizon [s]", self.Tp)
+        for n in self.N if isinstance(self.N, list) else [self.N]:
+            if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_N:
+                raise ValueError("N", f"a number of Laguerre functions from 1 to {MAX_N}", n)
+        for p in self.p if isinstance(self.p, list) else [self.p]:
+            if not p > 0:
+                raise ValueError("p", "a positive Laguerre scaling factor", p)
+        check_weight(self.Q, "Q")
+        check_weight(self.R, "R", positive=True)
 
 
 @dataclass

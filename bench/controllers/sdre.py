@@ -27,7 +27,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg as sla
 
-from bench.controllers.base import InputBounds, StepResult, saturate, weight_matrix
+from bench.controllers.base import (
+    InputBounds,
+    StepResult,
+    check_weight,
+    saturate,
+    weight_matrix,
+)
 
 NK_TOL = 1e-11
 NK_MAX_ITER = 20
@@ -94,6 +100,8 @@ class SdreParams:
     def __post_init__(self):
         if self.riccati not in ("newton-kleinman", "care"):
             raise ValueError("riccati", "'newton-kleinman' or 'care'", self.riccati)
+        check_weight(self.Q, "Q")
+        check_weight(self.R, "R", positive=True)
 
 
 @dataclass

@@ -1,0 +1,31 @@
+import dataclasses
+
+import numpy as np
+
+from bench import config as cfg_mod
+from bench import studies
+from bench.controllers import InputBounds, MpcFl
+from bench.plants import FlexJoint
+from bench.simulate import simulate
+from tests.conftest import CONFIGS
+
+
+def test_chain_drift_is_zero_with_v_held_and_not_with_u_held():
+    p = FlexJoint()
+    tr_v = simulate(p, MpcFl(), InputBounds.none(1), [0.6], 0.01, 5.0, 0.0025, "v")
+    tr_u = simulate(p, MpcFl(), InputBounds.none(1), [0.6], 0.01, 5.0, 0.0025, "u")
+    assert studies.chain_drift(tr_v, p, 0.01) < 1e-9
+    assert studies.chain_drift(tr_u, p, 0.01) > 1e-3
+
+
+def test_speed_and_hold_study_measure_what_they_say():
+    cfg = cfg_mod.load(CONFIGS / "flexjoint_caseB.toml")
+    cfg = dataclasses.replace(cfg, t_final=0.5, levels=cfg.levels[:1])
+    s = studies.speed(cfg, cfg.levels[0], repeats=1)
+    assert s["samples"] == 50
+    assert s["step_qp_us"] > 0 and s["step_closed_form_us"] > 0 and s["matvec_us"] > 0
+    assert 0 <= s["active_share"] <= 1 and s["fl_law_us"] > 0
+    rows = studies.hold_study(cfg, dts=(0.01,))
+    assert [(r["dt"], r["fl_hold"]) for r in rows] == [(0.01, "u"), (0.01, "v")]
+    assert rows[1]["chain_drift"] < rows[0]["chain_drift"]
+    assert np.isfinite(rows[1]["rmse"])
