@@ -1,17 +1,20 @@
-"""``bench compare``: the paper's flexible-joint study regenerated beside the paper's values.
+"""``bench compare``: the paper's studies regenerated beside the paper's values.
 
-It runs (or reuses up-to-date results of) the paper's cases, with the paper's
-stated parameters and with the clearly named variant ``g = 1`` (see
-:func:`audit`), and writes under ``results/paper/``:
+It runs (or reuses up-to-date results of) the paper's cases, each with the paper's
+stated parameters and with a clearly named variant (the joint with ``g = 1``, the
+arm with the textbook Coriolis vector; see the audit), and writes under
+``results/paper/``:
 
-* ``table3.{csv,md}`` and ``table4.{csv,md}``: for every controller, constraint
-  level and metric, the paper's value, ours, and the difference, with a mark
-  where one side is N/A and the other is not;
+* ``table3``, ``table4`` (the joint) and ``table6``, ``table7`` (the arm), as CSV and
+  Markdown: for every controller, constraint level, output and metric, the paper's
+  value, ours, and the difference, with a mark where one side is N/A and the other
+  is not;
 * ``claims.md``: each claim of the paper's text, reproduced or not, with the numbers;
 * ``audit.md``: the physical consistency audit;
 * ``timing.md``: compute time per controller, and the ratios beside the paper's;
 * ``lqt_forms.md``: the three LQT-FL tracking forms against the paper's LQT-FL;
-* ``fig3.png`` ... ``fig8.png``: the counterparts of Figures 3-8.
+* ``fig3.png`` ... ``fig8.png``, ``fig10.png`` ... ``fig13.png``: the counterparts of
+  the paper's figures.
 
 Everything but ``timing.md`` is deterministic, so that a test can check that the
 committed files are what the code produces now.
@@ -27,21 +30,44 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from bench import paper
 from bench.config import ExperimentConfig, load
 from bench.experiments import RunResult, plan, run_many
 
-#: The paper's flexible-joint cases, by config file stem.
-STATED = {"A": "flexjoint_caseA", "B": "flexjoint_caseB"}
-VARIANT = {"A": "flexjoint_caseA_variant_g1", "B": "flexjoint_caseB_variant_g1"}
-TABLE_OF_CASE = {"A": 3, "B": 4}
 CONTROLLERS = ("sdre", "mpc_tsf", "lqt_fl", "mpc_fl")  # the paper's row order
 LQT_FORMS = ("error", "integral", "augmented")
-FIGURES = {("A", "none"): 3, ("B", "±4.5"): 4, ("B", "±1.9"): 5, ("B", "±1.8"): 6,
-           ("B", "±0.59"): 7, ("B", "±0.56"): 8}
 TABLE_METRICS = ("rise_time_s", "settling_time_s", "overshoot", "u_min", "u_max", "rmse")
+
+
+@dataclass(frozen=True)
+class Study:
+    """One of the paper's two examples: its cases, tables, figures and variant."""
+
+    title: str
+    stated: dict  # case letter -> config stem, with the paper's stated parameters
+    variant: dict  # case letter -> config stem of the variant
+    variant_label: str
+    variant_suffix: str
+    tables: dict  # case letter -> table number
+    figures: dict  # (case letter, level label) -> figure number
+
+
+#: The paper's flexible-joint cases (Section 4.1) and two-link-arm cases (Section 4.2).
+JOINT = Study("flexible joint", {"A": "flexjoint_caseA", "B": "flexjoint_caseB"},
+              {"A": "flexjoint_caseA_variant_g1", "B": "flexjoint_caseB_variant_g1"},
+              "g = 1", "_variant_g1", {"A": 3, "B": 4},
+              {("A", "none"): 3, ("B", "±4.5"): 4, ("B", "±1.9"): 5, ("B", "±1.8"): 6,
+               ("B", "±0.59"): 7, ("B", "±0.56"): 8})
+ARM = Study("two-link arm", {"C": "twolink_caseC", "D": "twolink_caseD"},
+            {"C": "twolink_caseC_variant_textbook", "D": "twolink_caseD_variant_textbook"},
+            "textbook Coriolis", "_variant_textbook", {"C": 6, "D": 7},
+            {("C", "none"): 10, ("D", "±6.1"): 11, ("D", "±6"): 12, ("D", "±1.5/±0.3"): 13})
+STUDIES = (JOINT, ARM)
+# Kept for callers of the flexible-joint study alone.
+STATED, VARIANT = JOINT.stated, JOINT.variant
 
 
 # --- running ------------------------------------------------------------------------------
@@ -198,8 +224,14 @@ class Claim:
     check: Callable[[pd.DataFrame], tuple[bool, str]]
 
 
-def _by(df, level, metric, controllers=CONTROLLERS):
-    return {c: _ours(df, c, level, "q1", metric) for c in controllers}
+def _by(df, level, metric, controllers=CONTROLLERS, agg=max):
+    """Return, per controller, ``metric`` at ``level`` over the outputs (the worst joint)."""
+    out = {}
+    for c in controllers:
+        rows = df[(df.controller == c) & (df.constraint == level)]
+        vals = [float(v) for v in rows[metric]]
+        out[c] = math.nan if not vals or any(math.isnan(v) for v in vals) else agg(vals)
+    return out
 
 
 def _argmin(df, level, metric, key=None):
@@ -217,10 +249,12 @@ def _smallest(level, metric, who, key=None):
 
 
 def _tracking(df, level):
+    """Return the controllers whose every output settles at ``level``."""
     return {c for c, v in _by(df, level, "settling_time_s").items() if not math.isnan(v)}
 
 
 def _active(df, level):
+    """Return the controllers whose input sat on a bound at some time, on any input."""
     return {c for c, v in _by(df, level, "u_bound_share").items() if v > 0}
 
 
@@ -248,7 +282,25 @@ def _overshoot_below(level, who, band=0.012):
 
 
 def _input_range(df, c):
-    return _ours(df, c, "none", "q1", "u_max") - _ours(df, c, "none", "q1", "u_min")
+    rows = df[(df.controller == c) & (df.constraint == "none")]
+    return float((rows.u_max - rows.u_min).max()) if len(rows) else math.nan
+
+
+def _slower(level, who, factor=2.0):
+    def check(df):
+        vals = _by(df, level, "rise_time_s")
+        others = [v for c, v in vals.items() if c != who]
+        ok = not math.isnan(vals[who]) and vals[who] > factor * max(others)
+        return ok, ", ".join(f"{c} {_fmt(v)}" for c, v in vals.items()) + \
+            f" (worst joint; {who} more than {factor:g}x the others?)"
+    return check
+
+
+def _less(level, metric, a, b):
+    def check(df):
+        vals = _by(df, level, metric)
+        return vals[a] < vals[b], f"{a} {_fmt(vals[a])}, {b} {_fmt(vals[b])}"
+    return check
 
 
 CLAIMS = (
@@ -277,19 +329,53 @@ CLAIMS = (
           _set_is(_tracking, "±0.59", {"lqt_fl", "mpc_tsf", "mpc_fl"}, "settle")),
     Claim("B", "at ±0.56 only MPC-FL and LQT-FL track",
           _set_is(_tracking, "±0.56", {"mpc_fl", "lqt_fl"}, "settle")),
+    Claim("C", "all schemes track the references (both joints settle)",
+          _set_is(_tracking, "none", set(CONTROLLERS), "settle")),
+    Claim("C", "the response of MPC-TSF is much slower than the others' (rise > 2x)",
+          _slower("none", "mpc_tsf")),
+    Claim("C", "LQT-FL's overshoot is greater than SDRE's and MPC-FL's",
+          lambda df: (lambda v: (v["lqt_fl"] > max(v["sdre"], v["mpc_fl"]),
+                                 ", ".join(f"{c} {_fmt(x)}" for c, x in v.items())))(
+              _by(df, "none", "overshoot"))),
+    Claim("C", "LQT-FL has the smallest rise time", _smallest("none", "rise_time_s", "lqt_fl")),
+    Claim("C", "LQT-FL has the smallest settling time",
+          _smallest("none", "settling_time_s", "lqt_fl")),
+    Claim("C", "MPC-FL's overshoot is smaller than MPC-TSF's (Table 6 gives 0.0028 and 0)",
+          _less("none", "overshoot", "mpc_fl", "mpc_tsf")),
+    Claim("C", "MPC-FL has the smallest input range",
+          _smallest("none", "u_range", "mpc_fl", key=_input_range)),
+    Claim("C", "MPC-FL has the smallest RMSE", _smallest("none", "rmse", "mpc_fl")),
+    Claim("D", "at ±6.1 all schemes track", _set_is(_tracking, "±6.1", set(CONTROLLERS), "settle")),
+    Claim("D", "at ±6.1 the constraints are active for MPC-TSF, LQT-FL and SDRE",
+          _set_is(_active, "±6.1", {"mpc_tsf", "lqt_fl", "sdre"}, "active for")),
+    Claim("D", "at ±6.0 the constraints are active for all schemes",
+          _set_is(_active, "±6", set(CONTROLLERS), "active for")),
+    Claim("D", "at ±6.0 SDRE cannot track; the others can",
+          _set_is(_tracking, "±6", {"mpc_tsf", "lqt_fl", "mpc_fl"}, "settle")),
+    Claim("D", "at ±1.5/±0.3 the constraints are active for all schemes",
+          _set_is(_active, "±1.5/±0.3", set(CONTROLLERS), "active for")),
+    Claim("D", "at ±1.5/±0.3 SDRE and MPC-TSF cannot track; LQT-FL and MPC-FL can",
+          _set_is(_tracking, "±1.5/±0.3", {"lqt_fl", "mpc_fl"}, "settle")),
 )
 
 
-def claims_table(ours: dict[str, pd.DataFrame], variant: dict[str, pd.DataFrame]) -> pd.DataFrame:
-    """Return each claim's verdict with the stated parameters and with the variant."""
+def claims_table(ours: dict[str, pd.DataFrame], variant: dict[str, pd.DataFrame],
+                 variant_label: str = "g = 1") -> pd.DataFrame:
+    """Return each claim's verdict with the stated parameters and with the variant.
+
+    Only the claims whose case is in ``ours`` are checked.
+    """
     rows = []
     for c in CLAIMS:
+        if c.case not in ours:
+            continue
         ok, ev = c.check(ours[c.case])
         row = {"case": c.case, "claim": c.text, "stated parameters": _verdict(ok),
                "evidence (stated)": ev}
         if variant:
             ok_v, ev_v = c.check(variant[c.case])
-            row.update({"variant g = 1": _verdict(ok_v), "evidence (variant)": ev_v})
+            row.update({f"variant {variant_label}": _verdict(ok_v),
+                        "evidence (variant)": ev_v})
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -335,26 +421,34 @@ def audit_table(cfgs: dict[str, ExperimentConfig], published: pd.DataFrame | Non
 
 
 # --- timing -------------------------------------------------------------------------------
-def timing_table(stated_a: pd.DataFrame, published: pd.DataFrame | None = None) -> pd.DataFrame:
-    """Return compute time per controller in Case A, with ratios to MPC-FL beside the paper's."""
+def timing_table(stated: pd.DataFrame, table_no: int = 3,
+                 published: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Return compute time per controller without constraints, with ratios to MPC-FL.
+
+    ``stated`` holds the unconstrained case's metrics; the paper's times come from table
+    ``table_no`` (3 for the joint, 6 for the arm, where they sit on joint 1's row).
+    """
     pub = paper.load() if published is None else published
-    t3 = pub[(pub.table == 3) & (pub.metric == "compute_time_s")]
-    p = {r.controller: float(r.value) for r in t3.itertuples()}
-    ours = {c: _ours(stated_a, c, "none", "q1", "compute_time_s") for c in CONTROLLERS}
-    per = {c: _ours(stated_a, c, "none", "q1", "compute_per_step_us") for c in CONTROLLERS}
+    t = pub[(pub.table == table_no) & (pub.metric == "compute_time_s")]
+    p = {r.controller: float(r.value) for r in t.itertuples()}
+    first = stated.output.iloc[0]
+    ours = {c: _ours(stated, c, "none", first, "compute_time_s") for c in CONTROLLERS}
+    per = {c: _ours(stated, c, "none", first, "compute_per_step_us") for c in CONTROLLERS}
     return pd.DataFrame([{"controller": c, "paper [s]": p[c], "paper / MPC-FL": p[c] / p["mpc_fl"],
-                          "ours, 10,000 steps [s]": ours[c], "ours, median per step [µs]": per[c],
+                          "ours, whole run [s]": ours[c], "ours, median per step [µs]": per[c],
                           "ours / MPC-FL": ours[c] / ours["mpc_fl"]} for c in CONTROLLERS])
 
 
 # --- figures ------------------------------------------------------------------------------
-def write_figures(out: Path, case_results: dict[str, CaseResult], names: dict[str, str],
-                  suffix: str = "") -> list[Path]:
-    """Write ``fig3.png`` .. ``fig8.png`` from the runs that were run now."""
+def write_figures(out: Path, case_results: dict[str, CaseResult], study: Study,
+                  variant: bool = False) -> list[Path]:
+    """Write the study's figures (``fig<N>.png``) from the runs that were run now."""
     from bench import plots
 
+    names = study.variant if variant else study.stated
+    suffix = study.variant_suffix if variant else ""
     written = []
-    for (case, level), num in FIGURES.items():
+    for (case, level), num in study.figures.items():
         cr = case_results[names[case]]
         if cr.runs is None:
             continue
@@ -363,32 +457,62 @@ def write_figures(out: Path, case_results: dict[str, CaseResult], names: dict[st
         bounds = next(r.spec.bounds for r in cr.runs if r.spec.bounds.label == level)
         path = out / f"fig{num}{suffix}.png"
         what = "no input constraints" if level == "none" else f"input constraints {level} N m"
-        title = f"Figure {num}: flexible joint, {what}{' (variant g = 1)' if suffix else ''}"
+        title = (f"Figure {num}: {study.title}, {what}"
+                 f"{f' (variant: {study.variant_label})' if variant else ''}")
         plots.plot_level(path, runs, cr.cfg.make_plant(), bounds, cr.cfg.reference, title)
         written.append(path)
     return written
 
 
+# --- the arm's audit ----------------------------------------------------------------------
+def energy_audit(cfg: ExperimentConfig, seconds: float = 10.0) -> pd.DataFrame:
+    """Kinetic energy of the arm coasting with ``u = 0``, printed and textbook Coriolis.
+
+    The textbook vector conserves ``0.5 theta'^T M theta'``; Eq. (48) as printed does not.
+    """
+    import dataclasses as dc
+
+    from bench.integrate import rk4
+
+    rows = []
+    for cor in ("printed", "textbook"):
+        plant = type(cfg.make_plant())(dc.replace(cfg.plant_params, coriolis=cor))
+        x = [0.0, 0.5, 1.0, -1.0]
+        e0 = plant.kinetic_energy(x)
+        lo = hi = e0
+        for k in range(int(seconds / 0.001)):
+            x = rk4(lambda t, xx: plant.dynamics(t, xx, (0.0, 0.0)), k * 0.001, x, 0.001, 1)
+            e = plant.kinetic_energy(x)
+            lo, hi = min(lo, e), max(hi, e)
+        rows.append({"Coriolis vector": cor, "start": "theta = (0, 0.5), rates (1, -1)",
+                     "kinetic energy at 0 [J]": e0, "least [J]": lo, "greatest [J]": hi,
+                     "swing relative to start": (hi - lo) / e0})
+    return pd.DataFrame(rows)
+
+
 # --- everything ---------------------------------------------------------------------------
 def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
-            progress: Callable[[int, int], None] | None = None, variant: bool = True
+            progress: Callable[[int, int], None] | None = None, variant: bool = True,
+            studies: tuple[Study, ...] = STUDIES
             ) -> tuple[dict[str, Path], dict[str, CaseResult]]:
-    """Run the flexible-joint study and write every table, claim, audit and figure.
+    """Run the paper's studies and write every table, claim, audit and figure.
 
-    With ``variant=False`` only the paper's stated parameters are run (the paper's 24
-    runs and the three LQT-FL forms), and the tables have no variant columns.
-    Returns the files written, by name, and the results of every config.
+    With ``variant=False`` only the paper's stated parameters are run, and the tables have
+    no variant columns. Returns the files written, by name, and the results of every config.
     """
     from bench.results import atomic_write
 
-    groups = (STATED, VARIANT) if variant else (STATED,)
+    def names(study):
+        return [*study.stated.values(), *(study.variant.values() if variant else ())]
+
     # compare keeps metrics and figures, not time series
     cfgs = {n: dataclasses.replace(load(config_dir / f"{n}.toml"), timeseries=False)
-            for g in groups for n in g.values()}
-    forms = {f"{g['A']}_lqt_forms": _lqt_form_configs(cfgs[g["A"]]) for g in groups}
+            for st in studies for n in names(st)}
+    forms = {}
+    if JOINT in studies:
+        for g in (JOINT.stated, JOINT.variant) if variant else (JOINT.stated,):
+            forms[f"{g['A']}_lqt_forms"] = _lqt_form_configs(cfgs[g["A"]])
     res = run_cases({**cfgs, **forms}, out / "runs", jobs, reuse, progress)
-    stated = {k: res[n].metrics for k, n in STATED.items()}
-    variant = {k: res[n].metrics for k, n in VARIANT.items()} if variant else {}
     written: dict[str, Path] = {}
 
     def put(name: str, text: str) -> None:
@@ -396,29 +520,49 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
         atomic_write(path, lambda p: p.write_text(text))
         written[name] = path
 
-    plant = cfgs[STATED["A"]].make_plant()
-    u_rest = float(plant.equilibrium(cfgs[STATED["A"]].reference)[1][0])
-    for case, tno in TABLE_OF_CASE.items():
-        df = comparison_table(tno, stated[case], variant.get(case), u_rest=u_rest)
-        put(f"table{tno}.csv", df.to_csv(index=False, float_format="%.4f"))
-        put(f"table{tno}.md", f"# Table {tno}, regenerated\n\n{_TABLE_NOTE}\n\n" + markdown(df))
-    cl = claims_table(stated, variant)
-    put("claims.md", "# The paper's claims, checked\n\n" + _CLAIMS_NOTE + "\n\n" + markdown(cl))
-    a, pr = audit_table({g["B"]: cfgs[g["B"]] for g in groups})
-    put("audit.md", "# Physical consistency audit\n\n" + _AUDIT_NOTE + "\n\n" + markdown(a) +
-        "\n" + markdown(pr))
-    forms_df = _lqt_forms_table(res, stated["A"])
-    put("lqt_forms.md", "# LQT-FL: which tracking form resembles the paper?\n\n"
-        "Case A, each form of `lqt_fl` (see `bench/controllers/lqt_fl.py`) beside the "
-        "paper's LQT-FL row of Table 3.\n\n" + markdown(forms_df))
-    put("timing.md", "# Compute time, Case A\n\nMeasured in this run; it varies from run to "
-        "run (the machine is shared), the ratios less so.\n\n" +
-        markdown(timing_table(stated["A"]), 2))
-    figs = write_figures(out, res, STATED)
-    if variant:
-        figs += write_figures(out, res, VARIANT, "_variant_g1")
-    for p in figs:
-        written[p.name] = p
+    claims_md, timing_md, audit_md = [], [], []
+    for st in studies:
+        stated = {k: res[n].metrics for k, n in st.stated.items()}
+        var = {k: res[n].metrics for k, n in st.variant.items()} if variant else {}
+        first = cfgs[next(iter(st.stated.values()))]
+        plant = first.make_plant()
+        u_rest = float(np.max(np.abs(plant.equilibrium(first.reference)[1])))
+        for case, tno in st.tables.items():
+            df = comparison_table(tno, stated[case], var.get(case), u_rest=u_rest)
+            note = _TABLE_NOTE.format(variant=st.variant_label) + (
+                _JOINT_PHYSICS if st is JOINT else _ARM_PHYSICS)
+            put(f"table{tno}.csv", df.to_csv(index=False, float_format="%.4f"))
+            put(f"table{tno}.md", f"# Table {tno}, regenerated ({st.title})\n\n{note}\n\n"
+                + markdown(df))
+        claims_md.append(f"## {st.title}\n\n" + markdown(claims_table(stated, var,
+                                                                         st.variant_label)))
+        unconstrained = next(c for c, lv in st.figures if lv == "none")
+        timing_md.append(f"## {st.title} (Table {st.tables[unconstrained]})\n\n"
+                         + markdown(timing_table(stated[unconstrained],
+                                                 st.tables[unconstrained]), 2))
+        figs = write_figures(out, res, st)
+        if variant:
+            figs += write_figures(out, res, st, variant=True)
+        for p in figs:
+            written[p.name] = p
+    if JOINT in studies:
+        a, pr = audit_table({g["B"]: cfgs[g["B"]] for g in
+                             ((JOINT.stated, JOINT.variant) if variant else (JOINT.stated,))})
+        audit_md.append("## flexible joint\n\n" + _AUDIT_NOTE + "\n\n" + markdown(a) + "\n"
+                        + markdown(pr))
+        forms_df = _lqt_forms_table(res, res[JOINT.stated["A"]].metrics)
+        put("lqt_forms.md", "# LQT-FL: which tracking form resembles the paper?\n\n"
+            "Case A, each form of `lqt_fl` (see `bench/controllers/lqt_fl.py`) beside the "
+            "paper's LQT-FL row of Table 3.\n\n" + markdown(forms_df))
+    if ARM in studies:
+        audit_md.append("## two-link arm\n\n" + _ARM_AUDIT_NOTE + "\n\n"
+                        + markdown(energy_audit(cfgs[ARM.stated["C"]])))
+    put("claims.md", "# The paper's claims, checked\n\n" + _CLAIMS_NOTE + "\n\n"
+        + "\n".join(claims_md))
+    put("audit.md", "# Physical consistency audit\n\n" + "\n".join(audit_md))
+    put("timing.md", "# Compute time, without constraints\n\nMeasured in this run; it varies "
+        "from run to run (the machine is shared), the ratios less so.\n\n"
+        + "\n".join(timing_md))
     return written, res
 
 
@@ -427,7 +571,7 @@ def _lqt_forms_table(res: dict[str, CaseResult], stated_a: pd.DataFrame) -> pd.D
     lq = pub[(pub.table == 3) & (pub.controller == "lqt_fl")]
     rows = [{"form": "paper (Table 3)", **{m: paper.as_number(v) for m, v in
                                            zip(lq.metric, lq.value) if m in TABLE_METRICS}}]
-    for suffix, name in (("", STATED["A"]), (" (variant g = 1)", VARIANT["A"])):
+    for suffix, name in (("", JOINT.stated["A"]), (" (variant g = 1)", JOINT.variant["A"])):
         if f"{name}_lqt_forms" not in res:
             continue
         df = res[f"{name}_lqt_forms"].metrics
@@ -438,17 +582,27 @@ def _lqt_forms_table(res: dict[str, CaseResult], stated_a: pd.DataFrame) -> pd.D
 
 
 _TABLE_NOTE = ("`paper` is the published value (N/A: \"values much greater than the others or "
-               "non-existent\"); `ours` is with the paper's stated parameters (Table 2), "
-               "`ours_variant` with g = 1; `diff` is ours minus the paper's; `mark` flags a "
-               "cell where one side is N/A and the other is not. Our missing values (—) do "
-               "not exist: the output never reached 90 % or never settled in the 2 % band. "
-               "`physics` flags published values that cannot come from the stated parameters: "
-               "with Table 2, holding q1 = 0.6 rad at rest takes M g L sin(0.6) = 5.539 N m, "
-               "so no input range that stays below it and no level below it can end at the "
-               "reference (see audit.md).")
-_CLAIMS_NOTE = ("Each claim of Section 4.1's text, evaluated on our runs. \"Settles\" means "
-                "within the 2 % band at the end of the run; \"active\" that the applied input "
-                "sat on a bound at some time.")
+               "non-existent\"); `ours` is with the paper's stated parameters, "
+               "`ours_variant` with the variant ({variant}); `diff` is ours minus the paper's; "
+               "`mark` flags a cell where one side is N/A and the other is not. Our missing "
+               "values (—) do not exist: the output never reached 90 % or never settled in "
+               "the 2 % band. ")
+_JOINT_PHYSICS = ("`physics` flags published values that cannot come from the stated "
+                  "parameters: with Table 2, holding q1 = 0.6 rad at rest takes "
+                  "M g L sin(0.6) = 5.539 N m, so no input range that stays below it and no "
+                  "level below it can end at the reference (see audit.md).")
+_ARM_PHYSICS = ("Without gravity the arm needs no input at rest, so every level can hold "
+                "the references and the `physics` column stays empty.")
+_CLAIMS_NOTE = ("Each claim of Section 4's text, evaluated on our runs. \"Settles\" means "
+                "within the 2 % band at the end of the run (every joint, for the arm); "
+                "\"active\" that the applied input sat on a bound at some time; times and "
+                "overshoots of the arm are those of its worse joint.")
+_ARM_AUDIT_NOTE = ("The arm has no gravity, so it needs no input at rest and every Case D "
+                   "level can hold the references. Eq. (48)'s Coriolis vector as printed is "
+                   "not the one of its mass matrix: with u = 0 the kinetic energy "
+                   "0.5 theta'^T M theta' must stay constant, and with the printed vector it "
+                   "does not (RK4 at 1 ms for 10 s; the textbook vector holds it to "
+                   "integrator accuracy).")
 _AUDIT_NOTE = ("Holding q1 = 0.6 rad at rest needs u = M g L sin(0.6): the spring carries the "
                "link's weight and the motor holds the spring. With Table 2 (g = 9.81) that is "
                "5.539 N m, more than every Case B level and five times the largest input the "

@@ -24,7 +24,7 @@ def _numbers(text):
     return [float(x) for x in re.findall(r"-?\d+\.\d+", text)]
 
 
-@pytest.mark.parametrize("name", ["table3.csv", "table4.csv"])
+@pytest.mark.parametrize("name", ["table3.csv", "table4.csv", "table6.csv", "table7.csv"])
 def test_committed_tables_are_what_the_code_produces(study, name):
     out, _, _ = study
     new, old = pd.read_csv(out / name), pd.read_csv(COMMITTED / name)
@@ -50,6 +50,9 @@ def test_every_figure_is_written(study):
     for n in range(3, 9):
         assert (out / f"fig{n}.png").stat().st_size > 10_000
         assert (out / f"fig{n}_variant_g1.png").exists()
+    for n in range(10, 14):
+        assert (out / f"fig{n}.png").stat().st_size > 10_000
+        assert (out / f"fig{n}_variant_textbook.png").exists()
 
 
 def test_every_controller_keeps_u_within_the_bound_in_every_constrained_run(study):
@@ -67,7 +70,8 @@ def test_every_controller_keeps_u_within_the_bound_in_every_constrained_run(stud
             assert (tr.u_lo >= lo - 1e-9).all() and (tr.u_hi <= hi + 1e-9).all()
             assert tr.qp_converged.all()
             checked += 1
-    assert checked == 2 * 5 * 4  # stated and variant, five levels, four controllers
+    # joint: stated and variant, five levels, four controllers; arm: likewise, three levels
+    assert checked == 2 * 5 * 4 + 2 * 3 * 4
 
 
 def test_comparison_marks_na_cells():
@@ -90,6 +94,8 @@ def test_comparison_marks_na_cells():
 def test_paper_values_are_complete_and_typos_noted():
     df = paper.load()
     assert set(df.table) == {3, 4, 6, 7}
+    assert len(df[df.table == 6]) == 4 * 2 * 7 - 4 and len(df[df.table == 7]) == 3 * 4 * 2 * 4
+    assert set(df[df.table == 7].constraint) == {"±6.1", "±6", "±1.5/±0.3"}
     assert len(df[df.table == 3]) == 4 * 7 and len(df[df.table == 4]) == 5 * 4 * 4
     t4 = df[df.table == 4]
     assert set(t4.constraint) == {"±4.5", "±1.9", "±1.8", "±0.59", "±0.56"}

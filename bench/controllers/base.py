@@ -43,6 +43,8 @@ class InputBounds:
         parts = []
         for lo, hi in zip(self.u_min, self.u_max):
             parts.append(f"±{_g(hi)}" if lo == -hi else f"[{_g(lo)}, {_g(hi)}]")
+        if len(set(parts)) == 1:  # the same bound on every input: say it once
+            return parts[0]
         return "/".join(parts)
 
     @property

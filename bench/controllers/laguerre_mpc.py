@@ -94,6 +94,20 @@ class LaguerreMPC:
         """Return ``v'(0) = -K_mpc chi`` (Eq. 40), the closed form without constraints."""
         return -(self.K_mpc @ chi)
 
+    def rate_rows(self, chi: np.ndarray, G: np.ndarray, h: np.ndarray):
+        """Solve with general inequality rows ``G eta <= h`` and return ``(v'(0), QPResult)``.
+
+        For bounds that couple the inputs (the MIMO v-bounds ``u_min - C <= M v <= u_max - C``).
+        The factor of ``Omega`` is kept; only the rows change.
+        """
+        ws = self.workspace
+        if hasattr(ws, "set_rows"):
+            ws.set_rows(G)
+        else:
+            ws = qp_backends.setup(self.qp, self.pred.Omega, G, self.pred.R11, **self.qp_options)
+        res = ws.solve(self.pred.Psi @ chi, h, x_unc=-(self.pred.K_eta @ chi))
+        return self._L0T @ res.x, res
+
     def rate(self, chi: np.ndarray, v_prev, v_min, v_max):
         """Solve the constrained problem (Eqs. 28, 33) and return ``(v'(0), QPResult)``.
 

@@ -9,6 +9,12 @@ first-sample constraint (Eqs. 28-31), and mapped back to the plant input by
 ``u = alpha(x) + beta(x) v`` (Eq. 6). The QP is solved by Hildreth's
 procedure (Eqs. 35-39) unless the config names another back end.
 
+With several inputs and a ``beta(x)`` that is not diagonal (the arm: ``beta = M(theta)``)
+the bounds ``u_min <= alpha + beta v <= u_max`` are not a box in ``v``: they are imposed
+exactly, as general inequality rows of the QP (:meth:`MpcFl.coupled_rows`). Eqs. (30-31)
+as printed order the rows of ``M_bar`` (all upper bounds, then all lower) and of
+``gamma_bar`` (upper and lower per input) differently; here both are per input.
+
 Everything that does not depend on the state (the Laguerre network, ``Omega``,
 ``Psi``, the factor of ``Omega``, the QP's ``H``) is computed once per run, in
 :meth:`MpcFl.reset`.
@@ -120,11 +126,35 @@ class MpcFl:
         e = [zv[j] - ri for j, ri in zip(self._y_src, r.tolist())]
         return np.array([zv[j] for j in self._zdot_src] + e)
 
+    def coupled_rows(self, alpha: np.ndarray, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(G, h)``: the exact input bounds on the first sample as rows in ``eta``.
+
+        ``u(t_i) = alpha + beta (v(t_i - dt) + dt L(0)^T eta)`` must lie in the bounds; with
+        ``T = dt beta L(0)^T`` and ``w = alpha + beta v(t_i - dt)`` that is ``T eta <= u_max - w``
+        and ``-T eta <= w - u_min``, one row per finite bound, in input order (upper, lower).
+        When ``beta`` is not diagonal these rows couple the inputs: the v-bounds are not a box.
+        """
+        T = self.dt * (beta @ self.mpc._L0T)
+        w = alpha + beta @ self.v
+        rows, rhs = [], []
+        for i, (lo, hi) in enumerate(zip(self.bounds.u_min, self.bounds.u_max)):
+            if math.isfinite(hi):
+                rows.append(T[i])
+                rhs.append(hi - w[i])
+            if math.isfinite(lo):
+                rows.append(-T[i])
+                rhs.append(w[i] - lo)
+        return np.array(rows), np.array(rhs)
+
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
         """Return ``u`` and ``v`` at this sample."""
         chi = self.chi(x, r)
         if self._constrained:
             alpha, beta = self.plant.linearizing_law(x)
+            if beta.shape[0] > 1 and np.any(beta - np.diag(np.diag(beta))):
+                vdot, res = self.mpc.rate_rows(chi, *self.coupled_rows(alpha, beta))
+                self.v = self.v + self.dt * vdot
+                return StepResult(alpha + beta @ self.v, self.v, res.iterations, res.converged)
             v_min, v_max = v_bounds(alpha.tolist(), beta.tolist(), self.bounds.u_min,
                                     self.bounds.u_max)
             vdot, res = self.mpc.rate(chi, self.v.tolist(), v_min, v_max)

@@ -34,10 +34,19 @@ class TSModel:
     memberships: Callable[[Sequence[float]], np.ndarray]
     description: str = ""
 
+    def __post_init__(self):
+        # The rules flattened side by side once, so that a blend is one product h @ W.
+        mats = [np.hstack([np.asarray(a, float).ravel(), np.asarray(b, float).ravel(),
+                           np.asarray(c, float).ravel()]) for a, b, c in zip(self.A, self.B,
+                                                                             self.C)]
+        shapes = (np.shape(self.A[0]), np.shape(self.B[0]), np.shape(self.C[0]))
+        object.__setattr__(self, "_W", np.array(mats))
+        object.__setattr__(self, "_shapes", shapes)
+
     def blend(self, x: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Return the blended ``(A, B, C)`` at state ``x`` (Eq. 14)."""
-        h = self.memberships(x)
-        A = sum(hi * Ai for hi, Ai in zip(h, self.A))
-        B = sum(hi * Bi for hi, Bi in zip(h, self.B))
-        C = sum(hi * Ci for hi, Ci in zip(h, self.C))
-        return A, B, C
+        flat = np.asarray(self.memberships(x), float) @ self._W
+        (sa, sb, sc) = self._shapes
+        na, nb = sa[0] * sa[1], sb[0] * sb[1]
+        return (flat[:na].reshape(sa), flat[na:na + nb].reshape(sb),
+                flat[na + nb:].reshape(sc))

@@ -115,11 +115,17 @@ class HildrethWorkspace:
         if info != 0:
             raise np.linalg.LinAlgError("the factor of P is singular")
         self._Rinv = Rinv
-        self.G = np.asarray(G, float).reshape(-1, R.shape[0])
+        self.set_rows(G)
+
+    def set_rows(self, G: np.ndarray) -> None:
+        """Use the constraint matrix ``G`` from now on, keeping the factor of ``P``.
+
+        For QPs whose rows change with the state (coupled input bounds) while ``P`` does not.
+        """
+        self.G = np.asarray(G, float).reshape(-1, self._Rinv.shape[0])
         Y = self._Rinv.T @ self.G.T  # R^-T G^T
         self._PinvGt = self._Rinv @ Y
         self._H = (Y.T @ Y).tolist()
-        self._lam = None
 
     def unconstrained(self, q: np.ndarray) -> np.ndarray:
         """Return ``-P^-1 q`` through the triangular factor."""
