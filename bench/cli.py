@@ -110,7 +110,7 @@ def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's 
     except BenchError as exc:
         _fail(exc)
     wall = time.perf_counter() - t0
-    for name in ("table3.md", "table4.md", "claims.md", "timing.md"):
+    for name in ("table3.md", "table4.md", "table6.md", "table7.md", "claims.md", "timing.md"):
         out.print(written[name].read_text())
     n_runs = sum(len(r.runs) for r in res.values() if r.runs is not None)
     out.print(f"bench compare: {n_runs} runs ({len(res)} configs, "

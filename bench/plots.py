@@ -9,6 +9,7 @@ import math
 from pathlib import Path
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -53,9 +54,29 @@ def plot_level(path: Path, runs: list, plant, bounds, reference, title: str) -> 
         ay.grid(alpha=0.3)
         au.grid(alpha=0.3)
         ay.legend(loc="best", fontsize=8)
+    t_end = max(float(tr.t[-1]) for _, tr in runs)
+    axes[0, 0].set_xlim(0, _interesting_span(runs, reference, t_end))
     fig.suptitle(title)
     fig.tight_layout()
     try:
         atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
     finally:
         plt.close(fig)
+
+
+def _interesting_span(runs, reference, t_end: float, band: float = 0.02) -> float:
+    """Return how much of the run to show: all of it, unless every output settles early.
+
+    When every output of every run is within the band from some time on, show until 1.5
+    times the latest such time (at least 10 s), so that the transients are visible.
+    """
+    latest = 0.0
+    for _, tr in runs:
+        for i, r in enumerate(reference):
+            tol = band * abs(r - tr.y[0, i]) or band
+            outside = np.nonzero(np.abs(tr.y[:, i] - r) > tol)[0]
+            if len(outside) and outside[-1] == len(tr.t) - 1:
+                return t_end
+            if len(outside):
+                latest = max(latest, float(tr.t[outside[-1] + 1]))
+    return min(t_end, max(10.0, 1.5 * latest))
