@@ -48,13 +48,19 @@ ConfigArg = Annotated[Path, typer.Argument(help="Experiment config (TOML).")]
 def run(config: ConfigArg,
         out_dir: Annotated[Path | None, typer.Option("--out", help="Output folder "
                            "(default: the config's experiment.output).")] = None,
-        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False):
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+        qp: Annotated[str | None, typer.Option("--qp", help="QP back end for every "
+                      "controller, overriding the config (hildreth or an installed "
+                      "qpsolvers solver).")] = None,
+        record_qp: Annotated[bool, typer.Option("--record-qp", help="Save every QP the MPC "
+                             "controllers solve to <output>/qp/*.npz.")] = False,
+        jobs: Annotated[int, typer.Option(min=1, help="Processes.")] = 1):
     """Run every controller at every constraint level of CONFIG and write the results."""
     from bench import config as cfg_mod
     from bench import experiments
 
     try:
-        cfg = cfg_mod.load(config)
+        cfg = cfg_mod.load(config, qp_override=qp)
         experiments.check(cfg)
     except BenchError as exc:
         _fail(exc)
@@ -68,7 +74,7 @@ def run(config: ConfigArg,
             bar.update(task, advance=1,
                        description=f"{cfg.name}: {spec.controller.label} {spec.bounds.label}")
 
-        results = experiments.run_experiment(cfg, tick)
+        results = experiments.run_experiment(cfg, tick, jobs, record_qp)
     wall = time.perf_counter() - t0
     written = experiments.write_outputs(cfg, results, out_dir, wall)
     table = Table(title=f"{cfg.name} ({len(results)} runs, {wall:.2f} s)")

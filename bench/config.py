@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS, InputBounds
 from bench.errors import ConfigError
 from bench.plants import PLANTS
-from bench.qp import QP_BACKENDS, backend_options
+from bench.qp import QP_BACKENDS, backend_options, check_options
 
 _STRICT = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 #: Names and labels become parts of file names: letters, digits and ``_ . - [ ]`` only.
@@ -171,8 +171,10 @@ class ExperimentConfig:
 
 
 # --- reading -------------------------------------------------------------------------------
-def load(path: str | Path) -> ExperimentConfig:
+def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
     """Read, check and resolve a config file.
+
+    ``qp_override`` (``bench run --qp NAME``) replaces every controller's QP back end.
 
     Raises
     ------
@@ -193,6 +195,12 @@ def load(path: str | Path) -> ExperimentConfig:
         raise ConfigError(path, "", f"valid TOML ({exc})", show_got=False) from None
     except OSError as exc:
         raise ConfigError(path, "", f"a readable file ({exc.strerror})", show_got=False) from None
+    if qp_override is not None:
+        data = dict(data)
+        data["qp"] = {"backend": qp_override}
+        data["controller"] = [{k: v for k, v in c.items() if k not in ("qp", "qp_options")}
+                              if isinstance(c, dict) else c
+                              for c in data.get("controller", [])]
     return resolve(data, path)
 
 
@@ -273,13 +281,21 @@ def _did_you_mean(word: str, options) -> str:
 
 def _lookup(registry: dict, name: str, path: Path, key: str, what: str):
     if name not in registry:
+        installed = " (the ones installed here)" if registry is QP_BACKENDS else ""
         raise ConfigError(path, key, f"a {what} name, one of {', '.join(sorted(registry))}"
-                          f"{_did_you_mean(name, registry)}", name)
+                          f"{installed}{_did_you_mean(name, registry)}", name)
     return registry[name]
 
 
 def _check_options(backend: str, options: dict, path: Path, key: str) -> None:
     known = backend_options(backend)
+    if known is None:  # a qpsolvers back end: the solver's own settings, tried on a small QP
+        try:
+            check_options(backend, options)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(path, key, f"settings that {backend} accepts ({exc})".replace(
+                "\n", " "), options) from None
+        return
     for k, v in options.items():
         if k not in known:
             raise ConfigError(path, f"{key}.{k}", f"{_did_you_mean(k, known)}; options of "

@@ -47,6 +47,7 @@ class RunResult:
     status: str = "ok"
     wall_s: float = 0.0
     traceback: str = ""
+    qps: list | None = None
 
 
 def build_controller(cc: ControllerConfig):
@@ -90,12 +91,34 @@ def check(cfg: ExperimentConfig) -> None:
                                   show_got=False) from None
 
 
-def run_one(cfg: ExperimentConfig, spec: RunSpec) -> RunResult:
-    """Run one closed loop and compute its metric rows; failures become a status."""
+class _Recording:
+    """Wraps a controller so that its Laguerre MPC records every QP it solves."""
+
+    def __init__(self, ctrl):
+        self.ctrl, self.qps = ctrl, []
+        self.name = ctrl.name
+
+    def reset(self, plant, dt, bounds):
+        self.ctrl.reset(plant, dt, bounds)
+        mpc = getattr(self.ctrl, "mpc", None)
+        if mpc is not None:
+            mpc.recorder = self.qps
+
+    def step(self, t, x, r):
+        return self.ctrl.step(t, x, r)
+
+
+def run_one(cfg: ExperimentConfig, spec: RunSpec, record_qp: bool = False) -> RunResult:
+    """Run one closed loop and compute its metric rows; failures become a status.
+
+    With ``record_qp`` the QPs that an MPC controller solves are kept in ``RunResult.qps``.
+    """
     t0 = time.perf_counter()
     plant = cfg.make_plant()
+    ctrl = build_controller(spec.controller)
+    rec = _Recording(ctrl) if record_qp else None
     try:
-        traj = simulate(plant, build_controller(spec.controller), spec.bounds, cfg.reference,
+        traj = simulate(plant, rec or ctrl, spec.bounds, cfg.reference,
                         cfg.dt, cfg.t_final, cfg.max_step, cfg.fl_hold)
     except Exception as exc:  # the sweep boundary: record and go on
         msg = f"failed: {type(exc).__name__}: {exc}".splitlines()[0]
@@ -104,7 +127,8 @@ def run_one(cfg: ExperimentConfig, spec: RunSpec) -> RunResult:
         res.traceback = traceback.format_exc()
         return res
     wall = time.perf_counter() - t0
-    return RunResult(spec, traj, _rows(cfg, spec, plant, traj, traj.status), traj.status, wall)
+    return RunResult(spec, traj, _rows(cfg, spec, plant, traj, traj.status), traj.status, wall,
+                     qps=rec.qps if rec is not None else None)
 
 
 def _rows(cfg, spec, plant, traj, status) -> list[dict]:
@@ -143,8 +167,8 @@ def _pin_blas_threads() -> None:
 
 
 def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 1,
-             progress: Callable[[RunSpec, RunResult], None] | None = None
-             ) -> list[RunResult]:
+             progress: Callable[[RunSpec, RunResult], None] | None = None,
+             record_qp: bool = False) -> list[RunResult]:
     """Run ``(config, spec)`` pairs, in ``jobs`` processes when ``jobs > 1``.
 
     Results come back in the order of ``jobs_list`` whatever order the runs finish in.
@@ -153,14 +177,15 @@ def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 
     if jobs <= 1 or len(jobs_list) <= 1:
         out = []
         for cfg, spec in jobs_list:
-            res = run_one(cfg, spec)
+            res = run_one(cfg, spec, record_qp)
             out.append(res)
             if progress is not None:
                 progress(spec, res)
         return out
     results: list[RunResult | None] = [None] * len(jobs_list)
     with ProcessPoolExecutor(max_workers=jobs, initializer=_pin_blas_threads) as pool:
-        futures = {pool.submit(run_one, cfg, spec): i for i, (cfg, spec) in enumerate(jobs_list)}
+        futures = {pool.submit(run_one, cfg, spec, record_qp): i
+                   for i, (cfg, spec) in enumerate(jobs_list)}
         for fut in as_completed(futures):
             i = futures[fut]
             results[i] = fut.result()
@@ -171,9 +196,47 @@ def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 
 
 def run_experiment(cfg: ExperimentConfig,
                    progress: Callable[[RunSpec, RunResult], None] | None = None,
-                   jobs: int = 1) -> list[RunResult]:
+                   jobs: int = 1, record_qp: bool = False) -> list[RunResult]:
     """Run the whole sweep, calling ``progress`` after each run."""
-    return run_many([(cfg, spec) for spec in plan(cfg)], jobs, progress)
+    return run_many([(cfg, spec) for spec in plan(cfg)], jobs, progress, record_qp)
+
+
+def write_qps(path: Path, qps: list[dict], cap: int = 2000) -> int:
+    """Write recorded QPs to a compressed ``.npz``; at most ``cap`` of them, evenly spaced.
+
+    ``Omega`` and its factor are stored once per distinct matrix (MPC-FL has one per run,
+    MPC-TSF one per sample) and referenced by index. Returns the number written.
+    """
+    from bench.results import atomic_write
+
+    if not qps:
+        return 0
+    stride = max(1, -(-len(qps) // cap))
+    keep = qps[::stride]
+    index, mats, facs, idx = {}, [], [], []
+    for r in keep:
+        k = id(r["Omega"])
+        if k not in index:
+            index[k] = len(mats)
+            mats.append(r["Omega"])
+            facs.append(r["R11"])
+        idx.append(index[k])
+    arrays = {
+        "family": np.array([r["family"] for r in keep]),
+        "Omega": np.array(mats), "R11": np.array(facs), "omega_index": np.array(idx),
+        "q": np.array([r["q"] for r in keep]), "G": np.array([r["G"] for r in keep]),
+        "h": np.array([r["h"] for r in keep]), "x": np.array([r["x"] for r in keep]),
+        "lam": np.array([r["lam"] for r in keep]),
+        "n_active": np.array([r["n_active"] for r in keep]),
+        "iterations": np.array([r["iterations"] for r in keep]),
+    }
+
+    def write(p):
+        with open(p, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+
+    atomic_write(path, write)
+    return len(keep)
 
 
 def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | None = None,
@@ -199,6 +262,11 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
                 title = f"{cfg.name}: {plant.name}, input constraint {b.label}"
                 plots.plot_level(p, runs, plant, b, cfg.reference, title)
                 written[f"figure {b.label}"] = p
+    for r in results:
+        if r.qps:
+            p = out / "qp" / f"{r.spec.slug}.npz"
+            if write_qps(p, r.qps):
+                written[f"qps {r.spec.slug}"] = p
     rows = [row for r in results for row in r.rows]
     written["metrics"] = out / "metrics.csv"
     res_io.write_metrics(written["metrics"], rows)

@@ -49,6 +49,8 @@ class Trajectory:
     y : (n + 1, n_y) outputs
     r : (n_y,) reference
     u_cmd : (n, n_u) input returned by the controller
+    u_raw : (n, n_u) the controller's input before its own saturation (equal to ``u_cmd``
+        for controllers that apply none)
     u : (n, n_u) input applied at the sample (``u_cmd`` clipped)
     u_lo, u_hi : (n, n_u) least and greatest applied input over each interval
     u_law_lo, u_law_hi : (n, n_u) least and greatest input *before* clipping over each
@@ -70,6 +72,7 @@ class Trajectory:
     y: np.ndarray
     r: np.ndarray
     u_cmd: np.ndarray
+    u_raw: np.ndarray
     u: np.ndarray
     u_lo: np.ndarray
     u_hi: np.ndarray
@@ -194,7 +197,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     nx, nu = plant.n_x, plant.n_u
     t = np.arange(n + 1) * dt
     X = np.full((n + 1, nx), np.nan)
-    U_cmd, U, U_lo, U_hi, V, L_lo, L_hi = (np.full((n, nu), np.nan) for _ in range(7))
+    U_cmd, U, U_lo, U_hi, V, L_lo, L_hi, U_raw = (np.full((n, nu), np.nan) for _ in range(8))
     clip_share, bound_share = np.zeros((n, nu)), np.zeros((n, nu))
     comp = np.zeros(n)
     qp_it, qp_ok = np.zeros(n, dtype=np.int64), np.ones(n, dtype=bool)
@@ -216,6 +219,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
             break
         u_cmd = tuple(float(ui) for ui in res.u)
         U_cmd[k] = u_cmd
+        U_raw[k] = u_cmd if res.u_raw is None else res.u_raw
         qp_it[k], qp_ok[k] = res.qp_iterations, res.qp_converged
         if res.v is not None:
             V[k] = res.v
@@ -244,6 +248,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
             break
     m = k_end
     Y = np.array([plant.output(xi) for xi in X[: m + 1]]).reshape(m + 1, plant.n_y)
-    return Trajectory(t[: m + 1], X[: m + 1], Y, r, U_cmd[:m], U[:m], U_lo[:m], U_hi[:m],
+    return Trajectory(t[: m + 1], X[: m + 1], Y, r, U_cmd[:m], U_raw[:m], U[:m], U_lo[:m],
+                      U_hi[:m],
                       L_lo[:m], L_hi[:m], clip_share[:m], bound_share[:m], V[:m], comp[:m],
                       qp_it[:m], qp_ok[:m], status)

@@ -103,7 +103,23 @@ def test_mpc_fl_and_lqt_fl_run_on_a_new_plant(tmp_path, with_pendulum):
     assert (abs(df.y_final - 1.0) < 0.01).all()  # both hold q = 1 rad against gravity
     rest = 1.0 * 9.81 * 0.5 * math.sin(1.0)
     assert (df.u_max >= rest - 1e-3).all()
-    assert (df[df.constraint == "±6"].u_max <= 6.0 + 1e-9).all()
+    # MPC-FL meets the bound by its QP (it applies no saturation of its own)
+    from bench.controllers import InputBounds, MpcFl, MpcFlParams
+    from bench.simulate import simulate
+
+    tight = InputBounds((-3.0,), (3.0,))  # below the 4.13 N m that holds 1 rad
+    tr = simulate(Pendulum(PendulumParams(b=0.2)), MpcFl(MpcFlParams(p=1.0, N=3, Tp=10.0)),
+                  tight, [1.0], 0.01, 15.0, 0.0025, "u")
+    assert np.abs(tr.u_cmd).max() <= 3.0 + 1e-9
+    assert np.isclose(np.abs(tr.u_cmd).max(), 3.0, atol=1e-9)  # the bound binds
+    # a controller that needs a method the plant lacks is a one-line error
+    bad = CONFIG.format(out=(tmp_path / "o3").as_posix()).replace('name = "lqt_fl"',
+                                                                   'name = "sdre"')
+    bad = bad.replace('form = "error"', "")
+    path.write_text(bad)
+    res = CliRunner().invoke(app, ["run", str(path)])
+    assert res.exit_code == 2 and "no SDC factorization" in res.stderr
+    assert not (tmp_path / "o3").exists()
     # a bad parameter of the new plant is a one-line error naming it
     path.write_text(CONFIG.format(out=(tmp_path / "o2").as_posix()).replace("b = 0.2", "bb = 1.0"))
     res = CliRunner().invoke(app, ["run", str(path)])

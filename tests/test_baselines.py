@@ -71,11 +71,16 @@ def test_sdre_gain_at_the_equilibrium_is_the_lqr_gain_of_the_jacobian():
     J = jacobian(lambda x: p.dynamics(0, x, u_ref), x_ref)
     np.testing.assert_allclose(A, J, atol=1e-6)
     K_lqr, _, _ = control.lqr(J, B, np.eye(4), np.eye(1))
+    # the whole gain, column by column, the second step through Newton-Kleinman
     c = Sdre()
     c.reset(p, 0.01, InputBounds.none(1))
-    res = c.step(0.0, x_ref + np.array([0, 0, 0, 1e-3]), np.array([0.6]))
-    # u = u_ref - K (x - x_ref) with x - x_ref = [0, 0, 0, 1e-3]: the gain's last column
-    assert (u_ref[0] - res.u[0]) / 1e-3 == pytest.approx(K_lqr[0, 3], rel=1e-6)
+    c.step(0.0, x_ref, np.array([0.6]))  # first sample: solve_continuous_are
+    for j in range(4):
+        dx = np.zeros(4)
+        dx[j] = 1e-9  # small enough that A(x) is the Jacobian to 1e-9
+        res = c.step(0.0, x_ref + dx, np.array([0.6]))
+        assert (u_ref[0] - res.u[0]) / 1e-9 == pytest.approx(K_lqr[0, j], rel=1e-5)
+    assert c.nk_fallbacks == 0
 
 
 def test_newton_kleinman_matches_care_from_a_nearby_start():
@@ -127,6 +132,20 @@ def test_blended_model_equals_the_vector_field_inside_the_sector(premise_range):
         assert abs((A @ x)[1] - p.dynamics(0, x, [0.0])[1]) > 1e-3
 
 
+def test_van_loan_and_square_root_agree_on_the_arms_fuzzy_models():
+    from bench.plants import TwoLink
+
+    ts = TwoLink().ts_model(2.0)
+    nets = [LaguerreNetwork(0.9, 7)] * 2
+    for x in ([0.0, 0.5, 0.0, 0.0], [0.3, 1.0, 0.4, -0.2]):
+        A, B, C = ts.blend(x)
+        A_g, B_g = augmented_model(A, B, C)
+        a = prediction_matrices(A_g, B_g, 150 * np.eye(6), np.eye(2), nets, 15.0, "van-loan")
+        b = prediction_matrices(A_g, B_g, 150 * np.eye(6), np.eye(2), nets, 15.0, "square-root")
+        # Omega is far worse conditioned here (1e8 to 1e12): the two agree less closely
+        np.testing.assert_allclose(a.K_mpc, b.K_mpc, rtol=1e-4, atol=1e-5 * np.abs(b.K_mpc).max())
+
+
 def test_van_loan_and_square_root_agree_on_the_fuzzy_models():
     p = FlexJoint()
     ts = p.ts_model()
@@ -143,7 +162,12 @@ def test_van_loan_and_square_root_agree_on_the_fuzzy_models():
 def test_mpc_tsf_keeps_u_within_bounds_and_tracks_when_it_can():
     p = FlexJoint(FlexJointParams(g=1.0))
     tr = simulate(p, MpcTsf(), InputBounds((-0.59,), (0.59,)), [0.6], 0.01, 40.0, 0.0025, "u")
-    assert np.abs(tr.u_cmd).max() <= 0.59 + 1e-9 and tr.qp_converged.all()
+    assert np.abs(tr.u_raw).max() <= 0.59 + 1e-9 and tr.qp_converged.all()
+    # at a level it must reach, it meets it by its QP, before the shared saturation
+    tr = simulate(p, MpcTsf(), InputBounds((-0.5,), (0.5,)), [0.6], 0.01, 10.0, 0.0025, "u")
+    assert np.abs(tr.u_raw).max() <= 0.5 + 1e-9
+    assert np.isclose(np.abs(tr.u_raw).max(), 0.5, atol=1e-9)
+    tr = simulate(p, MpcTsf(), InputBounds((-0.59,), (0.59,)), [0.6], 0.01, 40.0, 0.0025, "u")
     assert abs(tr.y[-1, 0] - 0.6) < 0.012
 
 

@@ -67,7 +67,9 @@ def test_every_controller_keeps_u_within_the_bound_in_every_constrained_run(stud
             tr = run.trajectory
             lo, hi = np.array(b.u_min), np.array(b.u_max)
             assert (tr.u_cmd >= lo - 1e-9).all() and (tr.u_cmd <= hi + 1e-9).all(), run.spec.slug
-            assert (tr.u_lo >= lo - 1e-9).all() and (tr.u_hi <= hi + 1e-9).all()
+            if run.spec.controller.name in ("mpc_fl", "mpc_tsf"):
+                # the MPCs meet the bounds by their QP, before any saturation or clipping
+                assert (tr.u_raw >= lo - 1e-9).all() and (tr.u_raw <= hi + 1e-9).all()
             assert tr.qp_converged.all()
             checked += 1
     # joint: stated and variant, five levels, four controllers; arm: likewise, three levels
@@ -103,3 +105,18 @@ def test_paper_values_are_complete_and_typos_noted():
     assert t4[t4.constraint == "±0.56"].note.str.contains("±0.36").all()
     values = df.value[df.value != paper.NA].astype(float)
     assert np.isfinite(values).all()
+
+    def cell(table, constraint, controller, output, metric):
+        row = df[(df.table == table) & (df.constraint == constraint) & (df.controller == controller)
+                 & (df.output == output) & (df.metric == metric)]
+        return row.value.iloc[0]
+
+    # spot checks against the paper's printed tables
+    assert cell(3, "none", "mpc_fl", "q1", "settling_time_s") == "12.6885"
+    assert cell(3, "none", "sdre", "q1", "u_min") == "-1.9091"
+    assert cell(4, "±0.56", "mpc_fl", "q1", "rmse") == "0.1840"
+    assert cell(4, "±1.8", "sdre", "q1", "settling_time_s") == paper.NA
+    assert cell(6, "none", "mpc_tsf", "theta2", "rise_time_s") == "107.8150"
+    assert cell(6, "none", "sdre", "theta1", "compute_time_s") == "167.4830"
+    assert cell(7, "±6", "mpc_tsf", "theta1", "settling_time_s") == "156.7362"
+    assert cell(7, "±1.5/±0.3", "lqt_fl", "theta2", "overshoot") == "0.9551"

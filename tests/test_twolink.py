@@ -83,6 +83,20 @@ def test_fuzzy_model_is_exact_at_the_corners_of_the_premise_box():
         A, B, C = ts.blend(x)
         np.testing.assert_allclose(A @ x + B @ u, p.dynamics(0, x, u), atol=1e-9)
         assert sum(ts.memberships(x)) == pytest.approx(1.0)
+    # Inside the premise box the blend is -M~^-1 S(x) and M~^-1 exactly, with M~^-1 the
+    # interpolation of M^-1 between cos(theta2) = -1 and 1: the Coriolis part is exact.
+    def minv(c):
+        m11, m12, m22 = p._a + 2 * p._b * c, p._d + p._b * c, p._d
+        return np.linalg.inv(np.array([[m11, m12], [m12, m22]]))
+
+    for _ in range(20):
+        x = np.array([rng.normal(), rng.uniform(-3, 3), rng.uniform(-1, 1), rng.uniform(-1, 1)])
+        A, B, _ = ts.blend(x)
+        w = (np.cos(x[1]) + 1) / 2
+        Mt = w * minv(1.0) + (1 - w) * minv(-1.0)
+        np.testing.assert_allclose(B[2:], Mt, atol=1e-12)
+        np.testing.assert_allclose(A[2:, 2:], -Mt @ p._coriolis_factor(x), atol=1e-12)
+        np.testing.assert_allclose(A[:2], np.hstack([np.zeros((2, 2)), np.eye(2)]))
     # elsewhere it approximates: M^-1 is not multilinear in cos(theta2)
     x = np.array([0.0, 1.2, 0.3, -0.2])
     A, B, _ = ts.blend(x)
@@ -90,15 +104,22 @@ def test_fuzzy_model_is_exact_at_the_corners_of_the_premise_box():
     assert err > 1e-6
 
 
-def test_coupled_bounds_hold_on_each_joint_at_every_sample():
+@pytest.mark.parametrize("hold", ["u", "v"])
+def test_coupled_bounds_hold_on_each_joint_at_every_sample(hold):
     p = TwoLink()
-    # bounds tight enough that both are active
-    b = InputBounds((-0.4, -0.1), (0.4, 0.1))
-    tr = simulate(p, MpcFl(MpcFlParams(**ARM)), b, [0.5, 0.5], 0.01, 20.0, 0.0025, "u")
+    # tighter than Case D, so that the coupled rows bind: Case D's never do for MPC-FL
+    b = InputBounds((-0.3, -0.1), (0.3, 0.1))
+    # Hildreth needs up to ~850 sweeps on these coupled rows; with the textbook cap of 38 it
+    # stops early at a few samples (still within the bounds): bench solvers reports it
+    ctrl = MpcFl(MpcFlParams(**ARM), qp_options={"max_iter": 2000})
+    tr = simulate(p, ctrl, b, [0.5, 0.5], 0.01, 20.0, 0.0025, hold)
     assert tr.status == "ok" and tr.qp_converged.all()
     lo, hi = np.array(b.u_min), np.array(b.u_max)
+    # MPC-FL applies no saturation of its own: this is its QP's doing
     assert (tr.u_cmd >= lo - 1e-9).all() and (tr.u_cmd <= hi + 1e-9).all()
-    assert np.isclose(np.abs(tr.u_cmd), hi, atol=1e-9).any()  # the bounds bind
+    at_bound = np.isclose(np.abs(tr.u_cmd), hi, atol=1e-9)
+    assert at_bound[:, 0].sum() > 5 and at_bound[:, 1].sum() > 5  # both joints' rows bind
+    assert (tr.qp_iterations >= 2).sum() > 10
     assert np.abs(tr.y[-1] - 0.5).max() < 0.01
 
 

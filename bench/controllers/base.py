@@ -87,12 +87,16 @@ class StepResult:
         Iterations of the QP solved at this sample (0 if none).
     qp_converged : bool
         Whether that QP met its back end's stopping test.
+    u_raw : (n_u,) array or None
+        The controller's own input before the shared saturation, when it applies one
+        (``None``: the same as ``u``). It shows whether the bounds were met by design.
     """
 
     u: np.ndarray
     v: np.ndarray | None = None
     qp_iterations: int = 0
     qp_converged: bool = True
+    u_raw: np.ndarray | None = None
 
 
 class Controller(Protocol):

@@ -71,6 +71,9 @@ class LaguerreMPC:
         self.M_bar = np.array(rows).reshape(-1, L0.shape[0])  # Eq. (30)
         self._L0T = L0.T.copy()
         self.pred: Prediction | None = None
+        #: When a list, every QP solved is appended to it (see :meth:`_record`).
+        self.recorder: list | None = None
+        self.family = ("siso" if L0.shape[1] == 1 else "mimo") + "_box"
 
     def set_model(self, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> None:
         """Use the model ``z' = A z + B v``, ``y = C z`` from now on (Eqs. 24-25, 34)."""
@@ -105,7 +108,11 @@ class LaguerreMPC:
             ws.set_rows(G)
         else:
             ws = qp_backends.setup(self.qp, self.pred.Omega, G, self.pred.R11, **self.qp_options)
-        res = ws.solve(self.pred.Psi @ chi, h, x_unc=-(self.pred.K_eta @ chi))
+        q = self.pred.Psi @ chi
+        res = ws.solve(q, h, x_unc=-(self.pred.K_eta @ chi))
+        if self.recorder is not None:
+            self._record(q, G, h, res, "mimo_coupled" if self._L0T.shape[0] > 1 else
+                         "siso_box")
         return self._L0T @ res.x, res
 
     def rate(self, chi: np.ndarray, v_prev, v_min, v_max):
@@ -113,6 +120,17 @@ class LaguerreMPC:
 
         ``v_prev``, ``v_min`` and ``v_max`` are sequences with one entry per input.
         """
-        res = self.workspace.solve(self.pred.Psi @ chi, self.gamma(v_prev, v_min, v_max),
-                                   x_unc=-(self.pred.K_eta @ chi))
+        q, h = self.pred.Psi @ chi, self.gamma(v_prev, v_min, v_max)
+        res = self.workspace.solve(q, h, x_unc=-(self.pred.K_eta @ chi))
+        if self.recorder is not None:
+            self._record(q, self.M_bar, h, res, self.family)
         return self._L0T @ res.x, res
+
+    def _record(self, q, G, h, res, family: str) -> None:
+        """Keep this QP, its solution and how many rows are active at it."""
+        scale = max(1.0, float(np.abs(res.lam).max())) if len(res.lam) else 1.0
+        self.recorder.append({
+            "family": family, "Omega": self.pred.Omega, "R11": self.pred.R11, "q": q,
+            "G": G, "h": h, "x": res.x, "lam": res.lam,
+            "n_active": int(np.sum(res.lam > 1e-9 * scale)),
+            "iterations": res.iterations, "converged": res.converged})

@@ -115,4 +115,5 @@ class LqtFl:
                 self.xi = self.xi + self.dt * e
             self.v = -(self.K @ dz)
         alpha, beta = self.plant.linearizing_law(x)
-        return StepResult(saturate(alpha + beta @ self.v, self.bounds), self.v)
+        u = alpha + beta @ self.v
+        return StepResult(saturate(u, self.bounds), self.v, u_raw=u)

@@ -112,6 +112,9 @@ class MpcFl:
                                nets, prm.Tp, dt, bounded, self.qp, self.qp_options)
         self.mpc.set_model(A, B, C)
         self._constrained = self.mpc.n_constraints > 0
+        # With several inputs beta(x) may couple them (the arm: beta = M(theta)); the exact
+        # rows are used throughout, decided once, since they are exact for a diagonal beta too.
+        self._coupled = n_in > 1
         # z' = A z + B v for the Brunovsky chains is a shift: each z'_j is z_{j+1} within
         # its chain and v_i at the chain's end. chi is gathered from [z, v] by index.
         n_z = A.shape[0]
@@ -151,7 +154,7 @@ class MpcFl:
         chi = self.chi(x, r)
         if self._constrained:
             alpha, beta = self.plant.linearizing_law(x)
-            if beta.shape[0] > 1 and np.any(beta - np.diag(np.diag(beta))):
+            if self._coupled:
                 vdot, res = self.mpc.rate_rows(chi, *self.coupled_rows(alpha, beta))
                 self.v = self.v + self.dt * vdot
                 return StepResult(alpha + beta @ self.v, self.v, res.iterations, res.converged)

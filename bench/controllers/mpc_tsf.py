@@ -108,5 +108,6 @@ class MpcTsf:
             it, ok = res.iterations, res.converged
         else:
             udot, it, ok = self.mpc.rate_unconstrained(chi), 0, True
-        self.u = saturate(self.u + self.dt * udot, self.bounds)
-        return StepResult(self.u.copy(), None, it, ok)
+        u_raw = self.u + self.dt * udot
+        self.u = saturate(u_raw, self.bounds)
+        return StepResult(self.u.copy(), None, it, ok, u_raw=u_raw)

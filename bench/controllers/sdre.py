@@ -143,4 +143,4 @@ class Sdre:
         self.P = self._riccati(A, B)
         K = np.linalg.solve(self.R, B.T @ self.P)
         u = u_ref - K @ (np.asarray(x, float) - x_ref)
-        return StepResult(saturate(u, self.bounds))
+        return StepResult(saturate(u, self.bounds), u_raw=u)

@@ -12,11 +12,16 @@ from functools import cache
 
 import numpy as np
 
+from functools import partial
+
 from bench.qp.hildreth import HildrethWorkspace
 from bench.qp.problem import QP, QPResult, Workspace
+from bench.qp.qpsolvers_backend import QpsolversWorkspace, installed
 
-QP_BACKENDS: dict[str, type] = {
+#: ``hildreth`` (ours) and every qpsolvers back end installed here, through one adapter.
+QP_BACKENDS: dict[str, object] = {
     "hildreth": HildrethWorkspace,
+    **{name: partial(QpsolversWorkspace, solver=name) for name in installed()},
 }
 
 
@@ -26,18 +31,34 @@ def _options(cls: type) -> dict[str, object]:
     return {k: p.default for k, p in sig.parameters.items() if k not in ("self", "P", "G", "R")}
 
 
-def backend_options(name: str) -> dict[str, object]:
-    """Return the options a back end accepts, with their defaults."""
-    return dict(_options(QP_BACKENDS[name]))
+def backend_options(name: str) -> dict[str, object] | None:
+    """Return the options a back end accepts with their defaults; ``None`` if any are passed on.
+
+    Hildreth's options are its own; a qpsolvers back end takes the solver's own settings,
+    which only the solver knows (:func:`check_options` tries them).
+    """
+    b = QP_BACKENDS[name]
+    return dict(_options(b)) if isinstance(b, type) else None
+
+
+def check_options(name: str, options: dict) -> None:
+    """Raise ``ValueError`` if back end ``name`` rejects ``options`` on a small QP."""
+    ws = setup(name, np.eye(2), np.array([[1.0, 0.0]]), **options)
+    res = ws.solve(np.array([1.0, -1.0]), np.array([0.5]))
+    if res.status.startswith("error"):
+        raise ValueError(res.status)
 
 
 def setup(name: str, P: np.ndarray, G: np.ndarray, R: np.ndarray | None = None,
           **options) -> Workspace:
     """Return a workspace of back end ``name`` for fixed ``(P, G)``."""
-    unknown = set(options) - set(_options(QP_BACKENDS[name]))
-    if unknown:
-        raise TypeError(f"QP back end {name!r} has no option(s) {sorted(unknown)}")
+    known = backend_options(name)
+    if known is not None:
+        unknown = set(options) - set(known)
+        if unknown:
+            raise TypeError(f"QP back end {name!r} has no option(s) {sorted(unknown)}")
     return QP_BACKENDS[name](P, G, R, **options)
 
 
-__all__ = ["QP", "QPResult", "QP_BACKENDS", "Workspace", "backend_options", "setup"]
+__all__ = ["QP", "QPResult", "QP_BACKENDS", "QpsolversWorkspace", "Workspace", "backend_options",
+           "check_options", "installed", "setup"]

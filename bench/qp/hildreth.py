@@ -31,6 +31,16 @@ from bench.qp.problem import QP, QPResult
 
 MAX_ITER = 38
 TOL = 1e-10
+IMPLS = ("auto", "python", "numba")
+
+
+def _compiled():
+    """Return the compiled solve, or ``None`` when numba is not installed."""
+    try:
+        from bench.qp import hildreth_compiled
+    except ImportError:
+        return None
+    return hildreth_compiled.solve
 
 
 def hildreth_dual(H: list[list[float]], K: list[float], max_iter: int = MAX_ITER,
@@ -104,10 +114,18 @@ class HildrethWorkspace:
         Optional upper-triangular factor, ``P = R^T R``.
     max_iter, tol
         See :func:`hildreth_dual`.
+    impl
+        ``"python"`` (plain floats), ``"numba"`` (the whole solve compiled, see
+        :mod:`bench.qp.hildreth_compiled`) or ``"auto"`` (numba when installed).
     """
 
     def __init__(self, P: np.ndarray, G: np.ndarray, R: np.ndarray | None = None,
-                 max_iter: int = MAX_ITER, tol: float = TOL):
+                 max_iter: int = MAX_ITER, tol: float = TOL, impl: str = "auto"):
+        if impl not in IMPLS:
+            raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
+        self._fast = _compiled() if impl in ("auto", "numba") else None
+        if impl == "numba" and self._fast is None:
+            raise ImportError("impl = 'numba' needs numba: pip install 'bench[fast]'")
         if R is None:
             R = sla.cholesky((P + P.T) / 2, lower=False)
         self.max_iter, self.tol = int(max_iter), float(tol)
@@ -122,10 +140,11 @@ class HildrethWorkspace:
 
         For QPs whose rows change with the state (coupled input bounds) while ``P`` does not.
         """
-        self.G = np.asarray(G, float).reshape(-1, self._Rinv.shape[0])
+        self.G = np.ascontiguousarray(np.asarray(G, float).reshape(-1, self._Rinv.shape[0]))
         Y = self._Rinv.T @ self.G.T  # R^-T G^T
-        self._PinvGt = self._Rinv @ Y
-        self._H = (Y.T @ Y).tolist()
+        self._PinvGt = np.ascontiguousarray(self._Rinv @ Y)
+        self._Ha = np.ascontiguousarray(Y.T @ Y)
+        self._H = self._Ha.tolist()
 
     def unconstrained(self, q: np.ndarray) -> np.ndarray:
         """Return ``-P^-1 q`` through the triangular factor."""
@@ -137,6 +156,13 @@ class HildrethWorkspace:
         ``x_unc``, the unconstrained minimiser ``-P^-1 q``, may be passed by a caller
         that has it already (an MPC has it as ``-K_eta chi``).
         """
+        if self._fast is not None:
+            has = x_unc is not None
+            x, lam, it, ok = self._fast(self._Rinv, self.G, self._PinvGt, self._Ha,
+                                        np.asarray(q, float), np.asarray(h, float),
+                                        x_unc if has else self._empty(q), has,
+                                        self.max_iter, self.tol)
+            return QPResult(x, lam, ok, it, "solved" if ok else "max_iter")
         x0 = self.unconstrained(q) if x_unc is None else x_unc
         m = self.G.shape[0]
         if m == 0:
@@ -150,7 +176,13 @@ class HildrethWorkspace:
         return QPResult(x, lam_a, ok, it, "solved" if ok else "max_iter")
 
 
-def solve_qp(qp: QP, max_iter: int = MAX_ITER, tol: float = TOL) -> QPResult:
+    @staticmethod
+    def _empty(q):
+        return np.zeros(len(q))
+
+
+def solve_qp(qp: QP, max_iter: int = MAX_ITER, tol: float = TOL, impl: str = "auto"
+             ) -> QPResult:
     """Solve one QP with Hildreth's procedure (set up and solve in one call)."""
-    return HildrethWorkspace(qp.P, qp.G, qp.R, max_iter, tol).solve(
+    return HildrethWorkspace(qp.P, qp.G, qp.R, max_iter, tol, impl).solve(
         np.asarray(qp.q, float), np.asarray(qp.h, float))

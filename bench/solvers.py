@@ -1,0 +1,357 @@
+"""``bench solvers``: every QP back end on the QPs the MPC controllers really solve.
+
+1. **Instances.** MPC-FL and MPC-TSF are run in closed loop on the given configs at
+   every constrained level, recording each QP (``bench run --record-qp`` does the same);
+   up to ``per_run`` instances per run, evenly spaced, are kept. Families: ``siso_box``
+   (the joint), ``mimo_box`` (the arm's MPC-TSF: bounds on ``u`` itself) and
+   ``mimo_coupled`` (the arm's MPC-FL: ``u_min - C <= M v <= u_max - C``).
+2. **Reference.** Each instance is solved exactly by enumerating its active sets (at most
+   four rows) on the problem in ``zeta = R x`` coordinates, where ``P`` is the identity.
+3. **Replay.** Each method solves every instance. A method is set up for ``(P, G)``
+   (timed as *setup*) and then solves ``(q, h)`` (timed as *solve*, ``perf_counter_ns``
+   around the call that returns the solution, the same clock for all); it is set up again
+   only when ``P`` or ``G`` change (every sample for MPC-TSF and for coupled rows). The
+   first ``warmup`` solves of each method and family are run and not timed. Every method
+   receives the same data, ``(Omega, q, G, h)`` and the accurate factor ``R`` of ``Omega``:
+   Hildreth uses ``R``; the qpsolvers adapter and the native APIs solve in ``zeta = R x``
+   (the transform is inside their timed call); the *closed form* ``-Omega^-1 q`` (Eq. 40,
+   constraints ignored) is the floor.
+4. **Accuracy groups.** ``default`` (each solver's own defaults; Hildreth: ``tol = 1e-10``,
+   38 sweeps) and ``eps = 1e-3, 1e-6, 1e-9``, translated to each solver's own settings
+   (:data:`SETTINGS`). A solve succeeds when the method says so *and* its primal residual,
+   dual residual and complementarity gap, computed here in ``zeta`` coordinates, are at
+   most the group's ``eps`` (1e-6 for ``default``).
+5. **Statistics** per method, group and family: median and p90 solve time, the shifted
+   geometric mean of solve time (shift 10 µs, failures charged :data:`TIME_LIMIT`, as
+   qpbenchmark does), median setup time, success rate, the largest error of ``zeta``
+   against the reference, and Hildreth's share of solves that hit the iteration cap.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.linalg.lapack import dtrtri
+
+from bench.config import ExperimentConfig
+from bench.experiments import RunSpec, run_many
+from bench.qp import installed
+from bench.qp.hildreth import HildrethWorkspace
+from bench.qp.problem import QPResult
+from bench.qp.qpsolvers_backend import QpsolversWorkspace
+
+SHIFT = 10e-6  # [s], the shifted geometric mean's shift
+TIME_LIMIT = 10e-3  # [s], charged to a failed solve
+GROUPS = {"default": None, "1e-3": 1e-3, "1e-6": 1e-6, "1e-9": 1e-9}
+DEFAULT_CHECK = 1e-6
+
+#: How each solver's accuracy is set for a group's eps (the solver's own setting names).
+SETTINGS = {
+    "osqp": lambda e: {"eps_abs": e, "eps_rel": 0.0, "polish": True, "max_iter": 100000},
+    "proxqp": lambda e: {"eps_abs": e, "eps_rel": 0.0},
+    "piqp": lambda e: {"eps_abs": e, "eps_rel": 0.0},
+    "daqp": lambda e: {"primal_tol": e, "dual_tol": e},
+    "clarabel": lambda e: {"tol_gap_abs": e, "tol_gap_rel": 0.0, "tol_feas": e},
+    "quadprog": lambda e: {},  # an exact active-set method: no tolerance to set
+    "hildreth": lambda e: {"tol": e},
+}
+
+
+@dataclass
+class Instance:
+    """One recorded QP: ``min 1/2 x' P x + q' x`` s.t. ``G x <= h``, with ``P = R' R``."""
+
+    family: str
+    run: str
+    P: np.ndarray
+    R: np.ndarray
+    q: np.ndarray
+    G: np.ndarray
+    h: np.ndarray
+    n_active: int
+    key: tuple  # identifies (P, G): a method is set up again when it changes
+    zeta_ref: np.ndarray | None = None
+    Rinv: np.ndarray | None = None
+
+
+# --- instances ----------------------------------------------------------------------------
+def collect(cfgs: list[ExperimentConfig], jobs: int = 2, per_run: int = 200,
+            progress=None) -> list[Instance]:
+    """Run the MPC controllers of ``cfgs`` at their constrained levels and record their QPs."""
+    pairs = []
+    for cfg in cfgs:
+        cfg = replace(cfg, timeseries=False, plots=False)
+        for b in cfg.levels:
+            if not b.active:
+                continue
+            for cc in cfg.controllers:
+                if cc.name in ("mpc_fl", "mpc_tsf"):
+                    pairs.append((cfg, RunSpec(cc, b)))
+    results = run_many(pairs, jobs, progress, record_qp=True)
+    out = []
+    for (cfg, spec), res in zip(pairs, results):
+        qps = res.qps or []
+        stride = max(1, -(-len(qps) // per_run))
+        for r in qps[::stride]:
+            key = (id(r["Omega"]), r["G"].tobytes())
+            out.append(Instance(r["family"], f"{cfg.name}:{spec.slug}", r["Omega"], r["R11"],
+                                np.asarray(r["q"]), np.asarray(r["G"]), np.asarray(r["h"]),
+                                r["n_active"], (f"{cfg.name}:{spec.slug}",) + key))
+    for inst in out:
+        _prepare(inst)
+    return out
+
+
+def _prepare(inst: Instance) -> None:
+    Rinv, info = dtrtri(inst.R, lower=0)
+    inst.Rinv = Rinv
+    inst.zeta_ref = _reference(Rinv.T @ inst.q, inst.G @ Rinv, inst.h)
+
+
+def _reference(qz: np.ndarray, Gz: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Solve ``min 1/2 |z|^2 + qz' z`` s.t. ``Gz z <= h`` exactly, by its active sets."""
+    n, m = len(qz), len(h)
+    best = None
+    for k in range(m + 1):
+        for S in itertools.combinations(range(m), k):
+            S = list(S)
+            Gs = Gz[S]
+            if k:
+                try:
+                    lam = np.linalg.solve(Gs @ Gs.T, -(h[S] + Gs @ qz))
+                except np.linalg.LinAlgError:
+                    continue
+                if np.any(lam < -1e-12):
+                    continue
+                z = -qz - Gs.T @ lam
+            else:
+                z = -qz
+            if np.all(Gz @ z <= h + 1e-10 * (1 + np.abs(h))):
+                f = 0.5 * z @ z + qz @ z
+                if best is None or f < best[1] - 1e-14 * (1 + abs(f)):
+                    best = (z, f)
+    return best[0] if best is not None else np.full(n, np.nan)
+
+
+# --- methods ------------------------------------------------------------------------------
+class ClosedForm:
+    """The unconstrained optimum ``-P^-1 q`` through the factor (Eq. 40): the floor."""
+
+    def __init__(self, P, G, R):
+        self.Rinv = dtrtri(R, lower=0)[0]
+        self.m = G.shape[0]
+
+    def solve(self, q, h):
+        x = -(self.Rinv @ (self.Rinv.T @ q))
+        return QPResult(x, np.zeros(self.m), True, 0, "solved")
+
+
+class NativeOSQP:
+    """OSQP through its own API: set up once per ``(P, G)``, then ``update`` and ``solve``."""
+
+    def __init__(self, P, G, R, warm: bool, settings: dict):
+        import osqp
+        import scipy.sparse as sp
+
+        self.Rinv = dtrtri(R, lower=0)[0]
+        n, m = P.shape[0], G.shape[0]
+        self.solver = osqp.OSQP()
+        self.m = m
+        self.solver.setup(P=sp.csc_matrix(np.eye(n)), q=np.zeros(n),
+                          A=sp.csc_matrix(G @ self.Rinv), l=np.full(m, -np.inf),
+                          u=np.zeros(m), verbose=False, warm_starting=warm, **settings)
+
+    def solve(self, q, h):
+        self.solver.update(q=self.Rinv.T @ q, u=h)
+        r = self.solver.solve()
+        ok = r.info.status_val == 1
+        x = self.Rinv @ r.x if r.x is not None else np.full(self.Rinv.shape[0], np.nan)
+        return QPResult(x, np.asarray(r.y), ok, int(r.info.iter), r.info.status)
+
+
+class NativeProxQP:
+    """ProxQP's dense API: ``init`` once per ``(P, G)``, then ``update`` and ``solve``."""
+
+    def __init__(self, P, G, R, warm: bool, eps: float | None):
+        from proxsuite import proxqp
+
+        self.Rinv = dtrtri(R, lower=0)[0]
+        n, m = P.shape[0], G.shape[0]
+        self.qp = proxqp.dense.QP(n, 0, m)
+        if eps is not None:
+            self.qp.settings.eps_abs, self.qp.settings.eps_rel = eps, 0.0
+        self.qp.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
+        self._solved = proxqp.QPSolverOutput.PROXQP_SOLVED
+        self.qp.init(np.eye(n), np.zeros(n), None, None, np.ascontiguousarray(G @ self.Rinv),
+                     np.full(m, -1e20), np.zeros(m))
+        if warm:
+            # warm starting from a previous result needs one: ProxQP 0.8 crashes without it
+            self.qp.solve()
+            self.qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+
+    def solve(self, q, h):
+        self.qp.update(g=self.Rinv.T @ q, u=h)
+        self.qp.solve()
+        r = self.qp.results
+        return QPResult(self.Rinv @ r.x, np.asarray(r.z), r.info.status == self._solved,
+                        int(r.info.iter), str(r.info.status))
+
+
+class NativeDAQP:
+    """DAQP's Python API, ``daqp.solve``: it takes the whole problem at every call."""
+
+    def __init__(self, P, G, R, settings: dict):
+        self.Rinv = dtrtri(R, lower=0)[0]
+        n, m = P.shape[0], G.shape[0]
+        self.H = np.eye(n)
+        self.A = np.ascontiguousarray(G @ self.Rinv)
+        self.lower = np.full(m, -1e30)
+        self.sense = np.zeros(m, dtype=np.int32)
+        self.settings = settings
+
+    def solve(self, q, h):
+        import daqp
+
+        x, _, flag, info = daqp.solve(self.H, self.Rinv.T @ q, self.A, np.asarray(h, float),
+                                      self.lower, self.sense, **self.settings)
+        return QPResult(self.Rinv @ x, np.asarray(info["lam"]), flag == 1, int(info["iterations"])
+                        if "iterations" in info else -1, f"exitflag {flag}")
+
+
+@dataclass(frozen=True)
+class Method:
+    """A named way of solving the instances, with a factory ``make(P, G, R)``."""
+
+    name: str
+    group: str
+    make: object
+    api: str  # "ours", "qpsolvers", "native" or "floor"
+
+
+def methods(groups=tuple(GROUPS)) -> list[Method]:
+    """Return every method: the closed form, Hildreth (both builds), qpsolvers, native APIs."""
+    out = [Method("closed form", "-", lambda P, G, R: ClosedForm(P, G, R), "floor")]
+    try:
+        import numba  # noqa: F401
+        impls = ("python", "numba")
+    except ImportError:
+        impls = ("python",)
+    for g in groups:
+        e = GROUPS[g]
+        for impl in impls:
+            opts = {} if e is None else SETTINGS["hildreth"](e)
+            out.append(Method(f"hildreth[{impl}]", g, (lambda o, i: lambda P, G, R:
+                              HildrethWorkspace(P, G, R, impl=i, **o))(opts, impl), "ours"))
+        for s in installed():
+            opts = {} if e is None else SETTINGS.get(s, lambda e: {})(e)
+            out.append(Method(f"qpsolvers:{s}", g, (lambda o, s: lambda P, G, R:
+                              QpsolversWorkspace(P, G, R, solver=s, **o))(opts, s),
+                              "qpsolvers"))
+        if "osqp" in installed():
+            o = {} if e is None else SETTINGS["osqp"](e)
+            for warm in (True, False):
+                out.append(Method(f"osqp native (warm {'on' if warm else 'off'})", g,
+                                  (lambda o, w: lambda P, G, R: NativeOSQP(P, G, R, w, o))(
+                                      o, warm), "native"))
+        if "proxqp" in installed():
+            for warm in (True, False):
+                out.append(Method(f"proxqp native (warm {'on' if warm else 'off'})", g,
+                                  (lambda e, w: lambda P, G, R: NativeProxQP(P, G, R, w, e))(
+                                      e, warm), "native"))
+        if "daqp" in installed():
+            o = {} if e is None else SETTINGS["daqp"](e)
+            out.append(Method("daqp native", g, (lambda o: lambda P, G, R:
+                                                 NativeDAQP(P, G, R, o))(o), "native"))
+    return out
+
+
+# --- replay -------------------------------------------------------------------------------
+def _check(inst: Instance, res: QPResult, eps: float) -> tuple[bool, float]:
+    """Return (residuals within eps, error of zeta against the reference)."""
+    if res.x is None or not np.all(np.isfinite(res.x)):
+        return False, math.inf
+    z = inst.R @ res.x
+    qz, Gz = inst.Rinv.T @ inst.q, inst.G @ inst.Rinv
+    lam = np.asarray(res.lam, float) if res.lam is not None and len(res.lam) == len(inst.h) \
+        else np.zeros(len(inst.h))
+    lam = np.where(np.isfinite(lam), lam, 0.0)
+    primal = float(max(0.0, np.max(Gz @ z - inst.h))) if len(inst.h) else 0.0
+    dual = float(np.max(np.abs(z + qz + Gz.T @ lam)))
+    gap = float(abs(lam @ (Gz @ z - inst.h))) if len(inst.h) else 0.0
+    err = float(np.max(np.abs(z - inst.zeta_ref)))
+    return primal <= eps and dual <= eps and gap <= eps and np.all(lam >= -eps), err
+
+
+def replay(instances: list[Instance], meths: list[Method], warmup: int = 5,
+           progress=None) -> pd.DataFrame:
+    """Solve every instance with every method; return one row per solve."""
+    rows = []
+    perf = time.perf_counter_ns
+    families = sorted({i.family for i in instances})
+    for k, m in enumerate(meths):
+        eps = GROUPS.get(m.group) or DEFAULT_CHECK
+        for fam in families:
+            insts = [i for i in instances if i.family == fam]
+            ws, key = None, None
+            for i in insts[:warmup]:  # warm-up: run, do not time
+                m.make(i.P, i.G, i.R).solve(i.q, i.h)
+            for i in insts:
+                setup_s = math.nan
+                if ws is None or i.key != key:
+                    t0 = perf()
+                    ws = m.make(i.P, i.G, i.R)
+                    setup_s = (perf() - t0) * 1e-9
+                    key = i.key
+                t0 = perf()
+                try:
+                    res = ws.solve(i.q, i.h)
+                    err_text = ""
+                except Exception as exc:  # a failure is a result
+                    res, err_text = None, f"{type(exc).__name__}: {exc}"
+                solve_s = (perf() - t0) * 1e-9
+                if res is None:
+                    ok, err, conv, it, status = False, math.inf, False, -1, err_text
+                else:
+                    ok, err = _check(i, res, eps)
+                    ok = ok and res.converged
+                    conv, it, status = res.converged, res.iterations, res.status
+                if m.api == "floor":
+                    ok = ok and i.n_active == 0
+                rows.append({"method": m.name, "group": m.group, "api": m.api, "family": fam,
+                             "run": i.run, "n": len(i.q), "m": len(i.h),
+                             "n_active": i.n_active, "solve_s": solve_s, "setup_s": setup_s,
+                             "success": bool(ok), "converged": bool(conv), "error": err,
+                             "iterations": it, "cap_hit": status == "max_iter",
+                             "status": status})
+        if progress is not None:
+            progress(k + 1, len(meths))
+    return pd.DataFrame(rows)
+
+
+def shifted_geometric_mean(times: np.ndarray, success: np.ndarray, shift: float = SHIFT,
+                           limit: float = TIME_LIMIT) -> float:
+    """Return qpbenchmark's shifted geometric mean of solve times, failures at ``limit``."""
+    t = np.where(success, times, limit)
+    return float(np.exp(np.mean(np.log(t + shift))) - shift)
+
+
+def summarize(df: pd.DataFrame) -> pd.DataFrame:
+    """Return the statistics per method, accuracy group and family."""
+    rows = []
+    for (m, g, fam), d in df.groupby(["method", "group", "family"], sort=False):
+        rows.append({"method": m, "group": g, "api": d.api.iloc[0], "family": fam,
+                     "instances": len(d), "median_us": d.solve_s.median() * 1e6,
+                     "p90_us": d.solve_s.quantile(0.9) * 1e6,
+                     "sgm_us": shifted_geometric_mean(d.solve_s.to_numpy(),
+                                                      d.success.to_numpy()) * 1e6,
+                     "setup_median_us": d.setup_s.median() * 1e6,
+                     "success_rate": d.success.mean(),
+                     "max_error": float(d.error.replace(np.inf, np.nan).max()),
+                     "cap_hits": d.cap_hit.mean() if m.startswith("hildreth") else math.nan})
+    return pd.DataFrame(rows)
