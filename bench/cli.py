@@ -101,10 +101,17 @@ def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's 
             jobs: Annotated[int, typer.Option(min=1, help="Processes.")] = 2,
             reuse: Annotated[bool, typer.Option(help="Reuse cached runs whose code and "
                                                      "config are unchanged.")] = True,
-            variant: Annotated[bool, typer.Option(help="Also run the g = 1 variant.")] = True):
-    """Regenerate the paper's Tables 3 and 4, its claims and Figures 3-8 beside its values."""
+            variant: Annotated[bool, typer.Option(help="Also run the variants (the joint with "
+                                                       "g = 1, the arm with the textbook "
+                                                       "Coriolis vector).")] = True,
+            study: Annotated[str, typer.Option(help="joint, arm or all.")] = "all"):
+    """Regenerate the paper's Tables 3, 4, 6 and 7, its claims and figures beside its values."""
     from bench import compare as cmp
 
+    chosen = {"joint": (cmp.JOINT,), "arm": (cmp.ARM,), "all": cmp.STUDIES}.get(study)
+    if chosen is None:
+        print(f"--study: expected joint, arm or all, got {study!r}", file=sys.stderr)
+        raise typer.Exit(code=2)
     t0 = time.perf_counter()
     try:
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
@@ -112,12 +119,13 @@ def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's 
             task = bar.add_task("bench compare", total=None)
             written, res = cmp.compare(configs, out_dir, jobs, reuse,
                                        lambda i, n: bar.update(task, completed=i, total=n),
-                                       variant)
+                                       variant, chosen)
     except BenchError as exc:
         _fail(exc)
     wall = time.perf_counter() - t0
     for name in ("table3.md", "table4.md", "table6.md", "table7.md", "claims.md", "timing.md"):
-        out.print(written[name].read_text())
+        if name in written:
+            out.print(written[name].read_text())
     n_runs = sum(len(r.runs) for r in res.values() if r.runs is not None)
     out.print(f"bench compare: {n_runs} runs ({len(res)} configs, "
               f"{sum(r.runs is None for r in res.values())} reused) in {wall:.1f} s with {jobs} "

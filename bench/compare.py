@@ -130,7 +130,14 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
         if progress is not None:
             progress(done[0], len(todo))
 
-    results = run_many([(cfg, spec) for _, cfg, spec in todo], jobs, tick)
+    # the longest runs first, so that two processes finish together
+    cost = {"mpc_tsf": 4.0, "sdre": 2.0}
+    order = sorted(range(len(todo)), key=lambda i: -cost.get(todo[i][2].controller.name, 1.0)
+                   * todo[i][1].t_final)
+    ran = run_many([(todo[i][1], todo[i][2]) for i in order], jobs, tick)
+    results = [None] * len(todo)
+    for i, r in zip(order, ran):
+        results[i] = r
     for name in dict.fromkeys(n for n, _, _ in todo):
         runs = [r for (n, _, _), r in zip(todo, results) if n == name]
         df = metrics_frame([row for r in runs for row in r.rows])
@@ -310,7 +317,8 @@ CLAIMS = (
           _overshoot_below("none", ("mpc_fl", "mpc_tsf"))),
     Claim("A", "MPC-FL has the smallest settling time",
           _smallest("none", "settling_time_s", "mpc_fl")),
-    Claim("A", "LQT-FL has the smallest rise time", _smallest("none", "rise_time_s", "lqt_fl")),
+    Claim("A", "LQT-FL has the smallest rise time (the paper's own Table 3 gives SDRE's as "
+          "smaller)", _smallest("none", "rise_time_s", "lqt_fl")),
     Claim("A", "MPC-FL has the smallest, near-zero overshoot",
           _smallest("none", "overshoot", "mpc_fl")),
     Claim("A", "MPC-TSF has the smallest input range",
@@ -325,6 +333,14 @@ CLAIMS = (
           _set_is(_tracking, "±1.9", set(CONTROLLERS), "settle")),
     Claim("B", "at ±1.8 SDRE cannot track the reference; the others can",
           _set_is(_tracking, "±1.8", {"mpc_tsf", "lqt_fl", "mpc_fl"}, "settle")),
+    Claim("B", "at ±1.8 the constraints are active for LQT-FL and SDRE",
+          _set_is(_active, "±1.8", {"lqt_fl", "sdre"}, "active for")),
+    Claim("B", "at ±0.59 the constraints are active for all controllers",
+          _set_is(_active, "±0.59", set(CONTROLLERS), "active for")),
+    Claim("B", "at ±0.59 MPC-TSF settles later than MPC-FL",
+          _less("±0.59", "settling_time_s", "mpc_fl", "mpc_tsf")),
+    Claim("B", "at ±0.56 the constraints are active for all controllers",
+          _set_is(_active, "±0.56", set(CONTROLLERS), "active for")),
     Claim("B", "at ±0.59 only LQT-FL, MPC-TSF and MPC-FL track",
           _set_is(_tracking, "±0.59", {"lqt_fl", "mpc_tsf", "mpc_fl"}, "settle")),
     Claim("B", "at ±0.56 only MPC-FL and LQT-FL track",
@@ -340,6 +356,8 @@ CLAIMS = (
     Claim("C", "LQT-FL has the smallest rise time", _smallest("none", "rise_time_s", "lqt_fl")),
     Claim("C", "LQT-FL has the smallest settling time",
           _smallest("none", "settling_time_s", "lqt_fl")),
+    Claim("C", "SDRE and MPC-TSF have near-zero overshoots (below 0.005 rad)",
+          _overshoot_below("none", ("sdre", "mpc_tsf"), band=0.005)),
     Claim("C", "MPC-FL's overshoot is smaller than MPC-TSF's (Table 6 gives 0.0028 and 0)",
           _less("none", "overshoot", "mpc_fl", "mpc_tsf")),
     Claim("C", "MPC-FL has the smallest input range",
@@ -356,7 +374,46 @@ CLAIMS = (
           _set_is(_active, "±1.5/±0.3", set(CONTROLLERS), "active for")),
     Claim("D", "at ±1.5/±0.3 SDRE and MPC-TSF cannot track; LQT-FL and MPC-FL can",
           _set_is(_tracking, "±1.5/±0.3", {"lqt_fl", "mpc_fl"}, "settle")),
+    Claim("D", "at ±6.1 MPC-FL converges faster (settles first) and overshoots less than "
+          "the others", lambda df: _first_and_least(df, "±6.1")),
+    Claim("D", "at ±6.0 MPC-FL has less rise and settling time than the others",
+          lambda df: _all_smallest(df, "±6", ("rise_time_s", "settling_time_s"))),
+    Claim("D", "at ±1.5/±0.3 MPC-FL has the smallest overshoot",
+          _smallest("±1.5/±0.3", "overshoot", "mpc_fl")),
+    Claim("D", "over the three levels LQT-FL has the smallest rise and settling times",
+          lambda df: _every_level(df, ("±6.1", "±6", "±1.5/±0.3"), "lqt_fl",
+                                  ("rise_time_s", "settling_time_s"))),
+    Claim("D", "over the three levels MPC-FL has the smallest RMSE",
+          lambda df: _every_level(df, ("±6.1", "±6", "±1.5/±0.3"), "mpc_fl", ("rmse",))),
 )
+
+
+def _first_and_least(df, level):
+    st, os_ = _by(df, level, "settling_time_s"), _by(df, level, "overshoot")
+    fin = {c: v for c, v in st.items() if not math.isnan(v)}
+    ok = bool(fin) and min(fin, key=fin.get) == "mpc_fl" and \
+        all(os_["mpc_fl"] <= v for c, v in os_.items() if c != "mpc_fl")
+    return ok, "settle " + ", ".join(f"{c} {_fmt(v)}" for c, v in st.items()) + \
+        "; overshoot " + ", ".join(f"{c} {_fmt(v)}" for c, v in os_.items())
+
+
+def _all_smallest(df, level, metrics, who="mpc_fl"):
+    parts, ok = [], True
+    for m in metrics:
+        best, ev = _argmin(df, level, m)
+        ok = ok and best == who
+        parts.append(f"{m}: {ev}")
+    return ok, "; ".join(parts)
+
+
+def _every_level(df, levels, who, metrics):
+    parts, ok = [], True
+    for lv in levels:
+        for m in metrics:
+            best, _ = _argmin(df, lv, m)
+            ok = ok and best == who
+            parts.append(f"{lv} {m}: {best}")
+    return ok, "; ".join(parts)
 
 
 def claims_table(ours: dict[str, pd.DataFrame], variant: dict[str, pd.DataFrame],
@@ -386,7 +443,7 @@ def _verdict(ok: bool) -> str:
 
 # --- physical consistency audit -----------------------------------------------------------
 def audit_table(cfgs: dict[str, ExperimentConfig], published: pd.DataFrame | None = None
-                ) -> pd.DataFrame:
+                ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Set the input each case needs at rest against the paper's input ranges and levels.
 
     For every case and level: the input that holds the reference at rest, whether the
@@ -434,9 +491,11 @@ def timing_table(stated: pd.DataFrame, table_no: int = 3,
     first = stated.output.iloc[0]
     ours = {c: _ours(stated, c, "none", first, "compute_time_s") for c in CONTROLLERS}
     per = {c: _ours(stated, c, "none", first, "compute_per_step_us") for c in CONTROLLERS}
+    # Ratios from the medians: the totals carry every hiccup of a shared machine.
     return pd.DataFrame([{"controller": c, "paper [s]": p[c], "paper / MPC-FL": p[c] / p["mpc_fl"],
                           "ours, whole run [s]": ours[c], "ours, median per step [µs]": per[c],
-                          "ours / MPC-FL": ours[c] / ours["mpc_fl"]} for c in CONTROLLERS])
+                          "ours / MPC-FL (medians)": per[c] / per["mpc_fl"]}
+                         for c in CONTROLLERS])
 
 
 # --- figures ------------------------------------------------------------------------------
@@ -465,6 +524,32 @@ def write_figures(out: Path, case_results: dict[str, CaseResult], study: Study,
 
 
 # --- the arm's audit ----------------------------------------------------------------------
+def momentum_audit(stated_c: pd.DataFrame, published: pd.DataFrame | None = None
+                   ) -> pd.DataFrame:
+    """Check the paper's Case C torques on joint 1 against the momentum of a rest-to-rest move.
+
+    Without gravity ``theta1`` is a cyclic coordinate: with the Coriolis vector of this mass
+    matrix, ``d/dt (M11 th1' + M12 th2') = u1`` exactly, so a move from rest to rest needs
+    ``int u1 dt = 0``: ``u1`` must change sign (or stay zero). A published range of ``u1``
+    that stays on one side of zero with a nonzero peak cannot come from such a move. (With
+    the printed vector the momentum changes by ``int h (th1'^2 - th2'^2) dt`` besides, a
+    small term at the rates of a slow move.)
+    """
+    pub = paper.load() if published is None else published
+    t6 = pub[(pub.table == 6) & (pub.output == "theta1")]
+    rows = []
+    for c in CONTROLLERS:
+        lo = float(t6[(t6.controller == c) & (t6.metric == "u_min")].value.iloc[0])
+        hi = float(t6[(t6.controller == c) & (t6.metric == "u_max")].value.iloc[0])
+        ours_lo = _ours(stated_c, c, "none", "theta1", "u_min")
+        ours_hi = _ours(stated_c, c, "none", "theta1", "u_max")
+        one_sided = (lo >= 0 and hi > 0) or (hi <= 0 and lo < 0)
+        rows.append({"controller": c, "paper u1 range [N m]": f"({lo:.4f}, {hi:.4f})",
+                     "ours [N m]": f"({ours_lo:.4f}, {ours_hi:.4f})",
+                     "paper's range possible from rest to rest": "no" if one_sided else "yes"})
+    return pd.DataFrame(rows)
+
+
 def energy_audit(cfg: ExperimentConfig, seconds: float = 10.0) -> pd.DataFrame:
     """Kinetic energy of the arm coasting with ``u = 0``, printed and textbook Coriolis.
 
@@ -556,7 +641,9 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
             "paper's LQT-FL row of Table 3.\n\n" + markdown(forms_df))
     if ARM in studies:
         audit_md.append("## two-link arm\n\n" + _ARM_AUDIT_NOTE + "\n\n"
-                        + markdown(energy_audit(cfgs[ARM.stated["C"]])))
+                        + markdown(energy_audit(cfgs[ARM.stated["C"]])) + "\n"
+                        + _MOMENTUM_NOTE + "\n\n"
+                        + markdown(momentum_audit(res[ARM.stated["C"]].metrics)))
     put("claims.md", "# The paper's claims, checked\n\n" + _CLAIMS_NOTE + "\n\n"
         + "\n".join(claims_md))
     put("audit.md", "# Physical consistency audit\n\n" + "\n".join(audit_md))
@@ -592,7 +679,15 @@ _JOINT_PHYSICS = ("`physics` flags published values that cannot come from the st
                   "M g L sin(0.6) = 5.539 N m, so no input range that stays below it and no "
                   "level below it can end at the reference (see audit.md).")
 _ARM_PHYSICS = ("Without gravity the arm needs no input at rest, so every level can hold "
-                "the references and the `physics` column stays empty.")
+                "the references and the `physics` column stays empty; but see audit.md for "
+                "the paper's MPC-TSF torque on joint 1, which cannot come from a move from rest "
+                "to rest.")
+_MOMENTUM_NOTE = ("Without gravity theta1 is cyclic: with the Coriolis vector of this mass "
+                  "matrix d/dt (M11 theta1' + M12 theta2') = u1, so a move from rest to rest "
+                  "needs the integral of u1 to vanish, and u1 must change sign. A published "
+                  "u1 range on one side of zero with a nonzero peak cannot come from one "
+                  "(with the printed vector the momentum also changes by the integral of "
+                  "h (theta1'^2 - theta2'^2), small at the rates of a slow move).")
 _CLAIMS_NOTE = ("Each claim of Section 4's text, evaluated on our runs. \"Settles\" means "
                 "within the 2 % band at the end of the run (every joint, for the arm); "
                 "\"active\" that the applied input sat on a bound at some time; times and "

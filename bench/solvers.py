@@ -33,7 +33,6 @@ import itertools
 import math
 import time
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -53,7 +52,7 @@ DEFAULT_CHECK = 1e-6
 
 #: How each solver's accuracy is set for a group's eps (the solver's own setting names).
 SETTINGS = {
-    "osqp": lambda e: {"eps_abs": e, "eps_rel": 0.0, "polish": True, "max_iter": 100000},
+    "osqp": lambda e: {"eps_abs": e, "eps_rel": 0.0, "max_iter": 100000},
     "proxqp": lambda e: {"eps_abs": e, "eps_rel": 0.0},
     "piqp": lambda e: {"eps_abs": e, "eps_rel": 0.0},
     "daqp": lambda e: {"primal_tol": e, "dual_tol": e},
@@ -148,6 +147,7 @@ class ClosedForm:
         self.m = G.shape[0]
 
     def solve(self, q, h):
+        """Return the unconstrained optimum."""
         x = -(self.Rinv @ (self.Rinv.T @ q))
         return QPResult(x, np.zeros(self.m), True, 0, "solved")
 
@@ -168,6 +168,7 @@ class NativeOSQP:
                           u=np.zeros(m), verbose=False, warm_starting=warm, **settings)
 
     def solve(self, q, h):
+        """Update ``q`` and ``h`` and solve."""
         self.solver.update(q=self.Rinv.T @ q, u=h)
         r = self.solver.solve()
         ok = r.info.status_val == 1
@@ -196,6 +197,7 @@ class NativeProxQP:
             self.qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
 
     def solve(self, q, h):
+        """Update ``q`` and ``h`` and solve."""
         self.qp.update(g=self.Rinv.T @ q, u=h)
         self.qp.solve()
         r = self.qp.results
@@ -216,6 +218,7 @@ class NativeDAQP:
         self.settings = settings
 
     def solve(self, q, h):
+        """Solve the whole problem."""
         import daqp
 
         x, _, flag, info = daqp.solve(self.H, self.Rinv.T @ q, self.A, np.asarray(h, float),

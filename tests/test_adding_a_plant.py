@@ -123,4 +123,5 @@ def test_mpc_fl_and_lqt_fl_run_on_a_new_plant(tmp_path, with_pendulum):
     # a bad parameter of the new plant is a one-line error naming it
     path.write_text(CONFIG.format(out=(tmp_path / "o2").as_posix()).replace("b = 0.2", "bb = 1.0"))
     res = CliRunner().invoke(app, ["run", str(path)])
-    assert res.exit_code == 2 and "plant.params.bb" in res.stderr and "did you mean 'b'" in res.stderr
+    assert res.exit_code == 2 and "plant.params.bb" in res.stderr
+    assert "did you mean 'b'" in res.stderr

@@ -8,11 +8,9 @@ keyword arguments, checked when the workspace is built.
 from __future__ import annotations
 
 import inspect
-from functools import cache
+from functools import cache, partial
 
 import numpy as np
-
-from functools import partial
 
 from bench.qp.hildreth import HildrethWorkspace
 from bench.qp.problem import QP, QPResult, Workspace
