@@ -133,6 +133,45 @@ def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's 
 
 
 @app.command()
+def solvers(configs: Annotated[list[Path] | None, typer.Argument(
+                help="Configs whose MPC controllers give the QPs (default: the paper's "
+                     "four stated cases).")] = None,
+            out_dir: Annotated[Path, typer.Option("--out", help="Output folder.")]
+            = Path("results/solvers"),
+            per_run: Annotated[int, typer.Option(min=1, help="Instances kept per run.")] = 200,
+            jobs: Annotated[int, typer.Option(min=1, help="Processes for the runs.")] = 2):
+    """Replay the QPs the MPC controllers solve on every QP back end, and report."""
+    import warnings
+
+    from bench import config as cfg_mod
+    from bench import solvers as slv
+
+    paths = configs or [Path("configs") / f"{n}.toml" for n in
+                        ("flexjoint_caseB", "twolink_caseD")]
+    try:
+        cfgs = [cfg_mod.load(p) for p in paths]
+    except BenchError as exc:
+        _fail(exc)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        written = slv.run(cfgs, out_dir, jobs, per_run)
+    summary = __import__("pandas").read_csv(written["summary"])
+    table = Table(title=f"bench solvers ({time.perf_counter() - t0:.0f} s): eps 1e-6 group "
+                        f"and the closed form")
+    for c in ("family", "method", "median [µs]", "p90 [µs]", "sgm [µs]", "success",
+              "max error", "cap hits"):
+        table.add_column(c)
+    d = summary[summary.group.isin(["-", "1e-6"])].sort_values(["family", "sgm_us"])
+    for r in d.itertuples():
+        table.add_row(r.family, r.method, f"{r.median_us:.1f}", f"{r.p90_us:.1f}",
+                      f"{r.sgm_us:.1f}", f"{r.success_rate:.2f}", f"{r.max_error:.1e}",
+                      "" if r.cap_hits != r.cap_hits else f"{r.cap_hits:.2f}")
+    out.print(table)
+    out.print(f"wrote {', '.join(str(p) for p in written.values())}")
+
+
+@app.command()
 def speed(config: ConfigArg,
           repeats: Annotated[int, typer.Option(min=1, help="Whole-run repeats (median).")] = 3):
     """Time the MPC-FL step against the closed-form floor (Eq. 40), and whole runs."""

@@ -80,3 +80,22 @@ def _interesting_span(runs, reference, t_end: float, band: float = 0.02) -> floa
             if len(outside):
                 latest = max(latest, float(tr.t[outside[-1] + 1]))
     return min(t_end, max(10.0, 1.5 * latest))
+
+
+def plot_solvers(path: Path, summary) -> None:
+    """Write a bar chart of the shifted geometric mean per method, one panel per family."""
+    fams = sorted(summary.family.unique())
+    fig, axes = plt.subplots(1, len(fams), figsize=(6 * len(fams), 7), squeeze=False)
+    for ax, fam in zip(axes[0], fams):
+        d = summary[(summary.family == fam) & (summary.group.isin(["-", "1e-6"]))]
+        d = d.sort_values("sgm_us")
+        ax.barh([f"{m} [{g}]" for m, g in zip(d.method, d.group)], d.sgm_us, color="C0")
+        ax.set_xscale("log")
+        ax.set_xlabel("shifted geometric mean of solve time [µs] (eps 1e-6)")
+        ax.set_title(fam)
+        ax.grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    try:
+        atomic_write(path, lambda p: fig.savefig(p, dpi=100, format="png"))
+    finally:
+        plt.close(fig)

@@ -33,6 +33,7 @@ import itertools
 import math
 import time
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -53,7 +54,7 @@ DEFAULT_CHECK = 1e-6
 #: How each solver's accuracy is set for a group's eps (the solver's own setting names).
 SETTINGS = {
     "osqp": lambda e: {"eps_abs": e, "eps_rel": 0.0, "max_iter": 100000},
-    "proxqp": lambda e: {"eps_abs": e, "eps_rel": 0.0},
+    "proxqp": lambda e: {"eps_abs": e, "eps_rel": 0.0, "max_iter": 10000},
     "piqp": lambda e: {"eps_abs": e, "eps_rel": 0.0},
     "daqp": lambda e: {"primal_tol": e, "dual_tol": e},
     "clarabel": lambda e: {"tol_gap_abs": e, "tol_gap_rel": 0.0, "tol_feas": e},
@@ -276,7 +277,11 @@ def methods(groups=tuple(GROUPS)) -> list[Method]:
 
 # --- replay -------------------------------------------------------------------------------
 def _check(inst: Instance, res: QPResult, eps: float) -> tuple[bool, float]:
-    """Return (residuals within eps, error of zeta against the reference)."""
+    """Return (residuals within eps, error of zeta against the reference).
+
+    Residuals are relative to the size of the data, ``1 + max(|q'|, |h|)`` in ``zeta``
+    coordinates (the joint's ``q'`` reaches 1e5), and so is the error.
+    """
     if res.x is None or not np.all(np.isfinite(res.x)):
         return False, math.inf
     z = inst.R @ res.x
@@ -284,11 +289,15 @@ def _check(inst: Instance, res: QPResult, eps: float) -> tuple[bool, float]:
     lam = np.asarray(res.lam, float) if res.lam is not None and len(res.lam) == len(inst.h) \
         else np.zeros(len(inst.h))
     lam = np.where(np.isfinite(lam), lam, 0.0)
+    scale = 1.0 + max(float(np.abs(qz).max()), float(np.abs(inst.h).max()) if len(inst.h)
+                      else 0.0)
     primal = float(max(0.0, np.max(Gz @ z - inst.h))) if len(inst.h) else 0.0
     dual = float(np.max(np.abs(z + qz + Gz.T @ lam)))
     gap = float(abs(lam @ (Gz @ z - inst.h))) if len(inst.h) else 0.0
-    err = float(np.max(np.abs(z - inst.zeta_ref)))
-    return primal <= eps and dual <= eps and gap <= eps and np.all(lam >= -eps), err
+    err = float(np.max(np.abs(z - inst.zeta_ref))) / scale
+    tol = eps * scale
+    ok = primal <= tol and dual <= tol and gap <= tol * scale and bool(np.all(lam >= -tol))
+    return ok, err
 
 
 def replay(instances: list[Instance], meths: list[Method], warmup: int = 5,
@@ -356,5 +365,103 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
                      "setup_median_us": d.setup_s.median() * 1e6,
                      "success_rate": d.success.mean(),
                      "max_error": float(d.error.replace(np.inf, np.nan).max()),
+                     "p90_iterations": float(d.iterations.quantile(0.9)),
                      "cap_hits": d.cap_hit.mean() if m.startswith("hildreth") else math.nan})
     return pd.DataFrame(rows)
+
+
+# --- the whole benchmark ------------------------------------------------------------------
+def run(cfgs: list[ExperimentConfig], out: Path, jobs: int = 2, per_run: int = 200,
+        groups=tuple(GROUPS), progress=None) -> dict[str, Path]:
+    """Record the instances, replay them on every method and write CSV, report and plot."""
+    import json
+    import platform
+
+    from bench.experiments import write_qps
+    from bench.results import atomic_write, versions
+
+    t0 = time.perf_counter()
+    instances = collect(cfgs, jobs, per_run, progress)
+    t_collect = time.perf_counter() - t0
+    meths = methods(groups)
+    t0 = time.perf_counter()
+    raw = replay(instances, meths)
+    t_replay = time.perf_counter() - t0
+    summary = summarize(raw)
+    written = {}
+    out.mkdir(parents=True, exist_ok=True)
+    by_run: dict[str, list] = {}
+    for i in instances:
+        by_run.setdefault(i.run, []).append(
+            {"family": i.family, "Omega": i.P, "R11": i.R, "q": i.q, "G": i.G, "h": i.h,
+             "x": i.Rinv @ i.zeta_ref, "lam": np.zeros(len(i.h)), "n_active": i.n_active,
+             "iterations": 0})
+    for run_name, qps in by_run.items():
+        p = out / "qp" / (run_name.replace(":", "__") + ".npz")
+        write_qps(p, qps, cap=len(qps))
+    atomic_write(out / "solves.csv", lambda p: raw.to_csv(p, index=False, float_format="%.6g"))
+    atomic_write(out / "summary.csv", lambda p: summary.to_csv(p, index=False,
+                                                               float_format="%.6g"))
+    written["solves"], written["summary"] = out / "solves.csv", out / "summary.csv"
+    fams = raw.groupby("family").agg(instances=("run", "size"))
+    counts = {f: int(sum(i.family == f for i in instances)) for f in sorted(fams.index)}
+    active = {f: float(np.mean([i.n_active > 0 for i in instances if i.family == f]))
+              for f in counts}
+    meta = {"machine": {"platform": platform.platform(), "python": platform.python_version()},
+            "versions": versions() | {s: _version(s) for s in installed()},
+            "configs": [str(c.source) for c in cfgs], "per_run": per_run,
+            "instances": counts, "share_with_active_rows": active,
+            "settings": {g: {s: SETTINGS.get(s, lambda e: {})(e) if e else "defaults"
+                             for s in [*installed(), "hildreth"]}
+                         for g, e in GROUPS.items() if g in groups},
+            "time_limit_s": TIME_LIMIT, "shift_s": SHIFT,
+            "collect_s": t_collect, "replay_s": t_replay}
+    atomic_write(out / "report.md", lambda p: p.write_text(_report(summary, meta)))
+    atomic_write(out / "meta.json", lambda p: p.write_text(json.dumps(meta, indent=2,
+                                                                      default=str)))
+    written["report"] = out / "report.md"
+    written["plot"] = _plot(summary, out / "solvers.png")
+    return written
+
+
+def _version(name: str) -> str | None:
+    from importlib import metadata
+
+    for dist in (name, {"proxqp": "proxsuite"}.get(name, name)):
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            continue
+    return None
+
+
+def _report(summary: pd.DataFrame, meta: dict) -> str:
+    from bench.compare import markdown
+
+    lines = ["# bench solvers: QP back ends on the recorded MPC instances", "",
+             f"Machine: {meta['machine']['platform']}, Python {meta['machine']['python']}.",
+             "Versions: " + ", ".join(f"{k} {v}" for k, v in meta["versions"].items() if v)
+             + ".", "",
+             f"Instances per family: {meta['instances']} (at most {meta['per_run']} per run, "
+             f"evenly spaced); share with an active row at the solution: "
+             + ", ".join(f"{k} {v:.2f}" for k, v in meta["share_with_active_rows"].items())
+             + ".", "",
+             f"Recording took {meta['collect_s']:.1f} s and the replay {meta['replay_s']:.1f} s. "
+             f"Shifted geometric mean: shift {meta['shift_s'] * 1e6:.0f} µs, a failed solve "
+             f"charged {meta['time_limit_s'] * 1e3:.0f} ms.", "",
+             "Settings per accuracy group (each solver's own names):", ""]
+    for g, st in meta["settings"].items():
+        lines.append(f"* `{g}`: " + "; ".join(f"{k} {v}" for k, v in st.items()))
+    lines.append("")
+    for fam, d in summary.groupby("family"):
+        cols = ["method", "group", "api", "instances", "median_us", "p90_us", "sgm_us",
+                "setup_median_us", "success_rate", "max_error", "p90_iterations", "cap_hits"]
+        lines += [f"## {fam}", "", markdown(d[cols].sort_values(["group", "sgm_us"]), 3), ""]
+    return "\n".join(lines)
+
+
+def _plot(summary: pd.DataFrame, path: Path) -> Path:
+    from bench import plots
+
+    plots.plot_solvers(path, summary)
+    return path
