@@ -138,7 +138,7 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
                      "four stated cases).")] = None,
             out_dir: Annotated[Path, typer.Option("--out", help="Output folder.")]
             = Path("results/solvers"),
-            per_run: Annotated[int, typer.Option(min=1, help="Instances kept per run.")] = 200,
+            per_run: Annotated[int, typer.Option(min=1, help="Instances kept per run.")] = 50,
             jobs: Annotated[int, typer.Option(min=1, help="Processes for the runs.")] = 2):
     """Replay the QPs the MPC controllers solve on every QP back end, and report."""
     import warnings

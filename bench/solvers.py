@@ -16,11 +16,12 @@
    Hildreth uses ``R``; the qpsolvers adapter and the native APIs solve in ``zeta = R x``
    (the transform is inside their timed call); the *closed form* ``-Omega^-1 q`` (Eq. 40,
    constraints ignored) is the floor.
-4. **Accuracy groups.** ``default`` (each solver's own defaults; Hildreth: ``tol = 1e-10``,
-   38 sweeps) and ``eps = 1e-3, 1e-6, 1e-9``, translated to each solver's own settings
-   (:data:`SETTINGS`). A solve succeeds when the method says so *and* its primal residual,
-   dual residual and complementarity gap, computed here in ``zeta`` coordinates, are at
-   most the group's ``eps`` (1e-6 for ``default``).
+4. **Accuracy groups.** ``default`` (each solver's own defaults but for the iteration
+   caps of :data:`CAPS`; Hildreth: ``tol = 1e-10``, 38 sweeps) and ``eps = 1e-3, 1e-6,
+   1e-9``, translated to each solver's own settings (:data:`SETTINGS`). A solve succeeds
+   when the method says so *and* its primal residual, dual residual and complementarity
+   gap, computed here in ``zeta`` coordinates relative to the data's size, are at most the
+   group's ``eps`` (1e-6 for ``default``).
 5. **Statistics** per method, group and family: median and p90 solve time, the shifted
    geometric mean of solve time (shift 10 µs, failures charged :data:`TIME_LIMIT`, as
    qpbenchmark does), median setup time, success rate, the largest error of ``zeta``
@@ -51,10 +52,16 @@ TIME_LIMIT = 10e-3  # [s], charged to a failed solve
 GROUPS = {"default": None, "1e-3": 1e-3, "1e-6": 1e-6, "1e-9": 1e-9}
 DEFAULT_CHECK = 1e-6
 
+#: Iteration caps applied in every group, the default one included: without them a
+#: solver that fails on an instance can spend seconds on it, charged the time limit anyway.
+CAPS = {"proxqp": {"max_iter": 1000, "max_iter_in": 100}, "osqp": {"max_iter": 10000},
+        "piqp": {"max_iter": 500},
+        "clarabel": {"max_iter": 500}}
+
 #: How each solver's accuracy is set for a group's eps (the solver's own setting names).
 SETTINGS = {
-    "osqp": lambda e: {"eps_abs": e, "eps_rel": 0.0, "max_iter": 100000},
-    "proxqp": lambda e: {"eps_abs": e, "eps_rel": 0.0, "max_iter": 10000},
+    "osqp": lambda e: {"eps_abs": e, "eps_rel": 0.0, "max_iter": 10000},
+    "proxqp": lambda e: {"eps_abs": e, "eps_rel": 0.0, "max_iter": 1000},
     "piqp": lambda e: {"eps_abs": e, "eps_rel": 0.0},
     "daqp": lambda e: {"primal_tol": e, "dual_tol": e},
     "clarabel": lambda e: {"tol_gap_abs": e, "tol_gap_rel": 0.0, "tol_feas": e},
@@ -188,6 +195,8 @@ class NativeProxQP:
         self.qp = proxqp.dense.QP(n, 0, m)
         if eps is not None:
             self.qp.settings.eps_abs, self.qp.settings.eps_rel = eps, 0.0
+        self.qp.settings.max_iter = CAPS["proxqp"]["max_iter"]
+        self.qp.settings.max_iter_in = CAPS["proxqp"]["max_iter_in"]
         self.qp.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
         self._solved = proxqp.QPSolverOutput.PROXQP_SOLVED
         self.qp.init(np.eye(n), np.zeros(n), None, None, np.ascontiguousarray(G @ self.Rinv),
@@ -253,12 +262,14 @@ def methods(groups=tuple(GROUPS)) -> list[Method]:
             out.append(Method(f"hildreth[{impl}]", g, (lambda o, i: lambda P, G, R:
                               HildrethWorkspace(P, G, R, impl=i, **o))(opts, impl), "ours"))
         for s in installed():
-            opts = {} if e is None else SETTINGS.get(s, lambda e: {})(e)
+            opts = dict(CAPS.get(s, {}))
+            opts.update({} if e is None else SETTINGS.get(s, lambda e: {})(e))
             out.append(Method(f"qpsolvers:{s}", g, (lambda o, s: lambda P, G, R:
                               QpsolversWorkspace(P, G, R, solver=s, **o))(opts, s),
                               "qpsolvers"))
         if "osqp" in installed():
-            o = {} if e is None else SETTINGS["osqp"](e)
+            o = dict(CAPS["osqp"])
+            o.update({} if e is None else SETTINGS["osqp"](e))
             for warm in (True, False):
                 out.append(Method(f"osqp native (warm {'on' if warm else 'off'})", g,
                                   (lambda o, w: lambda P, G, R: NativeOSQP(P, G, R, w, o))(
