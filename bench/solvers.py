@@ -54,7 +54,7 @@ DEFAULT_CHECK = 1e-6
 
 #: Iteration caps applied in every group, the default one included: without them a
 #: solver that fails on an instance can spend seconds on it, charged the time limit anyway.
-CAPS = {"proxqp": {"max_iter": 1000, "max_iter_in": 100}, "osqp": {"max_iter": 10000},
+CAPS = {"proxqp": {"max_iter": 1000}, "osqp": {"max_iter": 10000},
         "piqp": {"max_iter": 500},
         "clarabel": {"max_iter": 500}}
 
@@ -196,7 +196,7 @@ class NativeProxQP:
         if eps is not None:
             self.qp.settings.eps_abs, self.qp.settings.eps_rel = eps, 0.0
         self.qp.settings.max_iter = CAPS["proxqp"]["max_iter"]
-        self.qp.settings.max_iter_in = CAPS["proxqp"]["max_iter_in"]
+        self.qp.settings.max_iter_in = 100  # the native API also caps the inner iterations
         self.qp.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
         self._solved = proxqp.QPSolverOutput.PROXQP_SOLVED
         self.qp.init(np.eye(n), np.zeros(n), None, None, np.ascontiguousarray(G @ self.Rinv),
