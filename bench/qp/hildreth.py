@@ -23,6 +23,8 @@ largest change of a multiplier in one sweep is at most ``tol`` times
 
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
 import scipy.linalg as sla
 from scipy.linalg.lapack import dtrtri
@@ -34,8 +36,13 @@ TOL = 1e-10
 IMPLS = ("auto", "python", "numba")
 
 
+@cache
 def _compiled():
-    """Return the compiled solve, or ``None`` when numba is not installed."""
+    """Return the compiled solve, or ``None`` when numba is not installed.
+
+    Cached: a failed import is not remembered by Python, and MPC-TSF sets up a workspace at
+    every sample, so an uncached lookup cost about 100 µs per sample without numba.
+    """
     try:
         from bench.qp import hildreth_compiled
     except ImportError:
