@@ -229,8 +229,3 @@ def hold_study(config: ConfigArg,
 
         df = pd.DataFrame(rows)
         res_io.atomic_write(csv, lambda p: df.to_csv(p, index=False, float_format="%.6g"))
-
-
-def main() -> None:  # pragma: no cover - console entry point alias
-    """Run the app."""
-    app()

@@ -66,8 +66,6 @@ ARM = Study("two-link arm", {"C": "twolink_caseC", "D": "twolink_caseD"},
             "textbook Coriolis", "_variant_textbook", {"C": 6, "D": 7},
             {("C", "none"): 10, ("D", "±6.1"): 11, ("D", "±6"): 12, ("D", "±1.5/±0.3"): 13})
 STUDIES = (JOINT, ARM)
-# Kept for callers of the flexible-joint study alone.
-STATED, VARIANT = JOINT.stated, JOINT.variant
 
 
 # --- running ------------------------------------------------------------------------------

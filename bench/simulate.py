@@ -110,7 +110,8 @@ class _InnerLoop:
         self._tol_lo = [_ON_BOUND * max(1.0, abs(b)) for b in bounds.u_min]
         self._tol_hi = [_ON_BOUND * max(1.0, abs(b)) for b in bounds.u_max]
         self._rng = range(m)
-        self.__call__ = self._bounded if bounds.active else self._free
+        #: The right-hand side to integrate: with no bounds nothing can be clipped.
+        self.rhs = self._bounded if bounds.active else self._free
         self.reset_stats()
 
     def reset_stats(self):
@@ -119,9 +120,6 @@ class _InnerLoop:
         self.n_clip, self.n_bound = [0] * m, [0] * m
         self.lo, self.hi = [math.inf] * m, [-math.inf] * m
         self.law_lo, self.law_hi = [math.inf] * m, [-math.inf] * m
-
-    def __call__(self, t, x):  # replaced per instance in __init__
-        raise NotImplementedError
 
     def _free(self, t, x):
         u = self.plant.fl_input(x, self.v)
@@ -227,7 +225,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
             inner.v = tuple(float(vi) for vi in res.v)
             inner.reset_stats()
             U[k] = bounds.clip(plant.fl_input(x, inner.v))
-            x = rk4(inner.__call__, t[k], x, dt, nsub)
+            x = rk4(inner.rhs, t[k], x, dt, nsub)
             U_lo[k], U_hi[k] = inner.lo, inner.hi
             L_lo[k], L_hi[k] = (inner.law_lo, inner.law_hi) if bounds.active else \
                 (inner.lo, inner.hi)

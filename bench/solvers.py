@@ -83,6 +83,7 @@ class Instance:
     h: np.ndarray
     n_active: int
     key: tuple  # identifies (P, G): a method is set up again when it changes
+    record: dict  # the QP as the controller recorded it (with its own solution)
     zeta_ref: np.ndarray | None = None
     Rinv: np.ndarray | None = None
 
@@ -109,7 +110,7 @@ def collect(cfgs: list[ExperimentConfig], jobs: int = 2, per_run: int = 200,
             key = (id(r["Omega"]), r["G"].tobytes())
             out.append(Instance(r["family"], f"{cfg.name}:{spec.slug}", r["Omega"], r["R11"],
                                 np.asarray(r["q"]), np.asarray(r["G"]), np.asarray(r["h"]),
-                                r["n_active"], (f"{cfg.name}:{spec.slug}",) + key))
+                                r["n_active"], (f"{cfg.name}:{spec.slug}",) + key, r))
     for inst in out:
         _prepare(inst)
     return out
@@ -403,10 +404,7 @@ def run(cfgs: list[ExperimentConfig], out: Path, jobs: int = 2, per_run: int = 2
     out.mkdir(parents=True, exist_ok=True)
     by_run: dict[str, list] = {}
     for i in instances:
-        by_run.setdefault(i.run, []).append(
-            {"family": i.family, "Omega": i.P, "R11": i.R, "q": i.q, "G": i.G, "h": i.h,
-             "x": i.Rinv @ i.zeta_ref, "lam": np.zeros(len(i.h)), "n_active": i.n_active,
-             "iterations": 0})
+        by_run.setdefault(i.run, []).append(i.record)
     for run_name, qps in by_run.items():
         p = out / "qp" / (run_name.replace(":", "__") + ".npz")
         write_qps(p, qps, cap=len(qps))

@@ -15,17 +15,49 @@ hands it a blended model at every sample, with ``v`` standing for ``u`` itself.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
 
 from bench import qp as qp_backends
+from bench.controllers.base import InputBounds, check_weight, weight_matrix
 from bench.controllers.laguerre import (
     LaguerreNetwork,
     Prediction,
     PredictionBuilder,
     augmented_model,
 )
+
+#: Largest number of Laguerre functions per input; the paper uses 5 and 7.
+MAX_N = 50
+
+
+def per_input(value, n: int, what: str) -> list:
+    """Return ``value`` once per input: a list of ``n`` entries, or one value repeated."""
+    if isinstance(value, (list, tuple)):
+        if len(value) != n:
+            raise ValueError(what, f"one value, or one per input ({n})", value)
+        return list(value)
+    return [value] * n
+
+
+def check_settings(prm) -> None:
+    """Check the Laguerre MPC settings ``p, N, Tp, Q, R`` of a parameter dataclass.
+
+    Raises ``ValueError(key, expected, got)``, the form the config turns into its one-line
+    error. Shared by MPC-FL and MPC-TSF.
+    """
+    for p in prm.p if isinstance(prm.p, list) else [prm.p]:
+        if not p > 0:
+            raise ValueError("p", "a positive Laguerre scaling factor", p)
+    for n in prm.N if isinstance(prm.N, list) else [prm.N]:
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_N:
+            raise ValueError("N", f"a number of Laguerre functions from 1 to {MAX_N}", n)
+    if not prm.Tp > 0:
+        raise ValueError("Tp", "a positive prediction horizon [s]", prm.Tp)
+    check_weight(prm.Q, "Q")
+    check_weight(prm.R, "R", positive=True)
 
 
 class LaguerreMPC:
@@ -82,6 +114,17 @@ class LaguerreMPC:
         self.K_mpc = self.pred.K_mpc
         self.workspace = qp_backends.setup(self.qp, self.pred.Omega, self.M_bar, self.pred.R11,
                                            **self.qp_options)
+
+    @classmethod
+    def from_settings(cls, prm, n_in: int, n_chi: int, dt: float, bounds: InputBounds,
+                      qp: str, qp_options: dict, gramian: str = "square-root") -> LaguerreMPC:
+        """Build from a parameter dataclass with ``p, N, Tp, Q, R``, for ``n_in`` inputs."""
+        nets = [LaguerreNetwork(float(p), int(n)) for p, n in
+                zip(per_input(prm.p, n_in, "p"), per_input(prm.N, n_in, "N"))]
+        bounded = [math.isfinite(lo) or math.isfinite(hi)
+                   for lo, hi in zip(bounds.u_min, bounds.u_max)]
+        return cls(weight_matrix(prm.Q, n_chi, "Q"), weight_matrix(prm.R, n_in, "R"), nets,
+                   prm.Tp, dt, bounded, qp, qp_options, gramian)
 
     @property
     def n_constraints(self) -> int:

@@ -27,14 +27,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bench.controllers.base import InputBounds, StepResult, check_weight, weight_matrix
+from bench.controllers.base import InputBounds, StepResult
 from bench.controllers.feedback_linearization import brunovsky, v_bounds
-from bench.controllers.laguerre import LaguerreNetwork
-from bench.controllers.laguerre_mpc import LaguerreMPC
+from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
 from bench.plants.base import FeedbackLinearizable
-
-#: Largest number of Laguerre functions per input; the paper uses 5 and 7.
-MAX_N = 50
 
 
 @dataclass(frozen=True)
@@ -57,24 +53,7 @@ class MpcFlParams:
     R: float | list[float] | list[list[float]] = 1.0
 
     def __post_init__(self):
-        for p in self.p if isinstance(self.p, list) else [self.p]:
-            if not p > 0:
-                raise ValueError("p", "a positive Laguerre scaling factor", p)
-        for n in self.N if isinstance(self.N, list) else [self.N]:
-            if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_N:
-                raise ValueError("N", f"a number of Laguerre functions from 1 to {MAX_N}", n)
-        if not self.Tp > 0:
-            raise ValueError("Tp", "a positive prediction horizon [s]", self.Tp)
-        check_weight(self.Q, "Q")
-        check_weight(self.R, "R", positive=True)
-
-
-def _per_input(value, n: int, what: str) -> list:
-    if isinstance(value, (list, tuple)):
-        if len(value) != n:
-            raise ValueError(what, f"one value, or one per input ({n})", value)
-        return list(value)
-    return [value] * n
+        check_settings(self)
 
 
 @dataclass
@@ -103,13 +82,8 @@ class MpcFl:
         self.plant, self.dt, self.bounds = plant, float(dt), bounds
         A, B, C = brunovsky(plant.relative_degrees)
         n_in, n_chi = B.shape[1], A.shape[0] + C.shape[0]
-        prm = self.params
-        ps, Ns = _per_input(prm.p, n_in, "p"), _per_input(prm.N, n_in, "N")
-        nets = [LaguerreNetwork(float(p), int(n)) for p, n in zip(ps, Ns)]
-        bounded = [math.isfinite(lo) or math.isfinite(hi)
-                   for lo, hi in zip(bounds.u_min, bounds.u_max)]
-        self.mpc = LaguerreMPC(weight_matrix(prm.Q, n_chi, "Q"), weight_matrix(prm.R, n_in, "R"),
-                               nets, prm.Tp, dt, bounded, self.qp, self.qp_options)
+        self.mpc = LaguerreMPC.from_settings(self.params, n_in, n_chi, dt, bounds, self.qp,
+                                             self.qp_options)
         self.mpc.set_model(A, B, C)
         self._constrained = self.mpc.n_constraints > 0
         # With several inputs beta(x) may couple them (the arm: beta = M(theta)); the exact

@@ -26,13 +26,9 @@ import numpy as np
 from bench.controllers.base import (
     InputBounds,
     StepResult,
-    check_weight,
     saturate,
-    weight_matrix,
 )
-from bench.controllers.laguerre import LaguerreNetwork
-from bench.controllers.laguerre_mpc import LaguerreMPC
-from bench.controllers.mpc_fl import MAX_N, _per_input
+from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
 
 
 @dataclass(frozen=True)
@@ -58,16 +54,7 @@ class MpcTsfParams:
     def __post_init__(self):
         if self.gramian not in ("van-loan", "square-root"):
             raise ValueError("gramian", "'van-loan' or 'square-root'", self.gramian)
-        if not self.Tp > 0:
-            raise ValueError("Tp", "a positive prediction horizon [s]", self.Tp)
-        for n in self.N if isinstance(self.N, list) else [self.N]:
-            if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_N:
-                raise ValueError("N", f"a number of Laguerre functions from 1 to {MAX_N}", n)
-        for p in self.p if isinstance(self.p, list) else [self.p]:
-            if not p > 0:
-                raise ValueError("p", "a positive Laguerre scaling factor", p)
-        check_weight(self.Q, "Q")
-        check_weight(self.R, "R", positive=True)
+        check_settings(self)
 
 
 @dataclass
@@ -87,12 +74,8 @@ class MpcTsf:
         self.plant, self.dt, self.bounds = plant, float(dt), bounds
         self.ts = plant.ts_model(prm.premise_range)
         n_in, n_chi = plant.n_u, plant.n_x + plant.n_y
-        nets = [LaguerreNetwork(float(p), int(n)) for p, n in
-                zip(_per_input(prm.p, n_in, "p"), _per_input(prm.N, n_in, "N"))]
-        bounded = [math.isfinite(lo) or math.isfinite(hi)
-                   for lo, hi in zip(bounds.u_min, bounds.u_max)]
-        self.mpc = LaguerreMPC(weight_matrix(prm.Q, n_chi, "Q"), weight_matrix(prm.R, n_in, "R"),
-                               nets, prm.Tp, dt, bounded, self.qp, self.qp_options, prm.gramian)
+        self.mpc = LaguerreMPC.from_settings(prm, n_in, n_chi, dt, bounds, self.qp,
+                                             self.qp_options, prm.gramian)
         self._constrained = self.mpc.n_constraints > 0
         self.u = np.zeros(n_in)  # u(t_0 - dt): the plant starts at rest
 
