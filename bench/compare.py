@@ -497,28 +497,47 @@ def timing_table(stated: pd.DataFrame, table_no: int = 3,
 
 
 # --- figures ------------------------------------------------------------------------------
-def write_figures(out: Path, case_results: dict[str, CaseResult], study: Study,
-                  variant: bool = False) -> list[Path]:
-    """Write the study's figures (``fig<N>.png``) from the runs that were run now."""
-    from bench import plots
+def figure_tasks(out: Path, case_results: dict[str, CaseResult], study: Study,
+                 variant: bool = False) -> list[tuple]:
+    """Return the arguments of :func:`bench.plots.plot_level` for the study's figures.
+
+    Only the curves a figure draws (``t``, ``y``, ``u``) are kept, so that the tasks are
+    cheap to send to another process.
+    """
+    from bench.plots import Curves
 
     names = study.variant if variant else study.stated
     suffix = study.variant_suffix if variant else ""
-    written = []
+    tasks = []
     for (case, level), num in study.figures.items():
         cr = case_results[names[case]]
         if cr.runs is None:
             continue
-        runs = [(r.spec.controller.label, r.trajectory) for r in cr.runs
-                if r.spec.bounds.label == level and r.trajectory is not None]
+        runs = [(r.spec.controller.label, Curves(r.trajectory.t, r.trajectory.y,
+                                                 r.trajectory.u))
+                for r in cr.runs if r.spec.bounds.label == level and r.trajectory is not None]
         bounds = next(r.spec.bounds for r in cr.runs if r.spec.bounds.label == level)
-        path = out / f"fig{num}{suffix}.png"
         what = "no input constraints" if level == "none" else f"input constraints {level} N m"
         title = (f"Figure {num}: {study.title}, {what}"
                  f"{f' (variant: {study.variant_label})' if variant else ''}")
-        plots.plot_level(path, runs, cr.cfg.make_plant(), bounds, cr.cfg.reference, title)
-        written.append(path)
-    return written
+        tasks.append((out / f"fig{num}{suffix}.png", runs, cr.cfg.make_plant(), bounds,
+                      cr.cfg.reference, title))
+    return tasks
+
+
+def write_figures(tasks: list[tuple], jobs: int = 1) -> list[Path]:
+    """Render figure tasks (see :func:`figure_tasks`), in ``jobs`` processes when > 1."""
+    from bench import plots
+
+    if jobs > 1 and len(tasks) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=min(jobs, len(tasks))) as pool:
+            list(pool.map(plots.plot_level_task, tasks))
+    else:
+        for task in tasks:
+            plots.plot_level(*task)
+    return [task[0] for task in tasks]
 
 
 # --- the arm's audit ----------------------------------------------------------------------
@@ -603,7 +622,7 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
         atomic_write(path, lambda p: p.write_text(text))
         written[name] = path
 
-    claims_md, timing_md, audit_md = [], [], []
+    claims_md, timing_md, audit_md, fig_tasks = [], [], [], []
     for st in studies:
         stated = {k: res[n].metrics for k, n in st.stated.items()}
         var = {k: res[n].metrics for k, n in st.variant.items()} if variant else {}
@@ -623,11 +642,11 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
         timing_md.append(f"## {st.title} (Table {st.tables[unconstrained]})\n\n"
                          + markdown(timing_table(stated[unconstrained],
                                                  st.tables[unconstrained]), 2))
-        figs = write_figures(out, res, st)
+        fig_tasks += figure_tasks(out, res, st)
         if variant:
-            figs += write_figures(out, res, st, variant=True)
-        for p in figs:
-            written[p.name] = p
+            fig_tasks += figure_tasks(out, res, st, variant=True)
+    for p in write_figures(fig_tasks, jobs):
+        written[p.name] = p
     if JOINT in studies:
         a, pr = audit_table({g["B"]: cfgs[g["B"]] for g in
                              ((JOINT.stated, JOINT.variant) if variant else (JOINT.stated,))})

@@ -49,6 +49,7 @@ class ExperimentSection(_Section):
     t_final: float = Field(gt=0)
     output: str | None = None
     max_step: float | None = Field(default=None, gt=0)
+    clip_step: float | None = Field(default=None, gt=0)
     fl_hold: Literal["u", "v"] = "v"
     timeseries: bool = True
     plots: bool = True
@@ -146,6 +147,12 @@ class ExperimentConfig:
     settling_band: float
     rise_limits: tuple[float, float]
     raw: dict
+    #: Largest RK4 sub-step in an interval where the linearizing law reaches a bound.
+    clip_step: float | None = None
+
+    def __post_init__(self):
+        if self.clip_step is None:
+            object.__setattr__(self, "clip_step", self.max_step)
 
     def make_plant(self):
         """Return a fresh plant object."""
@@ -157,7 +164,8 @@ class ExperimentConfig:
 
         return {
             "name": self.name, "dt": self.dt, "t_final": self.t_final,
-            "max_step": self.max_step, "fl_hold": self.fl_hold, "output": str(self.output),
+            "max_step": self.max_step, "clip_step": self.clip_step, "fl_hold": self.fl_hold,
+            "output": str(self.output),
             "plant": {"name": self.plant, "params": asdict(self.plant_params),
                       "x0": list(self.make_plant().initial_state())},
             "reference": list(self.reference),
@@ -230,6 +238,10 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     max_step = min(DEFAULT_MAX_STEP, e.dt) if e.max_step is None else e.max_step
     if max_step > e.dt:
         raise ConfigError(path, "experiment.max_step", f"at most dt = {e.dt}", e.max_step)
+    clip_step = max_step if e.clip_step is None else e.clip_step
+    if clip_step > max_step:
+        raise ConfigError(path, "experiment.clip_step", f"at most max_step = {max_step}",
+                          e.clip_step)
     _lookup(QP_BACKENDS, raw.qp.backend, path, "qp.backend", "QP back end")
     _check_options(raw.qp.backend, raw.qp.options, path, "qp.options")
 
@@ -266,6 +278,7 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     output = Path(e.output) if e.output else Path("results") / e.name
     return ExperimentConfig(
         source=path, name=e.name, dt=e.dt, t_final=e.t_final, max_step=max_step,
+        clip_step=clip_step,
         fl_hold=e.fl_hold, output=output, timeseries=e.timeseries, plots=e.plots,
         plant=raw.plant.name, plant_params=plant_params, x0=x0, reference=tuple(ref),
         controllers=tuple(controllers), levels=levels,

@@ -119,7 +119,7 @@ def run_one(cfg: ExperimentConfig, spec: RunSpec, record_qp: bool = False) -> Ru
     rec = _Recording(ctrl) if record_qp else None
     try:
         traj = simulate(plant, rec or ctrl, spec.bounds, cfg.reference,
-                        cfg.dt, cfg.t_final, cfg.max_step, cfg.fl_hold)
+                        cfg.dt, cfg.t_final, cfg.max_step, cfg.fl_hold, cfg.clip_step)
     except Exception as exc:  # the sweep boundary: record and go on
         msg = f"failed: {type(exc).__name__}: {exc}".splitlines()[0]
         res = RunResult(spec, None, status=msg, wall_s=time.perf_counter() - t0)

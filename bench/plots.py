@@ -6,6 +6,7 @@ The only module that imports pyplot; it uses the non-interactive Agg back end.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -17,6 +18,20 @@ import matplotlib.pyplot as plt  # noqa: E402
 from bench.results import atomic_write  # noqa: E402
 
 
+@dataclass(frozen=True)
+class Curves:
+    """What :func:`plot_level` draws of a run: sample times, outputs and applied inputs."""
+
+    t: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+
+
+def plot_level_task(args: tuple) -> None:
+    """:func:`plot_level` on one tuple of arguments, for ``ProcessPoolExecutor.map``."""
+    plot_level(*args)
+
+
 def plot_level(path: Path, runs: list, plant, bounds, reference, title: str) -> None:
     """Write a PNG with, per output, the output and its input for every controller.
 
@@ -25,7 +40,8 @@ def plot_level(path: Path, runs: list, plant, bounds, reference, title: str) -> 
     path
         Destination PNG.
     runs
-        ``(label, Trajectory)`` pairs, all at the same constraint level.
+        ``(label, trajectory)`` pairs, all at the same constraint level; a trajectory is a
+        :class:`~bench.simulate.Trajectory` or :class:`Curves` (``t``, ``y``, ``u``).
     plant
         The plant (for names and sizes).
     bounds
@@ -36,13 +52,16 @@ def plot_level(path: Path, runs: list, plant, bounds, reference, title: str) -> 
         Figure title.
     """
     n_y = plant.n_y
+    t_end = max(float(tr.t[-1]) for _, tr in runs)
+    span = _interesting_span(runs, reference, t_end)
     fig, axes = plt.subplots(2, n_y, figsize=(7.5 * n_y, 6.5), squeeze=False, sharex=True)
     for i in range(n_y):
         ay, au = axes[0, i], axes[1, i]
         for label, tr in runs:
-            ay.plot(tr.t, tr.y[:, i], label=label, lw=1.2)
+            k = min(len(tr.t), int(np.searchsorted(tr.t, span, side="right")) + 1)  # shown part
+            ay.plot(tr.t[:k], tr.y[:k, i], label=label, lw=1.2)
             if len(tr.u):
-                au.step(tr.t[:-1], tr.u[:, i], where="post", label=label, lw=1.0)
+                au.step(tr.t[:k - 1], tr.u[:k - 1, i], where="post", label=label, lw=1.0)
         ay.axhline(reference[i], color="k", ls="--", lw=0.8, label="reference")
         j = min(i, plant.n_u - 1)
         for b in (bounds.u_min[j], bounds.u_max[j]):
@@ -54,8 +73,7 @@ def plot_level(path: Path, runs: list, plant, bounds, reference, title: str) -> 
         ay.grid(alpha=0.3)
         au.grid(alpha=0.3)
         ay.legend(loc="best", fontsize=8)
-    t_end = max(float(tr.t[-1]) for _, tr in runs)
-    axes[0, 0].set_xlim(0, _interesting_span(runs, reference, t_end))
+    axes[0, 0].set_xlim(0, span)
     fig.suptitle(title)
     fig.tight_layout()
     try:

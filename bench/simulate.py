@@ -161,7 +161,8 @@ class _InnerLoop:
 
 
 def simulate(plant: Plant, controller: Controller, bounds: InputBounds, reference,
-             dt: float, t_final: float, max_step: float, fl_hold: str = "u") -> Trajectory:
+             dt: float, t_final: float, max_step: float, fl_hold: str = "u",
+             clip_step: float | None = None) -> Trajectory:
     """Run ``controller`` on ``plant`` in closed loop from ``t = 0`` to ``t_final``.
 
     Parameters
@@ -178,6 +179,12 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
         End time [s]; the run has ``round(t_final / dt)`` samples.
     max_step
         Largest RK4 sub-step inside an interval [s].
+    clip_step
+        With ``fl_hold = "v"``: largest sub-step in an interval where the linearizing
+        law reached a bound (default ``max_step``). The interval is first integrated
+        with ``max_step``; if the law touched a bound at any stage, the right-hand side
+        had a kink inside it, RK4 lost its order there, and the interval is integrated
+        again from its start with ``clip_step``.
     fl_hold
         ``"u"`` or ``"v"``, see the module docstring.
 
@@ -191,62 +198,83 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
         raise ValueError(f"fl_hold must be 'u' or 'v', got {fl_hold!r}")
     n = int(round(t_final / dt))
     nsub = substeps(dt, max_step)
+    nsub_clip = substeps(dt, max_step if clip_step is None else min(clip_step, max_step))
     r = np.asarray(reference, float).reshape(plant.n_y)
-    nx, nu = plant.n_x, plant.n_u
+    nu = plant.n_u
     t = np.arange(n + 1) * dt
-    X = np.full((n + 1, nx), np.nan)
-    U_cmd, U, U_lo, U_hi, V, L_lo, L_hi, U_raw = (np.full((n, nu), np.nan) for _ in range(8))
-    clip_share, bound_share = np.zeros((n, nu)), np.zeros((n, nu))
-    comp = np.zeros(n)
-    qp_it, qp_ok = np.zeros(n, dtype=np.int64), np.ones(n, dtype=bool)
+    # per-sample rows go into lists (a numpy row assignment costs about a microsecond
+    # each, a dozen times per sample) and become arrays once, at the end
+    X, U_cmd, U, U_lo, U_hi, V, L_lo, L_hi, U_raw, clip_share, bound_share = \
+        ([] for _ in range(11))
+    comp, qp_it, qp_ok = [], [], []
+    nan_v = (math.nan,) * nu
     controller.reset(plant, dt, bounds)
     inner = _InnerLoop(plant, bounds) if fl_hold == "v" else None
     x = list(plant.initial_state())
-    X[0] = x
-    status, k_end = "ok", n
+    X.append(x)
+    status = "ok"
     dyn = plant.dynamics
     perf = time.perf_counter_ns
     for k in range(n):
-        xa = X[k]
+        xa = np.array(x)
         try:
             t0 = perf()
             res = controller.step(t[k], xa, r)
-            comp[k] = (perf() - t0) * 1e-9
+            comp.append((perf() - t0) * 1e-9)
         except (ArithmeticError, ValueError, np.linalg.LinAlgError, RuntimeError) as exc:
-            status, k_end = f"controller failed at t={t[k]:g}: {exc}", k
+            status = f"controller failed at t={t[k]:g}: {exc}"
             break
         u_cmd = tuple(float(ui) for ui in res.u)
-        U_cmd[k] = u_cmd
-        U_raw[k] = u_cmd if res.u_raw is None else res.u_raw
-        qp_it[k], qp_ok[k] = res.qp_iterations, res.qp_converged
-        if res.v is not None:
-            V[k] = res.v
+        U_cmd.append(u_cmd)
+        U_raw.append(u_cmd if res.u_raw is None else tuple(float(ui) for ui in res.u_raw))
+        qp_it.append(res.qp_iterations)
+        qp_ok.append(res.qp_converged)
+        V.append(nan_v if res.v is None else tuple(float(vi) for vi in res.v))
         if inner is not None and res.v is not None:
-            inner.v = tuple(float(vi) for vi in res.v)
+            inner.v = V[-1]
             inner.reset_stats()
-            U[k] = bounds.clip(plant.fl_input(x, inner.v))
-            x = rk4(inner.rhs, t[k], x, dt, nsub)
-            U_lo[k], U_hi[k] = inner.lo, inner.hi
-            L_lo[k], L_hi[k] = (inner.law_lo, inner.law_hi) if bounds.active else \
-                (inner.lo, inner.hi)
-            clip_share[k] = np.array(inner.n_clip) / inner.n_eval
-            bound_share[k] = np.array(inner.n_bound) / inner.n_eval
+            U.append(bounds.clip(plant.fl_input(x, inner.v)))
+            x0 = x
+            x = rk4(inner.rhs, t[k], x0, dt, nsub)
+            if nsub_clip > nsub and any(inner.n_bound):
+                inner.reset_stats()
+                x = rk4(inner.rhs, t[k], x0, dt, nsub_clip)
+            U_lo.append(inner.lo)
+            U_hi.append(inner.hi)
+            if bounds.active:
+                L_lo.append(inner.law_lo)
+                L_hi.append(inner.law_hi)
+            else:
+                L_lo.append(inner.lo)
+                L_hi.append(inner.hi)
+            ne = inner.n_eval
+            clip_share.append([c / ne for c in inner.n_clip])
+            bound_share.append([b / ne for b in inner.n_bound])
         else:
             ua = bounds.clip(u_cmd)
-            U[k] = U_lo[k] = U_hi[k] = ua
-            L_lo[k] = L_hi[k] = u_cmd
-            for i, (a, c) in enumerate(zip(ua, u_cmd)):
-                clip_share[k, i] = float(abs(a - c) > _ON_BOUND * max(1.0, abs(a)))
-                bound_share[k, i] = float(a != c or _on_bound(a, bounds.u_min[i],
-                                                               bounds.u_max[i]))
+            U.append(ua)
+            U_lo.append(ua)
+            U_hi.append(ua)
+            L_lo.append(u_cmd)
+            L_hi.append(u_cmd)
+            clip_share.append([float(abs(a - c) > _ON_BOUND * max(1.0, abs(a)))
+                               for a, c in zip(ua, u_cmd)])
+            bound_share.append([float(a != c or _on_bound(a, lo, hi))
+                                for a, c, lo, hi in zip(ua, u_cmd, bounds.u_min,
+                                                        bounds.u_max)])
             x = rk4(lambda tt, xx, ua=ua: dyn(tt, xx, ua), t[k], x, dt, nsub)
-        X[k + 1] = x
+        X.append(x)
         if not all(math.isfinite(xi) and abs(xi) < STATE_LIMIT for xi in x):
-            status, k_end = f"diverged at t={t[k + 1]:g}", k + 1
+            status = f"diverged at t={t[k + 1]:g}"
             break
-    m = k_end
-    Y = np.array([plant.output(xi) for xi in X[: m + 1]]).reshape(m + 1, plant.n_y)
-    return Trajectory(t[: m + 1], X[: m + 1], Y, r, U_cmd[:m], U_raw[:m], U[:m], U_lo[:m],
-                      U_hi[:m],
-                      L_lo[:m], L_hi[:m], clip_share[:m], bound_share[:m], V[:m], comp[:m],
-                      qp_it[:m], qp_ok[:m], status)
+    m = len(U)
+
+    def arr(rows, dtype=float):
+        return np.array(rows, dtype=dtype).reshape(m, nu)
+
+    X = np.array(X, float).reshape(-1, plant.n_x)[: m + 1]
+    Y = np.array([plant.output(xi) for xi in X]).reshape(m + 1, plant.n_y)
+    return Trajectory(t[: m + 1], X, Y, r, arr(U_cmd), arr(U_raw), arr(U), arr(U_lo),
+                      arr(U_hi), arr(L_lo), arr(L_hi), arr(clip_share), arr(bound_share),
+                      arr(V), np.array(comp[:m]), np.array(qp_it[:m], dtype=np.int64),
+                      np.array(qp_ok[:m], dtype=bool), status)

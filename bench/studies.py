@@ -56,7 +56,7 @@ def speed(cfg: ExperimentConfig, bounds: InputBounds, repeats: int = 3) -> dict:
     for _ in range(repeats):
         t0 = time.perf_counter()
         traj = simulate(cfg.make_plant(), build_controller(cc), bounds, cfg.reference, cfg.dt,
-                        cfg.t_final, cfg.max_step, cfg.fl_hold)
+                        cfg.t_final, cfg.max_step, cfg.fl_hold, cfg.clip_step)
         walls.append(time.perf_counter() - t0)
     plant = cfg.make_plant()
     ctrl_qp, ctrl_cf = build_controller(cc), build_controller(cc)
@@ -129,7 +129,7 @@ def hold_study(cfg: ExperimentConfig, dts=(0.01, 0.005, 0.001),
                 plant = c.make_plant()
                 t0 = time.perf_counter()
                 tr = simulate(plant, build_controller(cc), bounds, c.reference, dt,
-                              c.t_final, c.max_step, hold)
+                              c.t_final, c.max_step, hold, c.clip_step)
                 wall = time.perf_counter() - t0
                 m = output_metrics(tr.t, tr.y[:, 0], c.reference[0], tr.u_lo[:, 0],
                                    tr.u_hi[:, 0], tr.bound_share[:, 0], tr.compute_s,

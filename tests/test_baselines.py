@@ -95,8 +95,8 @@ def test_newton_kleinman_matches_care_from_a_nearby_start():
         A2, _ = p.sdc_error(x2, x_ref, u_ref)
         P1 = sla.solve_continuous_are(A1, B, Q, R)
         P2, it = newton_kleinman(A2, B, Q, R, P1)
-        assert P2 is not None and it <= 4
-        np.testing.assert_allclose(P2, sla.solve_continuous_are(A2, B, Q, R), rtol=1e-9)
+        assert P2 is not None and it <= 3
+        np.testing.assert_allclose(P2, sla.solve_continuous_are(A2, B, Q, R), rtol=1e-10)
 
 
 def test_newton_kleinman_reports_a_destabilizing_start():

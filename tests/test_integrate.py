@@ -68,3 +68,17 @@ def test_rk4_is_exact_for_cubic_polynomials():
 def test_substeps(dt, max_step, n):
     assert substeps(dt, max_step) == n
     assert dt / n <= max_step * (1 + 1e-9) or n == 1 and math.isclose(dt, max_step)
+
+
+def test_arm_with_one_rk4_step_per_interval_matches_solve_ivp():
+    # the arm configs use max_step = dt: SDRE on Case D's tightest level, whose torque sits
+    # on joint 2's bound, integrated with the recorded torque held over each interval
+    from bench.controllers import Sdre
+    from bench.plants import TwoLink
+
+    p = TwoLink()
+    tr = simulate(p, Sdre(), InputBounds((-1.5, -0.3), (1.5, 0.3)), [0.5, 0.5], 0.01, 5.0,
+                  0.01, "v")
+    assert np.isclose(np.abs(tr.u[:, 1]).max(), 0.3)  # the bound is reached
+    ref = _reference(lambda k: (lambda t, x: p.dynamics(t, x, tr.u[k])), tr.t, tr.x[0])
+    assert np.abs(tr.x - ref).max() < 1e-8  # measured 1.5e-10 (6e-13 with max_step 0.0025)

@@ -102,9 +102,8 @@ def stack_networks(networks: Sequence[LaguerreNetwork]) -> tuple[np.ndarray, np.
 def augmented_model(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Return ``(A_g, B_g)`` of Eq. (25) for ``chi = [z'; e]``, ``chi' = A_g chi + B_g v'``."""
     n, m = B.shape
-    q = C.shape[0]
-    A_g = np.block([[A, np.zeros((n, q))], [C, np.zeros((q, q))]])
-    B_g = np.vstack([B, np.zeros((q, m))])
+    A_g, B_g = np.zeros((n + C.shape[0],) * 2), np.zeros((n + C.shape[0], m))
+    A_g[:n, :n], A_g[n:, :n], B_g[:n] = A, C, B
     return A_g, B_g
 
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg as sla
+from scipy.linalg.lapack import dgesv, dpotrf
 
 from bench.controllers.base import (
     InputBounds,
@@ -44,7 +45,11 @@ def newton_kleinman(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
     """Solve ``A^T P + P A - P B R^-1 B^T P + Q = 0`` by Newton-Kleinman from ``P0``.
 
     Each step solves the Lyapunov equation ``Ak^T P + P Ak = -(Q + Kk^T R Kk)`` with
-    ``Ak = A - B Kk``, ``Kk = R^-1 B^T P_k``.
+    ``Ak = A - B Kk``, ``Kk = R^-1 B^T P_k``. The iteration converges quadratically, so the
+    error of the newest iterate is about ``d_k^2 / d_(k-1)`` for successive changes
+    ``d``; it stops when that estimate (or, at the first step, ``d`` itself) is below
+    ``tol`` relative to ``max|P|``, which saves the confirming step that only shows a
+    change at rounding level.
 
     Returns
     -------
@@ -56,7 +61,7 @@ def newton_kleinman(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
     n = A.shape[0]
     eye = np.eye(n)
     Rinv_Bt = np.linalg.solve(R, B.T)
-    P = P0
+    P, d_prev = P0, None
     for it in range(1, max_iter + 1):
         K = Rinv_Bt @ P
         Ak = A - B @ K
@@ -66,18 +71,18 @@ def newton_kleinman(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
         AkT = Ak.T
         L = ((AkT[:, None, :, None] * eye[None, :, None, :])
              + (eye[:, None, :, None] * AkT[None, :, None, :])).reshape(n * n, n * n)
-        try:
-            P_new = np.linalg.solve(L, rhs.reshape(-1)).reshape(n, n)
-        except np.linalg.LinAlgError:
+        # LAPACK directly: numpy's wrappers cost more than the solve at this size
+        _, _, sol, info = dgesv(L, rhs.reshape(-1), overwrite_a=1, overwrite_b=1)
+        if info != 0 or not np.isfinite(sol).all():
             return None, it
+        P_new = sol.reshape(n, n)
         P_new = (P_new + P_new.T) / 2
-        try:  # positive definite exactly when the start was stabilizing
-            np.linalg.cholesky(P_new)
-        except np.linalg.LinAlgError:
+        if dpotrf(P_new)[1] != 0:  # positive definite exactly when the start was stabilizing
             return None, it
-        if np.abs(P_new - P).max() <= tol * max(1.0, np.abs(P_new).max()):
+        d, scale = np.abs(P_new - P).max(), tol * max(1.0, np.abs(P_new).max())
+        if d <= scale or (d_prev is not None and d < d_prev and d * d <= scale * d_prev):
             return P_new, it
-        P = P_new
+        P, d_prev = P_new, d
     return None, max_iter
 
 
