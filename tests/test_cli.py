@@ -174,6 +174,13 @@ def test_output_that_is_a_file_is_refused_before_any_run(tmp_path):
 def test_small_dt_gets_a_matching_default_max_step(tmp_path):
     path = write(tmp_path, base(tmp_path).replace("dt = 0.01", "dt = 0.001"))
     assert cfg_mod.load(path).max_step == 0.001
+    assert cfg_mod.load(path).clip_step == 0.001
+
+
+def test_clip_step_above_max_step_is_refused(tmp_path):
+    path = write(tmp_path, base(tmp_path).replace("dt = 0.01", "dt = 0.01\nclip_step = 0.005"))
+    with pytest.raises(cfg_mod.ConfigError, match="experiment.clip_step: expected at most"):
+        cfg_mod.load(path)
 
 
 @pytest.mark.parametrize("args,word", [(["hold-study", "--dt", "0"], "--dt"),

@@ -82,3 +82,21 @@ def test_arm_with_one_rk4_step_per_interval_matches_solve_ivp():
     assert np.isclose(np.abs(tr.u[:, 1]).max(), 0.3)  # the bound is reached
     ref = _reference(lambda k: (lambda t, x: p.dynamics(t, x, tr.u[k])), tr.t, tr.x[0])
     assert np.abs(tr.x - ref).max() < 1e-8  # measured 1.5e-10 (6e-13 with max_step 0.0025)
+
+
+def test_clip_aware_steps_match_uniform_fine_steps():
+    # LQT-FL on the textbook arm at +-1.5/+-0.3 clips hard: one step on the unclipped intervals (where the FL right-hand side is (theta', v) and
+    # RK4 exact) and four on the clipped ones gives what four everywhere gives, and one
+    # everywhere does not
+    from bench.controllers import LqtFl
+    from bench.plants import TwoLink, TwoLinkParams
+
+    def run(max_step, clip_step=None):
+        return simulate(TwoLink(TwoLinkParams(coriolis="textbook")), LqtFl(),
+                        InputBounds((-1.5, -0.3), (1.5, 0.3)), [0.5, 0.5], 0.01, 20.0,
+                        max_step, "v", clip_step)
+
+    fine, aware, coarse = run(0.0025), run(0.01, 0.0025), run(0.01)
+    assert fine.clip_share.max() > 0  # the law is clipped
+    assert np.abs(aware.x - fine.x).max() < 1e-6
+    assert np.abs(coarse.x - fine.x).max() > 1e3 * np.abs(aware.x - fine.x).max()
