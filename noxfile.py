@@ -54,3 +54,13 @@ def hold_study(session):
     session.install("-e", ".")
     session.run("bench", "hold-study", "configs/flexjoint_caseA.toml", "--csv",
                 "results/hold_study_caseA.csv")
+
+
+@nox.session(python=PY)
+def sweep(session):
+    """The README's sweep figures: 504 short MPC-FL runs with 1 and 2 processes."""
+    session.install("-e", ".[dask]")
+    tmp = session.create_tmp()
+    for jobs in ("1", "2"):
+        session.run("bench", "run", "configs/sweep_flexjoint_mpcfl.toml", "-q", "--jobs", jobs,
+                    "--out", f"{tmp}/jobs{jobs}", "--overwrite")

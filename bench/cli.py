@@ -17,6 +17,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -38,10 +39,17 @@ def _fail(exc: BenchError) -> None:
 def _fmt(v, digits=4) -> str:
     if isinstance(v, float):
         return "—" if math.isnan(v) else f"{v:.{digits}f}"
-    return str(v)
+    return escape(str(v))  # labels such as lqt_fl[integral] are not Rich markup
 
 
 ConfigArg = Annotated[Path, typer.Argument(help="Experiment config (TOML).")]
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 @app.command()
@@ -54,41 +62,70 @@ def run(config: ConfigArg,
                       "qpsolvers solver).")] = None,
         record_qp: Annotated[bool, typer.Option("--record-qp", help="Save every QP the MPC "
                              "controllers solve to <output>/qp/*.npz.")] = False,
-        jobs: Annotated[int, typer.Option(min=1, help="Processes.")] = 1):
-    """Run every controller at every constraint level of CONFIG and write the results."""
+        jobs: Annotated[int | None, typer.Option(min=1, help="Processes (default: the "
+                        "number of cores).")] = None,
+        scheduler: Annotated[str | None, typer.Option(help="Address of a Dask scheduler "
+                             "(tcp://host:8786): run there instead of in local processes; "
+                             "needs the dask extra.")] = None,
+        resume: Annotated[bool, typer.Option("--resume", help="Skip the runs that already "
+                          "have results in the output folder.")] = False,
+        overwrite: Annotated[bool, typer.Option("--overwrite", help="Write over results of "
+                             "another config in the output folder.")] = False):
+    """Run every controller at every constraint level (and sweep point) of CONFIG."""
     from bench import config as cfg_mod
     from bench import experiments
 
     try:
         cfg = cfg_mod.load(config, qp_override=qp)
         experiments.check(cfg)
+        if out_dir is not None and out_dir.exists() and not out_dir.is_dir():
+            raise cfg_mod.ConfigError(config, "", f"--out to be a folder, not the file "
+                                      f"{out_dir}", show_got=False)
     except BenchError as exc:
         _fail(exc)
-    specs = experiments.plan(cfg)
+    n_runs = len(cfg.points or [None]) * len(experiments.plan(cfg))
     t0 = time.perf_counter()
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), console=err, disable=quiet, transient=True) as bar:
-        task = bar.add_task(f"{cfg.name}", total=len(specs))
+    saved = [0]
+    try:
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                      TimeElapsedColumn(), console=err, disable=quiet, transient=True) as bar:
+            task = bar.add_task(f"{cfg.name}", total=n_runs)
 
-        def tick(spec, res):
-            bar.update(task, advance=1,
-                       description=f"{cfg.name}: {spec.controller.label} {spec.bounds.label}")
+            def tick(spec, res):
+                saved[0] += 1
+                bar.update(task, advance=1, description=f"{cfg.name}: "
+                           f"{spec.controller.label} {spec.bounds.label}")
 
-        results = experiments.run_experiment(cfg, tick, jobs, record_qp)
+            results, written = experiments.run_sweep(cfg, out_dir, jobs or _cores(),
+                                                     scheduler, resume, overwrite, tick,
+                                                     record_qp)
+    except BenchError as exc:
+        _fail(exc)
+    except KeyboardInterrupt:
+        print(f"interrupted: {saved[0]} of {n_runs} runs saved under "
+              f"{out_dir or cfg.output}; `bench run {config} --resume` does the rest",
+              file=sys.stderr)
+        raise typer.Exit(code=130) from None
     wall = time.perf_counter() - t0
-    written = experiments.write_outputs(cfg, results, out_dir, wall)
-    table = Table(title=f"{cfg.name} ({len(results)} runs, {wall:.2f} s)")
-    cols = {"controller": "controller", "constraint": "bound", "output": "output",
-            "rise_time_s": "rise [s]", "settling_time_s": "settle [s]",
-            "overshoot": "overshoot", "u_min": "u min", "u_max": "u max", "rmse": "RMSE",
-            "y_final": "y end", "compute_per_step_us": "µs/step", "status": "status"}
-    for c, head in cols.items():
-        table.add_column(head, overflow="fold", max_width=60 if c == "status" else None)
-    for r in results:
-        for row in r.rows:
-            table.add_row(*[_fmt(row.get(c, math.nan), 1 if c.endswith("_us") else 4)
-                            for c in cols])
-    out.print(table)
+    reused = sum(r.resumed for r in results)
+    title = f"{cfg.name} ({len(results)} runs" + (f", {reused} resumed" if reused else "") + \
+        f", {wall:.2f} s)"
+    if len(results) <= 60:
+        table = Table(title=title)
+        cols = {"controller": "controller", "constraint": "bound", "output": "output",
+                "rise_time_s": "rise [s]", "settling_time_s": "settle [s]",
+                "overshoot": "overshoot", "u_min": "u min", "u_max": "u max", "rmse": "RMSE",
+                "y_final": "y end", "compute_per_step_us": "µs/step", "status": "status"}
+        for c, head in cols.items():
+            table.add_column(head, overflow="fold", max_width=60 if c == "status" else None)
+        for r in results:
+            for row in r.rows:
+                table.add_row(*[_fmt(row.get(c, math.nan), 1 if c.endswith("_us") else 4)
+                                for c in cols])
+        out.print(table)
+    else:
+        bad = sum(not str(r.status).startswith("ok") for r in results)
+        out.print(f"{title}: {bad} run(s) not ok")
     out.print(f"wrote {written['metrics']} and {len(written) - 1} more file(s) under "
               f"{written['metrics'].parent}")
 
@@ -135,10 +172,12 @@ def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's 
 @app.command()
 def solvers(configs: Annotated[list[Path] | None, typer.Argument(
                 help="Configs whose MPC controllers give the QPs (default: the paper's "
-                     "four stated cases).")] = None,
+                     "constrained cases, Case B and Case D, and twolink_binding, where the "
+                     "arm's rows bind).")] = None,
             out_dir: Annotated[Path, typer.Option("--out", help="Output folder.")]
             = Path("results/solvers"),
-            per_run: Annotated[int, typer.Option(min=1, help="Instances kept per run.")] = 50,
+            per_run: Annotated[int, typer.Option(min=1, help="Instances kept per run, evenly "
+                               "spaced (and as many capped ones).")] = 20,
             jobs: Annotated[int, typer.Option(min=1, help="Processes for the runs.")] = 2):
     """Replay the QPs the MPC controllers solve on every QP back end, and report."""
     import warnings
@@ -147,7 +186,7 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
     from bench import solvers as slv
 
     paths = configs or [Path("configs") / f"{n}.toml" for n in
-                        ("flexjoint_caseB", "twolink_caseD")]
+                        ("flexjoint_caseB", "twolink_caseD", "twolink_binding")]
     try:
         cfgs = [cfg_mod.load(p) for p in paths]
     except BenchError as exc:
@@ -164,7 +203,7 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
         table.add_column(c)
     d = summary[summary.group.isin(["-", "1e-6"])].sort_values(["family", "sgm_us"])
     for r in d.itertuples():
-        table.add_row(r.family, r.method, f"{r.median_us:.1f}", f"{r.p90_us:.1f}",
+        table.add_row(r.family, escape(r.method), f"{r.median_us:.1f}", f"{r.p90_us:.1f}",
                       f"{r.sgm_us:.1f}", f"{r.success_rate:.2f}", f"{r.max_error:.1e}",
                       "" if r.cap_hits != r.cap_hits else f"{r.cap_hits:.2f}")
     out.print(table)
@@ -229,3 +268,7 @@ def hold_study(config: ConfigArg,
 
         df = pd.DataFrame(rows)
         res_io.atomic_write(csv, lambda p: df.to_csv(p, index=False, float_format="%.6g"))
+
+
+if __name__ == "__main__":  # python -m bench.cli
+    app()

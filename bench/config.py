@@ -50,6 +50,7 @@ class ExperimentSection(_Section):
     output: str | None = None
     max_step: float | None = Field(default=None, gt=0)
     clip_step: float | None = Field(default=None, gt=0)
+    state_limit: float = Field(default=1e6, gt=0)
     fl_hold: Literal["u", "v"] = "v"
     timeseries: bool = True
     plots: bool = True
@@ -112,6 +113,7 @@ class RawConfig(_Section):
     constraints: ConstraintsSection = Field(default_factory=ConstraintsSection)
     qp: QPSection = Field(default_factory=QPSection)
     metrics: MetricsSection = Field(default_factory=MetricsSection)
+    sweep: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -149,6 +151,11 @@ class ExperimentConfig:
     raw: dict
     #: Largest RK4 sub-step in an interval where the linearizing law reaches a bound.
     clip_step: float | None = None
+    #: A run whose state has an entry beyond this magnitude stops as diverged.
+    state_limit: float = 1e6
+    #: The sweep points (see :mod:`bench.sweep`): ``(point, config)`` pairs, each point a
+    #: tuple of ``(key, value)``; empty without a ``[sweep]`` section.
+    points: tuple = ()
 
     def __post_init__(self):
         if self.clip_step is None:
@@ -165,7 +172,7 @@ class ExperimentConfig:
         return {
             "name": self.name, "dt": self.dt, "t_final": self.t_final,
             "max_step": self.max_step, "clip_step": self.clip_step, "fl_hold": self.fl_hold,
-            "output": str(self.output),
+            "state_limit": self.state_limit, "output": str(self.output),
             "plant": {"name": self.plant, "params": asdict(self.plant_params),
                       "x0": list(self.make_plant().initial_state())},
             "reference": list(self.reference),
@@ -209,7 +216,34 @@ def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
         data["controller"] = [{k: v for k, v in c.items() if k not in ("qp", "qp_options")}
                               if isinstance(c, dict) else c
                               for c in data.get("controller", [])]
-    return resolve(data, path)
+    if "sweep" not in data:
+        return resolve(data, path)
+    return _resolve_sweep(data, path)
+
+
+def _resolve_sweep(data: dict, path: Path) -> ExperimentConfig:
+    """Resolve the config without its sweep, then every sweep point (see bench.sweep)."""
+    from dataclasses import replace
+
+    from bench import sweep as sw
+
+    base_data = {k: v for k, v in data.items() if k != "sweep"}
+    pts = sw.points(data["sweep"], path)
+    base = resolve(base_data, path)
+    resolved = []
+    for j, pt in enumerate(pts):
+        where = "sweep.grid" if "grid" in data["sweep"] else f"sweep.cases[{j}]"
+        d, keys = sw.apply(base_data, pt, path, where)
+        try:
+            c = resolve(d, path)
+        except ConfigError as exc:
+            if exc.key in keys:  # the value came from the sweep: name the sweep key
+                raise ConfigError(path, f"{where}.{keys[exc.key]}", exc.expected,
+                                  exc.got, show_got=exc.show_got,
+                                  unknown=exc.unknown) from None
+            raise
+        resolved.append((tuple(pt.items()), c))
+    return replace(base, points=tuple(resolved), raw=data)
 
 
 def resolve(data: dict, path: Path) -> ExperimentConfig:
@@ -278,7 +312,7 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     output = Path(e.output) if e.output else Path("results") / e.name
     return ExperimentConfig(
         source=path, name=e.name, dt=e.dt, t_final=e.t_final, max_step=max_step,
-        clip_step=clip_step,
+        clip_step=clip_step, state_limit=e.state_limit,
         fl_hold=e.fl_hold, output=output, timeseries=e.timeseries, plots=e.plots,
         plant=raw.plant.name, plant_params=plant_params, x0=x0, reference=tuple(ref),
         controllers=tuple(controllers), levels=levels,
@@ -479,6 +513,8 @@ def _from_validation(exc: ValidationError, path: Path, model, prefix: str = "") 
                 "too_short", "finite_number", "string_too_short"):
         what = err["msg"].replace("Input should be ", "").replace("Value should have ", "")
         what = {"finite_number": "a finite number"}.get(kind, what)
+        if kind == "too_short":
+            what = f"at least {err.get('ctx', {}).get('min_length', 1)} entry"
         return ConfigError(path, key, what, err.get("input"))
     what = _describe(tp) if tp is not None else err["msg"]
     got = err.get("input")

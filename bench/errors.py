@@ -33,6 +33,7 @@ class ConfigError(BenchError, ValueError):
     def __init__(self, file: Path | str, key: str, expected: str, got: object = None,
                  *, show_got: bool = True, unknown: bool = False):
         self.file, self.key, self.expected, self.got = str(file), key, expected, got
+        self.show_got, self.unknown = show_got, unknown
         tail = f", got {got!r}" if show_got else ""
         where = f"{file}: {key}: " if key else f"{file}: "
         what = f"unknown key{expected}" if unknown else f"expected {expected}{tail}"

@@ -26,15 +26,22 @@ from bench.simulate import Trajectory, simulate
 
 @dataclass(frozen=True)
 class RunSpec:
-    """One controller at one constraint level."""
+    """One controller at one constraint level (at one sweep point, if the config has any).
+
+    ``point`` is the sweep point, ``((key, value), ...)``, and ``key`` the run key (see
+    :mod:`bench.sweep`), filled in by :func:`plan_runs`.
+    """
 
     controller: ControllerConfig
     bounds: InputBounds
+    point: tuple = ()
+    key: str = ""
 
     @property
     def slug(self) -> str:
-        """File-name stem of this run."""
-        return f"{self.controller.label}__{self.bounds.slug}"
+        """File-name stem of this run (with the run key at a sweep point)."""
+        stem = f"{self.controller.label}__{self.bounds.slug}"
+        return f"{stem}__{self.key}" if self.point else stem
 
 
 @dataclass
@@ -48,6 +55,7 @@ class RunResult:
     wall_s: float = 0.0
     traceback: str = ""
     qps: list | None = None
+    resumed: bool = False  # read back from a saved run (``--resume``), not run now
 
 
 def build_controller(cc: ControllerConfig):
@@ -56,8 +64,33 @@ def build_controller(cc: ControllerConfig):
 
 
 def plan(cfg: ExperimentConfig) -> list[RunSpec]:
-    """Return the runs of the sweep: every controller at every constraint level."""
+    """Return the runs of one config: every controller at every constraint level."""
     return [RunSpec(c, b) for b in cfg.levels for c in cfg.controllers]
+
+
+def plan_runs(cfg: ExperimentConfig) -> list[tuple[ExperimentConfig, RunSpec]]:
+    """Return every run of the config, sweep points included, each with its run key.
+
+    Without a ``[sweep]`` the runs are those of :func:`plan`; with one, every controller at
+    every level at every point, point by point. A run's point keeps only the sweep keys
+    that apply to it (its own controller's and the plant's), and a run met again at a
+    later point (a controller the sweep does not vary) is the same run, with the same
+    key, and is run once.
+    """
+    from bench import sweep
+
+    out, seen = [], set()
+    for point, c in (cfg.points or (((), cfg),)):
+        resolved = c.resolved()
+        for spec in plan(c):
+            key = sweep.run_key(resolved, spec.controller.label, spec.bounds.label)
+            if key in seen:
+                continue
+            seen.add(key)
+            own = tuple((k, v) for k, v in point
+                        if str(k).split(".", 1)[0] in ("plant", spec.controller.label))
+            out.append((c, RunSpec(spec.controller, spec.bounds, own, key)))
+    return out
 
 
 def check(cfg: ExperimentConfig) -> None:
@@ -119,7 +152,8 @@ def run_one(cfg: ExperimentConfig, spec: RunSpec, record_qp: bool = False) -> Ru
     rec = _Recording(ctrl) if record_qp else None
     try:
         traj = simulate(plant, rec or ctrl, spec.bounds, cfg.reference,
-                        cfg.dt, cfg.t_final, cfg.max_step, cfg.fl_hold, cfg.clip_step)
+                        cfg.dt, cfg.t_final, cfg.max_step, cfg.fl_hold, cfg.clip_step,
+                        cfg.state_limit)
     except Exception as exc:  # the sweep boundary: record and go on
         msg = f"failed: {type(exc).__name__}: {exc}".splitlines()[0]
         res = RunResult(spec, None, status=msg, wall_s=time.perf_counter() - t0)
@@ -136,8 +170,12 @@ def _rows(cfg, spec, plant, traj, status) -> list[dict]:
     for i, out in enumerate(plant.output_names):
         row = {"experiment": cfg.name, "plant": cfg.plant, "controller": spec.controller.label,
                "qp": spec.controller.qp, "constraint": spec.bounds.label, "output": out,
-               "fl_hold": cfg.fl_hold, "dt": cfg.dt, "qp_cap_hits": 0, "status": status,
+               "fl_hold": cfg.fl_hold, "dt": cfg.dt, "qp_failures": 0, "qp_max_iter_hits": 0,
+               "status": status, "run_key": spec.key,
                "timeseries": f"timeseries/{spec.slug}.csv" if cfg.timeseries and traj else ""}
+        row.update(dict(spec.point))
+        if traj is not None:
+            row["diverged_at_s"] = traj.diverged_at
         if traj is not None and len(traj.t) > 1:
             j = min(i, plant.n_u - 1)  # the input paired with this output
             m = output_metrics(traj.t, traj.y[:, i], cfg.reference[i], traj.u_lo[:, j],
@@ -145,8 +183,9 @@ def _rows(cfg, spec, plant, traj, status) -> list[dict]:
                                cfg.settling_band, cfg.rise_limits, traj.clip_share[:, j])
             reasons = m.pop("reasons")
             row.update(m)
-            row["qp_cap_hits"] = int(np.sum(~traj.qp_converged))
-            if reasons:
+            row["qp_failures"] = int(np.sum(traj.qp_failed))
+            row["qp_max_iter_hits"] = int(np.sum(~traj.qp_converged & ~traj.qp_failed))
+            if reasons and status == "ok":
                 row["status"] = f"{status}: {'; '.join(reasons)}"
         rows.append(row)
     return rows
@@ -168,12 +207,19 @@ def _pin_blas_threads() -> None:
 
 def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 1,
              progress: Callable[[RunSpec, RunResult], None] | None = None,
-             record_qp: bool = False) -> list[RunResult]:
+             record_qp: bool = False, scheduler: str | None = None) -> list[RunResult]:
     """Run ``(config, spec)`` pairs, in ``jobs`` processes when ``jobs > 1``.
 
-    Results come back in the order of ``jobs_list`` whatever order the runs finish in.
+    With ``scheduler`` (a Dask scheduler address) the runs go to that Dask cluster
+    instead, and ``jobs`` is ignored. ``progress(spec, result)`` is called in this
+    process as each run finishes. Results come back in the order of ``jobs_list``
+    whatever order the runs finish in.
     """
     _pin_blas_threads()
+    if scheduler is not None:
+        from bench.distributed import run_on_cluster
+
+        return run_on_cluster(jobs_list, scheduler, progress, record_qp)
     if jobs <= 1 or len(jobs_list) <= 1:
         out = []
         for cfg, spec in jobs_list:
@@ -183,7 +229,8 @@ def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 
                 progress(spec, res)
         return out
     results: list[RunResult | None] = [None] * len(jobs_list)
-    with ProcessPoolExecutor(max_workers=jobs, initializer=_pin_blas_threads) as pool:
+    pool = ProcessPoolExecutor(max_workers=jobs, initializer=_pin_blas_threads)
+    try:
         futures = {pool.submit(run_one, cfg, spec, record_qp): i
                    for i, (cfg, spec) in enumerate(jobs_list)}
         for fut in as_completed(futures):
@@ -191,6 +238,8 @@ def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 
             results[i] = fut.result()
             if progress is not None:
                 progress(jobs_list[i][1], results[i])
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     return results
 
 
@@ -240,23 +289,28 @@ def write_qps(path: Path, qps: list[dict], cap: int = 2000) -> int:
 
 
 def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | None = None,
-                  wall_s: float | None = None) -> dict[str, Path]:
-    """Write ``metrics.csv``, time series, figures and metadata under the output folder."""
+                  wall_s: float | None = None, timeseries: bool = True) -> dict[str, Path]:
+    """Write ``metrics.csv``, time series, figures and metadata under the output folder.
+
+    With ``timeseries=False`` the time series are taken as written already (by
+    :func:`run_sweep`, as each run finished). A sweep with points draws no figures.
+    """
     from bench import plots  # plotting is imported only when writing
     from bench import results as res_io
 
     out = Path(out or cfg.output)
     written = {}
     plant = cfg.make_plant()
-    if cfg.timeseries:
+    if cfg.timeseries and timeseries:
         for r in results:
             if r.trajectory is not None:
                 res_io.write_timeseries(out / "timeseries" / f"{r.spec.slug}.csv",
                                         r.trajectory, plant)
-    if cfg.plots:
+    if cfg.plots and not cfg.points:
         for b in cfg.levels:
-            runs = [(r.spec.controller.label, r.trajectory) for r in results
-                    if r.spec.bounds == b and r.trajectory is not None]
+            runs = [(r.spec.controller.label, _curves(r, out, plant)) for r in results
+                    if r.spec.bounds == b]
+            runs = [(label, c) for label, c in runs if c is not None]
             if runs:
                 p = out / f"{cfg.name}__{b.slug}.png"
                 title = f"{cfg.name}: {plant.name}, input constraint {b.label}"
@@ -274,5 +328,157 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
     res_io.write_metadata(written["metadata"], cfg.raw, {
         "resolved": cfg.resolved(),
         "source": str(cfg.source), "wall_time_s": wall_s,
-        "runs": [{"run": r.spec.slug, "status": r.status, "wall_s": r.wall_s} for r in results]})
+        "runs": [{"run": r.spec.slug, "key": r.spec.key, "status": r.status,
+                  "wall_s": r.wall_s, "resumed": r.trajectory is None and r.resumed}
+                 for r in results]})
     return written
+
+
+def _curves(r: RunResult, out: Path, plant):
+    """Return the curves of a run for a figure: its trajectory, or its time-series file."""
+    from bench.plots import Curves
+
+    if r.trajectory is not None:
+        return r.trajectory
+    path = out / "timeseries" / f"{r.spec.slug}.csv"
+    if not path.exists():
+        return None
+    import pandas as pd
+
+    df = pd.read_csv(path)
+    u = df[list(plant.input_names)].to_numpy()[:-1]
+    return Curves(df["t"].to_numpy(), df[[f"y_{s}" for s in plant.output_names]].to_numpy(), u)
+
+
+# --- sweeps that survive: per-run files, resume, and a guard on the output folder ------------
+#: The folder, under the output, with one file per finished run, named by its run key.
+RUNS_DIR = "runs"
+#: The file that says which config the folder's results come from.
+STAMP = "sweep.json"
+
+
+def config_hash(cfg: ExperimentConfig) -> str:
+    """Return a hash of the resolved settings of every run of ``cfg`` (not the output)."""
+    import hashlib
+    import json
+
+    keys = [spec.key for _, spec in plan_runs(cfg)]
+    return hashlib.sha256(json.dumps([cfg.name, keys]).encode()).hexdigest()[:16]
+
+
+def guard_output(cfg: ExperimentConfig, out: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse to write over results of another config unless told to.
+
+    Raises
+    ------
+    ConfigError
+        When ``out`` holds results whose stamp names other settings (or results with
+        no stamp), and neither ``resume`` nor ``overwrite`` is set.
+    """
+    import json
+
+    if resume or overwrite or not out.is_dir():
+        return
+    stamp = out / STAMP
+    if stamp.exists():
+        try:
+            old = json.loads(stamp.read_text())
+        except (OSError, ValueError):
+            old = {}
+        if old.get("config") == config_hash(cfg):
+            return
+        what = f"those of {old.get('source', 'another config')} with other settings"
+    elif (out / "metrics.csv").exists():
+        what = "results without a stamp"
+    else:
+        return
+    raise ConfigError(cfg.source, "experiment.output", f"a folder without another config's "
+                      f"results ({out} holds {what}; pass --resume to reuse the runs that "
+                      f"match, --overwrite to replace them, or another --out)", show_got=False)
+
+
+def _clean_partials(out: Path) -> None:
+    """Remove temporary files that a killed writer left (``.<name>.*.tmp``)."""
+    for p in out.rglob(".*.tmp"):
+        p.unlink(missing_ok=True)
+
+
+def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant) -> None:
+    """Write a finished run's time series (if configured), then its rows.
+
+    The rows last, so that a run counts as done only when all its files are in place.
+    """
+    import json
+
+    from bench import results as res_io
+
+    if cfg.timeseries and res.trajectory is not None:
+        res_io.write_timeseries(out / "timeseries" / f"{res.spec.slug}.csv", res.trajectory,
+                                plant)
+    record = {"key": res.spec.key, "run": res.spec.slug, "status": res.status,
+              "wall_s": res.wall_s, "rows": res.rows}
+    res_io.atomic_write(out / RUNS_DIR / f"{res.spec.key}.json",
+                        lambda p: p.write_text(json.dumps(record, default=float)))
+
+
+def _load_run(out: Path, spec: RunSpec) -> RunResult | None:
+    """Return the saved result of a run, or ``None`` if it has none (or a damaged one)."""
+    import json
+
+    path = out / RUNS_DIR / f"{spec.key}.json"
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if record.get("key") != spec.key or not isinstance(record.get("rows"), list):
+        return None
+    return RunResult(spec, None, record["rows"], record.get("status", "ok"),
+                     float(record.get("wall_s", 0.0)), resumed=True)
+
+
+def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
+              scheduler: str | None = None, resume: bool = False, overwrite: bool = False,
+              progress: Callable[[RunSpec, RunResult], None] | None = None,
+              record_qp: bool = False) -> tuple[list[RunResult], dict[str, Path]]:
+    """Run every run of ``cfg`` (sweep points included) and write all its results.
+
+    Each finished run is saved at once under ``<out>/runs/<key>.json`` (and its time
+    series), atomically; ``metrics.csv`` is assembled from all runs at the end, in plan
+    order, so that it does not depend on which process finished first. With ``resume``
+    the runs that already have a saved result are not run again.
+    """
+    import json
+    import time as _time
+
+    from bench import results as res_io
+
+    out = Path(out or cfg.output)
+    guard_output(cfg, out, resume, overwrite)
+    out.mkdir(parents=True, exist_ok=True)
+    _clean_partials(out)
+    res_io.atomic_write(out / STAMP, lambda p: p.write_text(json.dumps(
+        {"config": config_hash(cfg), "source": str(cfg.source), "name": cfg.name}) + "\n"))
+    pairs = plan_runs(cfg)
+    done = {}
+    if resume:
+        for _, spec in pairs:
+            r = _load_run(out, spec)
+            if r is not None:
+                done[spec.key] = r
+    todo = [(c, s) for c, s in pairs if s.key not in done]
+    plant = cfg.make_plant()
+    by_key = {s.key: c for c, s in pairs}
+
+    def finished(spec, res):
+        _save_run(out, by_key[spec.key], res, by_key[spec.key].make_plant()
+                  if by_key[spec.key] is not cfg else plant)
+        if progress is not None:
+            progress(spec, res)
+
+    t0 = _time.perf_counter()
+    ran = run_many(todo, jobs, finished, record_qp, scheduler)
+    wall = _time.perf_counter() - t0
+    new = {s.key: r for (_, s), r in zip(todo, ran)}
+    results = [done.get(s.key) or new[s.key] for _, s in pairs]
+    written = write_outputs(cfg, results, out, wall, timeseries=False)
+    return results, written

@@ -39,11 +39,15 @@ METRIC_COLUMNS: dict[str, str] = {
     "u_clip_share": "float64",
     "rmse": "float64",
     "y_final": "float64",
-    "qp_cap_hits": "int64",
+    "qp_failures": "int64",  # samples where the QP back end failed (previous input kept)
+    "qp_max_iter_hits": "int64",  # samples where it stopped at its iteration cap
+    "diverged_at_s": "float64",  # when the state left the envelope (NaN: it did not)
+    "status": "string",
+    "run_key": "string",  # hash of the run's resolved settings (bench.sweep.run_key)
+    "timeseries": "string",
+    # the only columns that differ between two runs of the same config:
     "compute_time_s": "float64",
     "compute_per_step_us": "float64",
-    "status": "string",
-    "timeseries": "string",
 }
 
 PACKAGES = ("bench", "numpy", "scipy", "control", "qpsolvers", "osqp", "proxsuite", "pandas",
@@ -68,8 +72,12 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
 
 
 def metrics_frame(rows: list[dict]) -> pd.DataFrame:
-    """Return ``rows`` as a frame with exactly the schema's columns and dtypes."""
-    df = pd.DataFrame(rows, columns=list(METRIC_COLUMNS))
+    """Return ``rows`` as a frame with the schema's columns and dtypes.
+
+    A sweep's parameters (keys such as ``mpc_fl.p``) follow as further columns.
+    """
+    extra = list(dict.fromkeys(k for r in rows for k in r if k not in METRIC_COLUMNS))
+    df = pd.DataFrame(rows, columns=list(METRIC_COLUMNS) + extra)
     return df.astype(METRIC_COLUMNS)
 
 
@@ -82,8 +90,8 @@ def write_metrics(path: Path, rows: list[dict]) -> pd.DataFrame:
 
 def read_metrics(path: Path) -> pd.DataFrame:
     """Read a ``metrics.csv`` with the schema's dtypes."""
-    return pd.read_csv(path, dtype={k: v for k, v in METRIC_COLUMNS.items()
-                                    if v == "string"}).astype(METRIC_COLUMNS)
+    df = pd.read_csv(path, dtype={k: v for k, v in METRIC_COLUMNS.items() if v == "string"})
+    return df.astype({k: v for k, v in METRIC_COLUMNS.items() if k in df.columns})
 
 
 def write_timeseries(path: Path, traj, plant) -> None:

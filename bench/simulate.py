@@ -64,7 +64,9 @@ class Trajectory:
     compute_s : (n,) controller wall time per sample [s]
     qp_iterations : (n,) QP iterations per sample
     qp_converged : (n,) whether each QP met its stopping test
-    status : ``"ok"``, or why the run ended early
+    qp_failed : (n,) whether the QP back end failed (the controller kept its previous input)
+    status : ``"ok"``, ``"diverged"``, or why the run ended early
+    diverged_at : when the state left the envelope [s] (NaN if it did not)
     """
 
     t: np.ndarray
@@ -84,7 +86,9 @@ class Trajectory:
     compute_s: np.ndarray
     qp_iterations: np.ndarray
     qp_converged: np.ndarray
+    qp_failed: np.ndarray
     status: str = "ok"
+    diverged_at: float = math.nan
 
 
 _ON_BOUND = 1e-9
@@ -162,7 +166,8 @@ class _InnerLoop:
 
 def simulate(plant: Plant, controller: Controller, bounds: InputBounds, reference,
              dt: float, t_final: float, max_step: float, fl_hold: str = "u",
-             clip_step: float | None = None) -> Trajectory:
+             clip_step: float | None = None, state_limit: float = STATE_LIMIT
+             ) -> Trajectory:
     """Run ``controller`` on ``plant`` in closed loop from ``t = 0`` to ``t_final``.
 
     Parameters
@@ -185,6 +190,9 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
         with ``max_step``; if the law touched a bound at any stage, the right-hand side
         had a kink inside it, RK4 lost its order there, and the interval is integrated
         again from its start with ``clip_step``.
+    state_limit
+        The envelope: a state entry beyond this magnitude (or not finite) stops the run
+        at that sample with status ``"diverged"``.
     fl_hold
         ``"u"`` or ``"v"``, see the module docstring.
 
@@ -206,7 +214,8 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     # each, a dozen times per sample) and become arrays once, at the end
     X, U_cmd, U, U_lo, U_hi, V, L_lo, L_hi, U_raw, clip_share, bound_share = \
         ([] for _ in range(11))
-    comp, qp_it, qp_ok = [], [], []
+    comp, qp_it, qp_ok, qp_bad = [], [], [], []
+    diverged_at = math.nan
     nan_v = (math.nan,) * nu
     controller.reset(plant, dt, bounds)
     inner = _InnerLoop(plant, bounds) if fl_hold == "v" else None
@@ -229,6 +238,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
         U_raw.append(u_cmd if res.u_raw is None else tuple(float(ui) for ui in res.u_raw))
         qp_it.append(res.qp_iterations)
         qp_ok.append(res.qp_converged)
+        qp_bad.append(res.qp_failed)
         V.append(nan_v if res.v is None else tuple(float(vi) for vi in res.v))
         if inner is not None and res.v is not None:
             inner.v = V[-1]
@@ -264,8 +274,8 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
                                                         bounds.u_max)])
             x = rk4(lambda tt, xx, ua=ua: dyn(tt, xx, ua), t[k], x, dt, nsub)
         X.append(x)
-        if not all(math.isfinite(xi) and abs(xi) < STATE_LIMIT for xi in x):
-            status = f"diverged at t={t[k + 1]:g}"
+        if not all(math.isfinite(xi) and abs(xi) < state_limit for xi in x):
+            status, diverged_at = "diverged", float(t[k + 1])
             break
     m = len(U)
 
@@ -277,4 +287,5 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     return Trajectory(t[: m + 1], X, Y, r, arr(U_cmd), arr(U_raw), arr(U), arr(U_lo),
                       arr(U_hi), arr(L_lo), arr(L_hi), arr(clip_share), arr(bound_share),
                       arr(V), np.array(comp[:m]), np.array(qp_it[:m], dtype=np.int64),
-                      np.array(qp_ok[:m], dtype=bool), status)
+                      np.array(qp_ok[:m], dtype=bool), np.array(qp_bad[:m], dtype=bool),
+                      status, diverged_at)

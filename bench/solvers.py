@@ -48,6 +48,11 @@ from bench.qp.problem import QPResult
 from bench.qp.qpsolvers_backend import QpsolversWorkspace
 
 SHIFT = 10e-6  # [s], the shifted geometric mean's shift
+#: Wall time a method may spend on one family [s]; the instances left after that are not
+#: run, and count as failures charged the time limit (``skipped`` in the summary). Only a
+#: method that fails slowly gets there: qpsolvers' ProxQP cannot cap ProxQP's inner
+#: iterations (1,500 by default), and spends 2.4 s on each joint instance it fails at 1e-6.
+BUDGET = 3.0
 TIME_LIMIT = 10e-3  # [s], charged to a failed solve
 GROUPS = {"default": None, "1e-3": 1e-3, "1e-6": 1e-6, "1e-9": 1e-9}
 DEFAULT_CHECK = 1e-6
@@ -89,9 +94,13 @@ class Instance:
 
 
 # --- instances ----------------------------------------------------------------------------
-def collect(cfgs: list[ExperimentConfig], jobs: int = 2, per_run: int = 200,
+def collect(cfgs: list[ExperimentConfig], jobs: int = 2, per_run: int = 20,
             progress=None) -> list[Instance]:
-    """Run the MPC controllers of ``cfgs`` at their constrained levels and record their QPs."""
+    """Run the MPC controllers of ``cfgs`` at their constrained levels and record their QPs.
+
+    Per run, ``per_run`` instances evenly spaced in time, and besides them up to
+    ``per_run`` of those at which the controller's own Hildreth stopped at its cap.
+    """
     pairs = []
     for cfg in cfgs:
         cfg = replace(cfg, timeseries=False, plots=False)
@@ -106,7 +115,13 @@ def collect(cfgs: list[ExperimentConfig], jobs: int = 2, per_run: int = 200,
     for (cfg, spec), res in zip(pairs, results):
         qps = res.qps or []
         stride = max(1, -(-len(qps) // per_run))
-        for r in qps[::stride]:
+        keep = qps[::stride]
+        # and the instances at which the controller's own Hildreth stopped at its cap
+        # (at most per_run of them): evenly spaced samples of a run that settles miss them
+        kept = {id(r) for r in keep}
+        capped = [r for r in qps if not r["converged"] and id(r) not in kept]
+        keep += capped[::max(1, -(-len(capped) // per_run))]
+        for r in keep:
             key = (id(r["Omega"]), r["G"].tobytes())
             out.append(Instance(r["family"], f"{cfg.name}:{spec.slug}", r["Omega"], r["R11"],
                                 np.asarray(r["q"]), np.asarray(r["G"]), np.asarray(r["h"]),
@@ -313,8 +328,12 @@ def _check(inst: Instance, res: QPResult, eps: float) -> tuple[bool, float]:
 
 
 def replay(instances: list[Instance], meths: list[Method], warmup: int = 5,
-           progress=None) -> pd.DataFrame:
-    """Solve every instance with every method; return one row per solve."""
+           progress=None, budget: float = BUDGET) -> pd.DataFrame:
+    """Solve every instance with every method; return one row per solve.
+
+    A method that has spent ``budget`` seconds on a family skips the rest of it (rows with
+    status ``"skipped"``, counted as failures).
+    """
     rows = []
     perf = time.perf_counter_ns
     families = sorted({i.family for i in instances})
@@ -325,7 +344,16 @@ def replay(instances: list[Instance], meths: list[Method], warmup: int = 5,
             ws, key = None, None
             for i in insts[:warmup]:  # warm-up: run, do not time
                 m.make(i.P, i.G, i.R).solve(i.q, i.h)
+            spent = 0.0
             for i in insts:
+                if spent > budget:
+                    rows.append({"method": m.name, "group": m.group, "api": m.api,
+                                 "family": fam, "run": i.run, "n": len(i.q), "m": len(i.h),
+                                 "n_active": i.n_active, "solve_s": math.nan,
+                                 "setup_s": math.nan, "success": False, "converged": False,
+                                 "error": math.inf, "iterations": -1, "cap_hit": False,
+                                 "status": "skipped"})
+                    continue
                 setup_s = math.nan
                 if ws is None or i.key != key:
                     t0 = perf()
@@ -339,6 +367,7 @@ def replay(instances: list[Instance], meths: list[Method], warmup: int = 5,
                 except Exception as exc:  # a failure is a result
                     res, err_text = None, f"{type(exc).__name__}: {exc}"
                 solve_s = (perf() - t0) * 1e-9
+                spent += solve_s + (0.0 if math.isnan(setup_s) else setup_s)
                 if res is None:
                     ok, err, conv, it, status = False, math.inf, False, -1, err_text
                 else:
@@ -369,10 +398,12 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
     """Return the statistics per method, accuracy group and family."""
     rows = []
     for (m, g, fam), d in df.groupby(["method", "group", "family"], sort=False):
+        ran = d[d.status != "skipped"]
         rows.append({"method": m, "group": g, "api": d.api.iloc[0], "family": fam,
-                     "instances": len(d), "median_us": d.solve_s.median() * 1e6,
-                     "p90_us": d.solve_s.quantile(0.9) * 1e6,
-                     "sgm_us": shifted_geometric_mean(d.solve_s.to_numpy(),
+                     "instances": len(d), "skipped": len(d) - len(ran),
+                     "median_us": ran.solve_s.median() * 1e6,
+                     "p90_us": ran.solve_s.quantile(0.9) * 1e6,
+                     "sgm_us": shifted_geometric_mean(d.solve_s.fillna(0.0).to_numpy(),
                                                       d.success.to_numpy()) * 1e6,
                      "setup_median_us": d.setup_s.median() * 1e6,
                      "success_rate": d.success.mean(),
@@ -383,7 +414,7 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
 
 
 # --- the whole benchmark ------------------------------------------------------------------
-def run(cfgs: list[ExperimentConfig], out: Path, jobs: int = 2, per_run: int = 200,
+def run(cfgs: list[ExperimentConfig], out: Path, jobs: int = 2, per_run: int = 20,
         groups=tuple(GROUPS), progress=None) -> dict[str, Path]:
     """Record the instances, replay them on every method and write CSV, report and plot."""
     import json
@@ -423,7 +454,7 @@ def run(cfgs: list[ExperimentConfig], out: Path, jobs: int = 2, per_run: int = 2
             "settings": {g: {s: SETTINGS.get(s, lambda e: {})(e) if e else "defaults"
                              for s in [*installed(), "hildreth"]}
                          for g, e in GROUPS.items() if g in groups},
-            "time_limit_s": TIME_LIMIT, "shift_s": SHIFT,
+            "time_limit_s": TIME_LIMIT, "shift_s": SHIFT, "budget_s": BUDGET,
             "collect_s": t_collect, "replay_s": t_replay}
     atomic_write(out / "report.md", lambda p: p.write_text(_report(summary, meta)))
     atomic_write(out / "meta.json", lambda p: p.write_text(json.dumps(meta, indent=2,
@@ -452,18 +483,22 @@ def _report(summary: pd.DataFrame, meta: dict) -> str:
              "Versions: " + ", ".join(f"{k} {v}" for k, v in meta["versions"].items() if v)
              + ".", "",
              f"Instances per family: {meta['instances']} (at most {meta['per_run']} per run, "
-             f"evenly spaced); share with an active row at the solution: "
+             f"evenly spaced, plus as many at which the controller's Hildreth hit its cap); "
+             f"share with an active row at the solution: "
              + ", ".join(f"{k} {v:.2f}" for k, v in meta["share_with_active_rows"].items())
              + ".", "",
              f"Recording took {meta['collect_s']:.1f} s and the replay {meta['replay_s']:.1f} s. "
              f"Shifted geometric mean: shift {meta['shift_s'] * 1e6:.0f} µs, a failed solve "
-             f"charged {meta['time_limit_s'] * 1e3:.0f} ms.", "",
+             f"charged {meta['time_limit_s'] * 1e3:.0f} ms. A method that spent "
+             f"{meta['budget_s']:.0f} s on a family skipped the rest of it (`skipped`, "
+             f"counted as failures; median and p90 are over the solves that ran).", "",
              "Settings per accuracy group (each solver's own names):", ""]
     for g, st in meta["settings"].items():
         lines.append(f"* `{g}`: " + "; ".join(f"{k} {v}" for k, v in st.items()))
     lines.append("")
     for fam, d in summary.groupby("family"):
-        cols = ["method", "group", "api", "instances", "median_us", "p90_us", "sgm_us",
+        cols = ["method", "group", "api", "instances", "skipped", "median_us", "p90_us",
+                "sgm_us",
                 "setup_median_us", "success_rate", "max_error", "p90_iterations", "cap_hits"]
         lines += [f"## {fam}", "", markdown(d[cols].sort_values(["group", "sgm_us"]), 3), ""]
     return "\n".join(lines)

@@ -85,9 +85,9 @@ def test_arm_with_one_rk4_step_per_interval_matches_solve_ivp():
 
 
 def test_clip_aware_steps_match_uniform_fine_steps():
-    # LQT-FL on the textbook arm at +-1.5/+-0.3 clips hard: one step on the unclipped intervals (where the FL right-hand side is (theta', v) and
-    # RK4 exact) and four on the clipped ones gives what four everywhere gives, and one
-    # everywhere does not
+    # LQT-FL on the textbook arm at +-1.5/+-0.3 clips hard: one step on the unclipped
+    # intervals (where the FL right-hand side is (theta', v) and RK4 exact) and four on
+    # the clipped ones gives what four everywhere gives, and one everywhere does not
     from bench.controllers import LqtFl
     from bench.plants import TwoLink, TwoLinkParams
 

@@ -35,6 +35,10 @@ def test_every_config_key_is_documented():
     for sec, model in sections.items():
         for key in model.model_fields:
             assert f"`{sec}.{key}`" in readme, f"{sec}.{key} is not in the README"
+    from bench.sweep import SWEEP_KEYS
+
+    for key in SWEEP_KEYS:
+        assert f"`sweep.{key}`" in readme, f"sweep.{key} is not in the README"
     from dataclasses import fields
 
     for name, cls in PLANTS.items():

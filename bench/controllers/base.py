@@ -90,6 +90,9 @@ class StepResult:
     u_raw : (n_u,) array or None
         The controller's own input before the shared saturation, when it applies one
         (``None``: the same as ``u``). It shows whether the bounds were met by design.
+    qp_failed : bool
+        Whether the QP back end failed at this sample (raised, or returned no finite
+        solution), so that the controller fell back on its previous input.
     """
 
     u: np.ndarray
@@ -97,6 +100,7 @@ class StepResult:
     qp_iterations: int = 0
     qp_converged: bool = True
     u_raw: np.ndarray | None = None
+    qp_failed: bool = False
 
 
 class Controller(Protocol):

@@ -11,6 +11,12 @@ optimal rate by ``v(t_i) = v(t_i - dt) + dt L(0)^T eta``, the bounds
 
 one pair of rows per input. MPC-FL hands it the Brunovsky model once; MPC-TSF
 hands it a blended model at every sample, with ``v`` standing for ``u`` itself.
+
+**When the QP back end fails** (raises, or returns a non-finite solution) the rate is
+taken as zero: the controller keeps its previous input ``v(t_i - dt)``, which met the
+bounds at the previous sample. The result then has status ``"failed"`` and
+``extras["failed"] = True``; the closed loop counts such samples (``qp_failures``) and
+goes on. A solve that stops at its iteration cap is used as it is and counted apart.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from bench.controllers.laguerre import (
     PredictionBuilder,
     augmented_model,
 )
+from bench.qp.problem import QPResult
 
 #: Largest number of Laguerre functions per input; the paper uses 5 and 7.
 MAX_N = 50
@@ -152,7 +159,7 @@ class LaguerreMPC:
         else:
             ws = qp_backends.setup(self.qp, self.pred.Omega, G, self.pred.R11, **self.qp_options)
         q = self.pred.Psi @ chi
-        res = ws.solve(q, h, x_unc=-(self.pred.K_eta @ chi))
+        res = _solve_or_fail(ws, q, h, -(self.pred.K_eta @ chi))
         if self.recorder is not None:
             self._record(q, G, h, res, "mimo_coupled" if self._L0T.shape[0] > 1 else
                          "siso_box")
@@ -164,16 +171,31 @@ class LaguerreMPC:
         ``v_prev``, ``v_min`` and ``v_max`` are sequences with one entry per input.
         """
         q, h = self.pred.Psi @ chi, self.gamma(v_prev, v_min, v_max)
-        res = self.workspace.solve(q, h, x_unc=-(self.pred.K_eta @ chi))
+        res = _solve_or_fail(self.workspace, q, h, -(self.pred.K_eta @ chi))
         if self.recorder is not None:
             self._record(q, self.M_bar, h, res, self.family)
         return self._L0T @ res.x, res
 
     def _record(self, q, G, h, res, family: str) -> None:
         """Keep this QP, its solution and how many rows are active at it."""
+        if res.extras.get("failed"):
+            return
         scale = max(1.0, float(np.abs(res.lam).max())) if len(res.lam) else 1.0
         self.recorder.append({
             "family": family, "Omega": self.pred.Omega, "R11": self.pred.R11, "q": q,
             "G": G, "h": h, "x": res.x, "lam": res.lam,
             "n_active": int(np.sum(res.lam > 1e-9 * scale)),
             "iterations": res.iterations, "converged": res.converged})
+
+
+def _solve_or_fail(ws, q: np.ndarray, h: np.ndarray, x_unc: np.ndarray) -> QPResult:
+    """Solve, or return the fallback (``eta = 0``: the previous input kept) on failure."""
+    try:
+        res = ws.solve(q, h, x_unc=x_unc)
+        if res.x is not None and np.all(np.isfinite(res.x)):
+            return res
+        why = f"{res.status}: no finite solution"
+    except (ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
+        why = f"{type(exc).__name__}: {exc}"
+    return QPResult(np.zeros(len(q)), np.zeros(len(h)), False, 0, "failed",
+                    {"failed": True, "why": why})

@@ -88,9 +88,9 @@ class MpcTsf:
         if self._constrained:
             udot, res = self.mpc.rate(chi, self.u.tolist(), self.bounds.u_min,
                                       self.bounds.u_max)
-            it, ok = res.iterations, res.converged
+            it, ok, failed = res.iterations, res.converged, res.status == "failed"
         else:
-            udot, it, ok = self.mpc.rate_unconstrained(chi), 0, True
+            udot, it, ok, failed = self.mpc.rate_unconstrained(chi), 0, True, False
         u_raw = self.u + self.dt * udot
         self.u = saturate(u_raw, self.bounds)
-        return StepResult(self.u.copy(), None, it, ok, u_raw=u_raw)
+        return StepResult(self.u.copy(), None, it, ok, u_raw=u_raw, qp_failed=failed)

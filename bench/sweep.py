@@ -1,0 +1,122 @@
+"""Parameter sweeps: a config's ``[sweep]`` section expanded into sweep points.
+
+A sweep varies controller and plant parameters over the runs of one config (the
+input bounds are already a sweep: ``constraints.levels``)::
+
+    [sweep]
+    grid = { "mpc_fl.p" = [0.3, 0.5], "mpc_fl.N" = [3, 5], "plant.K" = [50.0, 100.0] }
+
+runs the product of the lists (here 8 points, each at every level, for every
+controller), and::
+
+    [sweep]
+    cases = [{ "mpc_fl.p" = 0.3, "mpc_fl.N" = 3 }, { "mpc_fl.p" = 0.5, "mpc_fl.N" = 5 }]
+
+runs exactly the cases listed. A key is ``<controller label>.<parameter>`` or
+``plant.<parameter>``. Each point is the config's own data with those values put in,
+resolved and checked like any config; a value that a parameter rejects is reported
+with the sweep key that produced it.
+
+Each run gets a *run key*: a hash of everything that determines its result (the
+resolved plant, reference, sampling, integrator, its controller's settings and its
+bounds), so that the same run has the same key in any sweep, in any order, on any
+machine. The key names the run's files and is a column of ``metrics.csv``.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import itertools
+import json
+from pathlib import Path
+
+from bench.errors import ConfigError
+
+#: Hex digits of the run key.
+KEY_LENGTH = 12
+#: The keys of a ``[sweep]`` section.
+SWEEP_KEYS = ("grid", "cases")
+
+
+def points(sweep: dict | None, path: Path) -> list[dict]:
+    """Return the sweep points of a ``[sweep]`` section (``[{}]`` without one)."""
+    if not sweep:
+        return [{}]
+    if not isinstance(sweep, dict):
+        raise ConfigError(path, "sweep", "a table with `grid` or `cases`", sweep)
+    unknown = set(sweep) - set(SWEEP_KEYS)
+    if unknown:
+        raise ConfigError(path, f"sweep.{sorted(unknown)[0]}", " (known keys here: grid, "
+                          "cases)", unknown=True)
+    if ("grid" in sweep) == ("cases" in sweep):
+        raise ConfigError(path, "sweep", "exactly one of `grid` (a product of lists) or "
+                          "`cases` (a list of tables)", sorted(sweep))
+    if "grid" in sweep:
+        grid = sweep["grid"]
+        if not isinstance(grid, dict) or not grid:
+            raise ConfigError(path, "sweep.grid", "a non-empty table of key = [values]", grid)
+        for k, vals in grid.items():
+            if not isinstance(vals, list) or not vals:
+                raise ConfigError(path, f"sweep.grid.{k}", "a non-empty list of values", vals)
+        keys = list(grid)
+        return [dict(zip(keys, combo)) for combo in itertools.product(*grid.values())]
+    cases = sweep["cases"]
+    if not isinstance(cases, list) or not cases or not all(
+            isinstance(c, dict) and c for c in cases):
+        raise ConfigError(path, "sweep.cases", "a non-empty list of non-empty tables", cases)
+    return [dict(c) for c in cases]
+
+
+def apply(data: dict, point: dict, path: Path, where: str) -> tuple[dict, dict]:
+    """Return a copy of the config data with the point's values put in, and the keys.
+
+    ``where`` is the key path of the point in the file, for messages. The second value
+    maps each key path of the resolved config that the point set (``controller[0].p``,
+    ``plant.params.K``) to the sweep key that set it.
+    """
+    out, keys = copy.deepcopy(data), {}
+    labels = {}
+    for i, c in enumerate(out.get("controller", [])):
+        if isinstance(c, dict):
+            labels.setdefault(c.get("label") or c.get("name"), i)
+    for key, value in point.items():
+        head, _, param = str(key).partition(".")
+        if not param or "." in param:
+            raise ConfigError(path, f"{where}.{key}", "a key `<controller label>.<parameter>` "
+                              "or `plant.<parameter>`", key, show_got=False)
+        if head == "plant":
+            plant = out.setdefault("plant", {})
+            if not isinstance(plant, dict):
+                raise ConfigError(path, "plant", "a table", plant)
+            params = plant.setdefault("params", {})
+            if not isinstance(params, dict):
+                raise ConfigError(path, "plant.params", "a table", params)
+            params[param] = value
+            keys[f"plant.params.{param}"] = key
+        elif head in labels:
+            if param in ("name", "label"):
+                raise ConfigError(path, f"{where}.{key}", "a controller parameter, not its "
+                                  f"{param}", key, show_got=False)
+            out["controller"][labels[head]][param] = value
+            keys[f"controller[{labels[head]}].{param}"] = key
+        else:
+            raise ConfigError(path, f"{where}.{key}", "a key starting with `plant.` or a "
+                              f"controller label ({', '.join(map(str, labels))})", head)
+    return out, keys
+
+
+def run_key(resolved: dict, controller_label: str, bounds_label: str) -> str:
+    """Return the stable key of one run of a resolved config (see the module docstring)."""
+    ctrl = next(c for c in resolved["controllers"] if c["label"] == controller_label)
+    level = next(b for b in resolved["levels"] if b["label"] == bounds_label)
+    what = {k: resolved[k] for k in ("dt", "t_final", "max_step", "clip_step", "fl_hold",
+                                     "plant", "reference", "settling_band", "rise_limits")}
+    what.update(controller=ctrl, level=level)
+    text = json.dumps(what, sort_keys=True, default=str, allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:KEY_LENGTH]
+
+
+def point_label(point: dict) -> str:
+    """Return ``k=v`` pairs of a point, for tables and messages."""
+    return ", ".join(f"{k}={v}" for k, v in point.items())

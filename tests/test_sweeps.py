@@ -1,0 +1,265 @@
+"""Sweeps that survive: grid points and run keys, parallel and distributed runs that equal
+serial ones, kill-and-resume, divergence and QP failures as data, a guarded output folder."""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from bench import config as cfg_mod
+from bench import qp as qp_mod
+from bench.cli import app
+from bench.experiments import plan_runs, run_sweep
+from bench.results import METRIC_COLUMNS
+from tests.conftest import ROOT
+
+runner = CliRunner()
+#: The only columns allowed to differ between two runs of the same config.
+COMPUTE = ["compute_time_s", "compute_per_step_us"]
+
+
+def sweep_config(tmp_path: Path, out: str = "o", t_final: float = 1.0, extra: str = "",
+                 grid: str = '{ "mpc_fl.p" = [0.3, 0.5], "mpc_fl.N" = [3, 4], '
+                             '"plant.K" = [50.0, 100.0] }') -> Path:
+    path = tmp_path / f"{out}.toml"
+    path.write_text(f"""
+[experiment]
+name = "sw"
+dt = 0.01
+t_final = {t_final}
+output = "{(tmp_path / out).as_posix()}"
+timeseries = false
+plots = false
+{extra}
+[plant]
+name = "flexjoint"
+[reference]
+y = 0.6
+[[controller]]
+name = "mpc_fl"
+[[controller]]
+name = "lqt_fl"
+[constraints]
+levels = ["none", 1.0]
+[sweep]
+grid = {grid}
+""")
+    return path
+
+
+def without_compute(path: Path) -> bytes:
+    """Return ``metrics.csv`` without its compute-time columns, as bytes."""
+    df = pd.read_csv(path, dtype=str, keep_default_na=False)
+    assert set(COMPUTE) <= set(df.columns)
+    buf = io.StringIO()
+    df.drop(columns=COMPUTE).to_csv(buf, index=False)
+    return buf.getvalue().encode()
+
+
+def test_grid_is_the_product_and_keys_are_stable(tmp_path):
+    cfg = cfg_mod.load(sweep_config(tmp_path))
+    runs = plan_runs(cfg)
+    # mpc_fl: 2 p x 2 N x 2 K x 2 levels; lqt_fl does not depend on p, N: 2 K x 2 levels
+    assert len(runs) == 16 + 4
+    keys = [s.key for _, s in runs]
+    assert len(set(keys)) == len(keys)
+    # the same settings give the same key, whatever the sweep around them
+    cases = sweep_config(tmp_path, "c", grid='{ "mpc_fl.p" = [0.5] }').read_text().replace(
+        'grid = { "mpc_fl.p" = [0.5] }',
+        'cases = [{ "mpc_fl.p" = 0.5, "mpc_fl.N" = 4, "plant.K" = 100.0 }]')
+    (tmp_path / "c.toml").write_text(cases)
+    other = {(s.controller.label, s.bounds.label): s.key
+             for _, s in plan_runs(cfg_mod.load(tmp_path / "c.toml"))}
+    assert other[("mpc_fl", "±1")] in keys and other[("lqt_fl", "none")] in keys
+    # and a different setting a different key
+    assert other[("mpc_fl", "±1")] != other[("mpc_fl", "none")]
+
+
+@pytest.mark.parametrize("text,key", [
+    ('{ "mpc_fl.p" = [0.3, -0.5] }', "sweep.grid.mpc_fl.p"),
+    ('{ "mpc_fl.NN" = [3] }', "sweep.grid.mpc_fl.NN"),
+    ('{ "mpc_fl.p" = [] }', "sweep.grid.mpc_fl.p"),
+    ('{ "nosuch.p" = [1.0] }', "sweep.grid.nosuch.p"),
+    ('{ "plant.K" = ["stiff"] }', "sweep.grid.plant.K"),
+])
+def test_bad_sweeps_name_the_sweep_key(tmp_path, text, key):
+    path = sweep_config(tmp_path, grid=text)
+    res = runner.invoke(app, ["run", str(path), "-q"])
+    assert res.exit_code == 2
+    line = res.stderr.strip()
+    assert "\n" not in line and line.startswith(f"{path}: {key}")
+    assert not (tmp_path / "o").exists()
+
+
+def test_jobs_2_equals_jobs_1_row_for_row_and_runs_are_deterministic(tmp_path):
+    path = sweep_config(tmp_path)
+    for out, jobs in (("j1", 1), ("j2", 2), ("j1b", 1)):
+        res = runner.invoke(app, ["run", str(path), "-q", "--jobs", str(jobs), "--out",
+                                  str(tmp_path / out)])
+        assert res.exit_code == 0, res.output
+    a, b, c = (without_compute(tmp_path / o / "metrics.csv") for o in ("j1", "j2", "j1b"))
+    assert a == b == c
+    df = pd.read_csv(tmp_path / "j1" / "metrics.csv")
+    assert list(df.columns[:len(METRIC_COLUMNS)]) == list(METRIC_COLUMNS)
+    assert list(df.columns[len(METRIC_COLUMNS):]) == ["mpc_fl.p", "mpc_fl.N", "plant.K"]
+    assert len(df) == 20 and df.run_key.is_unique
+
+
+def test_a_dask_local_cluster_gives_the_serial_results(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    path = sweep_config(tmp_path)
+    assert runner.invoke(app, ["run", str(path), "-q", "--jobs", "1", "--out",
+                               str(tmp_path / "serial")]).exit_code == 0
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  host="127.0.0.1", dashboard_address=None) as cluster:
+        res = runner.invoke(app, ["run", str(path), "-q", "--scheduler",
+                                  cluster.scheduler_address, "--out", str(tmp_path / "dask")])
+    assert res.exit_code == 0, res.output
+    assert without_compute(tmp_path / "dask" / "metrics.csv") == \
+        without_compute(tmp_path / "serial" / "metrics.csv")
+
+
+def test_without_a_scheduler_nothing_of_dask_is_imported(tmp_path):
+    path = sweep_config(tmp_path, grid='{ "mpc_fl.p" = [0.5] }')
+    code = ("import sys; from typer.testing import CliRunner; from bench.cli import app; "
+            f"r = CliRunner().invoke(app, ['run', {str(path)!r}, '-q', '--jobs', '1']); "
+            "assert r.exit_code == 0, r.output; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('dask', 'distributed')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
+def test_an_unreachable_scheduler_is_a_one_line_error(tmp_path):
+    pytest.importorskip("distributed")
+    path = sweep_config(tmp_path, grid='{ "mpc_fl.p" = [0.5] }')
+    res = runner.invoke(app, ["run", str(path), "-q", "--scheduler", "tcp://127.0.0.1:9"])
+    assert res.exit_code == 2
+    assert res.stderr.strip().startswith("--scheduler: expected the address")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+def test_a_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path, sig):
+    # 48 runs of 3 s; the sweep is killed (a real signal to the real process group)
+    # once a few runs are saved, then resumed
+    path = sweep_config(tmp_path, t_final=3.0, grid='{ "mpc_fl.p" = [0.3, 0.4, 0.5, 0.6], '
+        '"mpc_fl.N" = [3, 4, 5], "plant.K" = [50.0, 100.0] }')
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "run", str(path), "-q",
+                             "--jobs", "2"], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    t0 = time.time()
+    while time.time() - t0 < 120:
+        if out.is_dir() and len(list((out / "runs").glob("*.json"))) >= 5:
+            break
+        if proc.poll() is not None:
+            pytest.fail(f"the sweep ended before it could be killed: {proc.stderr.read()}")
+        time.sleep(0.02)
+    os.killpg(proc.pid, sig)
+    rc = proc.wait(timeout=60)
+    saved = len(list((out / "runs").glob("*.json")))
+    assert 5 <= saved < 48
+    assert not (out / "metrics.csv").exists()
+    if sig == signal.SIGINT:
+        assert rc == 130
+        assert b"--resume" in proc.stderr.read()
+    # no file is torn: every saved run reads back whole
+    for p in (out / "runs").glob("*.json"):
+        assert p.read_text().endswith("}")
+    res = runner.invoke(app, ["run", str(path), "-q", "--jobs", "2", "--resume"])
+    assert res.exit_code == 0, res.output
+    assert f"{saved} resumed" in res.output
+    assert not list(out.rglob("*.tmp"))
+    whole = runner.invoke(app, ["run", str(path), "-q", "--jobs", "2", "--out",
+                                str(tmp_path / "whole")])
+    assert whole.exit_code == 0
+    assert without_compute(out / "metrics.csv") == \
+        without_compute(tmp_path / "whole" / "metrics.csv")
+
+
+def test_another_configs_folder_is_not_overwritten(tmp_path):
+    a = sweep_config(tmp_path, grid='{ "mpc_fl.p" = [0.5] }')
+    assert runner.invoke(app, ["run", str(a), "-q", "--jobs", "1"]).exit_code == 0
+    assert runner.invoke(app, ["run", str(a), "-q", "--jobs", "1"]).exit_code == 0  # same
+    before = (tmp_path / "o" / "metrics.csv").read_bytes()
+    b = tmp_path / "b.toml"
+    b.write_text(a.read_text().replace("[0.5]", "[0.7]"))
+    res = runner.invoke(app, ["run", str(b), "-q", "--jobs", "1"])
+    assert res.exit_code == 2
+    assert res.stderr.strip().startswith(f"{b}: experiment.output: expected a folder without")
+    assert (tmp_path / "o" / "metrics.csv").read_bytes() == before
+    assert runner.invoke(app, ["run", str(b), "-q", "--jobs", "1",
+                               "--overwrite"]).exit_code == 0
+    assert (tmp_path / "o" / "metrics.csv").read_bytes() != before
+
+
+def test_an_unstable_setting_is_recorded_as_diverged_and_the_sweep_goes_on(tmp_path):
+    # with u held between samples MPC-FL destabilises the joint at dt = 0.01 and the link
+    # spins (README, FL hold study); the envelope |x_i| <= 5 ends that run
+    path = sweep_config(tmp_path, t_final=100.0, grid='{ "mpc_fl.p" = [0.5] }',
+                        extra='fl_hold = "u"\nstate_limit = 5.0')
+    cfg = cfg_mod.load(path)
+    results, _ = run_sweep(cfg, jobs=1)
+    df = pd.read_csv(tmp_path / "o" / "metrics.csv")
+    assert len(df) == 4  # every run of the sweep has its row
+    div = df[df.status == "diverged"]
+    assert "mpc_fl" in set(div.controller)
+    assert np.all((div.diverged_at_s > 0) & (div.diverged_at_s < 100.0))
+    assert df[df.status != "diverged"].diverged_at_s.isna().all()
+    r = next(r for r in results if r.status == "diverged")
+    tr = r.trajectory
+    assert np.abs(tr.x[-1]).max() >= 5.0 > np.abs(tr.x[:-1]).max()
+    row = df[df.run_key == r.spec.key].iloc[0]
+    assert tr.t[-1] == pytest.approx(row.diverged_at_s)
+
+
+class _Flaky:
+    """A QP back end that fails at every third solve (raises, or returns NaN)."""
+
+    def __init__(self, P, G, R=None, **options):
+        self.inner = qp_mod.setup("hildreth", P, G, R)
+        self.n = 0
+
+    def set_rows(self, G):
+        self.inner.set_rows(G)
+
+    def solve(self, q, h, x_unc=None):
+        self.n += 1
+        if self.n % 3 == 1:
+            raise RuntimeError("the solver gave up")
+        res = self.inner.solve(q, h, x_unc=x_unc)
+        if self.n % 3 == 2:
+            res.x[:] = np.nan
+        return res
+
+
+def test_a_failing_qp_back_end_is_counted_and_the_previous_input_kept(tmp_path, monkeypatch):
+    monkeypatch.setitem(qp_mod.QP_BACKENDS, "flaky", _Flaky)
+    path = tmp_path / "f.toml"
+    path.write_text(sweep_config(tmp_path, t_final=2.0, grid='{ "mpc_fl.p" = [0.5] }')
+                    .read_text().replace('[[controller]]\nname = "mpc_fl"',
+                                         '[[controller]]\nname = "mpc_fl"\nqp = "flaky"'))
+    cfg = cfg_mod.load(path)
+    results, _ = run_sweep(cfg, jobs=1)
+    df = pd.read_csv(tmp_path / "o" / "metrics.csv")
+    row = df[(df.controller == "mpc_fl") & (df.constraint == "±1")].iloc[0]
+    assert row.qp_failures == sum(1 for n in range(1, 201) if n % 3)  # 2 of 3 of 200 solves
+    assert row.status.startswith("ok")
+    tr = next(r.trajectory for r in results
+              if r.spec.controller.label == "mpc_fl" and r.spec.bounds.label == "±1")
+    assert tr.qp_failed.sum() == row.qp_failures
+    k = np.nonzero(tr.qp_failed)[0]
+    k = k[k > 0]
+    np.testing.assert_array_equal(tr.v[k], tr.v[k - 1])  # the previous v, kept
