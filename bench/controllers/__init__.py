@@ -3,6 +3,7 @@
 from bench.controllers.base import Controller, InputBounds, StepResult, saturate
 from bench.controllers.lqt_fl import LqtFl, LqtFlParams
 from bench.controllers.mpc_fl import MpcFl, MpcFlParams
+from bench.controllers.mpc_jl import MpcJl, MpcJlParams
 from bench.controllers.mpc_tsf import MpcTsf, MpcTsfParams
 from bench.controllers.sdre import Sdre, SdreParams
 
@@ -11,6 +12,7 @@ CONTROLLERS: dict[str, type] = {
     "lqt_fl": LqtFl,
     "mpc_tsf": MpcTsf,
     "sdre": Sdre,
+    "mpc_jl": MpcJl,  # beyond the paper
 }
 
 #: Parameter dataclass of each controller, for config validation.
@@ -19,8 +21,9 @@ CONTROLLER_PARAMS: dict[str, type] = {
     "lqt_fl": LqtFlParams,
     "mpc_tsf": MpcTsfParams,
     "sdre": SdreParams,
+    "mpc_jl": MpcJlParams,
 }
 
 __all__ = ["CONTROLLERS", "CONTROLLER_PARAMS", "Controller", "InputBounds", "LqtFl",
-           "LqtFlParams", "MpcFl", "MpcFlParams", "MpcTsf", "MpcTsfParams", "Sdre", "SdreParams",
-           "StepResult", "saturate"]
+           "LqtFlParams", "MpcFl", "MpcFlParams", "MpcJl", "MpcJlParams", "MpcTsf",
+           "MpcTsfParams", "Sdre", "SdreParams", "StepResult", "saturate"]

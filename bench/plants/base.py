@@ -70,3 +70,28 @@ class FeedbackLinearizable(Plant, Protocol):
 
     def fl_input(self, x: Vector, v: Vector) -> tuple[float, ...]:
         """Return ``u = alpha(x) + beta(x) v`` (Eq. 6), as fast scalar code."""
+
+
+def jacobians(plant: Plant, x: Vector, u: Vector, rel_step: float = 1e-6
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return ``(A, B, C)``, the Jacobians of ``f`` and ``h`` at ``(x, u)``.
+
+    Central differences with step ``rel_step * max(1, |x_i|)`` (and likewise for
+    ``u``): exact for the linear parts, and for the smooth ``f`` of these plants
+    accurate to about ``rel_step^2 |f'''|``, near 1e-10.
+    """
+    x, u = np.asarray(x, float), np.asarray(u, float)
+
+    def d(fun, at, i):
+        h = rel_step * max(1.0, abs(at[i]))
+        up, dn = at.copy(), at.copy()
+        up[i] += h
+        dn[i] -= h
+        return (np.asarray(fun(up), float) - np.asarray(fun(dn), float)) / (2 * h)
+
+    A = np.column_stack([d(lambda xx: plant.dynamics(0.0, xx, u), x, i)
+                         for i in range(len(x))])
+    B = np.column_stack([d(lambda uu: plant.dynamics(0.0, x, uu), u, i)
+                         for i in range(len(u))])
+    C = np.column_stack([d(plant.output, x, i) for i in range(len(x))])
+    return A, B, C

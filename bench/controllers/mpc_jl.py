@@ -1,0 +1,92 @@
+"""MPC-JL: the Laguerre MPC on the plant's Jacobian linearization (Section 2.1).
+
+The paper reviews this classical design in Section 2.1 but never runs it. The
+plant is linearized once about the equilibrium ``(x_e, u_e)`` that holds the
+reference at rest (``plant.equilibrium``), by central differences
+(:func:`bench.plants.base.jacobians`): ``dx' = A dx + B du``, ``y = C x``. The
+same continuous-time Laguerre MPC as MPC-FL and MPC-TSF
+(:class:`~bench.controllers.laguerre_mpc.LaguerreMPC`) is built on ``(A, B, C)``
+with ``chi = [x'; e]``, ``x' = A (x - x_e) + B (u(t_i - dt) - u_e)`` the model's
+rate and ``e = y - r``, and the input rate ``u'`` expanded in Laguerre functions.
+As for MPC-TSF the bounds apply to ``u`` itself, ``u(t_i) = u(t_i - dt) + dt
+L(0)^T eta``, so the QP keeps ``u`` within them and the shared saturation is a
+no-op. The linearization (and the MPC's matrices, by the accurate square-root
+method) is built at the first sample and again only if the reference changes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bench.controllers.base import InputBounds, StepResult, saturate
+from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
+from bench.plants.base import jacobians
+
+
+@dataclass(frozen=True)
+class MpcJlParams:
+    """MPC-JL settings; defaults are those of MPC-TSF for the joint (Eq. 45).
+
+    Attributes
+    ----------
+    p, N, Tp, Q, R : as for MPC-TSF; ``Q`` weighs ``chi = [x'; e]`` and ``R`` weighs ``u'``
+    """
+
+    p: float | list[float] = 0.5
+    N: int | list[int] = 5
+    Tp: float = 100.0
+    Q: float | list[float] | list[list[float]] = 1.0
+    R: float | list[float] | list[list[float]] = 1.0
+
+    def __post_init__(self):
+        check_settings(self)
+
+
+@dataclass
+class MpcJl:
+    """MPC on the Jacobian linearization at the reference's equilibrium (not in the paper)."""
+
+    params: MpcJlParams = field(default_factory=MpcJlParams)
+    qp: str = "hildreth"
+    qp_options: dict = field(default_factory=dict)
+    name = "mpc_jl"
+
+    def reset(self, plant, dt: float, bounds: InputBounds) -> None:
+        """Prepare the Laguerre MPC's model-independent parts; the model comes at t_0."""
+        prm = self.params
+        self.plant, self.dt, self.bounds = plant, float(dt), bounds
+        self.mpc = LaguerreMPC.from_settings(prm, plant.n_u, plant.n_x + plant.n_y, dt,
+                                             bounds, self.qp, self.qp_options)
+        self._constrained = self.mpc.n_constraints > 0
+        self._ref = None
+        self.u = np.zeros(plant.n_u)  # u(t_0 - dt): the plant starts at rest
+
+    def linearize(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return the Jacobians ``(A, B, C)`` at the equilibrium holding ``y = r``."""
+        x_e, u_e = self.plant.equilibrium(r)
+        return jacobians(self.plant, x_e, u_e)
+
+    def step(self, t: float, x, r: np.ndarray) -> StepResult:
+        """Return ``u``, the Laguerre MPC's on the linearized model."""
+        key = tuple(r.tolist())
+        if self._ref is None or self._ref[0] != key:
+            x_e, u_e = self.plant.equilibrium(r)
+            A, B, C = jacobians(self.plant, x_e, u_e)
+            self.mpc.set_model(A, B, C)
+            self._ref = (key, np.asarray(x_e, float), np.asarray(u_e, float), A, B)
+        _, x_e, u_e, A, B = self._ref
+        xa = np.asarray(x, float)
+        chi = np.concatenate((A @ (xa - x_e) + B @ (self.u - u_e),
+                              np.asarray(self.plant.output(xa), float) - r))
+        failed = False
+        if self._constrained:
+            udot, res = self.mpc.rate(chi, self.u.tolist(), self.bounds.u_min,
+                                      self.bounds.u_max)
+            it, ok, failed = res.iterations, res.converged, res.status == "failed"
+        else:
+            udot, it, ok = self.mpc.rate_unconstrained(chi), 0, True
+        u_raw = self.u + self.dt * udot
+        self.u = saturate(u_raw, self.bounds)
+        return StepResult(self.u.copy(), None, it, ok, u_raw=u_raw, qp_failed=failed)
