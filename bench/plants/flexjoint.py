@@ -105,6 +105,14 @@ class FlexJoint:
         return (w1, -self._mgl_i * math.sin(q1) - self._k_i * s,
                 w2, self._k_j * s + u[0] / self.params.J)
 
+    def symbolic_dynamics(self, x, u):
+        """Return ``x'`` of Eq. (42) as a CasADi expression of CasADi ``x`` and ``u`` (NMPC)."""
+        import casadi as ca
+
+        s = x[0] - x[2]
+        return ca.vertcat(x[1], -self._mgl_i * ca.sin(x[0]) - self._k_i * s,
+                          x[3], self._k_j * s + u[0] / self.params.J)
+
     def output(self, x: Vector) -> tuple[float, ...]:
         """Return ``y = q1``."""
         return (x[0],)

@@ -115,6 +115,21 @@ class TwoLink:
         det = m11 * m22 - m12 * m12
         return (x[2], x[3], (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det)
 
+    def symbolic_dynamics(self, x, u):
+        """Return ``x'`` (Eq. 47) as a CasADi expression of CasADi ``x`` and ``u`` (NMPC)."""
+        import casadi as ca
+
+        c, h = ca.cos(x[1]), self._b * ca.sin(x[1])
+        m11, m12, m22 = self._a + 2.0 * self._b * c, self._d + self._b * c, self._d
+        w1, w2 = x[2], x[3]
+        if self._textbook:
+            c1, c2 = -h * (2.0 * w1 * w2 + w2 * w2), h * w1 * w1
+        else:
+            c1, c2 = -h * (2.0 * w1 * w2 + w1 * w1), -h * w1 * w2
+        r1, r2 = u[0] - c1, u[1] - c2
+        det = m11 * m22 - m12 * m12
+        return ca.vertcat(w1, w2, (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det)
+
     def output(self, x: Vector) -> tuple[float, ...]:
         """Return ``y = theta``."""
         return (x[0], x[1])

@@ -1,0 +1,213 @@
+"""NMPC: nonlinear MPC on the full model with the exact input bounds (CasADi; not in the paper).
+
+The paper says its formulation avoids the "massive computations" of nonlinear MPC but
+never runs one; this is the one to price that claim against. At every sample it solves
+
+    min   sum_k h (chi_k' Q chi_k + u'_k' R u'_k)  +  h chi_K' Q chi_K
+    s.t.  X_0 = x,  X_{k+1} = F(X_k, U_k),  u_min <= U_k <= u_max,   k = 0 .. K-1
+
+by **direct multiple shooting** over ``K = intervals`` intervals of length
+``h = horizon / K``, with ``F`` the classical RK4 method (``rk4_steps`` steps per
+interval) on the plant's nonlinear ``x' = f(x, u)`` (its ``symbolic_dynamics``), and
+applies ``U_0``. The weights are the paper's, on the same quantities as MPC-TSF's and
+MPC-JL's Laguerre MPC (Eq. 45): ``Q`` on ``chi = [x'; e]`` with ``x'_k = f(X_k, U_k)``
+and ``e_k = y(X_k) - r``, and ``R`` on the input rate ``u'_k = (U_k - U_(k-1)) / h``
+(``U_(-1)`` the input applied at the previous sample); the sum is the rectangle rule
+for the Laguerre MPC's ``int_0^Tp (chi' Q chi + u'' R u') dt``, over a shorter horizon.
+
+Solvers: IPOPT (``solver = "ipopt"``, the default) or CasADi's SQP method with its
+``qrqp`` active-set QP solver (``"sqp-qrqp"``) or OSQP (``"sqp-osqp"``). Between samples
+the previous solution, shifted by one interval, is the initial guess (and, for IPOPT,
+its multipliers). **When the solver fails** (it raises, or reports no success), the
+controller applies the next input of the previous plan (or holds its input if it has
+none); the sample is counted in ``qp_failures`` and the run goes on.
+
+CasADi is the ``nmpc`` extra (``pip install "bench[nmpc]"``); it is imported only when
+an NMPC controller is built.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bench.controllers.base import (
+    InputBounds,
+    StepResult,
+    check_weight,
+    saturate,
+    weight_matrix,
+)
+
+SOLVERS = ("ipopt", "sqp-qrqp", "sqp-osqp")
+
+
+@dataclass(frozen=True)
+class NmpcParams:
+    """NMPC settings.
+
+    Attributes
+    ----------
+    horizon : prediction horizon [s]
+    intervals : number of shooting intervals ``K``
+    rk4_steps : RK4 steps per interval in the prediction
+    Q : weight on ``chi = [x'; e]``, ``n_x + n_y`` entries (scalar, diagonal or matrix)
+    R : weight on the input rate ``u'``
+    solver : ``"ipopt"``, ``"sqp-qrqp"`` or ``"sqp-osqp"``
+    max_iter : iteration cap of the NLP solver per sample
+    tol : the NLP solver's tolerance
+    """
+
+    horizon: float = 2.0
+    intervals: int = 40
+    rk4_steps: int = 1
+    Q: float | list[float] | list[list[float]] = 1.0
+    R: float | list[float] | list[list[float]] = 1.0
+    solver: str = "ipopt"
+    max_iter: int = 100
+    tol: float = 1e-8
+
+    def __post_init__(self):
+        if not (isinstance(self.horizon, (int, float)) and self.horizon > 0):
+            raise ValueError("horizon", "a positive horizon [s]", self.horizon)
+        if not (isinstance(self.intervals, int) and 1 <= self.intervals <= 1000):
+            raise ValueError("intervals", "a number of intervals from 1 to 1000", self.intervals)
+        if not (isinstance(self.rk4_steps, int) and 1 <= self.rk4_steps <= 100):
+            raise ValueError("rk4_steps", "a number of RK4 steps from 1 to 100", self.rk4_steps)
+        if self.solver not in SOLVERS:
+            raise ValueError("solver", " or ".join(repr(s) for s in SOLVERS), self.solver)
+        if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
+            raise ValueError("max_iter", "a positive iteration cap", self.max_iter)
+        if not (isinstance(self.tol, (int, float)) and self.tol > 0):
+            raise ValueError("tol", "a positive tolerance", self.tol)
+        check_weight(self.Q, "Q")
+        check_weight(self.R, "R", positive=True)
+
+
+def _casadi():
+    try:
+        import casadi
+    except ImportError:
+        raise TypeError("nmpc needs CasADi: pip install \"bench[nmpc]\"") from None
+    return casadi
+
+
+@dataclass
+class Nmpc:
+    """Nonlinear MPC by direct multiple shooting (see the module docstring)."""
+
+    params: NmpcParams = field(default_factory=NmpcParams)
+    qp: str = "hildreth"  # unused: the NLP solver is params.solver
+    qp_options: dict = field(default_factory=dict)
+    name = "nmpc"
+
+    def reset(self, plant, dt: float, bounds: InputBounds) -> None:
+        """Build the NLP and its solver for this plant, interval and bounds."""
+        if not hasattr(plant, "symbolic_dynamics"):
+            raise TypeError(f"plant {plant.name!r} has no symbolic_dynamics for nmpc")
+        ca = _casadi()
+        prm = self.params
+        self.plant, self.dt, self.bounds = plant, float(dt), bounds
+        nx, nu, ny, K = plant.n_x, plant.n_u, plant.n_y, prm.intervals
+        h = prm.horizon / K
+        Q = weight_matrix(prm.Q, nx + ny, "Q")
+        R = weight_matrix(prm.R, nu, "R")
+        xs, us = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        f = ca.Function("f", [xs, us], [plant.symbolic_dynamics(xs, us)])
+        hy = ca.Function("h", [xs], [ca.vertcat(*plant.output(xs))])
+        hs, x = h / prm.rk4_steps, xs
+        for _ in range(prm.rk4_steps):
+            k1 = f(x, us)
+            k2 = f(x + hs / 2 * k1, us)
+            k3 = f(x + hs / 2 * k2, us)
+            k4 = f(x + hs * k3, us)
+            x = x + hs / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        F = ca.Function("F", [xs, us], [x])
+        X = ca.MX.sym("X", nx, K + 1)
+        U = ca.MX.sym("U", nu, K)
+        P = ca.MX.sym("P", nx + nu + ny)  # x(t_i), u(t_i - dt), r
+        x0, u_prev, r = P[:nx], P[nx:nx + nu], P[nx + nu:]
+        Qm, Rm = ca.DM(Q), ca.DM(R)
+        cost, g = 0, [X[:, 0] - x0]
+        for k in range(K):
+            chi = ca.vertcat(f(X[:, k], U[:, k]), hy(X[:, k]) - r)
+            du = (U[:, k] - (u_prev if k == 0 else U[:, k - 1])) / h
+            cost += h * (ca.bilin(Qm, chi, chi) + ca.bilin(Rm, du, du))
+            g.append(X[:, k + 1] - F(X[:, k], U[:, k]))
+        chi = ca.vertcat(f(X[:, K], U[:, K - 1]), hy(X[:, K]) - r)
+        cost += h * ca.bilin(Qm, chi, chi)
+        w = ca.vertcat(ca.vec(X), ca.vec(U))
+        nlp = {"x": w, "p": P, "f": cost, "g": ca.vertcat(*g)}
+        if prm.solver == "ipopt":
+            opts = {"print_time": False, "expand": True, "ipopt": {
+                "print_level": 0, "sb": "yes", "max_iter": prm.max_iter, "tol": prm.tol,
+                "warm_start_init_point": "yes"}}
+            self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+        else:
+            qpsol = prm.solver.split("-", 1)[1]
+            qp_opts = {"print_iter": False, "print_header": False, "print_info": False,
+                       "error_on_fail": False} if qpsol == "qrqp" else \
+                {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9,
+                          "max_iter": 10000}, "error_on_fail": False}
+            opts = {"qpsol": qpsol, "qpsol_options": qp_opts, "print_time": False,
+                    "expand": True,
+                    "print_header": False, "print_iteration": False, "print_status": False,
+                    "max_iter": prm.max_iter, "tol_pr": prm.tol, "tol_du": prm.tol,
+                    "error_on_fail": False}
+            self.solver = ca.nlpsol("nmpc", "sqpmethod", nlp, opts)
+        lo = [b if math.isfinite(b) else -math.inf for b in bounds.u_min]
+        hi = [b if math.isfinite(b) else math.inf for b in bounds.u_max]
+        self._lbx = np.concatenate([np.full(nx * (K + 1), -np.inf), np.tile(lo, K)])
+        self._ubx = np.concatenate([np.full(nx * (K + 1), np.inf), np.tile(hi, K)])
+        self._ng = nx * (K + 1)
+        self._nx, self._nu, self._K = nx, nu, K
+        self.u = np.zeros(nu)  # u(t_0 - dt): the plant starts at rest
+        self._w = self._lam_x = self._lam_g = None
+        self.failures = 0
+
+    def _initial_guess(self, x: np.ndarray) -> np.ndarray:
+        nx, nu, K = self._nx, self._nu, self._K
+        if self._w is None:
+            return np.concatenate([np.tile(x, K + 1), np.tile(self.u, K)])
+        Xp = self._w[:nx * (K + 1)].reshape(K + 1, nx)
+        Up = self._w[nx * (K + 1):].reshape(K, nu)
+        X = np.vstack([x, Xp[2:], Xp[-1:]])  # shifted by one interval, x(t_i) first
+        Uw = np.vstack([Up[1:], Up[-1:]])
+        return np.concatenate([X.ravel(), Uw.ravel()])
+
+    def step(self, t: float, x, r: np.ndarray) -> StepResult:
+        """Solve the NLP from ``x`` and return its first input."""
+        xa = np.asarray(x, float)
+        p = np.concatenate([xa, self.u, np.asarray(r, float)])
+        args = {"x0": self._initial_guess(xa), "p": p, "lbx": self._lbx, "ubx": self._ubx,
+                "lbg": np.zeros(self._ng), "ubg": np.zeros(self._ng)}
+        if self._lam_x is not None and self.params.solver == "ipopt":
+            args.update(lam_x0=self._lam_x, lam_g0=self._lam_g)
+        ok, iters = False, 0
+        try:
+            sol = self.solver(**args)
+            stats = self.solver.stats()
+            ok = bool(stats.get("success", False))
+            iters = int(stats.get("iter_count", 0))
+            w = np.asarray(sol["x"], float).ravel()
+            ok = ok and bool(np.all(np.isfinite(w)))
+        except RuntimeError:
+            ok = False
+        nx, nu, K = self._nx, self._nu, self._K
+        if ok:
+            self._w = w
+            self._lam_x = np.asarray(sol["lam_x"], float).ravel()
+            self._lam_g = np.asarray(sol["lam_g"], float).ravel()
+            u_raw = w[nx * (K + 1):nx * (K + 1) + nu]
+        else:  # the next input of the previous plan, or the input held
+            self.failures += 1
+            if self._w is not None:
+                u_raw = self._w[nx * (K + 1) + nu:nx * (K + 1) + 2 * nu]
+                self._w = self._initial_guess(xa)  # shift the old plan on
+            else:
+                u_raw = self.u.copy()
+        self.u = saturate(u_raw, self.bounds)
+        return StepResult(self.u.copy(), None, iters, ok, u_raw=np.array(u_raw),
+                          qp_failed=not ok)

@@ -1,0 +1,90 @@
+"""NMPC (CasADi): LQR near the equilibrium, exact bounds, failures as data."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("casadi")
+
+import control  # noqa: E402
+
+from bench import config as cfg_mod  # noqa: E402
+from bench.controllers import InputBounds, Nmpc, NmpcParams  # noqa: E402
+from bench.experiments import run_sweep  # noqa: E402
+from bench.plants import FlexJoint, TwoLink  # noqa: E402
+from bench.plants.base import jacobians  # noqa: E402
+from bench.simulate import simulate  # noqa: E402
+
+
+def _first_rate(plant, x_e, u_e, r, horizon, intervals, Q):
+    c = Nmpc(NmpcParams(horizon=horizon, intervals=intervals, Q=Q, R=1.0, tol=1e-10))
+    h = horizon / intervals
+    c.reset(plant, h, InputBounds.none(plant.n_u))
+    c.u = np.asarray(u_e, float).copy()
+    res = c.step(0.0, x_e, r)
+    assert res.qp_converged
+    return (res.u - u_e) / h
+
+
+def test_nmpc_with_a_long_horizon_tends_to_lqr_on_the_jacobian():
+    # a 0.01 rad step from the joint's equilibrium: the NMPC's first input rate against
+    # u' = -K chi of the LQR of the same cost on the Jacobian's augmented model; the
+    # rectangle rule makes the difference first order in the interval h
+    p = FlexJoint()
+    x_e, u_e = p.equilibrium([0.6])
+    A, B, C = jacobians(p, x_e, u_e)
+    Ag = np.block([[A, np.zeros((4, 1))], [C, np.zeros((1, 1))]])
+    Bg = np.vstack([B, np.zeros((1, 1))])
+    K, _, _ = control.lqr(Ag, Bg, np.eye(5), np.eye(1))
+    r = np.array([0.61])
+    chi0 = np.concatenate([np.zeros(4), np.asarray(p.output(x_e)) - r])
+    lqr = -K @ chi0
+    coarse = _first_rate(p, x_e, u_e, r, 20.0, 400, 1.0)
+    fine = _first_rate(p, x_e, u_e, r, 20.0, 800, 1.0)
+    e_coarse, e_fine = (np.abs(v - lqr).max() / np.abs(lqr).max() for v in (coarse, fine))
+    assert e_fine < 0.05
+    assert 1.5 < e_coarse / e_fine < 3.0  # first order: halving h halves the difference
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "sqp-qrqp"])
+def test_nmpc_stays_within_the_arms_bounds_and_tracks(solver):
+    b = InputBounds((-0.3, -0.1), (0.3, 0.1))  # configs/twolink_binding.toml's tighter level
+    tr = simulate(TwoLink(), Nmpc(NmpcParams(Q=150.0, R=1.0, solver=solver)), b, [0.5, 0.5],
+                  0.01, 4.0, 0.01, "v")
+    assert tr.status == "ok" and not tr.qp_failed.any()
+    assert np.all(tr.u_raw <= np.array(b.u_max) + 1e-8)
+    assert np.all(tr.u_raw >= np.array(b.u_min) - 1e-8)
+    assert np.isclose(np.abs(tr.u).max(axis=0), [0.3, 0.1], atol=1e-6).any()  # a bound binds
+    assert np.abs(tr.y[-1] - 0.5).max() < 0.25
+
+
+def test_an_nmpc_solver_failure_is_recorded_and_the_sweep_goes_on(tmp_path):
+    # one IPOPT iteration per sample cannot converge: every sample is a failure, handled
+    # by the fallback (the previous plan's next input), and the other runs go on
+    path = tmp_path / "c.toml"
+    path.write_text(f"""
+[experiment]
+name = "nmpc_fail"
+dt = 0.01
+t_final = 0.3
+output = "{(tmp_path / 'o').as_posix()}"
+timeseries = false
+plots = false
+[plant]
+name = "flexjoint"
+[reference]
+y = 0.6
+[[controller]]
+name = "nmpc"
+label = "capped"
+max_iter = 1
+[[controller]]
+name = "nmpc"
+intervals = 10
+[constraints]
+levels = [4.5]
+""")
+    results, _ = run_sweep(cfg_mod.load(path), jobs=1)
+    by = {r.spec.controller.label: r for r in results}
+    assert by["capped"].status == "ok" and by["capped"].rows[0]["qp_failures"] == 30
+    assert by["nmpc"].rows[0]["qp_failures"] == 0
+    assert np.all(np.abs(by["capped"].trajectory.u) <= 4.5)
