@@ -77,22 +77,27 @@ def run(config: ConfigArg,
 
     try:
         cfg = cfg_mod.load(config, qp_override=qp)
-        experiments.check(cfg)
-        if out_dir is not None and out_dir.exists() and not out_dir.is_dir():
-            raise cfg_mod.ConfigError(config, "", f"--out to be a folder, not the file "
-                                      f"{out_dir}", show_got=False)
+        if out_dir is not None:
+            for p in (out_dir, *out_dir.parents):
+                if p.exists() and not p.is_dir():
+                    raise cfg_mod.ConfigError(config, "", f"--out to be a folder, not in "
+                                              f"the file {p}", show_got=False)
+        experiments.check(cfg, out_dir)
     except BenchError as exc:
         _fail(exc)
-    n_runs = len(cfg.points or [None]) * len(experiments.plan(cfg))
+    pairs = experiments.plan_runs(cfg)
+    n_runs, where = len(pairs), Path(out_dir or cfg.output)
     t0 = time.perf_counter()
-    saved = [0]
+
+    def saved() -> int:
+        return sum((where / experiments.RUNS_DIR / f"{s.key}.json").exists() for _, s in pairs)
     try:
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), console=err, disable=quiet, transient=True) as bar:
-            task = bar.add_task(f"{cfg.name}", total=n_runs)
+            task = bar.add_task(f"{cfg.name}", total=n_runs,
+                                completed=saved() if resume else 0)
 
             def tick(spec, res):
-                saved[0] += 1
                 bar.update(task, advance=1, description=f"{cfg.name}: "
                            f"{spec.controller.label} {spec.bounds.label}")
 
@@ -102,10 +107,13 @@ def run(config: ConfigArg,
     except BenchError as exc:
         _fail(exc)
     except KeyboardInterrupt:
-        print(f"interrupted: {saved[0]} of {n_runs} runs saved under "
-              f"{out_dir or cfg.output}; `bench run {config} --resume` does the rest",
-              file=sys.stderr)
+        print(f"interrupted: {saved()} of {n_runs} runs saved under {where}; "
+              f"`bench run {config} --resume` does the rest", file=sys.stderr)
         raise typer.Exit(code=130) from None
+    except OSError as exc:
+        print(f"{config}: experiment.output: could not write under {where} ({exc})",
+              file=sys.stderr)
+        raise typer.Exit(code=2) from None
     wall = time.perf_counter() - t0
     reused = sum(r.resumed for r in results)
     title = f"{cfg.name} ({len(results)} runs" + (f", {reused} resumed" if reused else "") + \

@@ -156,6 +156,8 @@ class ExperimentConfig:
     #: The sweep points (see :mod:`bench.sweep`): ``(point, config)`` pairs, each point a
     #: tuple of ``(key, value)``; empty without a ``[sweep]`` section.
     points: tuple = ()
+    #: Per point, where it is in the file and which resolved keys it set (for messages).
+    point_keys: tuple = ()
 
     def __post_init__(self):
         if self.clip_step is None:
@@ -237,13 +239,14 @@ def _resolve_sweep(data: dict, path: Path) -> ExperimentConfig:
         try:
             c = resolve(d, path)
         except ConfigError as exc:
-            if exc.key in keys:  # the value came from the sweep: name the sweep key
-                raise ConfigError(path, f"{where}.{keys[exc.key]}", exc.expected,
-                                  exc.got, show_got=exc.show_got,
-                                  unknown=exc.unknown) from None
+            skey = sw.sweep_key_of(exc.key, keys)
+            if skey is not None:  # the value came from the sweep: name the sweep key
+                raise ConfigError(path, f"{where}.{skey}", exc.expected, exc.got,
+                                  show_got=exc.show_got, unknown=exc.unknown) from None
             raise
-        resolved.append((tuple(pt.items()), c))
-    return replace(base, points=tuple(resolved), raw=data)
+        resolved.append((tuple(pt.items()), c, where, keys))
+    return replace(base, points=tuple((pt, c) for pt, c, _, _ in resolved), raw=data,
+                   point_keys=tuple((where, keys) for _, _, where, keys in resolved))
 
 
 def resolve(data: dict, path: Path) -> ExperimentConfig:

@@ -39,9 +39,9 @@ class RunSpec:
 
     @property
     def slug(self) -> str:
-        """File-name stem of this run (with the run key at a sweep point)."""
+        """File-name stem of this run, with its run key when it has one."""
         stem = f"{self.controller.label}__{self.bounds.slug}"
-        return f"{stem}__{self.key}" if self.point else stem
+        return f"{stem}__{self.key}" if self.key else stem
 
 
 @dataclass
@@ -93,35 +93,57 @@ def plan_runs(cfg: ExperimentConfig) -> list[tuple[ExperimentConfig, RunSpec]]:
     return out
 
 
-def check(cfg: ExperimentConfig) -> None:
+def check(cfg: ExperimentConfig, out: Path | None = None) -> None:
     """Build every controller on the plant once, so that a bad setting fails before any run.
+
+    With a sweep, every point's controllers are built too (each distinct one once), and a
+    failure names the sweep key that set the value.
 
     Raises
     ------
     ConfigError
-        Naming the controller entry whose settings the plant rejects.
+        Naming the controller entry (or sweep key) whose settings the plant rejects, or an
+        output path that is an existing file.
     """
-    out = Path(cfg.output)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(cfg.source, "experiment.output", "a folder (or a path to create one "
-                          "at), not an existing file", str(out))
+    out = Path(out or cfg.output)
+    for p in (out, *out.parents):
+        if p.exists() and not p.is_dir():
+            where = "an existing file" if p == out else f"inside the existing file {p}"
+            raise ConfigError(cfg.source, "experiment.output", "a folder (or a path to create "
+                              f"one at), not {where}", str(out))
+        if p.exists():
+            break
+    _check_point(cfg, None, None)
+    seen = set()
+    for (point, c), (where, keys) in zip(cfg.points, cfg.point_keys or
+                                         [(None, None)] * len(cfg.points)):
+        sig = repr((c.plant_params, c.controllers))
+        if sig not in seen:
+            seen.add(sig)
+            _check_point(c, where, keys)
+
+
+def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None) -> None:
+    from bench import sweep
+
     plant = cfg.make_plant()
     for i, cc in enumerate(cfg.controllers):
         for b in {b.label: b for b in cfg.levels}.values():
             try:
                 build_controller(cc).reset(plant, cfg.dt, b)
-            except ValueError as exc:
-                if len(exc.args) == 3:  # (key, expected, got) from a parameter check
-                    key, expected, got = exc.args
-                    raise ConfigError(cfg.source, f"controller[{i}].{key}", expected,
-                                      got) from None
-                raise ConfigError(cfg.source, f"controller[{i}]",
-                                  f"settings that fit plant {cfg.plant!r} ({exc})",
-                                  show_got=False) from None
-            except (TypeError, np.linalg.LinAlgError, MemoryError) as exc:
-                raise ConfigError(cfg.source, f"controller[{i}]",
-                                  f"settings that fit plant {cfg.plant!r} ({exc})",
-                                  show_got=False) from None
+            except (ValueError, TypeError, np.linalg.LinAlgError, MemoryError) as exc:
+                key, expected, got, show = f"controller[{i}]", \
+                    f"settings that fit plant {cfg.plant!r} ({exc})", None, False
+                if isinstance(exc, ValueError) and len(exc.args) == 3:
+                    k, expected, got = exc.args  # (key, expected, got) from a parameter check
+                    key, show = f"controller[{i}].{k}", True
+                if keys:
+                    skey = sweep.sweep_key_of(key, keys) or next(
+                        (v for p, v in keys.items() if p.startswith(f"controller[{i}].")
+                         or p.startswith("plant.")), None)
+                    if skey is not None:
+                        key = f"{where}.{skey}"
+                raise ConfigError(cfg.source, key, expected, got, show_got=show) from None
 
 
 class _Recording:
@@ -416,13 +438,19 @@ def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant) -> None:
         res_io.write_timeseries(out / "timeseries" / f"{res.spec.slug}.csv", res.trajectory,
                                 plant)
     record = {"key": res.spec.key, "run": res.spec.slug, "status": res.status,
-              "wall_s": res.wall_s, "rows": res.rows}
+              "wall_s": res.wall_s, "rows": res.rows,
+              "has_timeseries": bool(cfg.timeseries and res.trajectory is not None)}
     res_io.atomic_write(out / RUNS_DIR / f"{res.spec.key}.json",
                         lambda p: p.write_text(json.dumps(record, default=float)))
 
 
-def _load_run(out: Path, spec: RunSpec) -> RunResult | None:
-    """Return the saved result of a run, or ``None`` if it has none (or a damaged one)."""
+def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec) -> RunResult | None:
+    """Return the saved result of a run, or ``None`` if it has none (or a damaged one).
+
+    What the run key does not cover (the experiment's name, the file names, the sweep
+    columns) is taken from the current config, as a fresh run would write it; a run whose
+    time series the config wants but which has none is not done.
+    """
     import json
 
     path = out / RUNS_DIR / f"{spec.key}.json"
@@ -432,8 +460,28 @@ def _load_run(out: Path, spec: RunSpec) -> RunResult | None:
         return None
     if record.get("key") != spec.key or not isinstance(record.get("rows"), list):
         return None
-    return RunResult(spec, None, record["rows"], record.get("status", "ok"),
+    ts = out / "timeseries" / f"{spec.slug}.csv"
+    if cfg.timeseries and record.get("has_timeseries") and not ts.exists():
+        return None
+    from bench.results import METRIC_COLUMNS
+
+    fresh = _rows(cfg, spec, cfg.make_plant(), None, "ok")
+    rows = []
+    for old, new in zip(record["rows"], fresh):
+        row = {k: v for k, v in old.items()
+               if k in METRIC_COLUMNS and (k not in new or k in _RESULT_KEYS)}
+        row.update({k: v for k, v in new.items() if k not in _RESULT_KEYS})
+        row["timeseries"] = f"timeseries/{spec.slug}.csv" if cfg.timeseries and \
+            record.get("has_timeseries") else ""
+        rows.append(row)
+    return RunResult(spec, None, rows, record.get("status", "ok"),
                      float(record.get("wall_s", 0.0)), resumed=True)
+
+
+#: Row entries that are results of the run (kept from a saved run on resume); the others
+#: (names, labels, sweep values) are rebuilt from the current config.
+_RESULT_KEYS = frozenset({"status", "qp_failures", "qp_max_iter_hits", "diverged_at_s",
+                          "timeseries"})
 
 
 def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
@@ -448,21 +496,32 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
     the runs that already have a saved result are not run again.
     """
     import json
+    import shutil
     import time as _time
 
     from bench import results as res_io
 
     out = Path(out or cfg.output)
     guard_output(cfg, out, resume, overwrite)
-    out.mkdir(parents=True, exist_ok=True)
+    if overwrite and not resume and (out / STAMP).exists():
+        # the old results go: a new run must not pick up any of them
+        for sub in (RUNS_DIR, "timeseries", "qp"):
+            shutil.rmtree(out / sub, ignore_errors=True)
+        for p in out.glob("*.png"):
+            p.unlink()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(cfg.source, "experiment.output", "a folder that can be made",
+                          f"{out} ({exc.strerror})") from None
     _clean_partials(out)
     res_io.atomic_write(out / STAMP, lambda p: p.write_text(json.dumps(
         {"config": config_hash(cfg), "source": str(cfg.source), "name": cfg.name}) + "\n"))
     pairs = plan_runs(cfg)
     done = {}
     if resume:
-        for _, spec in pairs:
-            r = _load_run(out, spec)
+        for c, spec in pairs:
+            r = _load_run(out, c, spec)
             if r is not None:
                 done[spec.key] = r
     todo = [(c, s) for c, s in pairs if s.key not in done]

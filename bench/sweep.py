@@ -41,9 +41,9 @@ SWEEP_KEYS = ("grid", "cases")
 
 def points(sweep: dict | None, path: Path) -> list[dict]:
     """Return the sweep points of a ``[sweep]`` section (``[{}]`` without one)."""
-    if not sweep:
+    if sweep is None:
         return [{}]
-    if not isinstance(sweep, dict):
+    if not isinstance(sweep, dict) or not sweep:
         raise ConfigError(path, "sweep", "a table with `grid` or `cases`", sweep)
     unknown = set(sweep) - set(SWEEP_KEYS)
     if unknown:
@@ -73,7 +73,8 @@ def apply(data: dict, point: dict, path: Path, where: str) -> tuple[dict, dict]:
 
     ``where`` is the key path of the point in the file, for messages. The second value
     maps each key path of the resolved config that the point set (``controller[0].p``,
-    ``plant.params.K``) to the sweep key that set it.
+    ``plant.params.K``) to the sweep key that set it; an error at that path or below it
+    (``controller[0].qp_options.max_iter``) is the sweep key's.
     """
     out, keys = copy.deepcopy(data), {}
     labels = {}
@@ -81,10 +82,14 @@ def apply(data: dict, point: dict, path: Path, where: str) -> tuple[dict, dict]:
         if isinstance(c, dict):
             labels.setdefault(c.get("label") or c.get("name"), i)
     for key, value in point.items():
-        head, _, param = str(key).partition(".")
-        if not param or "." in param:
+        head, _, param = str(key).rpartition(".")  # labels may hold dots, parameters not
+        if not head or not param:
             raise ConfigError(path, f"{where}.{key}", "a key `<controller label>.<parameter>` "
                               "or `plant.<parameter>`", key, show_got=False)
+        if head == "plant" and "plant" in labels:
+            raise ConfigError(path, f"{where}.{key}", "a controller label other than `plant` "
+                              "(it would be taken for the plant's parameters)", key,
+                              show_got=False)
         if head == "plant":
             plant = out.setdefault("plant", {})
             if not isinstance(plant, dict):
@@ -110,8 +115,9 @@ def run_key(resolved: dict, controller_label: str, bounds_label: str) -> str:
     """Return the stable key of one run of a resolved config (see the module docstring)."""
     ctrl = next(c for c in resolved["controllers"] if c["label"] == controller_label)
     level = next(b for b in resolved["levels"] if b["label"] == bounds_label)
-    what = {k: resolved[k] for k in ("dt", "t_final", "max_step", "clip_step", "fl_hold",
-                                     "plant", "reference", "settling_band", "rise_limits")}
+    what = {k: resolved[k] for k in ("dt", "t_final", "max_step", "clip_step", "state_limit",
+                                     "fl_hold", "plant", "reference", "settling_band",
+                                     "rise_limits")}
     what.update(controller=ctrl, level=level)
     text = json.dumps(what, sort_keys=True, default=str, allow_nan=True)
     return hashlib.sha256(text.encode()).hexdigest()[:KEY_LENGTH]
@@ -120,3 +126,12 @@ def run_key(resolved: dict, controller_label: str, bounds_label: str) -> str:
 def point_label(point: dict) -> str:
     """Return ``k=v`` pairs of a point, for tables and messages."""
     return ", ".join(f"{k}={v}" for k, v in point.items())
+
+
+def sweep_key_of(error_key: str, keys: dict) -> str | None:
+    """Return the sweep key behind a resolved-config error key (see :func:`apply`), if any."""
+    for path, key in keys.items():
+        if error_key == path or error_key.startswith(path + ".") or \
+                error_key.startswith(path + "["):
+            return key
+    return None

@@ -97,7 +97,7 @@ BAD = [
     ('dt = 0.01', 'dt = "fast"', "experiment.dt", "a number"),
     ('dt = 0.01', 'dt = nan', "experiment.dt", "finite"),
     ('name = "flexjoint"', 'name = "flexjiont"', "plant.name", "did you mean 'flexjoint'"),
-    ('name = "mpc_fl"', 'name = "mpc_lf"', "controller[0].name", "did you mean 'mpc_fl'"),
+    ('name = "mpc_fl"', 'name = "mpcfl"', "controller[0].name", "did you mean 'mpc_fl'"),
     ('N = 5', 'N = 5.5', "controller[0].N", "integer"),
     ('N = 5', 'N = 0', "controller[0].N", "from 1 to 50"),
     ('N = 5', 'N = 100000', "controller[0].N", "from 1 to 50"),

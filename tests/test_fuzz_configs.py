@@ -54,6 +54,13 @@ BAD_VALUES = [
     (("constraints", "levels"), [4.5, 4.5]), (("constraints", "levels"), ["nope"]),
     (("metrics", "settling_band"), 2.0), (("metrics", "rise_limits"), [0.9, 0.1]),
     (("experiment", "clip_step"), 0.02),
+    (("sweep",), False), (("sweep",), []), (("sweep",), {}),
+    (("sweep",), {"grid": {"mpc_fl.p": [0.3, -1.0]}}),
+    (("sweep",), {"grid": {"mpc_fl.Q": [1.0, [1.0, 2.0, 3.0]]}}),
+    (("sweep",), {"grid": {"mpc_fl.qp_options": [{"max_iter": -1}]}}),
+    (("sweep",), {"grid": {"plant.K": []}}), (("sweep",), {"cases": []}),
+    (("sweep",), {"grid": {"lqt.Q": [1.0]}}), (("sweep",), {"grid": {"mpc_fl.p": 0.5}}),
+    (("sweep",), {"grid": {"mpc_fl.p": [0.5]}, "cases": [{"mpc_fl.N": 3}]}),
 ]
 SECTIONS = ["experiment", "plant", "reference", "controller"]
 UNKNOWN = [("experiment", "dtt"), ("plant", "params", "KK"), ("controller", 0, "Np"),
@@ -77,14 +84,22 @@ def _toml(v) -> str:
     if isinstance(v, list):
         return "[" + ", ".join(_toml(x) for x in v) + "]"
     if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml(x)}" for k, x in v.items()) + " }"
+        return "{ " + ", ".join(f"{_key(k)} = {_toml(x)}" for k, x in v.items()) + " }"
     raise TypeError(v)
 
 
+def _key(k) -> str:
+    return f'"{k}"' if "." in str(k) else str(k)
+
+
 def dump(data: dict) -> str:
-    lines = []
+    lines = [f"{k} = {_toml(v)}" for k, v in data.items() if not isinstance(v, (dict, list))]
     for section, body in data.items():
-        if isinstance(body, list):
+        if not isinstance(body, (dict, list)):
+            continue
+        if isinstance(body, list) and (not body or not all(isinstance(b, dict) for b in body)):
+            lines.insert(0, f"{section} = {_toml(body)}")
+        elif isinstance(body, list):
             for item in body:
                 lines.append(f"[[{section}]]")
                 lines += [f"{k} = {_toml(v)}" for k, v in item.items()]
@@ -114,8 +129,13 @@ def broken(draw):
     return data
 
 
-def _check(tmp_path: Path, path: Path, out: Path) -> str:
-    res = runner.invoke(app, ["run", str(path), "-q", "--jobs", "1", "--out", str(out)])
+def _check(tmp_path: Path, path: Path, out: Path, use_out: bool = True) -> str:
+    if not use_out:  # the config's own experiment.output
+        text = path.read_text()
+        path.write_text(text.replace("[experiment]\n", f"[experiment]\noutput = "
+                                     f"\"{out.as_posix()}\"\n", 1))
+    args = ["--out", str(out)] if use_out else []
+    res = runner.invoke(app, ["run", str(path), "-q", "--jobs", "1", *args])
     assert res.exit_code == 2, (path.read_bytes(), res.output, res.stderr)
     line = res.stderr.strip()
     assert line and "\n" not in line and "Traceback" not in line, line
@@ -126,13 +146,13 @@ def _check(tmp_path: Path, path: Path, out: Path) -> str:
 
 @settings(max_examples=N_CONFIGS, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(data=broken(), n=st.integers(0, 10**9))
-def test_broken_configs_fail_cleanly(tmp_path, data, n):
+@given(data=broken(), n=st.integers(0, 10**9), use_out=st.booleans())
+def test_broken_configs_fail_cleanly(tmp_path, data, n, use_out):
     path = tmp_path / f"c{n}.toml"
     text = dump(data)
     tomllib.loads(text)  # the generator writes valid TOML: what is broken is the content
     path.write_text(text)
-    line = _check(tmp_path, path, tmp_path / f"out{n}")
+    line = _check(tmp_path, path, tmp_path / f"out{n}", use_out)
     key = line[len(f"{path}: "):].split(":")[0]
     assert key and " " not in key, line  # a key path, e.g. controller[0].N
 

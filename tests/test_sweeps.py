@@ -29,6 +29,7 @@ COMPUTE = ["compute_time_s", "compute_per_step_us"]
 
 
 def sweep_config(tmp_path: Path, out: str = "o", t_final: float = 1.0, extra: str = "",
+                 timeseries: bool = False,
                  grid: str = '{ "mpc_fl.p" = [0.3, 0.5], "mpc_fl.N" = [3, 4], '
                              '"plant.K" = [50.0, 100.0] }') -> Path:
     path = tmp_path / f"{out}.toml"
@@ -38,7 +39,7 @@ name = "sw"
 dt = 0.01
 t_final = {t_final}
 output = "{(tmp_path / out).as_posix()}"
-timeseries = false
+timeseries = {str(timeseries).lower()}
 plots = false
 {extra}
 [plant]
@@ -64,6 +65,12 @@ def without_compute(path: Path) -> bytes:
     buf = io.StringIO()
     df.drop(columns=COMPUTE).to_csv(buf, index=False)
     return buf.getvalue().encode()
+
+
+def same_series(a: Path, b: Path) -> bool:
+    """Whether two time-series files agree apart from the controller's wall time."""
+    x, y = (pd.read_csv(p, dtype=str).drop(columns=["compute_us"]) for p in (a, b))
+    return x.equals(y)
 
 
 def test_grid_is_the_product_and_keys_are_stable(tmp_path):
@@ -154,8 +161,9 @@ def test_an_unreachable_scheduler_is_a_one_line_error(tmp_path):
 def test_a_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path, sig):
     # 48 runs of 3 s; the sweep is killed (a real signal to the real process group)
     # once a few runs are saved, then resumed
-    path = sweep_config(tmp_path, t_final=3.0, grid='{ "mpc_fl.p" = [0.3, 0.4, 0.5, 0.6], '
-        '"mpc_fl.N" = [3, 4, 5], "plant.K" = [50.0, 100.0] }')
+    path = sweep_config(tmp_path, t_final=3.0, timeseries=True,
+                        grid='{ "mpc_fl.p" = [0.3, 0.4, 0.5, 0.6], "mpc_fl.N" = [3, 4, 5], '
+                             '"plant.K" = [50.0, 100.0] }')
     out = tmp_path / "o"
     proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "run", str(path), "-q",
                              "--jobs", "2"], cwd=ROOT, stdout=subprocess.DEVNULL,
@@ -175,9 +183,13 @@ def test_a_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path, sig):
     if sig == signal.SIGINT:
         assert rc == 130
         assert b"--resume" in proc.stderr.read()
-    # no file is torn: every saved run reads back whole
+    # no file is torn: every saved run reads back whole, with its time series beside it
+    import json
+
     for p in (out / "runs").glob("*.json"):
-        assert p.read_text().endswith("}")
+        rec = json.loads(p.read_text())
+        assert rec["key"] == p.stem and len(rec["rows"]) == 1
+        assert (out / "timeseries" / f"{rec['run']}.csv").exists()
     res = runner.invoke(app, ["run", str(path), "-q", "--jobs", "2", "--resume"])
     assert res.exit_code == 0, res.output
     assert f"{saved} resumed" in res.output
@@ -187,6 +199,57 @@ def test_a_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path, sig):
     assert whole.exit_code == 0
     assert without_compute(out / "metrics.csv") == \
         without_compute(tmp_path / "whole" / "metrics.csv")
+    for p in (tmp_path / "whole" / "timeseries").glob("*.csv"):
+        assert same_series(out / "timeseries" / p.name, p)
+
+
+def test_every_setting_that_shapes_a_run_changes_its_key(tmp_path):
+    import copy
+
+    from bench.sweep import run_key
+
+    cfg = cfg_mod.load(sweep_config(tmp_path, grid='{ "mpc_fl.p" = [0.5] }'))
+    base = cfg.points[0][1].resolved()
+    key = run_key(base, "mpc_fl", "±1")
+    changes = {"dt": 0.005, "t_final": 2.0, "max_step": 0.001, "clip_step": 0.001,
+               "state_limit": 10.0, "fl_hold": "u", "reference": [0.5], "settling_band": 0.05,
+               "rise_limits": [0.05, 0.95]}
+    for k, v in changes.items():
+        r = copy.deepcopy(base)
+        r[k] = v
+        assert run_key(r, "mpc_fl", "±1") != key, k
+    for path, v in ((("plant", "params", "K"), 99.0), (("plant", "x0"), [0.1, 0, 0, 0]),
+                    (("controllers", 0, "params", "p"), 0.6),
+                    (("controllers", 0, "qp"), "osqp"),
+                    (("controllers", 0, "qp_options"), {"max_iter": 5}),
+                    (("levels", 1, "u_max"), [2.0])):
+        r = copy.deepcopy(base)
+        d = r
+        for p in path[:-1]:
+            d = d[p]
+        d[path[-1]] = v
+        assert run_key(r, "mpc_fl", "±1") != key, path
+    # and what does not shape it does not
+    r = copy.deepcopy(base)
+    r.update(name="other", output="elsewhere")
+    assert run_key(r, "mpc_fl", "±1") == key
+
+
+def test_resuming_after_another_config_keeps_each_runs_own_files(tmp_path):
+    a = sweep_config(tmp_path, grid='{ "mpc_fl.p" = [0.3] }', timeseries=True)
+    b = tmp_path / "b.toml"
+    b.write_text(a.read_text().replace("[0.3]", "[0.8]"))
+    for path, flag in ((a, []), (b, ["--resume"]), (a, ["--resume"])):
+        res = runner.invoke(app, ["run", str(path), "-q", "--jobs", "1", *flag])
+        assert res.exit_code == 0, res.output
+    fresh = tmp_path / "fresh"
+    assert runner.invoke(app, ["run", str(a), "-q", "--jobs", "1", "--out",
+                               str(fresh)]).exit_code == 0
+    assert without_compute(tmp_path / "o" / "metrics.csv") == \
+        without_compute(fresh / "metrics.csv")
+    df = pd.read_csv(tmp_path / "o" / "metrics.csv")
+    for ts in df.timeseries:
+        assert same_series(tmp_path / "o" / ts, fresh / ts)
 
 
 def test_another_configs_folder_is_not_overwritten(tmp_path):
