@@ -149,7 +149,10 @@ def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's 
             variant: Annotated[bool, typer.Option(help="Also run the variants (the joint with "
                                                        "g = 1, the arm with the textbook "
                                                        "Coriolis vector).")] = True,
-            study: Annotated[str, typer.Option(help="joint, arm or all.")] = "all"):
+            study: Annotated[str, typer.Option(help="joint, arm or all.")] = "all",
+            beyond: Annotated[bool, typer.Option(help="Also run NMPC and MPC-JL beside "
+                                                      "MPC-FL and write beyond.md (needs "
+                                                      "the nmpc extra).")] = True):
     """Regenerate the paper's Tables 3, 4, 6 and 7, its claims and figures beside its values."""
     from bench import compare as cmp
 
@@ -164,11 +167,12 @@ def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's 
             task = bar.add_task("bench compare", total=None)
             written, res = cmp.compare(configs, out_dir, jobs, reuse,
                                        lambda i, n: bar.update(task, completed=i, total=n),
-                                       variant, chosen)
+                                       variant, chosen, beyond)
     except BenchError as exc:
         _fail(exc)
     wall = time.perf_counter() - t0
-    for name in ("table3.md", "table4.md", "table6.md", "table7.md", "claims.md", "timing.md"):
+    for name in ("table3.md", "table4.md", "table6.md", "table7.md", "claims.md", "timing.md",
+                 "beyond.md"):
         if name in written:
             out.print(written[name].read_text())
     n_runs = sum(len(r.runs) for r in res.values() if r.runs is not None)

@@ -66,6 +66,10 @@ ARM = Study("two-link arm", {"C": "twolink_caseC", "D": "twolink_caseD"},
             "textbook Coriolis", "_variant_textbook", {"C": 6, "D": 7},
             {("C", "none"): 10, ("D", "±6.1"): 11, ("D", "±6"): 12, ("D", "±1.5/±0.3"): 13})
 STUDIES = (JOINT, ARM)
+#: Beyond the paper: NMPC and MPC-JL beside MPC-FL, per study (README "Beyond the paper").
+BEYOND = {JOINT.title: "beyond_flexjoint", ARM.title: "beyond_twolink"}
+BEYOND_CASES = {"beyond_flexjoint": {"none": "A", "other": "B"},
+                "beyond_twolink": {"none": "C", "other": "D"}}
 
 
 # --- running ------------------------------------------------------------------------------
@@ -129,7 +133,7 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
             progress(done[0], len(todo))
 
     # the longest runs first, so that two processes finish together
-    cost = {"mpc_tsf": 4.0, "sdre": 2.0}
+    cost = {"mpc_tsf": 4.0, "sdre": 2.0, "nmpc": 60.0}
     order = sorted(range(len(todo)), key=lambda i: -cost.get(todo[i][2].controller.name, 1.0)
                    * todo[i][1].t_final)
     ran = run_many([(todo[i][1], todo[i][2]) for i in order], jobs, tick)
@@ -540,6 +544,69 @@ def write_figures(tasks: list[tuple], jobs: int = 1) -> list[Path]:
     return [task[0] for task in tasks]
 
 
+# --- beyond the paper ---------------------------------------------------------------------
+_BEYOND_NOTE = """# Beyond the paper: a true NMPC and MPC-JL beside MPC-FL
+
+Not in the paper. `nmpc` is nonlinear MPC on the full model with the exact input bounds
+(CasADi, direct multiple shooting with RK4, 2 s horizon in 40 intervals, warm-started;
+IPOPT, and SQP with the qrqp QP solver as `nmpc[sqp-qrqp]`); `mpc_jl` is the paper's
+Laguerre MPC on the Jacobian linearization at the reference (Section 2.1). Both have the
+weights of the paper's MPC-TSF (Eqs. 45 and 51): `Q` on `chi = [x'; e]`, `R` on `u'`.
+Runs are shorter than the paper's (`configs/beyond_flexjoint.toml`: 20 s,
+`configs/beyond_twolink.toml`: 10 s), so their RMSE is not that of Tables 3-7. Time per
+sample is measured around each controller's step, as for every controller;
+`x MPC-FL` is the ratio of medians at the same case and level. It varies from run to run
+(the machine is shared), the ratios less so. See README "Beyond the paper"."""
+
+
+def _have_casadi() -> bool:
+    try:
+        import casadi  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def beyond_table(metrics: dict[str, pd.DataFrame]) -> pd.DataFrame:
+    """Return, per case, level, controller and output, tracking metrics and time per sample."""
+    rows = []
+    for name, df in metrics.items():
+        cases = BEYOND_CASES.get(name, {})
+        for (level, output), d in df.groupby(["constraint", "output"], sort=False):
+            ref = d[d.controller == "mpc_fl"].compute_per_step_us
+            ref = float(ref.iloc[0]) if len(ref) else math.nan
+            for r in d.itertuples():
+                rows.append({
+                    "case": cases.get("none" if level == "none" else "other", name),
+                    "constraint": level, "controller": r.controller, "output": output,
+                    "rise [s]": r.rise_time_s, "settle [s]": r.settling_time_s,
+                    "overshoot": r.overshoot, "u min": r.u_min, "u max": r.u_max,
+                    "RMSE": r.rmse, "y end": r.y_final,
+                    "median [µs]": r.compute_per_step_us, "p90 [µs]": r.compute_p90_us,
+                    "x MPC-FL": r.compute_per_step_us / ref,
+                    "failures": str(int(r.qp_failures)), "status": r.status})
+    return pd.DataFrame(rows)
+
+
+def beyond_figure_tasks(out: Path, case_results: dict[str, CaseResult]) -> list[tuple]:
+    """Return figure tasks (``beyond_<config>__<level>.png``) for the beyond runs."""
+    from bench.plots import Curves
+
+    tasks = []
+    for name, cr in case_results.items():
+        if cr.runs is None:
+            continue
+        for b in cr.cfg.levels:
+            runs = [(r.spec.controller.label, Curves(r.trajectory.t, r.trajectory.y,
+                                                     r.trajectory.u))
+                    for r in cr.runs if r.spec.bounds == b and r.trajectory is not None]
+            what = "no input constraints" if b.label == "none" else \
+                f"input constraints {b.label} N m"
+            tasks.append((out / f"{name}__{b.slug}.png", runs, cr.cfg.make_plant(), b,
+                          cr.cfg.reference, f"Beyond the paper: {cr.cfg.plant}, {what}"))
+    return tasks
+
+
 # --- the arm's audit ----------------------------------------------------------------------
 def momentum_audit(stated_c: pd.DataFrame, published: pd.DataFrame | None = None
                    ) -> pd.DataFrame:
@@ -595,12 +662,14 @@ def energy_audit(cfg: ExperimentConfig, seconds: float = 10.0) -> pd.DataFrame:
 # --- everything ---------------------------------------------------------------------------
 def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
             progress: Callable[[int, int], None] | None = None, variant: bool = True,
-            studies: tuple[Study, ...] = STUDIES
+            studies: tuple[Study, ...] = STUDIES, beyond: bool = True
             ) -> tuple[dict[str, Path], dict[str, CaseResult]]:
     """Run the paper's studies and write every table, claim, audit and figure.
 
     With ``variant=False`` only the paper's stated parameters are run, and the tables have
-    no variant columns. Returns the files written, by name, and the results of every config.
+    no variant columns. With ``beyond`` (and CasADi installed) the controllers beyond the
+    paper run too and ``beyond.md`` is written. Returns the files written, by name, and the
+    results of every config.
     """
     from bench.results import atomic_write
 
@@ -614,7 +683,11 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
     if JOINT in studies:
         for g in (JOINT.stated, JOINT.variant) if variant else (JOINT.stated,):
             forms[f"{g['A']}_lqt_forms"] = _lqt_form_configs(cfgs[g["A"]])
-    res = run_cases({**cfgs, **forms}, out / "runs", jobs, reuse, progress)
+    extra = {}
+    if beyond and _have_casadi():
+        extra = {BEYOND[st.title]: dataclasses.replace(
+            load(config_dir / f"{BEYOND[st.title]}.toml"), timeseries=False) for st in studies}
+    res = run_cases({**cfgs, **forms, **extra}, out / "runs", jobs, reuse, progress)
     written: dict[str, Path] = {}
 
     def put(name: str, text: str) -> None:
@@ -645,6 +718,12 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
         fig_tasks += figure_tasks(out, res, st)
         if variant:
             fig_tasks += figure_tasks(out, res, st, variant=True)
+    if extra:
+        fig_tasks += beyond_figure_tasks(out, {n: res[n] for n in extra})
+        bt = beyond_table({n: res[n].metrics for n in extra})
+        for c in ("median [µs]", "p90 [µs]", "x MPC-FL"):
+            bt[c] = [f"{v:.1f}" for v in bt[c]]
+        put("beyond.md", _BEYOND_NOTE + "\n\n" + markdown(bt, 4) + "\n")
     for p in write_figures(fig_tasks, jobs):
         written[p.name] = p
     if JOINT in studies:

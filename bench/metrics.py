@@ -121,8 +121,9 @@ def output_metrics(t: np.ndarray, y: np.ndarray, r: float, u_lo: np.ndarray,
     -------
     dict
         Keys ``rise_time_s``, ``settling_time_s``, ``overshoot``, ``u_min``, ``u_max``,
-        ``u_bound_share``, ``u_clip_share``, ``compute_time_s``, ``compute_per_step_us``, ``rmse``,
-        ``y_final`` and ``reasons`` (a list of why metrics are missing).
+        ``u_bound_share``, ``u_clip_share``, ``compute_time_s``, ``compute_per_step_us``
+        (median), ``compute_p90_us``, ``rmse``, ``y_final`` and ``reasons`` (a list of why
+        metrics are missing).
     """
     rt = rise_time(t, y, r, limits)
     st = settling_time(t, y, r, band)
@@ -138,6 +139,8 @@ def output_metrics(t: np.ndarray, y: np.ndarray, r: float, u_lo: np.ndarray,
                          else math.nan),
         "compute_time_s": float(np.sum(compute_s)),
         "compute_per_step_us": float(np.median(compute_s) * 1e6) if len(compute_s) else math.nan,
+        "compute_p90_us": float(np.quantile(compute_s, 0.9) * 1e6) if len(compute_s)
+        else math.nan,
         "rmse": rmse(y, r),
         "y_final": float(y[-1]),
         "reasons": list(dict.fromkeys(reasons)),

@@ -47,7 +47,8 @@ METRIC_COLUMNS: dict[str, str] = {
     "timeseries": "string",
     # the only columns that differ between two runs of the same config:
     "compute_time_s": "float64",
-    "compute_per_step_us": "float64",
+    "compute_per_step_us": "float64",  # median
+    "compute_p90_us": "float64",
 }
 
 PACKAGES = ("bench", "numpy", "scipy", "control", "qpsolvers", "osqp", "proxsuite", "pandas",

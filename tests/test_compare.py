@@ -16,7 +16,7 @@ COMMITTED = ROOT / "results" / "paper"
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")
-    written, results = cmp.compare(CONFIGS, out, jobs=2, reuse=False)
+    written, results = cmp.compare(CONFIGS, out, jobs=2, reuse=False, beyond=False)
     return out, written, results
 
 

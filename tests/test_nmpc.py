@@ -88,3 +88,26 @@ levels = [4.5]
     assert by["capped"].status == "ok" and by["capped"].rows[0]["qp_failures"] == 30
     assert by["nmpc"].rows[0]["qp_failures"] == 0
     assert np.all(np.abs(by["capped"].trajectory.u) <= 4.5)
+
+
+def test_the_beyond_table_prices_each_controller_against_mpc_fl(tmp_path):
+    from bench.compare import beyond_table
+    from tests.conftest import CONFIGS
+
+    text = (CONFIGS / "beyond_twolink.toml").read_text().replace(
+        "t_final = 10.0", "t_final = 0.3").replace(
+        'output = "results/beyond_twolink"', f'output = "{(tmp_path / "o").as_posix()}"')
+    path = tmp_path / "beyond_twolink.toml"
+    path.write_text(text)
+    cfg = cfg_mod.load(path)
+    run_sweep(cfg, jobs=1)
+    import pandas as pd
+
+    df = pd.read_csv(tmp_path / "o" / "metrics.csv")
+    t = beyond_table({"beyond_twolink": df})
+    assert set(t.case) == {"C", "D"} and len(t) == len(df)
+    assert set(t.controller) == {"mpc_fl", "mpc_jl", "nmpc", "nmpc[sqp-qrqp]"}
+    for (case, out), d in t.groupby(["case", "output"]):
+        ref = d[d.controller == "mpc_fl"]["median [µs]"].iloc[0]
+        np.testing.assert_allclose(d["x MPC-FL"], d["median [µs]"] / ref)
+        assert (d["p90 [µs]"] >= d["median [µs]"]).all()

@@ -25,7 +25,7 @@ from tests.conftest import ROOT
 
 runner = CliRunner()
 #: The only columns allowed to differ between two runs of the same config.
-COMPUTE = ["compute_time_s", "compute_per_step_us"]
+COMPUTE = ["compute_time_s", "compute_per_step_us", "compute_p90_us"]
 
 
 def sweep_config(tmp_path: Path, out: str = "o", t_final: float = 1.0, extra: str = "",
