@@ -21,27 +21,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bench.controllers.base import InputBounds, StepResult, saturate
-from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
+from bench.controllers.laguerre_mpc import LaguerreMPC
+from bench.controllers.mpc_fl import MpcFlParams
 from bench.plants.base import jacobians
 
 
 @dataclass(frozen=True)
-class MpcJlParams:
-    """MPC-JL settings; defaults are those of MPC-TSF for the joint (Eq. 45).
+class MpcJlParams(MpcFlParams):
+    """MPC-JL settings: MPC-FL's ``p, N, Tp, Q, R``.
 
-    Attributes
-    ----------
-    p, N, Tp, Q, R : as for MPC-TSF; ``Q`` weighs ``chi = [x'; e]`` and ``R`` weighs ``u'``
+    ``Q`` weighs ``chi = [x'; e]`` and ``R`` weighs ``u'``; the defaults are the joint's
+    (Eqs. 43 and 45 agree on them).
     """
-
-    p: float | list[float] = 0.5
-    N: int | list[int] = 5
-    Tp: float = 100.0
-    Q: float | list[float] | list[list[float]] = 1.0
-    R: float | list[float] | list[list[float]] = 1.0
-
-    def __post_init__(self):
-        check_settings(self)
 
 
 @dataclass
