@@ -88,3 +88,13 @@ def test_mpc_jl_keeps_the_arms_torques_within_their_bounds_and_tracks():
     assert np.all(tr.u_raw <= np.array(b.u_max) + 1e-9)
     assert np.all(tr.u_raw >= np.array(b.u_min) - 1e-9)
     np.testing.assert_allclose(tr.y[-1], [0.5, 0.5], atol=1e-3)
+
+
+def test_mpc_jl_holds_the_joint_where_its_equilibrium_input_is_not_zero():
+    # x_e and u_e = M g L sin(0.6) = 5.54 N m are far from zero here: the model must be
+    # taken about them (chi = [A (x - x_e) + B (u - u_e); y - r])
+    p = FlexJoint()
+    x_e, u_e = p.equilibrium([0.6])
+    tr = simulate(p, MpcJl(), InputBounds.none(1), [0.6], 0.01, 60.0, 0.0025, "v")
+    assert abs(tr.y[-1, 0] - 0.6) < 2e-3
+    assert abs(tr.u[-1, 0] - u_e[0]) < 2e-2

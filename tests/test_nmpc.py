@@ -111,3 +111,31 @@ def test_the_beyond_table_prices_each_controller_against_mpc_fl(tmp_path):
         ref = d[d.controller == "mpc_fl"]["median [µs]"].iloc[0]
         np.testing.assert_allclose(d["x MPC-FL"], d["median [µs]"] / ref)
         assert (d["p90 [µs]"] >= d["median [µs]"]).all()
+
+
+class _Refuses:
+    """Stands in for the NLP solver: every call fails."""
+
+    def __call__(self, **args):
+        raise RuntimeError("solver down")
+
+    def stats(self):
+        return {"success": False}
+
+
+def test_after_a_failure_nmpc_applies_the_last_plans_input_for_the_present_time():
+    p = FlexJoint()
+    c = Nmpc(NmpcParams(horizon=0.5, intervals=10))  # h = 0.05 s, dt = 0.01 s
+    b = InputBounds((-4.5,), (4.5,))
+    c.reset(p, 0.01, b)
+    x, r = np.array(p.initial_state(), float), np.array([0.6])
+    for _ in range(3):
+        assert c.step(0.0, x, r).qp_converged
+    nX = p.n_x * 11
+    plan_u = c._plan[0][nX:].copy()  # U_0 .. U_9
+    c.solver = _Refuses()
+    for m in range(1, 13):  # m samples after the last good plan: interval floor(m dt / h)
+        res = c.step(0.0, x, r)
+        assert res.qp_failed and not res.qp_converged
+        assert res.u[0] == pytest.approx(plan_u[min(m // 5, 9)], abs=1e-15)
+    assert c.failures == 12

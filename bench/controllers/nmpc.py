@@ -18,9 +18,11 @@ for the Laguerre MPC's ``int_0^Tp (chi' Q chi + u'' R u') dt``, over a shorter h
 Solvers: IPOPT (``solver = "ipopt"``, the default) or CasADi's SQP method with its
 ``qrqp`` active-set QP solver (``"sqp-qrqp"``) or OSQP (``"sqp-osqp"``). Between samples
 the previous solution, shifted by one interval, is the initial guess (and, for IPOPT,
-its multipliers). **When the solver fails** (it raises, or reports no success), the
-controller applies the next input of the previous plan (or holds its input if it has
-none); the sample is counted in ``qp_failures`` and the run goes on.
+its multipliers), moved on by the time since it was computed (``dt``, which need not be
+the interval ``h``). **When the solver fails** (it raises, or reports no success), the
+controller applies the input that the last successful plan has for the present time (or
+holds its input if it has none); the sample is counted in ``qp_failures`` and the run
+goes on.
 
 CasADi is the ``nmpc`` extra (``pip install "bench[nmpc]"``); it is imported only when
 an NMPC controller is built.
@@ -164,27 +166,57 @@ class Nmpc:
         self._ng = nx * (K + 1)
         self._nx, self._nu, self._K = nx, nu, K
         self.u = np.zeros(nu)  # u(t_0 - dt): the plant starts at rest
-        self._w = self._lam_x = self._lam_g = None
+        self._h = h
+        self._plan = None  # (w, lam_x, lam_g) of the last successful solve
+        self._age = 0  # samples since that solve
         self.failures = 0
 
-    def _initial_guess(self, x: np.ndarray) -> np.ndarray:
-        nx, nu, K = self._nx, self._nu, self._K
-        if self._w is None:
-            return np.concatenate([np.tile(x, K + 1), np.tile(self.u, K)])
-        Xp = self._w[:nx * (K + 1)].reshape(K + 1, nx)
-        Up = self._w[nx * (K + 1):].reshape(K, nu)
-        X = np.vstack([x, Xp[2:], Xp[-1:]])  # shifted by one interval, x(t_i) first
-        Uw = np.vstack([Up[1:], Up[-1:]])
-        return np.concatenate([X.ravel(), Uw.ravel()])
+    def _shifted(self, x: np.ndarray, tau: float):
+        """Return the last plan moved on by ``tau`` seconds, ``x`` as its first state.
+
+        The plan's states are node values at ``k h``, its inputs held over ``[k h, (k+1) h)``:
+        states (and the multipliers of the shooting constraints) are interpolated
+        linearly at ``k h + tau``, inputs (and their bound multipliers) taken from the
+        interval that holds ``k h + tau``, both held at the end of the horizon.
+        """
+        nx, nu, K, h = self._nx, self._nu, self._K, self._h
+        w, lam_x, lam_g = self._plan
+        s = (np.arange(K + 1) * h + tau) / h
+        i0 = np.minimum(np.floor(s).astype(int), K)
+        i1, frac = np.minimum(i0 + 1, K), np.clip(s - np.floor(s), 0.0, 1.0)
+        frac = np.where(i0 == K, 0.0, frac)[:, None]
+        iu = np.minimum(np.floor(s[:K]).astype(int), K - 1)
+
+        def nodes(v):  # (K + 1) x nx blocks
+            b = v.reshape(K + 1, nx)
+            return ((1 - frac) * b[i0] + frac * b[i1]).ravel()
+
+        def inputs(v):  # K x nu blocks
+            return v.reshape(K, nu)[iu].ravel()
+
+        nX = nx * (K + 1)
+        X = nodes(w[:nX]).reshape(K + 1, nx)
+        X[0] = x
+        w_new = np.concatenate([X.ravel(), inputs(w[nX:])])
+        lx = np.concatenate([nodes(lam_x[:nX]), inputs(lam_x[nX:])])
+        return w_new, lx, nodes(lam_g)
+
+    def _initial_guess(self, x: np.ndarray):
+        if self._plan is None:
+            K = self._K
+            return np.concatenate([np.tile(x, K + 1), np.tile(self.u, K)]), None, None
+        return self._shifted(x, self._age * self.dt)
 
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
         """Solve the NLP from ``x`` and return its first input."""
         xa = np.asarray(x, float)
+        self._age += 1
         p = np.concatenate([xa, self.u, np.asarray(r, float)])
-        args = {"x0": self._initial_guess(xa), "p": p, "lbx": self._lbx, "ubx": self._ubx,
+        w0, lx0, lg0 = self._initial_guess(xa)
+        args = {"x0": w0, "p": p, "lbx": self._lbx, "ubx": self._ubx,
                 "lbg": np.zeros(self._ng), "ubg": np.zeros(self._ng)}
-        if self._lam_x is not None and self.params.solver == "ipopt":
-            args.update(lam_x0=self._lam_x, lam_g0=self._lam_g)
+        if lx0 is not None and self.params.solver == "ipopt":
+            args.update(lam_x0=lx0, lam_g0=lg0)
         ok, iters = False, 0
         try:
             sol = self.solver(**args)
@@ -196,16 +228,17 @@ class Nmpc:
         except RuntimeError:
             ok = False
         nx, nu, K = self._nx, self._nu, self._K
+        nX = nx * (K + 1)
         if ok:
-            self._w = w
-            self._lam_x = np.asarray(sol["lam_x"], float).ravel()
-            self._lam_g = np.asarray(sol["lam_g"], float).ravel()
-            u_raw = w[nx * (K + 1):nx * (K + 1) + nu]
-        else:  # the next input of the previous plan, or the input held
+            self._plan = (w, np.asarray(sol["lam_x"], float).ravel(),
+                          np.asarray(sol["lam_g"], float).ravel())
+            self._age = 0
+            u_raw = w[nX:nX + nu]
+        else:  # the last good plan's input for now, or the input held
             self.failures += 1
-            if self._w is not None:
-                u_raw = self._w[nx * (K + 1) + nu:nx * (K + 1) + 2 * nu]
-                self._w = self._initial_guess(xa)  # shift the old plan on
+            if self._plan is not None:
+                k = min(int(self._age * self.dt / self._h + 1e-9), K - 1)
+                u_raw = self._plan[0][nX + k * nu:nX + (k + 1) * nu]
             else:
                 u_raw = self.u.copy()
         self.u = saturate(u_raw, self.bounds)
