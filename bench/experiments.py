@@ -19,7 +19,7 @@ import numpy as np
 
 from bench.config import ControllerConfig, ExperimentConfig
 from bench.controllers import CONTROLLERS, InputBounds
-from bench.errors import ConfigError
+from bench.errors import BenchError, ConfigError
 from bench.metrics import output_metrics
 from bench.simulate import Trajectory, simulate
 
@@ -515,6 +515,7 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
         raise ConfigError(cfg.source, "experiment.output", "a folder that can be made",
                           f"{out} ({exc.strerror})") from None
     _clean_partials(out)
+    new_stamp = not (out / STAMP).exists()
     res_io.atomic_write(out / STAMP, lambda p: p.write_text(json.dumps(
         {"config": config_hash(cfg), "source": str(cfg.source), "name": cfg.name}) + "\n"))
     pairs = plan_runs(cfg)
@@ -535,7 +536,12 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
             progress(spec, res)
 
     t0 = _time.perf_counter()
-    ran = run_many(todo, jobs, finished, record_qp, scheduler)
+    try:
+        ran = run_many(todo, jobs, finished, record_qp, scheduler)
+    except BenchError:  # nothing ran (e.g. no scheduler there): leave no stamp behind
+        if new_stamp and not any((out / RUNS_DIR).glob("*.json")):
+            (out / STAMP).unlink(missing_ok=True)
+        raise
     wall = _time.perf_counter() - t0
     new = {s.key: r for (_, s), r in zip(todo, ran)}
     results = [done.get(s.key) or new[s.key] for _, s in pairs]

@@ -139,3 +139,17 @@ def test_after_a_failure_nmpc_applies_the_last_plans_input_for_the_present_time(
         assert res.qp_failed and not res.qp_converged
         assert res.u[0] == pytest.approx(plan_u[min(m // 5, 9)], abs=1e-15)
     assert c.failures == 12
+
+
+@pytest.mark.parametrize("plant", [FlexJoint(), TwoLink(),
+                                   TwoLink(TwoLink.Params(coriolis="textbook"))])
+def test_symbolic_dynamics_are_the_float_dynamics(plant):
+    import casadi as ca
+
+    xs, us = ca.SX.sym("x", plant.n_x), ca.SX.sym("u", plant.n_u)
+    f = ca.Function("f", [xs, us], [plant.symbolic_dynamics(xs, us)])
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        x, u = rng.normal(size=plant.n_x) * 2, rng.normal(size=plant.n_u) * 3
+        np.testing.assert_allclose(np.asarray(f(x, u)).ravel(), plant.dynamics(0.0, x, u),
+                                   rtol=1e-13, atol=1e-13)

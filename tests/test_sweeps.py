@@ -155,6 +155,7 @@ def test_an_unreachable_scheduler_is_a_one_line_error(tmp_path):
     res = runner.invoke(app, ["run", str(path), "-q", "--scheduler", "tcp://127.0.0.1:9"])
     assert res.exit_code == 2
     assert res.stderr.strip().startswith("--scheduler: expected the address")
+    assert not (tmp_path / "o" / "sweep.json").exists()
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
