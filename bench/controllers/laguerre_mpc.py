@@ -27,7 +27,13 @@ from collections.abc import Sequence
 import numpy as np
 
 from bench import qp as qp_backends
-from bench.controllers.base import InputBounds, check_weight, weight_matrix
+from bench.controllers.base import (
+    InputBounds,
+    StepResult,
+    check_weight,
+    saturate,
+    weight_matrix,
+)
 from bench.controllers.laguerre import (
     LaguerreNetwork,
     Prediction,
@@ -175,6 +181,22 @@ class LaguerreMPC:
         if self.recorder is not None:
             self._record(q, self.M_bar, h, res, self.family)
         return self._L0T @ res.x, res
+
+    def input_step(self, chi: np.ndarray, u_prev: np.ndarray, bounds: InputBounds) -> StepResult:
+        """Return the step of a controller whose MPC acts on ``u`` itself (MPC-TSF, MPC-JL).
+
+        ``u(t_i) = u(t_i - dt) + dt u'(0)``, with the constrained rate when the bounds give
+        rows and the closed form otherwise, then the shared saturation (a no-op when the
+        QP kept ``u`` within the bounds; there for uniformity with the other baselines).
+        """
+        if self.n_constraints:
+            udot, res = self.rate(chi, u_prev.tolist(), bounds.u_min, bounds.u_max)
+            it, ok, failed = res.iterations, res.converged, res.status == "failed"
+        else:
+            udot, it, ok, failed = self.rate_unconstrained(chi), 0, True, False
+        u_raw = u_prev + self.dt * udot
+        return StepResult(saturate(u_raw, bounds), None, it, ok, u_raw=u_raw,
+                          qp_failed=failed)
 
     def _record(self, q, G, h, res, family: str) -> None:
         """Keep this QP, its solution and how many rows are active at it."""

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bench.controllers.base import InputBounds, StepResult, saturate
+from bench.controllers.base import InputBounds, StepResult
 from bench.controllers.laguerre_mpc import LaguerreMPC
 from bench.controllers.mpc_fl import MpcFlParams
 from bench.plants.base import jacobians
@@ -50,14 +50,8 @@ class MpcJl:
         self.plant, self.dt, self.bounds = plant, float(dt), bounds
         self.mpc = LaguerreMPC.from_settings(prm, plant.n_u, plant.n_x + plant.n_y, dt,
                                              bounds, self.qp, self.qp_options)
-        self._constrained = self.mpc.n_constraints > 0
         self._ref = None
         self.u = np.zeros(plant.n_u)  # u(t_0 - dt): the plant starts at rest
-
-    def linearize(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Return the Jacobians ``(A, B, C)`` at the equilibrium holding ``y = r``."""
-        x_e, u_e = self.plant.equilibrium(r)
-        return jacobians(self.plant, x_e, u_e)
 
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
         """Return ``u``, the Laguerre MPC's on the linearized model."""
@@ -71,13 +65,6 @@ class MpcJl:
         xa = np.asarray(x, float)
         chi = np.concatenate((A @ (xa - x_e) + B @ (self.u - u_e),
                               np.asarray(self.plant.output(xa), float) - r))
-        failed = False
-        if self._constrained:
-            udot, res = self.mpc.rate(chi, self.u.tolist(), self.bounds.u_min,
-                                      self.bounds.u_max)
-            it, ok, failed = res.iterations, res.converged, res.status == "failed"
-        else:
-            udot, it, ok = self.mpc.rate_unconstrained(chi), 0, True
-        u_raw = self.u + self.dt * udot
-        self.u = saturate(u_raw, self.bounds)
-        return StepResult(self.u.copy(), None, it, ok, u_raw=u_raw, qp_failed=failed)
+        res = self.mpc.input_step(chi, self.u, self.bounds)
+        self.u = res.u.copy()
+        return res

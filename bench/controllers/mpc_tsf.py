@@ -26,7 +26,6 @@ import numpy as np
 from bench.controllers.base import (
     InputBounds,
     StepResult,
-    saturate,
 )
 from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
 
@@ -76,7 +75,6 @@ class MpcTsf:
         n_in, n_chi = plant.n_u, plant.n_x + plant.n_y
         self.mpc = LaguerreMPC.from_settings(prm, n_in, n_chi, dt, bounds, self.qp,
                                              self.qp_options, prm.gramian)
-        self._constrained = self.mpc.n_constraints > 0
         self.u = np.zeros(n_in)  # u(t_0 - dt): the plant starts at rest
 
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
@@ -85,12 +83,6 @@ class MpcTsf:
         A, B, C = self.ts.blend(xa)
         self.mpc.set_model(A, B, C)
         chi = np.concatenate((A @ xa + B @ self.u, C @ xa - r))
-        if self._constrained:
-            udot, res = self.mpc.rate(chi, self.u.tolist(), self.bounds.u_min,
-                                      self.bounds.u_max)
-            it, ok, failed = res.iterations, res.converged, res.status == "failed"
-        else:
-            udot, it, ok, failed = self.mpc.rate_unconstrained(chi), 0, True, False
-        u_raw = self.u + self.dt * udot
-        self.u = saturate(u_raw, self.bounds)
-        return StepResult(self.u.copy(), None, it, ok, u_raw=u_raw, qp_failed=failed)
+        res = self.mpc.input_step(chi, self.u, self.bounds)
+        self.u = res.u.copy()
+        return res
