@@ -501,15 +501,26 @@ def timing_table(stated: pd.DataFrame, table_no: int = 3,
 
 
 # --- figures ------------------------------------------------------------------------------
-def figure_tasks(out: Path, case_results: dict[str, CaseResult], study: Study,
-                 variant: bool = False) -> list[tuple]:
-    """Return the arguments of :func:`bench.plots.plot_level` for the study's figures.
+def _level_task(path: Path, cr: CaseResult, bounds, title: str) -> tuple:
+    """Return the :func:`bench.plots.plot_level` arguments for one level of a case.
 
-    Only the curves a figure draws (``t``, ``y``, ``u``) are kept, so that the tasks are
+    Only the curves a figure draws (``t``, ``y``, ``u``) are kept, so that the task is
     cheap to send to another process.
     """
     from bench.plots import Curves
 
+    runs = [(r.spec.controller.label, Curves(r.trajectory.t, r.trajectory.y, r.trajectory.u))
+            for r in cr.runs if r.spec.bounds == bounds and r.trajectory is not None]
+    return (path, runs, cr.cfg.make_plant(), bounds, cr.cfg.reference, title)
+
+
+def _what(label: str) -> str:
+    return "no input constraints" if label == "none" else f"input constraints {label} N m"
+
+
+def figure_tasks(out: Path, case_results: dict[str, CaseResult], study: Study,
+                 variant: bool = False) -> list[tuple]:
+    """Return the figure tasks (see :func:`_level_task`) of the study's figures."""
     names = study.variant if variant else study.stated
     suffix = study.variant_suffix if variant else ""
     tasks = []
@@ -517,15 +528,10 @@ def figure_tasks(out: Path, case_results: dict[str, CaseResult], study: Study,
         cr = case_results[names[case]]
         if cr.runs is None:
             continue
-        runs = [(r.spec.controller.label, Curves(r.trajectory.t, r.trajectory.y,
-                                                 r.trajectory.u))
-                for r in cr.runs if r.spec.bounds.label == level and r.trajectory is not None]
         bounds = next(r.spec.bounds for r in cr.runs if r.spec.bounds.label == level)
-        what = "no input constraints" if level == "none" else f"input constraints {level} N m"
-        title = (f"Figure {num}: {study.title}, {what}"
+        title = (f"Figure {num}: {study.title}, {_what(level)}"
                  f"{f' (variant: {study.variant_label})' if variant else ''}")
-        tasks.append((out / f"fig{num}{suffix}.png", runs, cr.cfg.make_plant(), bounds,
-                      cr.cfg.reference, title))
+        tasks.append(_level_task(out / f"fig{num}{suffix}.png", cr, bounds, title))
     return tasks
 
 
@@ -590,21 +596,10 @@ def beyond_table(metrics: dict[str, pd.DataFrame]) -> pd.DataFrame:
 
 def beyond_figure_tasks(out: Path, case_results: dict[str, CaseResult]) -> list[tuple]:
     """Return figure tasks (``beyond_<config>__<level>.png``) for the beyond runs."""
-    from bench.plots import Curves
-
-    tasks = []
-    for name, cr in case_results.items():
-        if cr.runs is None:
-            continue
-        for b in cr.cfg.levels:
-            runs = [(r.spec.controller.label, Curves(r.trajectory.t, r.trajectory.y,
-                                                     r.trajectory.u))
-                    for r in cr.runs if r.spec.bounds == b and r.trajectory is not None]
-            what = "no input constraints" if b.label == "none" else \
-                f"input constraints {b.label} N m"
-            tasks.append((out / f"{name}__{b.slug}.png", runs, cr.cfg.make_plant(), b,
-                          cr.cfg.reference, f"Beyond the paper: {cr.cfg.plant}, {what}"))
-    return tasks
+    return [_level_task(out / f"{name}__{b.slug}.png", cr, b,
+                        f"Beyond the paper: {cr.cfg.plant}, {_what(b.label)}")
+            for name, cr in case_results.items() if cr.runs is not None
+            for b in cr.cfg.levels]
 
 
 # --- the arm's audit ----------------------------------------------------------------------
