@@ -379,17 +379,20 @@ RUNS_DIR = "runs"
 STAMP = "sweep.json"
 
 
-def config_hash(cfg: ExperimentConfig) -> str:
-    """Return a hash of the resolved settings of every run of ``cfg`` (not the output)."""
+def config_hash(cfg: ExperimentConfig, pairs: Sequence) -> str:
+    """Return a hash of the resolved settings of every run (``pairs = plan_runs(cfg)``)."""
     import hashlib
     import json
 
-    keys = [spec.key for _, spec in plan_runs(cfg)]
+    keys = [spec.key for _, spec in pairs]
     return hashlib.sha256(json.dumps([cfg.name, keys]).encode()).hexdigest()[:16]
 
 
-def guard_output(cfg: ExperimentConfig, out: Path, resume: bool, overwrite: bool) -> None:
+def guard_output(cfg: ExperimentConfig, out: Path, resume: bool, overwrite: bool,
+                 config: str) -> None:
     """Refuse to write over results of another config unless told to.
+
+    ``config`` is the config's :func:`config_hash`.
 
     Raises
     ------
@@ -407,7 +410,7 @@ def guard_output(cfg: ExperimentConfig, out: Path, resume: bool, overwrite: bool
             old = json.loads(stamp.read_text())
         except (OSError, ValueError):
             old = {}
-        if old.get("config") == config_hash(cfg):
+        if old.get("config") == config:
             return
         what = f"those of {old.get('source', 'another config')} with other settings"
     elif (out / "metrics.csv").exists():
@@ -444,7 +447,7 @@ def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant) -> None:
                         lambda p: p.write_text(json.dumps(record, default=float)))
 
 
-def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec) -> RunResult | None:
+def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant) -> RunResult | None:
     """Return the saved result of a run, or ``None`` if it has none (or a damaged one).
 
     What the run key does not cover (the experiment's name, the file names, the sweep
@@ -465,7 +468,7 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec) -> RunResult | No
         return None
     from bench.results import METRIC_COLUMNS
 
-    fresh = _rows(cfg, spec, cfg.make_plant(), None, "ok")
+    fresh = _rows(cfg, spec, plant, None, "ok")
     rows = []
     for old, new in zip(record["rows"], fresh):
         row = {k: v for k, v in old.items()
@@ -502,7 +505,9 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
     from bench import results as res_io
 
     out = Path(out or cfg.output)
-    guard_output(cfg, out, resume, overwrite)
+    pairs = plan_runs(cfg)
+    chash = config_hash(cfg, pairs)
+    guard_output(cfg, out, resume, overwrite, chash)
     if overwrite and not resume and (out / STAMP).exists():
         # the old results go: a new run must not pick up any of them
         for sub in (RUNS_DIR, "timeseries", "qp"):
@@ -517,21 +522,20 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
     _clean_partials(out)
     new_stamp = not (out / STAMP).exists()
     res_io.atomic_write(out / STAMP, lambda p: p.write_text(json.dumps(
-        {"config": config_hash(cfg), "source": str(cfg.source), "name": cfg.name}) + "\n"))
-    pairs = plan_runs(cfg)
+        {"config": chash, "source": str(cfg.source), "name": cfg.name}) + "\n"))
+    # names and sizes only: every sweep point has the same kind of plant
+    plant = cfg.make_plant()
     done = {}
     if resume:
         for c, spec in pairs:
-            r = _load_run(out, c, spec)
+            r = _load_run(out, c, spec, plant)
             if r is not None:
                 done[spec.key] = r
     todo = [(c, s) for c, s in pairs if s.key not in done]
-    plant = cfg.make_plant()
     by_key = {s.key: c for c, s in pairs}
 
     def finished(spec, res):
-        _save_run(out, by_key[spec.key], res, by_key[spec.key].make_plant()
-                  if by_key[spec.key] is not cfg else plant)
+        _save_run(out, by_key[spec.key], res, plant)
         if progress is not None:
             progress(spec, res)
 
