@@ -77,11 +77,6 @@ def run(config: ConfigArg,
 
     try:
         cfg = cfg_mod.load(config, qp_override=qp)
-        if out_dir is not None:
-            for p in (out_dir, *out_dir.parents):
-                if p.exists() and not p.is_dir():
-                    raise cfg_mod.ConfigError(config, "", f"--out to be a folder, not in "
-                                              f"the file {p}", show_got=False)
         experiments.check(cfg, out_dir)
     except BenchError as exc:
         _fail(exc)

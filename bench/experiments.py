@@ -103,14 +103,15 @@ def check(cfg: ExperimentConfig, out: Path | None = None) -> None:
     ------
     ConfigError
         Naming the controller entry (or sweep key) whose settings the plant rejects, or an
-        output path that is an existing file.
+        output path (``out``, that is ``--out``, else ``experiment.output``) in a file.
     """
+    key = "experiment.output" if out is None else "--out"
     out = Path(out or cfg.output)
     for p in (out, *out.parents):
         if p.exists() and not p.is_dir():
             where = "an existing file" if p == out else f"inside the existing file {p}"
-            raise ConfigError(cfg.source, "experiment.output", "a folder (or a path to create "
-                              f"one at), not {where}", str(out))
+            raise ConfigError(cfg.source, key, "a folder (or a path to create one at), "
+                              f"not {where}", str(out))
         if p.exists():
             break
     _check_point(cfg, None, None)
