@@ -346,13 +346,13 @@ def replay(instances: list[Instance], meths: list[Method], warmup: int = 5,
                 m.make(i.P, i.G, i.R).solve(i.q, i.h)
             spent = 0.0
             for i in insts:
+                row = {"method": m.name, "group": m.group, "api": m.api, "family": fam,
+                       "run": i.run, "n": len(i.q), "m": len(i.h), "n_active": i.n_active}
                 if spent > budget:
-                    rows.append({"method": m.name, "group": m.group, "api": m.api,
-                                 "family": fam, "run": i.run, "n": len(i.q), "m": len(i.h),
-                                 "n_active": i.n_active, "solve_s": math.nan,
-                                 "setup_s": math.nan, "success": False, "converged": False,
-                                 "error": math.inf, "iterations": -1, "cap_hit": False,
-                                 "status": "skipped"})
+                    rows.append(row | {"solve_s": math.nan, "setup_s": math.nan,
+                                       "success": False, "converged": False,
+                                       "error": math.inf, "iterations": -1, "cap_hit": False,
+                                       "status": "skipped"})
                     continue
                 setup_s = math.nan
                 if ws is None or i.key != key:
@@ -376,12 +376,9 @@ def replay(instances: list[Instance], meths: list[Method], warmup: int = 5,
                     conv, it, status = res.converged, res.iterations, res.status
                 if m.api == "floor":
                     ok = ok and i.n_active == 0
-                rows.append({"method": m.name, "group": m.group, "api": m.api, "family": fam,
-                             "run": i.run, "n": len(i.q), "m": len(i.h),
-                             "n_active": i.n_active, "solve_s": solve_s, "setup_s": setup_s,
-                             "success": bool(ok), "converged": bool(conv), "error": err,
-                             "iterations": it, "cap_hit": status == "max_iter",
-                             "status": status})
+                rows.append(row | {"solve_s": solve_s, "setup_s": setup_s, "success": bool(ok),
+                                   "converged": bool(conv), "error": err, "iterations": it,
+                                   "cap_hit": status == "max_iter", "status": status})
         if progress is not None:
             progress(k + 1, len(meths))
     return pd.DataFrame(rows)
