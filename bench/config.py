@@ -29,6 +29,7 @@ from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS, InputBounds
 from bench.errors import ConfigError
 from bench.plants import PLANTS
 from bench.qp import QP_BACKENDS, backend_options, check_options
+from bench.simulate import STATE_LIMIT
 
 _STRICT = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 #: Names and labels become parts of file names: letters, digits and ``_ . - [ ]`` only.
@@ -50,7 +51,7 @@ class ExperimentSection(_Section):
     output: str | None = None
     max_step: float | None = Field(default=None, gt=0)
     clip_step: float | None = Field(default=None, gt=0)
-    state_limit: float = Field(default=1e6, gt=0)
+    state_limit: float = Field(default=STATE_LIMIT, gt=0)
     fl_hold: Literal["u", "v"] = "v"
     timeseries: bool = True
     plots: bool = True
@@ -152,7 +153,7 @@ class ExperimentConfig:
     #: Largest RK4 sub-step in an interval where the linearizing law reaches a bound.
     clip_step: float | None = None
     #: A run whose state has an entry beyond this magnitude stops as diverged.
-    state_limit: float = 1e6
+    state_limit: float = STATE_LIMIT
     #: The sweep points (see :mod:`bench.sweep`): ``(point, config)`` pairs, each point a
     #: tuple of ``(key, value)``; empty without a ``[sweep]`` section.
     points: tuple = ()

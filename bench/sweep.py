@@ -123,11 +123,6 @@ def run_key(resolved: dict, controller_label: str, bounds_label: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:KEY_LENGTH]
 
 
-def point_label(point: dict) -> str:
-    """Return ``k=v`` pairs of a point, for tables and messages."""
-    return ", ".join(f"{k}={v}" for k, v in point.items())
-
-
 def sweep_key_of(error_key: str, keys: dict) -> str | None:
     """Return the sweep key behind a resolved-config error key (see :func:`apply`), if any."""
     for path, key in keys.items():
