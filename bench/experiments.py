@@ -114,21 +114,23 @@ def check(cfg: ExperimentConfig, out: Path | None = None) -> None:
                               f"not {where}", str(out))
         if p.exists():
             break
-    _check_point(cfg, None, None)
-    seen = set()
-    for (point, c), (where, keys) in zip(cfg.points, cfg.point_keys or
-                                         [(None, None)] * len(cfg.points)):
-        sig = repr((c.plant_params, c.controllers))
-        if sig not in seen:
-            seen.add(sig)
-            _check_point(c, where, keys)
+    seen: set[str] = set()
+    _check_point(cfg, None, None, seen)
+    for (_, c), (where, keys) in zip(cfg.points, cfg.point_keys):
+        _check_point(c, where, keys, seen)
 
 
-def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None) -> None:
+def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
+                 seen: set[str]) -> None:
+    """Build each controller of one point on its plant, skipping those built before."""
     from bench import sweep
 
     plant = cfg.make_plant()
     for i, cc in enumerate(cfg.controllers):
+        sig = repr((cfg.plant_params, cc))
+        if sig in seen:
+            continue
+        seen.add(sig)
         for b in {b.label: b for b in cfg.levels}.values():
             try:
                 build_controller(cc).reset(plant, cfg.dt, b)
