@@ -30,7 +30,6 @@ an NMPC controller is built.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -159,10 +158,9 @@ class Nmpc:
                     "max_iter": prm.max_iter, "tol_pr": prm.tol, "tol_du": prm.tol,
                     "error_on_fail": False}
             self.solver = ca.nlpsol("nmpc", "sqpmethod", nlp, opts)
-        lo = [b if math.isfinite(b) else -math.inf for b in bounds.u_min]
-        hi = [b if math.isfinite(b) else math.inf for b in bounds.u_max]
-        self._lbx = np.concatenate([np.full(nx * (K + 1), -np.inf), np.tile(lo, K)])
-        self._ubx = np.concatenate([np.full(nx * (K + 1), np.inf), np.tile(hi, K)])
+        # the bounds are numbers or +-inf (no bound), as the NLP solvers take them
+        self._lbx = np.concatenate([np.full(nx * (K + 1), -np.inf), np.tile(bounds.u_min, K)])
+        self._ubx = np.concatenate([np.full(nx * (K + 1), np.inf), np.tile(bounds.u_max, K)])
         self._ng = nx * (K + 1)
         self._nx, self._nu, self._K = nx, nu, K
         self.u = np.zeros(nu)  # u(t_0 - dt): the plant starts at rest
