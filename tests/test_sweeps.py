@@ -160,15 +160,21 @@ def test_an_unreachable_scheduler_is_a_one_line_error(tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
 def test_a_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path, sig):
-    # 48 runs of 3 s; the sweep is killed (a real signal to the real process group)
-    # once a few runs are saved, then resumed
+    # 52 runs of 3 s (48 of MPC-FL, 4 of LQT-FL, which the grid does not vary); the sweep
+    # is killed (a real signal to the real process group) once a few runs are saved,
+    # then resumed
     path = sweep_config(tmp_path, t_final=3.0, timeseries=True,
                         grid='{ "mpc_fl.p" = [0.3, 0.4, 0.5, 0.6], "mpc_fl.N" = [3, 4, 5], '
                              '"plant.K" = [50.0, 100.0] }')
+    n_runs = len(plan_runs(cfg_mod.load(path)))
+    assert n_runs == 52
     out = tmp_path / "o"
+    # a shell that started the tests in the background may have left SIGINT ignored, and a
+    # Python started so installs no handler for it: give the sweep the default disposition
     proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "run", str(path), "-q",
                              "--jobs", "2"], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, start_new_session=True)
+                            stderr=subprocess.PIPE, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     t0 = time.time()
     while time.time() - t0 < 120:
         if out.is_dir() and len(list((out / "runs").glob("*.json"))) >= 5:
@@ -179,7 +185,7 @@ def test_a_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path, sig):
     os.killpg(proc.pid, sig)
     rc = proc.wait(timeout=60)
     saved = len(list((out / "runs").glob("*.json")))
-    assert 5 <= saved < 48
+    assert 5 <= saved < n_runs
     assert not (out / "metrics.csv").exists()
     if sig == signal.SIGINT:
         assert rc == 130
