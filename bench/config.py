@@ -51,6 +51,7 @@ class ExperimentSection(_Section):
     output: str | None = None
     max_step: float | None = Field(default=None, gt=0)
     clip_step: float | None = Field(default=None, gt=0)
+    switch_step: float | None = Field(default=None, gt=0)
     state_limit: float = Field(default=STATE_LIMIT, gt=0)
     fl_hold: Literal["u", "v"] = "v"
     timeseries: bool = True
@@ -152,6 +153,8 @@ class ExperimentConfig:
     raw: dict
     #: Largest RK4 sub-step in an interval where the linearizing law reaches a bound.
     clip_step: float | None = None
+    #: Largest RK4 sub-step in an interval where the law moves onto or off a bound.
+    switch_step: float | None = None
     #: A run whose state has an entry beyond this magnitude stops as diverged.
     state_limit: float = STATE_LIMIT
     #: The sweep points (see :mod:`bench.sweep`): ``(point, config)`` pairs, each point a
@@ -163,6 +166,8 @@ class ExperimentConfig:
     def __post_init__(self):
         if self.clip_step is None:
             object.__setattr__(self, "clip_step", self.max_step)
+        if self.switch_step is None:
+            object.__setattr__(self, "switch_step", self.clip_step)
 
     def make_plant(self):
         """Return a fresh plant object."""
@@ -174,7 +179,8 @@ class ExperimentConfig:
 
         return {
             "name": self.name, "dt": self.dt, "t_final": self.t_final,
-            "max_step": self.max_step, "clip_step": self.clip_step, "fl_hold": self.fl_hold,
+            "max_step": self.max_step, "clip_step": self.clip_step,
+            "switch_step": self.switch_step, "fl_hold": self.fl_hold,
             "state_limit": self.state_limit, "output": str(self.output),
             "plant": {"name": self.plant, "params": asdict(self.plant_params),
                       "x0": list(self.make_plant().initial_state())},
@@ -280,6 +286,10 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     if clip_step > max_step:
         raise ConfigError(path, "experiment.clip_step", f"at most max_step = {max_step}",
                           e.clip_step)
+    switch_step = clip_step if e.switch_step is None else e.switch_step
+    if switch_step > clip_step:
+        raise ConfigError(path, "experiment.switch_step", f"at most clip_step = {clip_step}",
+                          e.switch_step)
     _lookup(QP_BACKENDS, raw.qp.backend, path, "qp.backend", "QP back end")
     _check_options(raw.qp.backend, raw.qp.options, path, "qp.options")
 
@@ -316,7 +326,7 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     output = Path(e.output) if e.output else Path("results") / e.name
     return ExperimentConfig(
         source=path, name=e.name, dt=e.dt, t_final=e.t_final, max_step=max_step,
-        clip_step=clip_step, state_limit=e.state_limit,
+        clip_step=clip_step, switch_step=switch_step, state_limit=e.state_limit,
         fl_hold=e.fl_hold, output=output, timeseries=e.timeseries, plots=e.plots,
         plant=raw.plant.name, plant_params=plant_params, x0=x0, reference=tuple(ref),
         controllers=tuple(controllers), levels=levels,

@@ -166,6 +166,13 @@ class _Recording:
         return self.ctrl.step(t, x, r)
 
 
+def simulate_config(cfg: ExperimentConfig, plant, controller, bounds) -> Trajectory:
+    """Run one closed loop with the config's reference, sampling and integration settings."""
+    return simulate(plant, controller, bounds, cfg.reference, cfg.dt, cfg.t_final,
+                    cfg.max_step, cfg.fl_hold, cfg.clip_step, cfg.state_limit,
+                    cfg.switch_step)
+
+
 def run_one(cfg: ExperimentConfig, spec: RunSpec, record_qp: bool = False) -> RunResult:
     """Run one closed loop and compute its metric rows; failures become a status.
 
@@ -176,9 +183,7 @@ def run_one(cfg: ExperimentConfig, spec: RunSpec, record_qp: bool = False) -> Ru
     ctrl = build_controller(spec.controller)
     rec = _Recording(ctrl) if record_qp else None
     try:
-        traj = simulate(plant, rec or ctrl, spec.bounds, cfg.reference,
-                        cfg.dt, cfg.t_final, cfg.max_step, cfg.fl_hold, cfg.clip_step,
-                        cfg.state_limit)
+        traj = simulate_config(cfg, plant, rec or ctrl, spec.bounds)
     except Exception as exc:  # the sweep boundary: record and go on
         msg = f"failed: {type(exc).__name__}: {exc}".splitlines()[0]
         res = RunResult(spec, None, status=msg, wall_s=time.perf_counter() - t0)

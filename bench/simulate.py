@@ -103,7 +103,8 @@ class _InnerLoop:
     """Right-hand side with ``u = clip(alpha(x) + beta(x) v)`` evaluated at every stage.
 
     It also records, per input, how often the clip acted or the input sat on a
-    bound, and the least and greatest applied input over the interval.
+    bound (the lower and the upper one apart), and the least and greatest applied
+    input over the interval.
     """
 
     def __init__(self, plant, bounds: InputBounds):
@@ -121,7 +122,7 @@ class _InnerLoop:
     def reset_stats(self):
         m = self.plant.n_u
         self.n_eval = 0
-        self.n_clip, self.n_bound = [0] * m, [0] * m
+        self.n_clip, self.n_at_lo, self.n_at_hi = [0] * m, [0] * m, [0] * m
         self.lo, self.hi = [math.inf] * m, [-math.inf] * m
         self.law_lo, self.law_hi = [math.inf] * m, [-math.inf] * m
 
@@ -151,23 +152,39 @@ class _InnerLoop:
                 if ui < self._lo_b[i] - self._tol_lo[i]:
                     self.n_clip[i] += 1
                 u[i] = ui = max(ui, self._lo_b[i])
-                self.n_bound[i] += 1
+                self.n_at_lo[i] += 1
             elif ui >= self._hi_b[i] - self._tol_hi[i]:
                 if ui > self._hi_b[i] + self._tol_hi[i]:
                     self.n_clip[i] += 1
                 u[i] = ui = min(ui, self._hi_b[i])
-                self.n_bound[i] += 1
+                self.n_at_hi[i] += 1
             if ui < lo[i]:
                 lo[i] = ui
             if ui > hi[i]:
                 hi[i] = ui
         return self.plant.dynamics(t, x, u)
 
+    @property
+    def n_bound(self) -> list[int]:
+        """Per input, the evaluations at which the applied input sat on a bound."""
+        return [a + b for a, b in zip(self.n_at_lo, self.n_at_hi)]
+
+    def switched(self) -> bool:
+        """Whether some input moved between inside, on the lower and on the upper bound.
+
+        Over the evaluations since :meth:`reset_stats`. If every input kept one of the
+        three at every stage, the applied input was one smooth expression throughout (the
+        law, or a constant bound) and RK4 kept its order; if not, the right-hand side had
+        a kink inside the interval.
+        """
+        ne = self.n_eval
+        return any(0 < c < ne for c in (*self.n_at_lo, *self.n_at_hi))
+
 
 def simulate(plant: Plant, controller: Controller, bounds: InputBounds, reference,
              dt: float, t_final: float, max_step: float, fl_hold: str = "u",
-             clip_step: float | None = None, state_limit: float = STATE_LIMIT
-             ) -> Trajectory:
+             clip_step: float | None = None, state_limit: float = STATE_LIMIT,
+             switch_step: float | None = None) -> Trajectory:
     """Run ``controller`` on ``plant`` in closed loop from ``t = 0`` to ``t_final``.
 
     Parameters
@@ -187,9 +204,13 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     clip_step
         With ``fl_hold = "v"``: largest sub-step in an interval where the linearizing
         law reached a bound (default ``max_step``). The interval is first integrated
-        with ``max_step``; if the law touched a bound at any stage, the right-hand side
-        had a kink inside it, RK4 lost its order there, and the interval is integrated
-        again from its start with ``clip_step``.
+        with ``max_step``; if the law touched a bound at any stage it is integrated
+        again from its start with ``clip_step``: a torque held on a bound drives the
+        plant's own dynamics, which may need a finer step than the linearized chain.
+    switch_step
+        With ``fl_hold = "v"``: largest sub-step in an interval where, at some stage, an
+        input moved between inside the bounds and on one (default ``clip_step``). There
+        the right-hand side has a kink inside the interval and RK4 drops to first order.
     state_limit
         The envelope: a state entry beyond this magnitude (or not finite) stops the run
         at that sample with status ``"diverged"``.
@@ -206,7 +227,9 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
         raise ValueError(f"fl_hold must be 'u' or 'v', got {fl_hold!r}")
     n = int(round(t_final / dt))
     nsub = substeps(dt, max_step)
-    nsub_clip = substeps(dt, max_step if clip_step is None else min(clip_step, max_step))
+    clip_step = max_step if clip_step is None else min(clip_step, max_step)
+    nsub_clip = substeps(dt, clip_step)
+    nsub_switch = substeps(dt, clip_step if switch_step is None else min(switch_step, clip_step))
     r = np.asarray(reference, float).reshape(plant.n_y)
     nu = plant.n_u
     t = np.arange(n + 1) * dt
@@ -246,9 +269,11 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
             U.append(bounds.clip(plant.fl_input(x, inner.v)))
             x0 = x
             x = rk4(inner.rhs, t[k], x0, dt, nsub)
-            if nsub_clip > nsub and any(inner.n_bound):
-                inner.reset_stats()
-                x = rk4(inner.rhs, t[k], x0, dt, nsub_clip)
+            if nsub_switch > nsub and any(inner.n_bound):
+                redo = nsub_switch if inner.switched() else nsub_clip
+                if redo > nsub:
+                    inner.reset_stats()
+                    x = rk4(inner.rhs, t[k], x0, dt, redo)
             U_lo.append(inner.lo)
             U_hi.append(inner.hi)
             if bounds.active:

@@ -26,9 +26,8 @@ import scipy.linalg as sla
 from bench.config import ExperimentConfig
 from bench.controllers import InputBounds
 from bench.controllers.feedback_linearization import brunovsky
-from bench.experiments import build_controller
+from bench.experiments import build_controller, simulate_config
 from bench.metrics import output_metrics
-from bench.simulate import simulate
 
 
 def _mpc_fl(cfg: ExperimentConfig):
@@ -55,8 +54,7 @@ def speed(cfg: ExperimentConfig, bounds: InputBounds, repeats: int = 3) -> dict:
     walls = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        traj = simulate(cfg.make_plant(), build_controller(cc), bounds, cfg.reference, cfg.dt,
-                        cfg.t_final, cfg.max_step, cfg.fl_hold, cfg.clip_step)
+        traj = simulate_config(cfg, cfg.make_plant(), build_controller(cc), bounds)
         walls.append(time.perf_counter() - t0)
     plant = cfg.make_plant()
     ctrl_qp, ctrl_cf = build_controller(cc), build_controller(cc)
@@ -128,8 +126,7 @@ def hold_study(cfg: ExperimentConfig, dts=(0.01, 0.005, 0.001),
                                         max_step=min(cfg.max_step, dt))
                 plant = c.make_plant()
                 t0 = time.perf_counter()
-                tr = simulate(plant, build_controller(cc), bounds, c.reference, dt,
-                              c.t_final, c.max_step, hold, c.clip_step)
+                tr = simulate_config(c, plant, build_controller(cc), bounds)
                 wall = time.perf_counter() - t0
                 m = output_metrics(tr.t, tr.y[:, 0], c.reference[0], tr.u_lo[:, 0],
                                    tr.u_hi[:, 0], tr.bound_share[:, 0], tr.compute_s,

@@ -175,11 +175,20 @@ def test_small_dt_gets_a_matching_default_max_step(tmp_path):
     path = write(tmp_path, base(tmp_path).replace("dt = 0.01", "dt = 0.001"))
     assert cfg_mod.load(path).max_step == 0.001
     assert cfg_mod.load(path).clip_step == 0.001
+    assert cfg_mod.load(path).switch_step == 0.001
 
 
 def test_clip_step_above_max_step_is_refused(tmp_path):
     path = write(tmp_path, base(tmp_path).replace("dt = 0.01", "dt = 0.01\nclip_step = 0.005"))
     with pytest.raises(cfg_mod.ConfigError, match="experiment.clip_step: expected at most"):
+        cfg_mod.load(path)
+
+
+def test_switch_step_above_clip_step_is_refused(tmp_path):
+    path = write(tmp_path, base(tmp_path).replace(
+        "dt = 0.01", "dt = 0.01\nmax_step = 0.005\nclip_step = 0.001\nswitch_step = 0.002"))
+    with pytest.raises(cfg_mod.ConfigError,
+                       match="experiment.switch_step: expected at most clip_step = 0.001"):
         cfg_mod.load(path)
 
 

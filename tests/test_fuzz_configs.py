@@ -53,7 +53,7 @@ BAD_VALUES = [
     (("constraints", "levels"), [[2.0, 1.0]]),
     (("constraints", "levels"), [4.5, 4.5]), (("constraints", "levels"), ["nope"]),
     (("metrics", "settling_band"), 2.0), (("metrics", "rise_limits"), [0.9, 0.1]),
-    (("experiment", "clip_step"), 0.02),
+    (("experiment", "clip_step"), 0.02), (("experiment", "switch_step"), 0.02),
     (("sweep",), False), (("sweep",), []), (("sweep",), {}),
     (("sweep",), {"grid": {"mpc_fl.p": [0.3, -1.0]}}),
     (("sweep",), {"grid": {"mpc_fl.Q": [1.0, [1.0, 2.0, 3.0]]}}),

@@ -100,3 +100,23 @@ def test_clip_aware_steps_match_uniform_fine_steps():
     assert fine.clip_share.max() > 0  # the law is clipped
     assert np.abs(aware.x - fine.x).max() < 1e-6
     assert np.abs(coarse.x - fine.x).max() > 1e3 * np.abs(aware.x - fine.x).max()
+
+
+def test_switch_aware_steps_match_uniform_fine_steps_on_the_joint():
+    # MPC-FL at Case B's +-1.9: the law sits on the bound for long stretches (a smooth
+    # right-hand side, the torque held there) and moves onto or off it inside some
+    # intervals (a kink). Fine steps only where it moves (switch_step) give what fine steps
+    # everywhere give; four everywhere, kinks included, do not.
+    from bench.controllers import MpcFl
+    from bench.plants import FlexJoint
+
+    def run(max_step, clip_step=None, switch_step=None):
+        return simulate(FlexJoint(), MpcFl(), InputBounds((-1.9,), (1.9,)), [0.6], 0.01,
+                        10.0, max_step, "v", clip_step, switch_step=switch_step)
+
+    fine, aware, coarse = run(0.000625), run(0.0025, None, 0.000625), run(0.0025)
+    on = fine.bound_share > 0
+    assert on.mean() > 0.1 and (on & (fine.bound_share < 1)).mean() > 0.01
+    err = np.abs(aware.x - fine.x).max()
+    assert err < 1e-6  # measured 2.0e-7
+    assert np.abs(coarse.x - fine.x).max() > 300 * err  # measured 3.0e-4

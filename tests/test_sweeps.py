@@ -219,8 +219,8 @@ def test_every_setting_that_shapes_a_run_changes_its_key(tmp_path):
     base = cfg.points[0][1].resolved()
     key = run_key(base, "mpc_fl", "±1")
     changes = {"dt": 0.005, "t_final": 2.0, "max_step": 0.001, "clip_step": 0.001,
-               "state_limit": 10.0, "fl_hold": "u", "reference": [0.5], "settling_band": 0.05,
-               "rise_limits": [0.05, 0.95]}
+               "switch_step": 0.0005, "state_limit": 10.0, "fl_hold": "u", "reference": [0.5],
+               "settling_band": 0.05, "rise_limits": [0.05, 0.95]}
     for k, v in changes.items():
         r = copy.deepcopy(base)
         r[k] = v
