@@ -9,10 +9,17 @@ the interval, so the right-hand side is smooth inside it and RK4 keeps its
 order; the interval boundaries, where the input jumps, are step boundaries.
 ``tests/test_integrate.py`` checks the accuracy against ``solve_ivp`` at
 ``rtol = 1e-10``.
+
+For a state of a given length the step is written out once per component
+(generated on first use, :func:`_written_out`): the list comprehensions of the
+plain loop, :func:`rk4_loop`, cost more than the plant's right-hand side at
+four states, and the written-out step does the same arithmetic in the same
+order, so the two agree to the last bit (tested).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 
@@ -26,6 +33,47 @@ def substeps(dt: float, max_step: float) -> int:
 
 def rk4(f: Rhs, t0: float, x0: Sequence[float], dt: float, n: int) -> list[float]:
     """Integrate ``x' = f(t, x)`` from ``t0`` over ``dt`` with ``n`` RK4 steps.
+
+    ``f`` is handed the state as a tuple; see :func:`rk4_loop` for the parameters.
+    """
+    if len(x0) > _WRITTEN_OUT_MAX:
+        return rk4_loop(f, t0, x0, dt, n)
+    return _written_out(len(x0))(f, t0, x0, dt, n)
+
+
+_WRITTEN_OUT_MAX = 32
+
+
+@functools.cache
+def _written_out(m: int) -> Callable:
+    """Return :func:`rk4_loop` written out for states of length ``m``."""
+    c = range(m)
+
+    def vec(fmt: str) -> str:
+        return ", ".join(fmt.format(i=i) for i in c) + ","
+
+    src = "\n".join([
+        "def rk4_written_out(f, t0, x0, dt, n):",
+        "    h = dt / n",
+        "    h2, h6 = 0.5 * h, h / 6.0",
+        f"    {vec('x_{i}')} = x0",
+        "    t = t0",
+        "    for i in range(n):",
+        f"        {vec('a_{i}')} = f(t, ({vec('x_{i}')}))",
+        f"        {vec('b_{i}')} = f(t + h2, ({vec('x_{i} + h2 * a_{i}')}))",
+        f"        {vec('c_{i}')} = f(t + h2, ({vec('x_{i} + h2 * b_{i}')}))",
+        f"        {vec('d_{i}')} = f(t + h, ({vec('x_{i} + h * c_{i}')}))",
+        *(f"        x_{i} = x_{i} + h6 * (a_{i} + 2.0 * (b_{i} + c_{i}) + d_{i})" for i in c),
+        "        t = t0 + h * (i + 1)",
+        f"    return [{vec('x_{i}')}]",
+    ])
+    scope: dict = {}
+    exec(compile(src, f"<rk4 for {m} states>", "exec"), scope)  # noqa: S102 - our own source
+    return scope["rk4_written_out"]
+
+
+def rk4_loop(f: Rhs, t0: float, x0: Sequence[float], dt: float, n: int) -> list[float]:
+    """Integrate ``x' = f(t, x)`` from ``t0`` over ``dt`` with ``n`` RK4 steps, as a loop.
 
     Parameters
     ----------

@@ -120,3 +120,15 @@ def test_switch_aware_steps_match_uniform_fine_steps_on_the_joint():
     err = np.abs(aware.x - fine.x).max()
     assert err < 1e-6  # measured 2.0e-7
     assert np.abs(coarse.x - fine.x).max() > 300 * err  # measured 3.0e-4
+
+
+@pytest.mark.parametrize("m", [1, 2, 4, 7])
+def test_written_out_rk4_equals_the_loop_to_the_last_bit(m):
+    from bench.integrate import rk4_loop
+
+    def f(t, x):
+        return tuple(math.sin(t + i) - 0.3 * x[i] * x[(i + 1) % m] for i in range(m))
+
+    x0 = [0.1 * (i + 1) for i in range(m)]
+    for n in (1, 3, 4):
+        assert rk4(f, 0.2, x0, 0.01, n) == rk4_loop(f, 0.2, x0, 0.01, n)
