@@ -94,6 +94,11 @@ class Trajectory:
 _ON_BOUND = 1e-9
 
 
+def _floats(a) -> tuple[float, ...]:
+    """Return an input vector (an array, or any sequence) as a tuple of floats."""
+    return tuple(a.ravel().tolist()) if isinstance(a, np.ndarray) else tuple(map(float, a))
+
+
 def _on_bound(ui: float, lo: float, hi: float) -> bool:
     return abs(ui - lo) <= _ON_BOUND * max(1.0, abs(lo)) or \
         abs(ui - hi) <= _ON_BOUND * max(1.0, abs(hi))
@@ -111,9 +116,13 @@ class _InnerLoop:
         self.plant, self.bounds = plant, bounds
         self.v = None
         m = plant.n_u
-        self._lo_b, self._hi_b = list(bounds.u_min), list(bounds.u_max)
-        self._tol_lo = [_ON_BOUND * max(1.0, abs(b)) for b in bounds.u_min]
-        self._tol_hi = [_ON_BOUND * max(1.0, abs(b)) for b in bounds.u_max]
+        self._fl, self._dyn = plant.fl_input, plant.dynamics
+        tol_lo = [_ON_BOUND * max(1.0, abs(b)) for b in bounds.u_min]
+        tol_hi = [_ON_BOUND * max(1.0, abs(b)) for b in bounds.u_max]
+        # per input: (bound, at or below it within the tolerance, clipped below it) for the
+        # lower bound, likewise for the upper one
+        self._limits = [(lo, lo + tl, lo - tl, hi, hi - th, hi + th) for lo, hi, tl, th in
+                        zip(bounds.u_min, bounds.u_max, tol_lo, tol_hi)]
         self._rng = range(m)
         #: The right-hand side to integrate: with no bounds nothing can be clipped.
         self.rhs = self._bounded if bounds.active else self._free
@@ -127,7 +136,7 @@ class _InnerLoop:
         self.law_lo, self.law_hi = [math.inf] * m, [-math.inf] * m
 
     def _free(self, t, x):
-        u = self.plant.fl_input(x, self.v)
+        u = self._fl(x, self.v)
         self.n_eval += 1
         lo, hi = self.lo, self.hi
         for i in self._rng:
@@ -136,33 +145,37 @@ class _InnerLoop:
                 lo[i] = ui
             if ui > hi[i]:
                 hi[i] = ui
-        return self.plant.dynamics(t, x, u)
+        return self._dyn(t, x, u)
 
     def _bounded(self, t, x):
-        u = list(self.plant.fl_input(x, self.v))
+        u = list(self._fl(x, self.v))
         self.n_eval += 1
-        lo, hi = self.lo, self.hi
-        for i in self._rng:
+        lo, hi, law_lo, law_hi = self.lo, self.hi, self.law_lo, self.law_hi
+        for i, (b_lo, at_lo, below, b_hi, at_hi, above) in enumerate(self._limits):
             ui = u[i]
-            if ui < self.law_lo[i]:
-                self.law_lo[i] = ui
-            if ui > self.law_hi[i]:
-                self.law_hi[i] = ui
-            if ui <= self._lo_b[i] + self._tol_lo[i]:
-                if ui < self._lo_b[i] - self._tol_lo[i]:
+            if ui < law_lo[i]:
+                law_lo[i] = ui
+            if ui > law_hi[i]:
+                law_hi[i] = ui
+            if ui <= at_lo:
+                if ui < below:
                     self.n_clip[i] += 1
-                u[i] = ui = max(ui, self._lo_b[i])
+                u[i] = ui = max(ui, b_lo)
                 self.n_at_lo[i] += 1
-            elif ui >= self._hi_b[i] - self._tol_hi[i]:
-                if ui > self._hi_b[i] + self._tol_hi[i]:
+            elif ui >= at_hi:
+                if ui > above:
                     self.n_clip[i] += 1
-                u[i] = ui = min(ui, self._hi_b[i])
+                u[i] = ui = min(ui, b_hi)
                 self.n_at_hi[i] += 1
             if ui < lo[i]:
                 lo[i] = ui
             if ui > hi[i]:
                 hi[i] = ui
-        return self.plant.dynamics(t, x, u)
+        return self._dyn(t, x, u)
+
+    def touched(self) -> bool:
+        """Whether the applied input sat on a bound at some evaluation since the reset."""
+        return any(self.n_at_lo) or any(self.n_at_hi)
 
     @property
     def n_bound(self) -> list[int]:
@@ -233,6 +246,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     r = np.asarray(reference, float).reshape(plant.n_y)
     nu = plant.n_u
     t = np.arange(n + 1) * dt
+    tl = t.tolist()  # plain floats for the loop: numpy scalars cost more in arithmetic
     # per-sample rows go into lists (a numpy row assignment costs about a microsecond
     # each, a dozen times per sample) and become arrays once, at the end
     X, U_cmd, U, U_lo, U_hi, V, L_lo, L_hi, U_raw, clip_share, bound_share = \
@@ -247,36 +261,38 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     status = "ok"
     dyn = plant.dynamics
     perf = time.perf_counter_ns
+    active = bounds.active
     for k in range(n):
+        tk = tl[k]
         xa = np.array(x)
         try:
             t0 = perf()
-            res = controller.step(t[k], xa, r)
+            res = controller.step(tk, xa, r)
             comp.append((perf() - t0) * 1e-9)
         except (ArithmeticError, ValueError, np.linalg.LinAlgError, RuntimeError) as exc:
-            status = f"controller failed at t={t[k]:g}: {exc}"
+            status = f"controller failed at t={tk:g}: {exc}"
             break
-        u_cmd = tuple(float(ui) for ui in res.u)
+        u_cmd = _floats(res.u)
         U_cmd.append(u_cmd)
-        U_raw.append(u_cmd if res.u_raw is None else tuple(float(ui) for ui in res.u_raw))
+        U_raw.append(u_cmd if res.u_raw is None else _floats(res.u_raw))
         qp_it.append(res.qp_iterations)
         qp_ok.append(res.qp_converged)
         qp_bad.append(res.qp_failed)
-        V.append(nan_v if res.v is None else tuple(float(vi) for vi in res.v))
+        V.append(nan_v if res.v is None else _floats(res.v))
         if inner is not None and res.v is not None:
             inner.v = V[-1]
             inner.reset_stats()
             U.append(bounds.clip(plant.fl_input(x, inner.v)))
             x0 = x
-            x = rk4(inner.rhs, t[k], x0, dt, nsub)
-            if nsub_switch > nsub and any(inner.n_bound):
+            x = rk4(inner.rhs, tk, x0, dt, nsub)
+            if nsub_switch > nsub and inner.touched():
                 redo = nsub_switch if inner.switched() else nsub_clip
                 if redo > nsub:
                     inner.reset_stats()
-                    x = rk4(inner.rhs, t[k], x0, dt, redo)
+                    x = rk4(inner.rhs, tk, x0, dt, redo)
             U_lo.append(inner.lo)
             U_hi.append(inner.hi)
-            if bounds.active:
+            if active:
                 L_lo.append(inner.law_lo)
                 L_hi.append(inner.law_hi)
             else:
@@ -297,9 +313,10 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
             bound_share.append([float(a != c or _on_bound(a, lo, hi))
                                 for a, c, lo, hi in zip(ua, u_cmd, bounds.u_min,
                                                         bounds.u_max)])
-            x = rk4(lambda tt, xx, ua=ua: dyn(tt, xx, ua), t[k], x, dt, nsub)
+            x = rk4(lambda tt, xx, ua=ua: dyn(tt, xx, ua), tk, x, dt, nsub)
         X.append(x)
-        if not all(math.isfinite(xi) and abs(xi) < state_limit for xi in x):
+        # every entry below the limit, and none NaN (a NaN passes max, not the sum)
+        if not (max(map(abs, x)) < state_limit and math.isfinite(sum(x))):
             status, diverged_at = "diverged", float(t[k + 1])
             break
     m = len(U)

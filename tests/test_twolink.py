@@ -95,7 +95,7 @@ def test_fuzzy_model_is_exact_at_the_corners_of_the_premise_box():
         w = (np.cos(x[1]) + 1) / 2
         Mt = w * minv(1.0) + (1 - w) * minv(-1.0)
         np.testing.assert_allclose(B[2:], Mt, atol=1e-12)
-        np.testing.assert_allclose(A[2:, 2:], -Mt @ p._coriolis_factor(x), atol=1e-12)
+        np.testing.assert_allclose(A[2:, 2:], -Mt @ np.array(p._coriolis_factor(x)), atol=1e-12)
         np.testing.assert_allclose(A[:2], np.hstack([np.zeros((2, 2)), np.eye(2)]))
     # elsewhere it approximates: M^-1 is not multilinear in cos(theta2)
     x = np.array([0.0, 1.2, 0.3, -0.2])

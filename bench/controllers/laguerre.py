@@ -220,8 +220,14 @@ class PredictionBuilder:
         self._F[:self.n_eta, :self.n_eta] = self.Al.T
         p_max = max(n.p for n in networks)
         self._m_vl = max(0, math.ceil(math.log2(max(self.Tp * p_max, 1.0))))
+        # Van Loan's block matrix [[-F^T, Qbar], [0, F]] times h, with the parts that do not
+        # depend on the model filled in once
+        self._h_vl = self.Tp / 2**self._m_vl
         self._M = np.zeros((2 * n, 2 * n))
-        self._M[:n, n:] = self._Qbar
+        self._M[:n, n:] = self._Qbar * self._h_vl
+        self._M[:self.n_eta, :self.n_eta] = -self.Al * self._h_vl
+        self._M[n:n + self.n_eta, n:n + self.n_eta] = self.Al.T * self._h_vl
+        self._L0T_h = self.L0.T * self._h_vl
 
     def F(self, A_g: np.ndarray, B_g: np.ndarray) -> np.ndarray:
         """Return the matrix of ``s = [xi; chi]``, ``s' = F s``."""
@@ -236,25 +242,27 @@ class PredictionBuilder:
         if n_in != self.n_in or n_chi != self.n_chi:
             raise ValueError(f"model has {n_in} input(s) and {n_chi} augmented states; the "
                              f"weights and networks are for {self.n_in} and {self.n_chi}")
-        F = self.F(A_g, B_g)
         ne = self.n_eta
         if self.method == "square-root":
-            S = gramian_factor(F, self._Qh, self.Tp)
+            S = gramian_factor(self.F(A_g, B_g), self._Qh, self.Tp)
             R11, R12 = S[:ne, :ne], S[:ne, ne:]
             Omega = R11.T @ R11
             return Prediction(Omega=(Omega + Omega.T) / 2, Psi=R11.T @ R12, R11=R11, R12=R12,
                               K_eta=sla.solve_triangular(R11, R12), L0=self.L0)
         n, m = self.n, self._m_vl
-        h = self.Tp / 2**m
         M = self._M.copy()
-        M[:n, :n] = -F.T
-        M[n:, n:] = F
-        E = sla.expm(M * h)
+        BL, Ah = B_g @ self._L0T_h, A_g * self._h_vl  # the blocks of F h that hold the model
+        M[:ne, ne:n] = -BL.T
+        M[ne:n, ne:n] = -Ah.T
+        M[n + ne:, n:n + ne] = BL
+        M[n + ne:, n + ne:] = Ah
+        E = sla.expm(M)
         Phi = E[n:, n:]
         G = Phi.T @ E[:n, n:]
-        for _ in range(m):
+        for i in range(m):
             G = G + Phi.T @ G @ Phi
-            Phi = Phi @ Phi
+            if i < m - 1:
+                Phi = Phi @ Phi
         Omega = (G[:ne, :ne] + G[:ne, :ne].T) / 2
         Psi = G[:ne, ne:]
         R11, info = dpotrf(Omega, lower=0, clean=1)  # upper Cholesky factor, Omega = R11^T R11

@@ -41,15 +41,17 @@ NK_MAX_ITER = 20
 
 
 def newton_kleinman(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
-                    P0: np.ndarray, tol: float = NK_TOL, max_iter: int = NK_MAX_ITER):
+                    P0: np.ndarray, tol: float = NK_TOL, max_iter: int = NK_MAX_ITER,
+                    Rinv: np.ndarray | None = None):
     """Solve ``A^T P + P A - P B R^-1 B^T P + Q = 0`` by Newton-Kleinman from ``P0``.
 
     Each step solves the Lyapunov equation ``Ak^T P + P Ak = -(Q + Kk^T R Kk)`` with
-    ``Ak = A - B Kk``, ``Kk = R^-1 B^T P_k``. The iteration converges quadratically, so the
-    error of the newest iterate is about ``d_k^2 / d_(k-1)`` for successive changes
-    ``d``; it stops when that estimate (or, at the first step, ``d`` itself) is below
-    ``tol`` relative to ``max|P|``, which saves the confirming step that only shows a
-    change at rounding level.
+    ``Ak = A - B Kk``, ``Kk = R^-1 B^T P_k`` (so ``Kk^T R Kk = (B^T P_k)^T Kk``); ``Rinv``,
+    if given, is ``R^-1``, computed once by a caller that solves many. The iteration
+    converges quadratically, so the error of the newest iterate is about
+    ``d_k^2 / d_(k-1)`` for successive changes ``d``; it stops when that estimate (or, at
+    the first step, ``d`` itself) is below ``tol`` relative to ``max|P|``, which saves the
+    confirming step that only shows a change at rounding level.
 
     Returns
     -------
@@ -60,12 +62,15 @@ def newton_kleinman(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
     """
     n = A.shape[0]
     eye = np.eye(n)
-    Rinv_Bt = np.linalg.solve(R, B.T)
+    if Rinv is None:
+        Rinv = np.linalg.inv(R)
+    Bt = B.T
     P, d_prev = P0, None
     for it in range(1, max_iter + 1):
-        K = Rinv_Bt @ P
+        BtP = Bt @ P
+        K = Rinv @ BtP
         Ak = A - B @ K
-        rhs = -(Q + K.T @ R @ K)
+        rhs = -(Q + BtP.T @ K)
         # Kronecker form of Ak^T P + P Ak on vec(P) (row-major): kron(Ak^T, I) + kron(I, Ak^T),
         # built by broadcasting, which is several times faster than np.kron at this size.
         AkT = Ak.T
@@ -125,13 +130,14 @@ class Sdre:
         self.plant, self.bounds = plant, bounds
         self.Q = weight_matrix(self.params.Q, plant.n_x, "Q")
         self.R = weight_matrix(self.params.R, plant.n_u, "R")
+        self.Rinv = np.linalg.inv(self.R)
         self.P = None
         self._ref = None
         self.nk_fallbacks = 0
 
     def _riccati(self, A, B) -> np.ndarray:
         if self.P is not None and self.params.riccati == "newton-kleinman":
-            P, _ = newton_kleinman(A, B, self.Q, self.R, self.P)
+            P, _ = newton_kleinman(A, B, self.Q, self.R, self.P, Rinv=self.Rinv)
             if P is not None:
                 return P
             self.nk_fallbacks += 1
@@ -146,6 +152,6 @@ class Sdre:
         _, x_ref, u_ref = self._ref
         A, B = self.plant.sdc_error(x, x_ref, u_ref)
         self.P = self._riccati(A, B)
-        K = np.linalg.solve(self.R, B.T @ self.P)
+        K = self.Rinv @ (B.T @ self.P)
         u = u_ref - K @ (np.asarray(x, float) - x_ref)
         return StepResult(saturate(u, self.bounds), u_raw=u)

@@ -163,13 +163,13 @@ class TwoLink:
         return (m11 * v[0] + m12 * v[1] + c1, m12 * v[0] + m22 * v[1] + c2)
 
     # --- state-dependent coefficients -------------------------------------------
-    def _coriolis_factor(self, x: Vector) -> np.ndarray:
-        """Return ``S(theta, theta')`` with ``C = S theta'`` exactly."""
-        _, th2, w1, w2 = x
+    def _coriolis_factor(self, x: Vector) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Return the rows of ``S(theta, theta')`` with ``C = S theta'`` exactly."""
+        _, th2, w1, w2 = (float(v) for v in x)
         h = self._b * math.sin(th2)
         if self._textbook:
-            return np.array([[-2.0 * h * w2, -h * w2], [h * w1, 0.0]])
-        return np.array([[-h * (2.0 * w2 + w1), 0.0], [-h * w2, 0.0]])
+            return (-2.0 * h * w2, -h * w2), (h * w1, 0.0)
+        return (-h * (2.0 * w2 + w1), 0.0), (-h * w2, 0.0)
 
     def sdc_error(self, x: Vector, x_ref: Vector, u_ref: Vector) -> tuple[np.ndarray, np.ndarray]:
         """Return ``(A(x), B(x))`` with ``x' = A (x - x_ref) + B (u - u_ref)`` exactly.
@@ -179,11 +179,14 @@ class TwoLink:
         ``A = [[0, I], [0, -M^-1 S]]``, ``B = [[0], [M^-1]]``. At rest ``S = 0`` and ``A``
         is the Jacobian.
         """
-        Minv = np.linalg.inv(self.mass_matrix(x))
-        A = np.zeros((4, 4))
-        A[0, 2] = A[1, 3] = 1.0
-        A[2:, 2:] = -Minv @ self._coriolis_factor(x)
-        B = np.vstack([np.zeros((2, 2)), Minv])
+        m11, m12, m22 = self.mass(float(x[1]))
+        det = m11 * m22 - m12 * m12
+        i11, i12, i22 = m22 / det, -m12 / det, m11 / det  # M^-1, M symmetric positive definite
+        (s11, s12), (s21, s22) = self._coriolis_factor(x)
+        A = np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0],
+                      [0.0, 0.0, -(i11 * s11 + i12 * s21), -(i11 * s12 + i12 * s22)],
+                      [0.0, 0.0, -(i12 * s11 + i22 * s21), -(i12 * s12 + i22 * s22)]])
+        B = np.array([[0.0, 0.0], [0.0, 0.0], [i11, i12], [i12, i22]])
         return A, B
 
     # --- Takagi-Sugeno fuzzy model ----------------------------------------------
