@@ -214,7 +214,7 @@ def _solve_or_fail(ws, q: np.ndarray, h: np.ndarray, x_unc: np.ndarray) -> QPRes
     """Solve, or return the fallback (``eta = 0``: the previous input kept) on failure."""
     try:
         res = ws.solve(q, h, x_unc=x_unc)
-        if res.x is not None and np.all(np.isfinite(res.x)):
+        if res.x is not None and np.isfinite(res.x).all():
             return res
         why = f"{res.status}: no finite solution"
     except (ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError) as exc:

@@ -89,6 +89,15 @@ class MpcFl:
         # With several inputs beta(x) may couple them (the arm: beta = M(theta)); the exact
         # rows are used throughout, decided once, since they are exact for a diagonal beta too.
         self._coupled = n_in > 1
+        # the rows of coupled_rows: per input, its upper bound if finite, then its lower one
+        sel, bnd = [], []
+        for i, (lo, hi) in enumerate(zip(bounds.u_min, bounds.u_max)):
+            for sign, b in ((1.0, hi), (-1.0, lo)):
+                if math.isfinite(b):
+                    sel.append([sign if j == i else 0.0 for j in range(n_in)])
+                    bnd.append(sign * b)
+        self._row_select = np.array(sel).reshape(-1, n_in)
+        self._row_bound = np.array(bnd)
         # z' = A z + B v for the Brunovsky chains is a shift: each z'_j is z_{j+1} within
         # its chain and v_i at the chain's end. chi is gathered from [z, v] by index.
         n_z = A.shape[0]
@@ -113,15 +122,8 @@ class MpcFl:
         """
         T = self.dt * (beta @ self.mpc._L0T)
         w = alpha + beta @ self.v
-        rows, rhs = [], []
-        for i, (lo, hi) in enumerate(zip(self.bounds.u_min, self.bounds.u_max)):
-            if math.isfinite(hi):
-                rows.append(T[i])
-                rhs.append(hi - w[i])
-            if math.isfinite(lo):
-                rows.append(-T[i])
-                rhs.append(w[i] - lo)
-        return np.array(rows), np.array(rhs)
+        S = self._row_select  # +e_i for an upper bound, -e_i for a lower one
+        return S @ T, self._row_bound - S @ w
 
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
         """Return ``u`` and ``v`` at this sample."""
