@@ -160,12 +160,14 @@ class _InnerLoop:
             if ui <= at_lo:
                 if ui < below:
                     self.n_clip[i] += 1
-                u[i] = ui = max(ui, b_lo)
+                if ui < b_lo:
+                    u[i] = ui = b_lo
                 self.n_at_lo[i] += 1
             elif ui >= at_hi:
                 if ui > above:
                     self.n_clip[i] += 1
-                u[i] = ui = min(ui, b_hi)
+                if ui > b_hi:
+                    u[i] = ui = b_hi
                 self.n_at_hi[i] += 1
             if ui < lo[i]:
                 lo[i] = ui

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -55,7 +56,12 @@ class InputBounds:
 
     def clip(self, u: Sequence[float]) -> tuple[float, ...]:
         """Return ``u`` clipped to the bounds."""
-        return tuple(min(max(ui, lo), hi) for ui, lo, hi in zip(u, self.u_min, self.u_max))
+        return tuple([min(max(ui, lo), hi) for ui, lo, hi in zip(u, self.u_min, self.u_max)])
+
+    @cached_property
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(u_min, u_max)`` as arrays, made once."""
+        return np.array(self.u_min, float), np.array(self.u_max, float)
 
 
 def saturate(u, bounds: InputBounds) -> np.ndarray:
@@ -65,7 +71,8 @@ def saturate(u, bounds: InputBounds) -> np.ndarray:
     control schemes in order to satisfy the input constraints"; this is that function,
     shared by all three.
     """
-    return np.clip(np.asarray(u, float), bounds.u_min, bounds.u_max)
+    lo, hi = bounds.arrays
+    return np.minimum(np.maximum(np.asarray(u, float), lo), hi)
 
 
 def _g(v: float) -> str:
