@@ -134,7 +134,7 @@ class Prediction:
     K_eta: np.ndarray
     L0: np.ndarray
 
-    @property
+    @cached_property
     def K_mpc(self) -> np.ndarray:
         """Unconstrained state feedback ``v' = -K_mpc chi`` (Eqs. 40-41)."""
         return self.L0.T @ self.K_eta

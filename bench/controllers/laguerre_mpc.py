@@ -116,17 +116,31 @@ class LaguerreMPC:
         self.M_bar = np.array(rows).reshape(-1, L0.shape[0])  # Eq. (30)
         self._L0T = L0.T.copy()
         self.pred: Prediction | None = None
+        self._workspace_of = None
         #: When a list, every QP solved is appended to it (see :meth:`_record`).
         self.recorder: list | None = None
         self.family = ("siso" if L0.shape[1] == 1 else "mimo") + "_box"
 
     def set_model(self, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> None:
         """Use the model ``z' = A z + B v``, ``y = C z`` from now on (Eqs. 24-25, 34)."""
-        self.A_g, self.B_g = augmented_model(A, B, C)
-        self.pred = self.build(self.A_g, self.B_g)
-        self.K_mpc = self.pred.K_mpc
-        self.workspace = qp_backends.setup(self.qp, self.pred.Omega, self.M_bar, self.pred.R11,
-                                           **self.qp_options)
+        self.set_augmented(*augmented_model(A, B, C))
+
+    def set_augmented(self, A_g: np.ndarray, B_g: np.ndarray) -> None:
+        """Use the augmented model ``chi' = A_g chi + B_g v'`` (Eq. 25) from now on."""
+        self.A_g, self.B_g = A_g, B_g
+        self.pred = self.build(A_g, B_g)
+        if self._workspace_of is None:  # the first time through setup, which checks the options
+            self.workspace = qp_backends.setup(self.qp, self.pred.Omega, self.M_bar,
+                                               self.pred.R11, **self.qp_options)
+            self._workspace_of = qp_backends.QP_BACKENDS[self.qp]
+        else:
+            self.workspace = self._workspace_of(self.pred.Omega, self.M_bar, self.pred.R11,
+                                                **self.qp_options)
+
+    @property
+    def K_mpc(self) -> np.ndarray:
+        """Unconstrained state feedback ``v' = -K_mpc chi`` of the present model (Eqs. 40-41)."""
+        return self.pred.K_mpc
 
     @classmethod
     def from_settings(cls, prm, n_in: int, n_chi: int, dt: float, bounds: InputBounds,

@@ -27,7 +27,9 @@ from bench.controllers.base import (
     InputBounds,
     StepResult,
 )
+from bench.controllers.laguerre import augmented_model
 from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
+from bench.plants.fuzzy import TSModel
 
 
 @dataclass(frozen=True)
@@ -75,14 +77,22 @@ class MpcTsf:
         n_in, n_chi = plant.n_u, plant.n_x + plant.n_y
         self.mpc = LaguerreMPC.from_settings(prm, n_in, n_chi, dt, bounds, self.qp,
                                              self.qp_options, prm.gramian)
+        # The augmented model (Eq. 25) is linear in (A, B, C), so the blend of the rules'
+        # augmented models is the augmented blend: the rules are augmented once, here.
+        aug = [augmented_model(A, B, C) for A, B, C in zip(self.ts.A, self.ts.B, self.ts.C)]
+        self._ts_aug = TSModel(tuple(a for a, _ in aug), tuple(b for _, b in aug), self.ts.C,
+                               self.ts.memberships, self.ts.description)
+        self._pad_x = np.zeros(plant.n_y)  # [x; 0]: A_g [x; 0] + B_g u = [A x + B u; C x]
+        self._pad_r = np.zeros(plant.n_x)
         self.u = np.zeros(n_in)  # u(t_0 - dt): the plant starts at rest
 
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
         """Blend the rules at ``x``, rebuild the MPC and return ``u``."""
         xa = np.asarray(x, float)
-        A, B, C = self.ts.blend(xa)
-        self.mpc.set_model(A, B, C)
-        chi = np.concatenate((A @ xa + B @ self.u, C @ xa - r))
+        A_g, B_g, _ = self._ts_aug.blend(xa)
+        self.mpc.set_augmented(A_g, B_g)
+        chi = A_g @ np.concatenate((xa, self._pad_x)) + B_g @ self.u \
+            - np.concatenate((self._pad_r, r))
         res = self.mpc.input_step(chi, self.u, self.bounds)
         self.u = res.u.copy()
         return res
