@@ -174,6 +174,11 @@ def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's 
     out.print(f"bench compare: {n_runs} runs ({len(res)} configs, "
               f"{sum(r.runs is None for r in res.values())} reused) in {wall:.1f} s with {jobs} "
               f"process(es); wrote {len(written)} files under {out_dir}")
+    spent = cmp.time_by_controller(res)
+    if spent:
+        out.print("where the time went (run wall time, summed over the workers): "
+                  + ", ".join(f"{c} {s:.1f} s ({n} runs)" for c, n, s in spent)
+                  + f"; total {sum(s for _, _, s in spent):.1f} s")
 
 
 @app.command()

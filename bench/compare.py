@@ -151,6 +151,21 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
     return out
 
 
+def time_by_controller(res: dict[str, CaseResult]) -> list[tuple[str, int, float]]:
+    """Return ``(controller, runs, seconds)`` for the runs made now, most time first.
+
+    The seconds are each run's wall time in its worker (plant, controller and metrics),
+    summed over the runs of every controller of that name (``lqt_fl[error]`` counts as
+    ``lqt_fl``); with ``jobs`` workers the runs' share of the wall clock is about the
+    total over ``jobs``.
+    """
+    by: dict[str, list[float]] = {}
+    for r in res.values():
+        for run in r.runs or ():
+            by.setdefault(run.spec.controller.name, []).append(run.wall_s)
+    return sorted(((c, len(w), sum(w)) for c, w in by.items()), key=lambda t: -t[2])
+
+
 # --- tables -------------------------------------------------------------------------------
 def _ours(df: pd.DataFrame, controller: str, constraint: str, output: str, metric: str) -> float:
     row = df[(df.controller == controller) & (df.constraint == constraint) & (df.output == output)]

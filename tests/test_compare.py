@@ -120,3 +120,15 @@ def test_paper_values_are_complete_and_typos_noted():
     assert cell(6, "none", "sdre", "theta1", "compute_time_s") == "167.4830"
     assert cell(7, "±6", "mpc_tsf", "theta1", "settling_time_s") == "156.7362"
     assert cell(7, "±1.5/±0.3", "lqt_fl", "theta2", "overshoot") == "0.9551"
+
+
+def test_time_by_controller_accounts_for_every_run(study):
+    _, _, results = study
+    runs = [r for c in results.values() for r in c.runs or ()]
+    spent = cmp.time_by_controller(results)
+    names = [c for c, _, _ in spent]
+    assert sorted(names) == sorted({r.spec.controller.name for r in runs})
+    assert "lqt_fl" in names and not any("[" in c for c in names)  # the forms fold in
+    assert sum(n for _, n, _ in spent) == len(runs)
+    assert np.isclose(sum(s for _, _, s in spent), sum(r.wall_s for r in runs))
+    assert [s for _, _, s in spent] == sorted((s for _, _, s in spent), reverse=True)
