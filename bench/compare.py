@@ -87,12 +87,16 @@ def _config_hash(cfg: ExperimentConfig) -> str:
 
 
 def _lqt_form_configs(cfg: ExperimentConfig) -> ExperimentConfig:
-    """Return ``cfg`` with only LQT-FL, once per tracking form, named ``lqt_fl[form]``."""
+    """Return ``cfg`` with only LQT-FL, once per other tracking form, named ``lqt_fl[form]``.
+
+    The config's own ``lqt_fl`` is the run of its own form: that one is not run again.
+    """
     base = next(c for c in cfg.controllers if c.name == "lqt_fl")
+    forms = [f for f in LQT_FORMS if f != base.params.form]
     ctrls = tuple(dataclasses.replace(base, label=f"lqt_fl[{f}]",
                                       params=dataclasses.replace(base.params, form=f))
-                  for f in LQT_FORMS)
-    raw = dict(cfg.raw, lqt_forms=list(LQT_FORMS))
+                  for f in forms)
+    raw = dict(cfg.raw, lqt_forms=forms)
     return dataclasses.replace(cfg, name=f"{cfg.name}_lqt_forms", controllers=ctrls, raw=raw)
 
 
@@ -741,7 +745,7 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
                              ((JOINT.stated, JOINT.variant) if variant else (JOINT.stated,))})
         audit_md.append("## flexible joint\n\n" + _AUDIT_NOTE + "\n\n" + markdown(a) + "\n"
                         + markdown(pr))
-        forms_df = _lqt_forms_table(res, res[JOINT.stated["A"]].metrics)
+        forms_df = _lqt_forms_table(res)
         put("lqt_forms.md", "# LQT-FL: which tracking form resembles the paper?\n\n"
             "Case A, each form of `lqt_fl` (see `bench/controllers/lqt_fl.py`) beside the "
             "paper's LQT-FL row of Table 3.\n\n" + markdown(forms_df))
@@ -759,7 +763,7 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
     return written, res
 
 
-def _lqt_forms_table(res: dict[str, CaseResult], stated_a: pd.DataFrame) -> pd.DataFrame:
+def _lqt_forms_table(res: dict[str, CaseResult]) -> pd.DataFrame:
     pub = paper.load()
     lq = pub[(pub.table == 3) & (pub.controller == "lqt_fl")]
     rows = [{"form": "paper (Table 3)", **{m: paper.as_number(v) for m, v in
@@ -767,9 +771,10 @@ def _lqt_forms_table(res: dict[str, CaseResult], stated_a: pd.DataFrame) -> pd.D
     for suffix, name in (("", JOINT.stated["A"]), (" (variant g = 1)", JOINT.variant["A"])):
         if f"{name}_lqt_forms" not in res:
             continue
-        df = res[f"{name}_lqt_forms"].metrics
+        df = pd.concat([res[f"{name}_lqt_forms"].metrics, res[name].metrics])
+        own = next(c for c in res[name].cfg.controllers if c.name == "lqt_fl").params.form
         for f in LQT_FORMS:
-            r = df[df.controller == f"lqt_fl[{f}]"].iloc[0]
+            r = df[df.controller == ("lqt_fl" if f == own else f"lqt_fl[{f}]")].iloc[0]
             rows.append({"form": f + suffix, **{m: float(r[m]) for m in TABLE_METRICS}})
     return pd.DataFrame(rows, columns=["form", *TABLE_METRICS])
 

@@ -99,9 +99,14 @@ def _floats(a) -> tuple[float, ...]:
     return tuple(a.ravel().tolist()) if isinstance(a, np.ndarray) else tuple(map(float, a))
 
 
+def _tol(bound: float) -> float:
+    """How close to a bound counts as on it; an infinite bound is never reached."""
+    return _ON_BOUND * max(1.0, abs(bound)) if math.isfinite(bound) else 0.0
+
+
 def _on_bound(ui: float, lo: float, hi: float) -> bool:
-    return abs(ui - lo) <= _ON_BOUND * max(1.0, abs(lo)) or \
-        abs(ui - hi) <= _ON_BOUND * max(1.0, abs(hi))
+    return (math.isfinite(lo) and abs(ui - lo) <= _tol(lo)) or \
+        (math.isfinite(hi) and abs(ui - hi) <= _tol(hi))
 
 
 class _InnerLoop:
@@ -117,8 +122,7 @@ class _InnerLoop:
         self.v = None
         m = plant.n_u
         self._fl, self._dyn = plant.fl_input, plant.dynamics
-        tol_lo = [_ON_BOUND * max(1.0, abs(b)) for b in bounds.u_min]
-        tol_hi = [_ON_BOUND * max(1.0, abs(b)) for b in bounds.u_max]
+        tol_lo, tol_hi = [_tol(b) for b in bounds.u_min], [_tol(b) for b in bounds.u_max]
         # per input: (bound, at or below it within the tolerance, clipped below it) for the
         # lower bound, likewise for the upper one
         self._limits = [(lo, lo + tl, lo - tl, hi, hi - th, hi + th) for lo, hi, tl, th in

@@ -99,11 +99,34 @@ def test_newton_kleinman_matches_care_from_a_nearby_start():
         np.testing.assert_allclose(P2, sla.solve_continuous_are(A2, B, Q, R), rtol=1e-10)
 
 
+@pytest.mark.parametrize("n", [1, 2, 4])
+def test_lyapunov_map_builds_the_kronecker_form(n):
+    from bench.controllers.sdre import _lyapunov_map
+
+    M = np.random.default_rng(n).normal(size=(n, n))
+    eye = np.eye(n)
+    L = (_lyapunov_map(n) @ M.ravel()).reshape(n * n, n * n)
+    assert np.array_equal(L, np.kron(M, eye) + np.kron(eye, M))
+
+
 def test_newton_kleinman_reports_a_destabilizing_start():
     A = np.array([[1.0, 0.0], [0.0, 2.0]])
     B = np.eye(2)
     P, _ = newton_kleinman(A, B, np.eye(2), np.eye(2), np.zeros((2, 2)))  # K = 0: unstable
     assert P is None
+
+
+@pytest.mark.parametrize("hold", ["u", "v"])
+def test_bound_share_is_zero_without_bounds_and_counts_a_bound_that_is_reached(hold):
+    # with infinite bounds nothing can sit on one (an infinite bound once counted as
+    # reached, at every sample, with the torque held)
+    ctrl = Sdre() if hold == "u" else LqtFl()
+    free = simulate(FlexJoint(), ctrl, InputBounds.none(1), [0.6], 0.01, 2.0, 0.0025, hold)
+    assert free.bound_share.max() == 0.0 and free.clip_share.max() == 0.0
+    tight = simulate(FlexJoint(), ctrl, InputBounds((-1.0,), (1.0,)), [0.6], 0.01, 2.0,
+                     0.0025, hold)
+    on = np.isclose(np.abs(tight.u_hi[:, 0]), 1.0) | np.isclose(np.abs(tight.u_lo[:, 0]), 1.0)
+    assert on.any() and (tight.bound_share[:, 0] > 0).tolist() == on.tolist()
 
 
 def test_sdre_holds_the_reference_through_the_steady_state_input():

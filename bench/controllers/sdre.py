@@ -22,6 +22,7 @@ when the iteration does not converge or its start is not stabilizing.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,7 +62,7 @@ def newton_kleinman(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
     iterations : int
     """
     n = A.shape[0]
-    eye = np.eye(n)
+    kron = _lyapunov_map(n)
     if Rinv is None:
         Rinv = np.linalg.inv(R)
     Bt = B.T
@@ -71,11 +72,8 @@ def newton_kleinman(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
         K = Rinv @ BtP
         Ak = A - B @ K
         rhs = -(Q + BtP.T @ K)
-        # Kronecker form of Ak^T P + P Ak on vec(P) (row-major): kron(Ak^T, I) + kron(I, Ak^T),
-        # built by broadcasting, which is several times faster than np.kron at this size.
-        AkT = Ak.T
-        L = ((AkT[:, None, :, None] * eye[None, :, None, :])
-             + (eye[:, None, :, None] * AkT[None, :, None, :])).reshape(n * n, n * n)
+        # Kronecker form of Ak^T P + P Ak on vec(P) (row-major): kron(Ak^T, I) + kron(I, Ak^T)
+        L = (kron @ Ak.T.ravel()).reshape(n * n, n * n)
         # LAPACK directly: numpy's wrappers cost more than the solve at this size
         _, _, sol, info = dgesv(L, rhs.reshape(-1), overwrite_a=1, overwrite_b=1)
         if info != 0 or not np.isfinite(sol).all():
@@ -89,6 +87,22 @@ def newton_kleinman(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
             return P_new, it
         P, d_prev = P_new, d
     return None, max_iter
+
+
+@functools.cache
+def _lyapunov_map(n: int) -> np.ndarray:
+    """Return the 0/1 matrix taking ``vec(M)`` to ``vec(kron(M, I) + kron(I, M))`` (row-major).
+
+    One product with it builds the Kronecker form of a Lyapunov operator; each entry is a
+    sum of at most two entries of ``M``, so it is the same as building the two products.
+    """
+    S = np.zeros((n * n, n * n, n * n))  # [row (i, j), column (k, l), entry (a, b) of M]
+    for i in range(n):
+        for j in range(n):
+            for k in range(n):
+                S[i * n + j, k * n + j, i * n + k] += 1.0  # kron(M, I): M[i, k] delta_jl
+                S[i * n + j, i * n + k, j * n + k] += 1.0  # kron(I, M): delta_ik M[j, l]
+    return S.reshape(n**4, n * n)
 
 
 @dataclass(frozen=True)
