@@ -86,3 +86,21 @@ def test_dual_sweep_is_the_papers_update():
 def test_setup_rejects_unknown_option():
     with pytest.raises(TypeError, match="max_iters"):
         setup("hildreth", np.eye(2), np.zeros((0, 2)), max_iters=3)
+
+
+@pytest.mark.parametrize("impl", ["python", "auto"])
+def test_new_rows_and_a_given_unconstrained_optimum_give_the_reference(impl):
+    # one workspace through changing rows (the MIMO v-bounds), solved with the caller's
+    # unconstrained optimum as an MPC passes it: each answer is the enumerated one
+    rng = np.random.default_rng(7)
+    P, q, _, _ = random_qp(rng, 5, 3, "none")
+    ws = HildrethWorkspace(P, np.zeros((3, 5)), max_iter=20000, tol=1e-14, impl=impl)
+    x_unc = -np.linalg.solve(P, q)
+    for slack in ([-0.5, 0.7, 0.9], [0.5, 0.7, 0.9], [-0.3, -0.2, 0.4], [0.2, -0.6, 0.1]):
+        G = rng.standard_normal((3, 5))
+        h = G @ x_unc + np.array(slack)
+        ws.set_rows(G)
+        res = ws.solve(q, h, x_unc=x_unc)
+        x_ref, _ = active_set_reference(P, q, G, h)
+        np.testing.assert_allclose(res.x, x_ref, atol=1e-7, rtol=1e-7)
+        assert res.converged and (res.iterations == 1) == (min(slack) > 0)

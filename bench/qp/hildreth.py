@@ -109,9 +109,10 @@ def hildreth_dual(H: list[list[float]], K: list[float], max_iter: int = MAX_ITER
 class HildrethWorkspace:
     """Hildreth's procedure set up for a fixed ``(P, G)``.
 
-    Everything that does not depend on ``(q, h)`` is computed here once:
-    the factor of ``P`` (``R`` if given, else a Cholesky factor), ``P^-1 G^T`` and
-    ``H = G P^-1 G^T``.
+    Everything that does not depend on ``(q, h)`` is computed once: the factor of ``P``
+    (``R`` if given, else a Cholesky factor) here, ``P^-1 G^T`` and ``H = G P^-1 G^T`` at
+    the first solve that needs them (none does while the unconstrained optimum is
+    feasible, as it is at most samples of an MPC whose matrices change every sample).
 
     Parameters
     ----------
@@ -148,10 +149,15 @@ class HildrethWorkspace:
         For QPs whose rows change with the state (coupled input bounds) while ``P`` does not.
         """
         self.G = np.ascontiguousarray(np.asarray(G, float).reshape(-1, self._Rinv.shape[0]))
-        Y = self._Rinv.T @ self.G.T  # R^-T G^T
-        self._PinvGt = np.ascontiguousarray(self._Rinv @ Y)
-        self._Ha = np.ascontiguousarray(Y.T @ Y)
-        self._H = self._Ha.tolist()
+        self._H = None
+
+    def _prepare_rows(self) -> None:
+        """Compute ``P^-1 G^T`` and ``H`` for the present rows, if not done yet."""
+        if self._H is None:
+            Y = self._Rinv.T @ self.G.T  # R^-T G^T
+            self._PinvGt = np.ascontiguousarray(self._Rinv @ Y)
+            self._Ha = np.ascontiguousarray(Y.T @ Y)
+            self._H = self._Ha.tolist()
 
     def unconstrained(self, q: np.ndarray) -> np.ndarray:
         """Return ``-P^-1 q`` through the triangular factor."""
@@ -163,6 +169,12 @@ class HildrethWorkspace:
         ``x_unc``, the unconstrained minimiser ``-P^-1 q``, may be passed by a caller
         that has it already (an MPC has it as ``-K_eta chi``).
         """
+        m = self.G.shape[0]
+        if x_unc is not None and m:
+            K = h - self.G @ x_unc  # Eq. (39): gamma + M Omega^-1 Psi chi
+            if K.min() >= 0.0:  # the unconstrained optimum is feasible: one sweep, lam = 0
+                return QPResult(x_unc.copy(), np.zeros(m), True, 1, "solved")
+        self._prepare_rows()
         if self._fast is not None:
             has = x_unc is not None
             x, lam, it, ok = self._fast(self._Rinv, self.G, self._PinvGt, self._Ha,
@@ -171,7 +183,6 @@ class HildrethWorkspace:
                                         self.max_iter, self.tol)
             return QPResult(x, lam, ok, it, "solved" if ok else "max_iter")
         x0 = self.unconstrained(q) if x_unc is None else x_unc
-        m = self.G.shape[0]
         if m == 0:
             return QPResult(x0, np.zeros(0), True, 0, "solved")
         K = (h - self.G @ x0).tolist()  # Eq. (39): gamma + M Omega^-1 Psi chi
