@@ -104,11 +104,6 @@ def _tol(bound: float) -> float:
     return _ON_BOUND * max(1.0, abs(bound)) if math.isfinite(bound) else 0.0
 
 
-def _on_bound(ui: float, lo: float, hi: float) -> bool:
-    return (math.isfinite(lo) and abs(ui - lo) <= _tol(lo)) or \
-        (math.isfinite(hi) and abs(ui - hi) <= _tol(hi))
-
-
 class _InnerLoop:
     """Right-hand side with ``u = clip(alpha(x) + beta(x) v)`` evaluated at every stage.
 
@@ -268,6 +263,8 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     dyn = plant.dynamics
     perf = time.perf_counter_ns
     active = bounds.active
+    limits = [(lo, hi, _tol(lo), _tol(hi)) for lo, hi in zip(bounds.u_min, bounds.u_max)]
+    zeros = [0.0] * nu
     for k in range(n):
         tk = tl[k]
         xa = np.array(x)
@@ -308,17 +305,20 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
             clip_share.append([c / ne for c in inner.n_clip])
             bound_share.append([b / ne for b in inner.n_bound])
         else:
-            ua = bounds.clip(u_cmd)
+            ua = bounds.clip(u_cmd) if active else u_cmd
             U.append(ua)
             U_lo.append(ua)
             U_hi.append(ua)
             L_lo.append(u_cmd)
             L_hi.append(u_cmd)
-            clip_share.append([float(abs(a - c) > _ON_BOUND * max(1.0, abs(a)))
-                               for a, c in zip(ua, u_cmd)])
-            bound_share.append([float(a != c or _on_bound(a, lo, hi))
-                                for a, c, lo, hi in zip(ua, u_cmd, bounds.u_min,
-                                                        bounds.u_max)])
+            if active:
+                clip_share.append([float(abs(a - c) > _ON_BOUND * max(1.0, abs(a)))
+                                   for a, c in zip(ua, u_cmd)])
+                bound_share.append([float(a != c or abs(a - lo) <= t_lo or abs(a - hi) <= t_hi)
+                                    for a, c, (lo, hi, t_lo, t_hi) in zip(ua, u_cmd, limits)])
+            else:  # nothing to clip, no bound to sit on
+                clip_share.append(zeros)
+                bound_share.append(zeros)
             x = rk4(lambda tt, xx, ua=ua: dyn(tt, xx, ua), tk, x, dt, nsub)
         X.append(x)
         # every entry below the limit, and none NaN (a NaN passes max, not the sum)
