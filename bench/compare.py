@@ -158,8 +158,9 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
 def time_by_controller(res: dict[str, CaseResult]) -> list[tuple[str, int, float]]:
     """Return ``(controller, runs, seconds)`` for the runs made now, most time first.
 
-    The seconds are each run's wall time in its worker (plant, controller and metrics),
-    summed over the runs of every controller of that name (``lqt_fl[error]`` counts as
+    The seconds are each run's wall time in its worker (the closed loop: plant and
+    controller; the metrics after it take milliseconds), summed over the runs of every
+    controller of that name (``lqt_fl[error]`` counts as
     ``lqt_fl``); with ``jobs`` workers the runs' share of the wall clock is about the
     total over ``jobs``.
     """
@@ -772,9 +773,10 @@ def _lqt_forms_table(res: dict[str, CaseResult]) -> pd.DataFrame:
         if f"{name}_lqt_forms" not in res:
             continue
         df = pd.concat([res[f"{name}_lqt_forms"].metrics, res[name].metrics])
-        own = next(c for c in res[name].cfg.controllers if c.name == "lqt_fl").params.form
+        own = next(c for c in res[name].cfg.controllers if c.name == "lqt_fl")
         for f in LQT_FORMS:
-            r = df[df.controller == ("lqt_fl" if f == own else f"lqt_fl[{f}]")].iloc[0]
+            label = own.label if f == own.params.form else f"lqt_fl[{f}]"
+            r = df[df.controller == label].iloc[0]
             rows.append({"form": f + suffix, **{m: float(r[m]) for m in TABLE_METRICS}})
     return pd.DataFrame(rows, columns=["form", *TABLE_METRICS])
 

@@ -20,10 +20,14 @@ order, so the two agree to the last bit (tested).
 from __future__ import annotations
 
 import functools
+import linecache
 import math
 from collections.abc import Callable, Sequence
 
 Rhs = Callable[[float, Sequence[float]], Sequence[float]]
+
+#: Largest state length for which the step is written out; longer ones use the loop.
+WRITTEN_OUT_MAX = 32
 
 
 def substeps(dt: float, max_step: float) -> int:
@@ -34,14 +38,13 @@ def substeps(dt: float, max_step: float) -> int:
 def rk4(f: Rhs, t0: float, x0: Sequence[float], dt: float, n: int) -> list[float]:
     """Integrate ``x' = f(t, x)`` from ``t0`` over ``dt`` with ``n`` RK4 steps.
 
-    ``f`` is handed the state as a tuple; see :func:`rk4_loop` for the parameters.
+    ``f`` is handed the state as a tuple (a list above :data:`WRITTEN_OUT_MAX` states)
+    and must return a sequence of the state's length; see :func:`rk4_loop` for the
+    parameters.
     """
-    if len(x0) > _WRITTEN_OUT_MAX:
+    if len(x0) > WRITTEN_OUT_MAX:
         return rk4_loop(f, t0, x0, dt, n)
     return _written_out(len(x0))(f, t0, x0, dt, n)
-
-
-_WRITTEN_OUT_MAX = 32
 
 
 @functools.cache
@@ -67,8 +70,10 @@ def _written_out(m: int) -> Callable:
         "        t = t0 + h * (i + 1)",
         f"    return [{vec('x_{i}')}]",
     ])
+    name = f"<rk4 for {m} states>"
+    linecache.cache[name] = (len(src), None, src.splitlines(True), name)  # for tracebacks
     scope: dict = {}
-    exec(compile(src, f"<rk4 for {m} states>", "exec"), scope)  # noqa: S102 - our own source
+    exec(compile(src, name, "exec"), scope)  # noqa: S102 - our own source
     return scope["rk4_written_out"]
 
 

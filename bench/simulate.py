@@ -225,6 +225,8 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
         With ``fl_hold = "v"``: largest sub-step in an interval where, at some stage, an
         input moved between inside the bounds and on one (default ``clip_step``). There
         the right-hand side has a kink inside the interval and RK4 drops to first order.
+        The pass with ``max_step`` decides; if it saw no move but the pass with
+        ``clip_step`` does, the interval is integrated a third time with ``switch_step``.
     state_limit
         The envelope: a state entry beyond this magnitude (or not finite) stops the run
         at that sample with status ``"diverged"``.
@@ -293,6 +295,9 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
                 if redo > nsub:
                     inner.reset_stats()
                     x = rk4(inner.rhs, tk, x0, dt, redo)
+                    if redo < nsub_switch and inner.switched():  # the finer pass saw one
+                        inner.reset_stats()
+                        x = rk4(inner.rhs, tk, x0, dt, nsub_switch)
             U_lo.append(inner.lo)
             U_hi.append(inner.hi)
             if active:

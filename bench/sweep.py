@@ -115,9 +115,11 @@ def run_key(resolved: dict, controller_label: str, bounds_label: str) -> str:
     """Return the stable key of one run of a resolved config (see the module docstring)."""
     ctrl = next(c for c in resolved["controllers"] if c["label"] == controller_label)
     level = next(b for b in resolved["levels"] if b["label"] == bounds_label)
-    what = {k: resolved[k] for k in ("dt", "t_final", "max_step", "clip_step", "switch_step",
-                                     "state_limit", "fl_hold", "plant", "reference",
-                                     "settling_band", "rise_limits")}
+    what = {k: resolved[k] for k in ("dt", "t_final", "max_step", "clip_step", "state_limit",
+                                     "fl_hold", "plant", "reference", "settling_band",
+                                     "rise_limits")}
+    if resolved["switch_step"] != resolved["clip_step"]:  # set apart: it shapes the run
+        what["switch_step"] = resolved["switch_step"]  # (keys without it stay as they were)
     what.update(controller=ctrl, level=level)
     text = json.dumps(what, sort_keys=True, default=str, allow_nan=True)
     return hashlib.sha256(text.encode()).hexdigest()[:KEY_LENGTH]

@@ -105,7 +105,9 @@ def test_lyapunov_map_builds_the_kronecker_form(n):
 
     M = np.random.default_rng(n).normal(size=(n, n))
     eye = np.eye(n)
-    L = (_lyapunov_map(n) @ M.ravel()).reshape(n * n, n * n)
+    i1, i2 = _lyapunov_map(n)
+    a = np.append(M.ravel(), 0.0)
+    L = a[i1] + a[i2]
     assert np.array_equal(L, np.kron(M, eye) + np.kron(eye, M))
 
 

@@ -132,3 +132,61 @@ def test_written_out_rk4_equals_the_loop_to_the_last_bit(m):
     x0 = [0.1 * (i + 1) for i in range(m)]
     for n in (1, 3, 4):
         assert rk4(f, 0.2, x0, 0.01, n) == rk4_loop(f, 0.2, x0, 0.01, n)
+
+
+def test_switch_aware_steps_refine_only_where_the_law_moves_onto_or_off_a_bound():
+    # the cost side of the test above: counted right-hand-side evaluations
+    from bench.controllers import MpcFl
+    from bench.plants import FlexJoint
+
+    class Counted(FlexJoint):
+        calls = 0
+
+        def dynamics(self, t, x, u):
+            Counted.calls += 1
+            return super().dynamics(t, x, u)
+
+    def evaluations(max_step, clip_step=None, switch_step=None):
+        Counted.calls = 0
+        simulate(Counted(), MpcFl(), InputBounds((-1.9,), (1.9,)), [0.6], 0.01, 10.0,
+                 max_step, "v", clip_step, switch_step=switch_step)
+        return Counted.calls
+
+    coarse = evaluations(0.0025)
+    touched = evaluations(0.0025, 0.000625)  # fine on every interval that reaches a bound
+    switched = evaluations(0.0025, None, 0.000625)
+    fine = evaluations(0.000625)
+    assert coarse < switched < touched < fine
+    assert switched - coarse < 0.5 * (touched - coarse)  # measured 0.23
+
+
+def test_inner_loop_tells_a_kink_from_a_bound_held_throughout():
+    from bench.simulate import _InnerLoop
+
+    class Direct:  # u = v + x[:2]: the stages move the law through x
+        n_u = 2
+
+        def fl_input(self, x, v):
+            return (v[0] + x[0], v[1] + x[1])
+
+        def dynamics(self, t, x, u):
+            return (0.0,) * len(x)
+
+    # input 0 within [-1, 1]; input 1 bounded above only, by 0.5
+    inner = _InnerLoop(Direct(), InputBounds((-1.0, -math.inf), (1.0, 0.5)))
+
+    def stages(v, xs):
+        inner.v = v
+        inner.reset_stats()
+        for x0, x1 in xs:
+            inner.rhs(0.0, (x0, x1))
+        return inner.touched(), inner.switched()
+
+    assert stages((0.0, 0.0), [(0.1, 0.0), (-0.2, 0.3)]) == (False, False)  # inside
+    assert stages((2.0, 0.0), [(0.0, 0.0), (0.5, 0.0)]) == (True, False)  # on u_max throughout
+    assert inner.n_clip == [2, 0] and inner.hi[0] == 1.0 and inner.law_hi[0] == 2.5
+    assert stages((0.0, 0.0), [(2.0, 0.0), (-2.0, 0.0)]) == (True, True)  # upper to lower
+    assert stages((0.0, 0.0), [(0.0, 0.0), (0.0, 0.7)]) == (True, True)  # input 1 onto 0.5
+    assert stages((0.0, -1e9), [(0.0, 0.0), (0.0, -5.0)]) == (False, False)  # no lower bound
+    assert stages((1.0, 0.0), [(0.0, 0.0), (0.0, 0.0)]) == (True, False)  # exactly on it
+    assert inner.n_clip == [0, 0]

@@ -60,8 +60,10 @@ class InputBounds:
 
     @cached_property
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(u_min, u_max)`` as arrays, made once."""
-        return np.array(self.u_min, float), np.array(self.u_max, float)
+        """``(u_min, u_max)`` as read-only arrays, made once."""
+        lo, hi = np.array(self.u_min, float), np.array(self.u_max, float)
+        lo.flags.writeable = hi.flags.writeable = False
+        return lo, hi
 
 
 def saturate(u, bounds: InputBounds) -> np.ndarray:

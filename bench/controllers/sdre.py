@@ -62,7 +62,7 @@ def newton_kleinman(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
     iterations : int
     """
     n = A.shape[0]
-    kron = _lyapunov_map(n)
+    i1, i2 = _lyapunov_map(n)
     if Rinv is None:
         Rinv = np.linalg.inv(R)
     Bt = B.T
@@ -73,7 +73,8 @@ def newton_kleinman(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
         Ak = A - B @ K
         rhs = -(Q + BtP.T @ K)
         # Kronecker form of Ak^T P + P Ak on vec(P) (row-major): kron(Ak^T, I) + kron(I, Ak^T)
-        L = (kron @ Ak.T.ravel()).reshape(n * n, n * n)
+        a = np.append(Ak.T.ravel(), 0.0)
+        L = a[i1] + a[i2]
         # LAPACK directly: numpy's wrappers cost more than the solve at this size
         _, _, sol, info = dgesv(L, rhs.reshape(-1), overwrite_a=1, overwrite_b=1)
         if info != 0 or not np.isfinite(sol).all():
@@ -90,19 +91,19 @@ def newton_kleinman(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
 
 
 @functools.cache
-def _lyapunov_map(n: int) -> np.ndarray:
-    """Return the 0/1 matrix taking ``vec(M)`` to ``vec(kron(M, I) + kron(I, M))`` (row-major).
+def _lyapunov_map(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return index arrays that gather ``kron(M, I) + kron(I, M)`` (row-major) from ``M``.
 
-    One product with it builds the Kronecker form of a Lyapunov operator; each entry is a
-    sum of at most two entries of ``M``, so it is the same as building the two products.
+    With ``a = [vec(M), 0]`` the Kronecker form is ``a[i1] + a[i2]``: each entry is an
+    entry of ``M``, a sum of two diagonal ones, or zero (index ``n * n``), so the gather
+    gives the same numbers as the two products.
     """
-    S = np.zeros((n * n, n * n, n * n))  # [row (i, j), column (k, l), entry (a, b) of M]
-    for i in range(n):
-        for j in range(n):
-            for k in range(n):
-                S[i * n + j, k * n + j, i * n + k] += 1.0  # kron(M, I): M[i, k] delta_jl
-                S[i * n + j, i * n + k, j * n + k] += 1.0  # kron(I, M): delta_ik M[j, l]
-    return S.reshape(n**4, n * n)
+    zero = n * n
+    r = np.arange(n)
+    i, j, k, l = np.meshgrid(r, r, r, r, indexing="ij")  # entry [(i, j), (k, l)]  # noqa: E741
+    i1 = np.where(j == l, i * n + k, zero)  # kron(M, I): M[i, k] delta_jl
+    i2 = np.where(i == k, j * n + l, zero)  # kron(I, M): delta_ik M[j, l]
+    return i1.reshape(n * n, n * n), i2.reshape(n * n, n * n)
 
 
 @dataclass(frozen=True)
