@@ -39,10 +39,3 @@ class ConfigError(BenchError, ValueError):
         what = f"unknown key{expected}" if unknown else f"expected {expected}{tail}"
         super().__init__(f"{where}{what}")
 
-
-class SolverError(BenchError, RuntimeError):
-    """A QP back end failed in a way that is not a result (e.g. it raised)."""
-
-
-class Diverged(BenchError, ArithmeticError):
-    """A closed-loop run left the region where the plant model is meaningful."""
