@@ -64,3 +64,24 @@ def sweep(session):
     for jobs in ("1", "2"):
         session.run("bench", "run", "configs/sweep_flexjoint_mpcfl.toml", "-q", "--jobs", jobs,
                     "--out", f"{tmp}/jobs{jobs}", "--overwrite")
+
+
+@nox.session(python=PY)
+def compare_speed(session):
+    """The README's bench compare timing: the paper's 42 runs N times (default 5), each wall
+    time and the median (the target is 30 s on 2 cores). ``nox -s compare_speed -- 10``."""
+    import statistics
+    import time
+
+    n = int(session.posargs[0]) if session.posargs else 5
+    session.install(".")
+    tmp = session.create_tmp()
+    walls = []
+    for i in range(n):
+        t0 = time.perf_counter()
+        session.run("bench", "compare", "--no-reuse", "--no-variant", "--no-beyond", "--out",
+                    f"{tmp}/compare", silent=True)
+        walls.append(time.perf_counter() - t0)
+        session.log(f"bench compare --no-variant --no-beyond, run {i + 1}: {walls[-1]:.1f} s")
+    session.log(f"median of {n}: {statistics.median(walls):.1f} s; all: "
+                + ", ".join(f"{w:.1f}" for w in sorted(walls)) + " s")
