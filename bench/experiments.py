@@ -201,7 +201,7 @@ def _rows(cfg, spec, plant, traj, status) -> list[dict]:
         row = {"experiment": cfg.name, "plant": cfg.plant, "controller": spec.controller.label,
                "qp": spec.controller.qp, "constraint": spec.bounds.label, "output": out,
                "fl_hold": cfg.fl_hold, "dt": cfg.dt, "qp_failures": 0, "qp_max_iter_hits": 0,
-               "status": status, "run_key": spec.key,
+               "fallbacks": 0, "status": status, "run_key": spec.key,
                "timeseries": f"timeseries/{spec.slug}.csv" if cfg.timeseries and traj else ""}
         row.update(dict(spec.point))
         if traj is not None:
@@ -215,6 +215,7 @@ def _rows(cfg, spec, plant, traj, status) -> list[dict]:
             row.update(m)
             row["qp_failures"] = int(np.sum(traj.qp_failed))
             row["qp_max_iter_hits"] = int(np.sum(~traj.qp_converged & ~traj.qp_failed))
+            row["fallbacks"] = int(np.sum(traj.fallback))
             if reasons and status == "ok":
                 row["status"] = f"{status}: {'; '.join(reasons)}"
         rows.append(row)
@@ -481,7 +482,8 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant) -> RunResu
     for old, new in zip(record["rows"], fresh):
         row = {k: v for k, v in old.items()
                if k in METRIC_COLUMNS and (k not in new or k in _RESULT_KEYS)}
-        row.update({k: v for k, v in new.items() if k not in _RESULT_KEYS})
+        # a result the saved run lacks (a column added since) takes the fresh default
+        row.update({k: v for k, v in new.items() if k not in _RESULT_KEYS or k not in row})
         row["timeseries"] = f"timeseries/{spec.slug}.csv" if cfg.timeseries and \
             record.get("has_timeseries") else ""
         rows.append(row)
@@ -491,8 +493,8 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant) -> RunResu
 
 #: Row entries that are results of the run (kept from a saved run on resume); the others
 #: (names, labels, sweep values) are rebuilt from the current config.
-_RESULT_KEYS = frozenset({"status", "qp_failures", "qp_max_iter_hits", "diverged_at_s",
-                          "timeseries"})
+_RESULT_KEYS = frozenset({"status", "qp_failures", "qp_max_iter_hits", "fallbacks",
+                          "diverged_at_s", "timeseries"})
 
 
 def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,

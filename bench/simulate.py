@@ -65,6 +65,7 @@ class Trajectory:
     qp_iterations : (n,) QP iterations per sample
     qp_converged : (n,) whether each QP met its stopping test
     qp_failed : (n,) whether the QP back end failed (the controller kept its previous input)
+    fallback : (n,) whether the controller's own method failed and a slower one answered
     status : ``"ok"``, ``"diverged"``, or why the run ended early
     diverged_at : when the state left the envelope [s] (NaN if it did not)
     """
@@ -87,6 +88,7 @@ class Trajectory:
     qp_iterations: np.ndarray
     qp_converged: np.ndarray
     qp_failed: np.ndarray
+    fallback: np.ndarray
     status: str = "ok"
     diverged_at: float = math.nan
 
@@ -254,7 +256,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     # each, a dozen times per sample) and become arrays once, at the end
     X, U_cmd, U, U_lo, U_hi, V, L_lo, L_hi, U_raw, clip_share, bound_share = \
         ([] for _ in range(11))
-    comp, qp_it, qp_ok, qp_bad = [], [], [], []
+    comp, qp_it, qp_ok, qp_bad, fell_back = [], [], [], [], []
     diverged_at = math.nan
     nan_v = (math.nan,) * nu
     controller.reset(plant, dt, bounds)
@@ -283,6 +285,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
         qp_it.append(res.qp_iterations)
         qp_ok.append(res.qp_converged)
         qp_bad.append(res.qp_failed)
+        fell_back.append(res.fallback)
         V.append(nan_v if res.v is None else _floats(res.v))
         if inner is not None and res.v is not None:
             inner.v = V[-1]
@@ -341,4 +344,5 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
                       arr(U_hi), arr(L_lo), arr(L_hi), arr(clip_share), arr(bound_share),
                       arr(V), np.array(comp[:m]), np.array(qp_it[:m], dtype=np.int64),
                       np.array(qp_ok[:m], dtype=bool), np.array(qp_bad[:m], dtype=bool),
+                      np.array(fell_back[:m], dtype=bool),
                       status, diverged_at)

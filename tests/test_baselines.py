@@ -80,7 +80,30 @@ def test_sdre_gain_at_the_equilibrium_is_the_lqr_gain_of_the_jacobian():
         dx[j] = 1e-9  # small enough that A(x) is the Jacobian to 1e-9
         res = c.step(0.0, x_ref + dx, np.array([0.6]))
         assert (u_ref[0] - res.u[0]) / 1e-9 == pytest.approx(K_lqr[0, j], rel=1e-5)
-    assert c.nk_fallbacks == 0
+        assert not res.fallback
+
+
+def test_sdre_counts_the_samples_where_newton_kleinman_failed(monkeypatch):
+    # a Newton-Kleinman that fails at every third call: solve_continuous_are answers
+    # there, the run goes on, and metrics.csv counts those samples in `fallbacks`
+    import bench.controllers.sdre as sdre_mod
+    from bench import config as cfg_mod
+    from bench.experiments import _rows, plan
+    from tests.conftest import CONFIGS
+
+    real, calls = sdre_mod.newton_kleinman, [0]
+
+    def flaky(*args, **kwargs):
+        calls[0] += 1
+        return (None, 1) if calls[0] % 3 == 0 else real(*args, **kwargs)
+
+    monkeypatch.setattr(sdre_mod, "newton_kleinman", flaky)
+    tr = simulate(FlexJoint(), Sdre(), InputBounds.none(1), [0.6], 0.01, 1.0, 0.0025, "u")
+    assert tr.status == "ok" and calls[0] == 99  # every sample but the first
+    assert tr.fallback.sum() == 33 and not tr.fallback[0]
+    cfg = cfg_mod.load(CONFIGS / "flexjoint_caseA.toml")
+    spec = next(s for s in plan(cfg) if s.controller.name == "sdre")
+    assert _rows(cfg, spec, FlexJoint(), tr, tr.status)[0]["fallbacks"] == 33
 
 
 def test_newton_kleinman_matches_care_from_a_nearby_start():

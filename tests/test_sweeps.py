@@ -259,6 +259,23 @@ def test_resuming_after_another_config_keeps_each_runs_own_files(tmp_path):
         assert same_series(tmp_path / "o" / ts, fresh / ts)
 
 
+def test_a_run_saved_before_a_result_column_existed_resumes_with_its_default(tmp_path):
+    import json
+
+    path = sweep_config(tmp_path, grid='{ "mpc_fl.p" = [0.3, 0.8] }')
+    assert runner.invoke(app, ["run", str(path), "-q", "--jobs", "1"]).exit_code == 0
+    before = without_compute(tmp_path / "o" / "metrics.csv")
+    saved = sorted((tmp_path / "o" / "runs").glob("*.json"))
+    for p in saved:  # as a run saved before `fallbacks` was a column
+        record = json.loads(p.read_text())
+        for row in record["rows"]:
+            del row["fallbacks"]
+        p.write_text(json.dumps(record))
+    res = runner.invoke(app, ["run", str(path), "-q", "--jobs", "1", "--resume"])
+    assert res.exit_code == 0 and f"{len(saved)} resumed" in res.output, res.output
+    assert without_compute(tmp_path / "o" / "metrics.csv") == before
+
+
 def test_another_configs_folder_is_not_overwritten(tmp_path):
     a = sweep_config(tmp_path, grid='{ "mpc_fl.p" = [0.5] }')
     assert runner.invoke(app, ["run", str(a), "-q", "--jobs", "1"]).exit_code == 0

@@ -102,6 +102,9 @@ class StepResult:
     qp_failed : bool
         Whether the QP back end failed at this sample (raised, or returned no finite
         solution), so that the controller fell back on its previous input.
+    fallback : bool
+        Whether the controller's own method failed at this sample and a slower one gave
+        the answer (SDRE: Newton-Kleinman, then ``solve_continuous_are``).
     """
 
     u: np.ndarray
@@ -110,6 +113,7 @@ class StepResult:
     qp_converged: bool = True
     u_raw: np.ndarray | None = None
     qp_failed: bool = False
+    fallback: bool = False
 
 
 class Controller(Protocol):

@@ -148,15 +148,15 @@ class Sdre:
         self.Rinv = np.linalg.inv(self.R)
         self.P = None
         self._ref = None
-        self.nk_fallbacks = 0
 
-    def _riccati(self, A, B) -> np.ndarray:
+    def _riccati(self, A, B) -> tuple[np.ndarray, bool]:
+        """Return the Riccati solution and whether Newton-Kleinman failed and CARE answered."""
         if self.P is not None and self.params.riccati == "newton-kleinman":
             P, _ = newton_kleinman(A, B, self.Q, self.R, self.P, Rinv=self.Rinv)
             if P is not None:
-                return P
-            self.nk_fallbacks += 1
-        return sla.solve_continuous_are(A, B, self.Q, self.R)
+                return P, False
+            return sla.solve_continuous_are(A, B, self.Q, self.R), True
+        return sla.solve_continuous_are(A, B, self.Q, self.R), False
 
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
         """Return the saturated SDRE input."""
@@ -166,7 +166,7 @@ class Sdre:
             self._ref = (key, x_ref, u_ref)
         _, x_ref, u_ref = self._ref
         A, B = self.plant.sdc_error(x, x_ref, u_ref)
-        self.P = self._riccati(A, B)
+        self.P, fell_back = self._riccati(A, B)
         K = self.Rinv @ (B.T @ self.P)
         u = u_ref - K @ (np.asarray(x, float) - x_ref)
-        return StepResult(saturate(u, self.bounds), u_raw=u)
+        return StepResult(saturate(u, self.bounds), u_raw=u, fallback=fell_back)
