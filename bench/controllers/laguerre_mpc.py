@@ -129,13 +129,20 @@ class LaguerreMPC:
         """Use the augmented model ``chi' = A_g chi + B_g v'`` (Eq. 25) from now on."""
         self.A_g, self.B_g = A_g, B_g
         self.pred = self.build(A_g, B_g)
-        if self._workspace_of is None:  # the first time through setup, which checks the options
-            self.workspace = qp_backends.setup(self.qp, self.pred.Omega, self.M_bar,
-                                               self.pred.R11, **self.qp_options)
+        self.workspace = self._new_workspace(self.M_bar)
+
+    def _new_workspace(self, G: np.ndarray):
+        """Return a workspace of the QP back end for the present ``Omega`` and rows ``G``.
+
+        The first one is made through :func:`bench.qp.setup`, which checks the options;
+        the later ones (MPC-TSF makes one at every sample) by the back end directly.
+        """
+        if self._workspace_of is None:
+            ws = qp_backends.setup(self.qp, self.pred.Omega, G, self.pred.R11,
+                                   **self.qp_options)
             self._workspace_of = qp_backends.QP_BACKENDS[self.qp]
-        else:
-            self.workspace = self._workspace_of(self.pred.Omega, self.M_bar, self.pred.R11,
-                                                **self.qp_options)
+            return ws
+        return self._workspace_of(self.pred.Omega, G, self.pred.R11, **self.qp_options)
 
     @property
     def K_mpc(self) -> np.ndarray:
@@ -177,7 +184,7 @@ class LaguerreMPC:
         if hasattr(ws, "set_rows"):
             ws.set_rows(G)
         else:
-            ws = qp_backends.setup(self.qp, self.pred.Omega, G, self.pred.R11, **self.qp_options)
+            ws = self._new_workspace(G)
         q = self.pred.Psi @ chi
         res = _solve_or_fail(ws, q, h, -(self.pred.K_eta @ chi))
         if self.recorder is not None:
