@@ -106,6 +106,11 @@ def _tol(bound: float) -> float:
     return _ON_BOUND * max(1.0, abs(bound)) if math.isfinite(bound) else 0.0
 
 
+def _tolerances(bounds: InputBounds) -> list[tuple[float, float, float, float]]:
+    """Per input, ``(u_min, u_max, tolerance at u_min, tolerance at u_max)``."""
+    return [(lo, hi, _tol(lo), _tol(hi)) for lo, hi in zip(bounds.u_min, bounds.u_max)]
+
+
 class _InnerLoop:
     """Right-hand side with ``u = clip(alpha(x) + beta(x) v)`` evaluated at every stage.
 
@@ -119,11 +124,10 @@ class _InnerLoop:
         self.v = None
         m = plant.n_u
         self._fl, self._dyn = plant.fl_input, plant.dynamics
-        tol_lo, tol_hi = [_tol(b) for b in bounds.u_min], [_tol(b) for b in bounds.u_max]
         # per input: (bound, at or below it within the tolerance, clipped below it) for the
         # lower bound, likewise for the upper one
-        self._limits = [(lo, lo + tl, lo - tl, hi, hi - th, hi + th) for lo, hi, tl, th in
-                        zip(bounds.u_min, bounds.u_max, tol_lo, tol_hi)]
+        self._limits = [(lo, lo + tl, lo - tl, hi, hi - th, hi + th)
+                        for lo, hi, tl, th in _tolerances(bounds)]
         self._rng = range(m)
         #: The right-hand side to integrate: with no bounds nothing can be clipped.
         self.rhs = self._bounded if bounds.active else self._free
@@ -267,7 +271,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     dyn = plant.dynamics
     perf = time.perf_counter_ns
     active = bounds.active
-    limits = [(lo, hi, _tol(lo), _tol(hi)) for lo, hi in zip(bounds.u_min, bounds.u_max)]
+    limits = _tolerances(bounds)
     zeros = [0.0] * nu
     for k in range(n):
         tk = tl[k]
