@@ -480,10 +480,10 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant) -> RunResu
     fresh = _rows(cfg, spec, plant, None, "ok")
     rows = []
     for old, new in zip(record["rows"], fresh):
-        row = {k: v for k, v in old.items()
-               if k in METRIC_COLUMNS and (k not in new or k in _RESULT_KEYS)}
-        # a result the saved run lacks (a column added since) takes the fresh default
-        row.update({k: v for k, v in new.items() if k not in _RESULT_KEYS or k not in row})
+        # the fresh row, with the saved run's metrics and results over it (a result it
+        # lacks, from a column added since, keeps the fresh default)
+        row = new | {k: v for k, v in old.items()
+                     if k in METRIC_COLUMNS and (k not in new or k in _RESULT_KEYS)}
         row["timeseries"] = f"timeseries/{spec.slug}.csv" if cfg.timeseries and \
             record.get("has_timeseries") else ""
         rows.append(row)
