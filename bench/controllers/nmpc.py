@@ -167,7 +167,6 @@ class Nmpc:
         self._h = h
         self._plan = None  # (w, lam_x, lam_g) of the last successful solve
         self._age = 0  # samples since that solve
-        self.failures = 0
 
     def _shifted(self, x: np.ndarray, tau: float):
         """Return the last plan moved on by ``tau`` seconds, ``x`` as its first state.
@@ -232,8 +231,7 @@ class Nmpc:
                           np.asarray(sol["lam_g"], float).ravel())
             self._age = 0
             u_raw = w[nX:nX + nu]
-        else:  # the last good plan's input for now, or the input held
-            self.failures += 1
+        else:  # the last good plan's input for now, or the input held (counted by the loop)
             if self._plan is not None:
                 k = min(int(self._age * self.dt / self._h + 1e-9), K - 1)
                 u_raw = self._plan[0][nX + k * nu:nX + (k + 1) * nu]
