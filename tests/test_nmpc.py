@@ -135,7 +135,7 @@ def test_after_a_failure_nmpc_applies_the_last_plans_input_for_the_present_time(
     plan_u = c._plan[0][nX:].copy()  # U_0 .. U_9
     c.solver = _Refuses()
     for m in range(1, 13):  # m samples after the last good plan: interval floor(m dt / h)
-        res = c.step(0.0, x, r)  # each failure counted by the loop (test below: qp_failures)
+        res = c.step(0.0, x, r)  # the loop counts each in qp_failures (the capped-solver test)
         assert res.qp_failed and not res.qp_converged
         assert res.u[0] == pytest.approx(plan_u[min(m // 5, 9)], abs=1e-15)
 
