@@ -21,6 +21,7 @@ from bench.config import ControllerConfig, ExperimentConfig
 from bench.controllers import CONTROLLERS, InputBounds
 from bench.errors import BenchError, ConfigError
 from bench.metrics import output_metrics
+from bench.plants.base import RUN_NEEDS, lacking
 from bench.simulate import Trajectory, simulate
 
 
@@ -126,14 +127,23 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
     from bench import sweep
 
     plant = cfg.make_plant()
+    missing = lacking(plant, RUN_NEEDS)
+    if missing:
+        raise ConfigError(cfg.source, "plant.name", f"a plant with {', '.join(missing)}, which "
+                          f"every run needs (plant {cfg.plant!r} lacks it)", show_got=False)
     for i, cc in enumerate(cfg.controllers):
         sig = repr((cfg.plant_params, cc))
         if sig in seen:
             continue
         seen.add(sig)
+        missing = lacking(plant, getattr(CONTROLLERS[cc.name], "plant_needs", ()))
         for b in {b.label: b for b in cfg.levels}.values():
             try:
                 build_controller(cc).reset(plant, cfg.dt, b)
+            except AttributeError:
+                if not missing:
+                    raise
+                break  # a member the controller needs: said below
             except (ValueError, TypeError, np.linalg.LinAlgError, MemoryError) as exc:
                 key, expected, got, show = f"controller[{i}]", \
                     f"settings that fit plant {cfg.plant!r} ({exc})", None, False
@@ -147,6 +157,10 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
                     if skey is not None:
                         key = f"{where}.{skey}"
                 raise ConfigError(cfg.source, key, expected, got, show_got=show) from None
+        if missing:
+            raise ConfigError(cfg.source, f"controller[{i}]", f"a plant with "
+                              f"{', '.join(missing)}, which {cc.name} needs (plant "
+                              f"{cfg.plant!r} lacks it)", show_got=False)
 
 
 class _Recording:

@@ -37,6 +37,7 @@ from bench.controllers.base import (
 )
 from bench.controllers.feedback_linearization import brunovsky
 from bench.controllers.laguerre import augmented_model
+from bench.plants.base import FL_NEEDS
 
 FORMS = ("error", "integral", "augmented")
 
@@ -77,6 +78,8 @@ class LqtFl:
     qp: str = "hildreth"  # unused: LQT-FL solves no QP
     qp_options: dict = field(default_factory=dict)
     name = "lqt_fl"
+    #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.
+    plant_needs = FL_NEEDS
 
     def reset(self, plant, dt: float, bounds: InputBounds) -> None:
         """Compute the gain for this plant's chain."""

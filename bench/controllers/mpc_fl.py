@@ -30,7 +30,7 @@ import numpy as np
 from bench.controllers.base import InputBounds, StepResult
 from bench.controllers.feedback_linearization import brunovsky, v_bounds
 from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
-from bench.plants.base import FeedbackLinearizable
+from bench.plants.base import FL_NEEDS, FeedbackLinearizable
 
 
 @dataclass(frozen=True)
@@ -74,6 +74,8 @@ class MpcFl:
     qp: str = "hildreth"
     qp_options: dict = field(default_factory=dict)
     name = "mpc_fl"
+    #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.
+    plant_needs = FL_NEEDS
 
     def reset(self, plant: FeedbackLinearizable, dt: float, bounds: InputBounds) -> None:
         """Build the Brunovsky model, the Laguerre MPC and the QP workspace for a run."""

@@ -43,6 +43,8 @@ class MpcJl:
     qp: str = "hildreth"
     qp_options: dict = field(default_factory=dict)
     name = "mpc_jl"
+    #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.
+    plant_needs = ("equilibrium()",)
 
     def reset(self, plant, dt: float, bounds: InputBounds) -> None:
         """Prepare the Laguerre MPC's model-independent parts; the model comes at t_0."""

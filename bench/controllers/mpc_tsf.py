@@ -66,6 +66,8 @@ class MpcTsf:
     qp: str = "hildreth"
     qp_options: dict = field(default_factory=dict)
     name = "mpc_tsf"
+    #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.
+    plant_needs = ("ts_model()",)
 
     def reset(self, plant, dt: float, bounds: InputBounds) -> None:
         """Build the fuzzy model and the Laguerre MPC's state-independent parts."""

@@ -103,6 +103,8 @@ class Nmpc:
     qp: str = "hildreth"  # unused: the NLP solver is params.solver
     qp_options: dict = field(default_factory=dict)
     name = "nmpc"
+    #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.
+    plant_needs = ("symbolic_dynamics()",)
 
     def reset(self, plant, dt: float, bounds: InputBounds) -> None:
         """Build the NLP and its solver for this plant, interval and bounds."""

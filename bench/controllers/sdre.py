@@ -137,6 +137,8 @@ class Sdre:
     qp: str = "hildreth"  # unused: SDRE solves no QP
     qp_options: dict = field(default_factory=dict)
     name = "sdre"
+    #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.
+    plant_needs = ("sdc_error()", "equilibrium()")
 
     def reset(self, plant, dt: float, bounds: InputBounds) -> None:
         """Prepare the weights; the reference equilibrium is found at the first sample."""

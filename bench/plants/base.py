@@ -72,6 +72,24 @@ class FeedbackLinearizable(Plant, Protocol):
         """Return ``u = alpha(x) + beta(x) v`` (Eq. 6), as fast scalar code."""
 
 
+#: What every run asks of a plant (the config, :mod:`bench.simulate`, :mod:`bench.results`,
+#: :mod:`bench.plots`): attributes, and methods written with ``()``. Each controller class adds
+#: its own in ``plant_needs``; :func:`bench.experiments.check` looks for all of them.
+RUN_NEEDS = ("name", "n_x", "n_u", "n_y", "state_names", "input_names", "output_names",
+             "initial_state()", "dynamics()", "output()")
+#: What a feedback-linearizing controller asks besides (:class:`FeedbackLinearizable`).
+FL_NEEDS = ("relative_degrees", "fl_state()", "linearizing_law()", "fl_input()")
+
+
+def lacking(plant, needs) -> list[str]:
+    """Return the members of ``needs`` (see :data:`RUN_NEEDS`) that ``plant`` lacks.
+
+    A name ending in ``()`` must be a method (callable), any other an attribute.
+    """
+    return [n for n in needs if not (callable(getattr(plant, n[:-2], None)) if n.endswith("()")
+                                     else hasattr(plant, n))]
+
+
 def jacobians(plant: Plant, x: Vector, u: Vector, rel_step: float = 1e-6
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return ``(A, B, C)``, the Jacobians of ``f`` and ``h`` at ``(x, u)``.
