@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import time
 import traceback
+import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -351,16 +352,6 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
             if r.trajectory is not None:
                 res_io.write_timeseries(out / "timeseries" / f"{r.spec.slug}.csv",
                                         r.trajectory, plant)
-    if cfg.plots and not cfg.points:
-        for b in cfg.levels:
-            runs = [(r.spec.controller.label, _curves(r, out, plant)) for r in results
-                    if r.spec.bounds == b]
-            runs = [(label, c) for label, c in runs if c is not None]
-            if runs:
-                p = out / f"{cfg.name}__{b.slug}.png"
-                title = f"{cfg.name}: {plant.name}, input constraint {b.label}"
-                plots.plot_level(p, runs, plant, b, cfg.reference, title)
-                written[f"figure {b.label}"] = p
     for r in results:
         if r.qps:
             p = out / "qp" / f"{r.spec.slug}.npz"
@@ -369,13 +360,31 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
     rows = [row for r in results for row in r.rows]
     written["metrics"] = out / "metrics.csv"
     res_io.write_metrics(written["metrics"], rows)
+    figures = {}  # level -> "ok" or why its figure is missing
+    if cfg.plots and not cfg.points:
+        for b in cfg.levels:
+            runs = [(r.spec.controller.label, _curves(r, out, plant)) for r in results
+                    if r.spec.bounds == b]
+            runs = [(label, c) for label, c in runs if c is not None]
+            if runs:
+                p = out / f"{cfg.name}__{b.slug}.png"
+                title = f"{cfg.name}: {plant.name}, input constraint {b.label}"
+                try:
+                    plots.plot_level(p, runs, plant, b, cfg.reference, title)
+                except Exception as exc:  # a figure is not worth the metrics: say so, go on
+                    figures[b.label] = f"failed: {type(exc).__name__}: {exc}".splitlines()[0]
+                    warnings.warn(f"{p}: figure not written ({figures[b.label]})",
+                                  stacklevel=2)
+                    continue
+                figures[b.label] = "ok"
+                written[f"figure {b.label}"] = p
     written["metadata"] = out / "metrics.meta.json"
     res_io.write_metadata(written["metadata"], cfg.raw, {
         "resolved": cfg.resolved(),
         "source": str(cfg.source), "wall_time_s": wall_s,
         "runs": [{"run": r.spec.slug, "key": r.spec.key, "status": r.status,
                   "wall_s": r.wall_s, "resumed": r.trajectory is None and r.resumed}
-                 for r in results]})
+                 for r in results], "figures": figures})
     return written
 
 

@@ -64,9 +64,10 @@ def plot_level(path: Path, runs: list, plant, bounds, reference, title: str) -> 
                 au.step(tr.t[:k - 1], tr.u[:k - 1, i], where="post", label=label, lw=1.0)
         ay.axhline(reference[i], color="k", ls="--", lw=0.8, label="reference")
         j = min(i, plant.n_u - 1)
-        for b in (bounds.u_min[j], bounds.u_max[j]):
-            if math.isfinite(b):
-                au.axhline(b, color="r", ls="--", lw=0.8)
+        shown = [tr.u[:, j] for _, tr in runs if len(tr.u)]
+        for b in _drawn_bounds((bounds.u_min[j], bounds.u_max[j]),
+                               np.concatenate(shown) if shown else np.empty(0)):
+            au.axhline(b, color="r", ls="--", lw=0.8)
         ay.set_ylabel(f"{plant.output_names[i]} [rad]")
         au.set_ylabel(f"{plant.input_names[j]} [N m]")
         au.set_xlabel("time [s]")
@@ -80,6 +81,19 @@ def plot_level(path: Path, runs: list, plant, bounds, reference, title: str) -> 
         atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
     finally:
         plt.close(fig)
+
+
+def _drawn_bounds(bounds, u: np.ndarray) -> list[float]:
+    """Return the finite bounds near enough to the inputs ``u`` to be drawn beside them.
+
+    A bound is drawn when it lies within the inputs' range widened by that range (at
+    least 1) on each side; one far beyond (1e6, 1e308) would squash the curves to a line,
+    or leave no axis matplotlib can draw.
+    """
+    u = u[np.isfinite(u)]
+    lo, hi = (float(u.min()), float(u.max())) if len(u) else (0.0, 0.0)
+    margin = max(hi - lo, 1.0)
+    return [b for b in bounds if math.isfinite(b) and lo - margin <= b <= hi + margin]
 
 
 def _interesting_span(runs, reference, t_end: float, band: float = 0.02) -> float:

@@ -91,3 +91,49 @@ def test_a_plant_without_what_a_controller_needs_names_the_controller(tmp_path, 
     assert line.startswith(f"{path}: controller[0]: ")
     assert "fl_input()" in line and "mpc_fl" in line
     assert not (tmp_path / "out").exists()
+
+
+# --- item 9: bounds beyond what can be drawn ------------------------------------------------
+@pytest.mark.parametrize("bound", ["1e308", "1e6"])
+def test_a_huge_bound_draws_its_figure_and_writes_the_metrics(tmp_path, bound):
+    path = _small(tmp_path, levels=f"[[-{bound}, {bound}]]")
+    res = _invoke("run", path, "-q")
+    assert res.exit_code == 0, res.output
+    out = tmp_path / "out"
+    df = pd.read_csv(out / "metrics.csv")
+    assert list(df.constraint) == [f"±{float(bound):g}"]
+    assert (df.u_max.abs() < 100).all()  # the bound never bites: the inputs stay small
+    assert len(list(out.glob("*.png"))) == 1
+    meta = json.loads((out / "metrics.meta.json").read_text())
+    assert meta["figures"] == {f"±{float(bound):g}": "ok"}
+
+
+def test_bound_lines_are_drawn_only_near_the_inputs():
+    import numpy as np
+
+    from bench.plots import _drawn_bounds
+
+    u = np.array([0.0, 2.0, 4.5])
+    assert _drawn_bounds((-4.5, 4.5), u) == [-4.5, 4.5]
+    assert _drawn_bounds((-1e6, 1e6), u) == []
+    assert _drawn_bounds((-1e308, 1e308), u) == []
+    assert _drawn_bounds((-float("inf"), 9.0), u) == [9.0]  # within one range of the inputs
+    assert _drawn_bounds((-0.5, 0.5), np.empty(0)) == [-0.5, 0.5]
+
+
+def test_a_figure_that_fails_keeps_the_metrics_and_says_so(tmp_path, monkeypatch):
+    from bench import plots
+
+    def broken(*args, **kw):
+        raise ValueError("arange: cannot compute length")
+
+    monkeypatch.setattr(plots, "plot_level", broken)
+    path = _small(tmp_path, levels='["none", 4.5]')
+    with pytest.warns(UserWarning, match="figure not written"):
+        res = _invoke("run", path, "-q")
+    assert res.exit_code == 0, res.output
+    out = tmp_path / "out"
+    assert len(pd.read_csv(out / "metrics.csv")) == 2
+    meta = json.loads((out / "metrics.meta.json").read_text())
+    assert set(meta["figures"]) == {"none", "±4.5"}
+    assert all(v.startswith("failed: ValueError") for v in meta["figures"].values())
