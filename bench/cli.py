@@ -199,14 +199,24 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
 
     paths = configs or [Path("configs") / f"{n}.toml" for n in
                         ("flexjoint_caseB", "twolink_caseD", "twolink_binding")]
+    from bench import experiments
+    from bench import results as res_io
+
     try:
+        res_io.check_destination(out_dir, "--out")
         cfgs = [cfg_mod.load(p) for p in paths]
+        slv.check(cfgs)
+        for c in cfgs:
+            experiments.check(c, out_dir)
     except BenchError as exc:
         _fail(exc)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        written = slv.run(cfgs, out_dir, jobs, per_run)
+        try:
+            written = slv.run(cfgs, out_dir, jobs, per_run)
+        except BenchError as exc:
+            _fail(exc)
     summary = __import__("pandas").read_csv(written["summary"])
     table = Table(title=f"bench solvers ({time.perf_counter() - t0:.0f} s): eps 1e-6 group "
                         f"and the closed form")
@@ -231,6 +241,7 @@ def speed(config: ConfigArg,
 
     try:
         cfg = cfg_mod.load(config)
+        studies.check_speed(cfg)
     except BenchError as exc:
         _fail(exc)
     table = Table(title=f"MPC-FL speed, {cfg.name}: dt = {cfg.dt} s, t_final = {cfg.t_final} s, "
@@ -260,14 +271,15 @@ def hold_study(config: ConfigArg,
     from bench import results as res_io
     from bench import studies
 
-    if dt is not None and not all(d > 0 for d in dt):
-        print(f"--dt: expected positive control intervals [s], got {dt}", file=sys.stderr)
-        raise typer.Exit(code=2)
+    dts = tuple(dt or (0.01, 0.005, 0.001))
     try:
+        if csv is not None:
+            res_io.check_destination(csv, "--csv", folder=False)
         cfg = cfg_mod.load(config)
+        studies.check_hold_study(cfg, dts)
     except BenchError as exc:
         _fail(exc)
-    rows = studies.hold_study(cfg, tuple(dt or (0.01, 0.005, 0.001)))
+    rows = studies.hold_study(cfg, dts)
     table = Table(title=f"FL hold study, {cfg.name}")
     cols = list(rows[0])
     for c in cols:

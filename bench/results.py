@@ -73,6 +73,34 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
         raise
 
 
+def check_destination(path: Path, option: str, folder: bool = True) -> None:
+    """Refuse, before any work, a destination that cannot be written.
+
+    ``path`` is to be a folder (``folder``) or a file; it may not exist yet. An existing
+    file where a folder is wanted, a folder where a file is wanted, or a path inside an
+    existing file is refused.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``option`` (e.g. ``--out``) and what was expected.
+    """
+    from bench.errors import ConfigError
+
+    what = "a folder (or a path to create one at)" if folder else "a file path"
+    path = Path(path)
+    for p in (path, *path.parents):
+        if not p.exists():
+            continue
+        if p == path and p.is_dir() != folder:
+            kind = "folder" if p.is_dir() else "file"
+            raise ConfigError(option, "", f"{what}, not an existing {kind}", str(path))
+        if p != path and not p.is_dir():
+            raise ConfigError(option, "", f"{what}, not a path inside the existing file {p}",
+                              str(path))
+        return
+
+
 def metrics_frame(rows: list[dict]) -> pd.DataFrame:
     """Return ``rows`` as a frame with the schema's columns and dtypes.
 

@@ -94,6 +94,32 @@ class Instance:
 
 
 # --- instances ----------------------------------------------------------------------------
+#: The controllers whose QPs are recorded and replayed.
+QP_CONTROLLERS = ("mpc_fl", "mpc_tsf")
+
+
+def check(cfgs: list[ExperimentConfig]) -> None:
+    """Refuse, before any run, a config that gives no QP with rows to replay.
+
+    Raises
+    ------
+    ConfigError
+        Naming the config and ``constraints.levels`` (no bounded level) or ``controller``
+        (no controller that solves QPs).
+    """
+    from bench.errors import ConfigError
+
+    for cfg in cfgs:
+        if not any(b.active for b in cfg.levels):
+            raise ConfigError(cfg.source, "constraints.levels", "at least one bounded level "
+                              "(a number or [lo, hi]) whose QPs have rows to replay",
+                              [b.label for b in cfg.levels])
+        if not any(cc.name in QP_CONTROLLERS for cc in cfg.controllers):
+            raise ConfigError(cfg.source, "controller", f"a controller that solves QPs "
+                              f"({' or '.join(QP_CONTROLLERS)})",
+                              [cc.name for cc in cfg.controllers])
+
+
 def collect(cfgs: list[ExperimentConfig], jobs: int = 2, per_run: int = 20,
             progress=None) -> list[Instance]:
     """Run the MPC controllers of ``cfgs`` at their constrained levels and record their QPs.
@@ -108,7 +134,7 @@ def collect(cfgs: list[ExperimentConfig], jobs: int = 2, per_run: int = 20,
             if not b.active:
                 continue
             for cc in cfg.controllers:
-                if cc.name in ("mpc_fl", "mpc_tsf"):
+                if cc.name in QP_CONTROLLERS:
                     pairs.append((cfg, RunSpec(cc, b)))
     results = run_many(pairs, jobs, progress, record_qp=True)
     out = []

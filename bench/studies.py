@@ -18,6 +18,7 @@ chain the MPC assumes over one interval.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import numpy as np
@@ -26,6 +27,7 @@ import scipy.linalg as sla
 from bench.config import ExperimentConfig
 from bench.controllers import InputBounds
 from bench.controllers.feedback_linearization import brunovsky
+from bench.errors import ConfigError
 from bench.experiments import build_controller, simulate_config
 from bench.metrics import output_metrics
 
@@ -34,7 +36,45 @@ def _mpc_fl(cfg: ExperimentConfig):
     for cc in cfg.controllers:
         if cc.name == "mpc_fl":
             return cc
-    raise ValueError(f"{cfg.source}: no mpc_fl controller to study")
+    raise ConfigError(cfg.source, "controller", "an mpc_fl controller to study",
+                      [c.name for c in cfg.controllers])
+
+
+def _whole_intervals(t_final: float, dt: float, rtol: float = 1e-9) -> bool:
+    """Whether ``t_final`` is a whole number of intervals ``dt`` (to ``rtol`` of the count)."""
+    n = t_final / dt
+    return round(n) >= 1 and abs(n - round(n)) <= rtol * n
+
+
+def check_hold_study(cfg: ExperimentConfig, dts) -> None:
+    """Refuse, before any run, control intervals the hold study cannot use.
+
+    Each must be a positive finite number and ``t_final`` a whole number (one or more) of
+    it, as of the config's own ``dt``.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``--dt``, or the config's ``controller`` when it has no mpc_fl.
+    """
+    _mpc_fl(cfg)
+    for dt in dts:
+        if not (math.isfinite(dt) and dt > 0):
+            raise ConfigError("--dt", "", "positive finite control intervals [s]", dt)
+        if not _whole_intervals(cfg.t_final, dt):
+            raise ConfigError("--dt", "", f"control intervals of which t_final = {cfg.t_final:g}"
+                              f" s of {cfg.source} is a whole number", dt)
+
+
+def check_speed(cfg: ExperimentConfig) -> None:
+    """Refuse, before any run, a config :func:`speed` cannot time.
+
+    Raises
+    ------
+    ConfigError
+        Naming the config's ``controller`` when it has no mpc_fl.
+    """
+    _mpc_fl(cfg)
 
 
 def speed(cfg: ExperimentConfig, bounds: InputBounds, repeats: int = 3) -> dict:
@@ -116,7 +156,14 @@ def chain_drift(traj, plant, dt: float) -> float:
 
 def hold_study(cfg: ExperimentConfig, dts=(0.01, 0.005, 0.001),
                holds=("u", "v")) -> list[dict]:
-    """Run MPC-FL for each ``(dt, fl_hold)`` at every constraint level of ``cfg``."""
+    """Run MPC-FL for each ``(dt, fl_hold)`` at every constraint level of ``cfg``.
+
+    Raises
+    ------
+    ConfigError
+        Before any run, as :func:`check_hold_study`.
+    """
+    check_hold_study(cfg, dts)
     cc = _mpc_fl(cfg)
     rows = []
     for bounds in cfg.levels:

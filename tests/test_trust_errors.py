@@ -137,3 +137,81 @@ def test_a_figure_that_fails_keeps_the_metrics_and_says_so(tmp_path, monkeypatch
     meta = json.loads((out / "metrics.meta.json").read_text())
     assert set(meta["figures"]) == {"none", "±4.5"}
     assert all(v.startswith("failed: ValueError") for v in meta["figures"].values())
+
+
+# --- item 11: bench solvers needs bounded levels and a controller that solves QPs ------------
+def test_solvers_on_a_config_without_a_bounded_level_is_one_line(tmp_path):
+    from tests.conftest import CONFIGS
+
+    case_a = CONFIGS / "flexjoint_caseA.toml"
+    line = _one_line_error(_invoke("solvers", case_a, "--out", tmp_path / "s"))
+    assert line.startswith(f"{case_a}: constraints.levels: expected ") and "bounded" in line
+    path = _small(tmp_path)
+    line = _one_line_error(_invoke("solvers", path, "--out", tmp_path / "s"))
+    assert line.startswith(f"{path}: constraints.levels: ")
+    assert not (tmp_path / "s").exists()
+
+
+def test_solvers_on_a_config_without_a_qp_controller_is_one_line(tmp_path):
+    path = _small(tmp_path, levels="[4.5]", **{'"mpc_fl"': '"lqt_fl"', "p = 0.5\nN = 3\n"
+                                               "Tp = 10.0\n": ""})
+    line = _one_line_error(_invoke("solvers", path, "--out", tmp_path / "s"))
+    assert line.startswith(f"{path}: controller: ") and "mpc_fl or mpc_tsf" in line
+    assert not (tmp_path / "s").exists()
+
+
+def test_solvers_uses_the_bounded_levels_of_a_config_with_some(tmp_path):
+    path = _small(tmp_path, levels='["none", 4.5]')
+    res = _invoke("solvers", path, "--out", tmp_path / "s", "--per-run", "2", "--jobs", "1")
+    assert res.exit_code == 0, res.output
+    solves = pd.read_csv(tmp_path / "s" / "solves.csv")
+    assert set(solves.run) == {"small:mpc_fl__pm4.5"}
+
+
+@pytest.mark.parametrize("where", ["file", "inside"])
+def test_solvers_out_in_a_file_is_one_line_before_any_run(tmp_path, where):
+    path = _small(tmp_path, levels="[4.5]")
+    (tmp_path / "f").write_text("x")
+    out = tmp_path / "f" if where == "file" else tmp_path / "f" / "sub"
+    line = _one_line_error(_invoke("solvers", path, "--out", out))
+    assert line.startswith("--out: expected a folder")
+
+
+# --- item 12: hold-study and speed ------------------------------------------------------------
+@pytest.mark.parametrize("dt", ["inf", "nan", "-0.01", "0", "0.3", "0.03"])
+def test_hold_study_refuses_an_interval_it_cannot_use(tmp_path, dt):
+    path = _small(tmp_path)
+    line = _one_line_error(_invoke("hold-study", path, "--dt", "0.01", "--dt", dt))
+    assert line.startswith("--dt: expected ")
+
+
+def test_hold_study_takes_intervals_that_divide_t_final(tmp_path):
+    path = _small(tmp_path)  # t_final = 0.2 s: 0.2 / 0.02 = 10.000000000000002 intervals
+    res = _invoke("hold-study", path, "--dt", "0.02", "--dt", "0.2", "--csv", tmp_path / "h.csv")
+    assert res.exit_code == 0, res.output
+    df = pd.read_csv(tmp_path / "h.csv")
+    assert sorted(set(df.dt)) == [0.02, 0.2] and len(df) == 4
+
+
+@pytest.mark.parametrize("where", ["folder", "inside"])
+def test_hold_study_csv_that_cannot_be_a_file_is_one_line(tmp_path, where):
+    path = _small(tmp_path)
+    (tmp_path / "f").write_text("x")
+    csv = tmp_path if where == "folder" else tmp_path / "f" / "h.csv"
+    line = _one_line_error(_invoke("hold-study", path, "--csv", csv))
+    assert line.startswith("--csv: expected a file path")
+
+
+@pytest.mark.parametrize("command", ["speed", "hold-study"])
+def test_speed_and_hold_study_without_mpc_fl_name_the_controller(tmp_path, command):
+    path = _small(tmp_path, **{'"mpc_fl"': '"lqt_fl"', "p = 0.5\nN = 3\nTp = 10.0\n": ""})
+    line = _one_line_error(_invoke(command, path))
+    assert line.startswith(f"{path}: controller: expected an mpc_fl controller")
+
+
+@pytest.mark.parametrize("command", ["speed", "hold-study", "solvers"])
+def test_a_missing_config_or_a_folder_is_one_line(tmp_path, command):
+    line = _one_line_error(_invoke(command, tmp_path / "nope.toml"))
+    assert "expected an existing config file" in line
+    line = _one_line_error(_invoke(command, tmp_path))
+    assert "not a folder" in line
