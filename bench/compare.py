@@ -117,16 +117,15 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
     Cached metrics live in ``cache/<name>/metrics.csv`` beside a ``key.json`` holding the
     hashes of the code and of the resolved config.
     """
-    from bench.results import atomic_write, metrics_frame, read_metrics
+    from bench.results import atomic_write, metrics_frame
 
     key = {name: {"code": code_hash(), "config": _config_hash(c)} for name, c in cfgs.items()}
     out: dict[str, CaseResult] = {}
     todo = []
     for name, cfg in cfgs.items():
-        mpath, kpath = cache / name / "metrics.csv", cache / name / "key.json"
-        if reuse and mpath.exists() and kpath.exists() and \
-                json.loads(kpath.read_text()) == key[name]:
-            out[name] = CaseResult(cfg, read_metrics(mpath), None)
+        df = _cached(cache / name, key[name], cfg) if reuse else None
+        if df is not None:
+            out[name] = CaseResult(cfg, df, None)
         else:
             todo += [(name, cfg, spec) for spec in plan(cfg)]
     done = [0]
@@ -153,6 +152,27 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
                      lambda p, k=key[name]: p.write_text(json.dumps(k) + "\n"))
         out[name] = CaseResult(cfgs[name], df, runs)
     return out
+
+
+def _cached(folder: Path, key: dict, cfg: ExperimentConfig) -> pd.DataFrame | None:
+    """Return the cached metrics of a config in ``folder``, or ``None`` to run it again.
+
+    They are reused only if ``key.json`` is the JSON of ``key`` (the code's and the
+    config's hashes) and ``metrics.csv`` reads with every column of the schema and a row
+    per run and output; anything else (missing, unreadable, empty, garbage) is a miss.
+    """
+    from bench.results import METRIC_COLUMNS, read_metrics
+
+    try:
+        if json.loads((folder / "key.json").read_text()) != key:
+            return None
+        df = read_metrics(folder / "metrics.csv")
+    except (OSError, ValueError, TypeError, KeyError, pd.errors.ParserError):
+        return None  # EmptyDataError and UnicodeDecodeError are ValueErrors
+    rows = len(plan(cfg)) * cfg.make_plant().n_y
+    if not set(METRIC_COLUMNS) <= set(df.columns) or len(df) != rows:
+        return None
+    return df
 
 
 def time_by_controller(res: dict[str, CaseResult]) -> list[tuple[str, int, float]]:
@@ -686,10 +706,16 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
     paper run too and ``beyond.md`` is written. Returns the files written, by name, and the
     results of every config.
     """
-    from bench.results import atomic_write
+    from bench.errors import ConfigError
+    from bench.results import atomic_write, check_destination
 
     def names(study):
         return [*study.stated.values(), *(study.variant.values() if variant else ())]
+
+    check_destination(out, "--out")
+    if not Path(config_dir).is_dir():
+        raise ConfigError("--configs", "", "an existing folder with the paper's configs",
+                          str(config_dir))
 
     # compare keeps metrics and figures, not time series
     cfgs = {n: dataclasses.replace(load(config_dir / f"{n}.toml"), timeseries=False)

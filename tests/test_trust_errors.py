@@ -215,3 +215,74 @@ def test_a_missing_config_or_a_folder_is_one_line(tmp_path, command):
     assert "expected an existing config file" in line
     line = _one_line_error(_invoke(command, tmp_path))
     assert "not a folder" in line
+
+
+# --- item 10: bench compare's --out, --configs and its cache ---------------------------------
+def _no_runs(monkeypatch):
+    from bench import compare as cmp
+
+    def refuse(*args, **kw):
+        raise AssertionError("a run started")
+
+    monkeypatch.setattr(cmp, "run_many", refuse)
+
+
+@pytest.mark.parametrize("where", ["file", "inside"])
+def test_compare_out_in_a_file_is_one_line_before_any_run(tmp_path, monkeypatch, where):
+    _no_runs(monkeypatch)
+    (tmp_path / "f").write_text("x")
+    out = tmp_path / "f" if where == "file" else tmp_path / "f" / "paper"
+    res = _invoke("compare", "--study", "joint", "--no-variant", "--no-beyond", "--out", out)
+    assert _one_line_error(res).startswith("--out: expected a folder")
+
+
+@pytest.mark.parametrize("configs", ["nope", "f"])
+def test_compare_configs_not_a_folder_is_one_line_before_any_run(tmp_path, monkeypatch,
+                                                                   configs):
+    _no_runs(monkeypatch)
+    (tmp_path / "f").write_text("x")
+    res = _invoke("compare", "--study", "joint", "--no-variant", "--no-beyond", "--configs",
+                  tmp_path / configs, "--out", tmp_path / "paper")
+    assert _one_line_error(res).startswith("--configs: expected an existing folder")
+
+
+def test_compare_study_nope_is_one_line(tmp_path):
+    res = _invoke("compare", "--study", "nope", "--out", tmp_path / "paper")
+    assert _one_line_error(res).startswith("--study: expected joint, arm or all")
+
+
+@pytest.fixture
+def cache(tmp_path):
+    """A config's cached metrics, made by a first run_cases; returns (cfgs, cache, first)."""
+    from bench import compare as cmp
+    from bench.config import load
+
+    cfgs = {"small": load(_small(tmp_path, levels='["none", 4.5]'))}
+    first = cmp.run_cases(cfgs, tmp_path / "runs", jobs=1)
+    assert first["small"].runs is not None
+    again = cmp.run_cases(cfgs, tmp_path / "runs", jobs=1)
+    assert again["small"].runs is None  # intact: reused
+    return cfgs, tmp_path / "runs", first["small"].metrics
+
+
+@pytest.mark.parametrize("damage", [
+    ("key.json", "not json {"), ("key.json", "[1, 2]"), ("key.json", '{"code": "x"}'),
+    ("key.json", ""), ("metrics.csv", ""), ("metrics.csv", "\x00\xff garbage\n1,2,3\n4,5\n"),
+    ("metrics.csv", "drop rmse"), ("metrics.csv", "first row only")])
+def test_a_damaged_cache_is_a_miss_and_the_runs_are_redone(cache, damage):
+    from bench import compare as cmp
+
+    cfgs, where, first = cache
+    name, text = damage
+    path = where / "small" / name
+    if text == "drop rmse":
+        pd.read_csv(path).drop(columns="rmse").to_csv(path, index=False)
+    elif text == "first row only":
+        pd.read_csv(path).iloc[:1].to_csv(path, index=False)
+    else:
+        path.write_bytes(text.encode("latin-1"))
+    redone = cmp.run_cases(cfgs, where, jobs=1)["small"]
+    assert redone.runs is not None and len(redone.runs) == 2
+    cols = ["controller", "constraint", "output", "y_final", "rmse", "u_max"]
+    pd.testing.assert_frame_equal(redone.metrics[cols], first[cols])
+    assert cmp.run_cases(cfgs, where, jobs=1)["small"].runs is None  # the cache is whole again
