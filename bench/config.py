@@ -28,6 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS, InputBounds
 from bench.errors import ConfigError
 from bench.plants import PLANTS
+from bench.plants.base import lacking
 from bench.qp import QP_BACKENDS, backend_options, check_options
 from bench.simulate import STATE_LIMIT
 
@@ -264,6 +265,11 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
         raise _from_validation(exc, path, RawConfig) from None
 
     plant_cls = _lookup(PLANTS, raw.plant.name, path, "plant.name", "plant")
+    # what is read here of the class itself; bench.experiments.check looks for the rest
+    missing = lacking(plant_cls, ("Params", "n_x", "n_u", "n_y", "state_names", "output_names"))
+    if missing:
+        raise ConfigError(path, "plant.name", f"a plant with {', '.join(missing)}, which every "
+                          f"run needs (plant {raw.plant.name!r} lacks it)", show_got=False)
     plant_params = _dataclass_from(plant_cls.Params, raw.plant.params, path, "plant.params")
     x0 = None
     if raw.plant.x0 is not None:

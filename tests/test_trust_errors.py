@@ -93,6 +93,16 @@ def test_a_plant_without_what_a_controller_needs_names_the_controller(tmp_path, 
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("member", ["n_y", "Params", "input_names", "dynamics"])
+def test_a_plant_class_without_a_member_is_one_line_naming_it(tmp_path, monkeypatch, member):
+    ns = {k: v for k, v in vars(Pendulum).items()
+          if k != member and k not in ("__dict__", "__weakref__")}
+    path = _mine(tmp_path, type("Mine", (), ns | {"name": "mine"}), monkeypatch)
+    line = _one_line_error(_invoke("run", path, "-q"))
+    assert line.startswith(f"{path}: plant.name: ") and f" {member}" in line
+    assert not (tmp_path / "out").exists()
+
+
 # --- item 9: bounds beyond what can be drawn ------------------------------------------------
 @pytest.mark.parametrize("bound", ["1e308", "1e6"])
 def test_a_huge_bound_draws_its_figure_and_writes_the_metrics(tmp_path, bound):
