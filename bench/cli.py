@@ -195,13 +195,12 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
     import warnings
 
     from bench import config as cfg_mod
+    from bench import experiments
+    from bench import results as res_io
     from bench import solvers as slv
 
     paths = configs or [Path("configs") / f"{n}.toml" for n in
                         ("flexjoint_caseB", "twolink_caseD", "twolink_binding")]
-    from bench import experiments
-    from bench import results as res_io
-
     try:
         res_io.check_destination(out_dir, "--out")
         cfgs = [cfg_mod.load(p) for p in paths]
