@@ -29,7 +29,7 @@ from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS, InputBounds
 from bench.errors import ConfigError
 from bench.plants import PLANTS
 from bench.qp import QP_BACKENDS, backend_options, check_options
-from bench.simulate import STATE_LIMIT
+from bench.simulate import STATE_LIMIT, intervals
 
 _STRICT = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 #: Names and labels become parts of file names: letters, digits and ``_ . - [ ]`` only.
@@ -279,6 +279,10 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     e = raw.experiment
     if e.t_final < e.dt:
         raise ConfigError(path, "experiment.t_final", f"at least dt = {e.dt}", e.t_final)
+    try:
+        intervals(e.t_final, e.dt)
+    except ValueError as exc:
+        raise ConfigError(path, "experiment.t_final", exc.args[1], e.t_final) from None
     max_step = min(DEFAULT_MAX_STEP, e.dt) if e.max_step is None else e.max_step
     if max_step > e.dt:
         raise ConfigError(path, "experiment.max_step", f"at most dt = {e.dt}", e.max_step)

@@ -94,6 +94,30 @@ class Trajectory:
 
 
 _ON_BOUND = 1e-9
+#: How far ``t_final / dt`` may be from a whole number, relative to it, and still count as one.
+_WHOLE = 1e-9
+
+
+def intervals(t_final: float, dt: float) -> int:
+    """Return the number of control intervals in a run of length ``t_final``.
+
+    Raises
+    ------
+    ValueError
+        ``("t_final", expected, t_final)`` if ``t_final`` is not a whole number of intervals
+        ``dt`` (to a relative 1e-9 of the count, so that 100.0 / 0.01 passes); ``expected``
+        names the two nearest valid lengths. Nothing is rounded.
+    """
+    q = t_final / dt
+    n = round(q) if math.isfinite(q) else 0
+    if n >= 1 and abs(q - n) <= _WHOLE * n:
+        return int(n)
+    if not math.isfinite(q):
+        raise ValueError("t_final", f"a finite number of intervals dt = {dt:g}", t_final)
+    below, above = max(math.floor(q), 1), max(math.ceil(q), 1)
+    near = f"{below * dt:.12g}" if below == above else f"{below * dt:.12g} or {above * dt:.12g}"
+    raise ValueError("t_final", f"a whole number of intervals dt = {dt:g} (t_final / dt = "
+                     f"{q:.12g}; the nearest valid lengths are {near})", t_final)
 
 
 def _floats(a) -> tuple[float, ...]:
@@ -167,6 +191,10 @@ class _InnerLoop:
                     self.n_clip[i] += 1
                 if ui < b_lo:
                     u[i] = ui = b_lo
+                elif ui > b_hi:  # a bound narrower than the tolerance: clip to it all the same
+                    if ui > above:
+                        self.n_clip[i] += 1
+                    u[i] = ui = b_hi
                 self.n_at_lo[i] += 1
             elif ui >= at_hi:
                 if ui > above:
@@ -218,7 +246,8 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     dt
         Control interval [s].
     t_final
-        End time [s]; the run has ``round(t_final / dt)`` samples.
+        End time [s]: a whole number of intervals ``dt`` (:func:`intervals`), the run's
+        number of samples; anything else is refused, never rounded.
     max_step
         Largest RK4 sub-step inside an interval [s].
     clip_step
@@ -247,7 +276,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     """
     if fl_hold not in ("u", "v"):
         raise ValueError(f"fl_hold must be 'u' or 'v', got {fl_hold!r}")
-    n = int(round(t_final / dt))
+    n = intervals(t_final, dt)
     nsub = substeps(dt, max_step)
     clip_step = max_step if clip_step is None else min(clip_step, max_step)
     nsub_clip = substeps(dt, clip_step)

@@ -23,9 +23,10 @@ import time
 import numpy as np
 import scipy.linalg as sla
 
-from bench.config import ExperimentConfig
+from bench.config import ExperimentConfig, intervals
 from bench.controllers import InputBounds
 from bench.controllers.feedback_linearization import brunovsky
+from bench.errors import ConfigError
 from bench.experiments import build_controller, simulate_config
 from bench.metrics import output_metrics
 
@@ -116,8 +117,20 @@ def chain_drift(traj, plant, dt: float) -> float:
 
 def hold_study(cfg: ExperimentConfig, dts=(0.01, 0.005, 0.001),
                holds=("u", "v")) -> list[dict]:
-    """Run MPC-FL for each ``(dt, fl_hold)`` at every constraint level of ``cfg``."""
+    """Run MPC-FL for each ``(dt, fl_hold)`` at every constraint level of ``cfg``.
+
+    Raises
+    ------
+    ConfigError
+        Before any run, if ``experiment.t_final`` is not a whole number of one of ``dts``.
+    """
     cc = _mpc_fl(cfg)
+    for dt in dts:
+        try:
+            intervals(cfg.t_final, dt)
+        except ValueError as exc:
+            raise ConfigError(cfg.source, "experiment.t_final", f"{exc.args[1]} (a hold-study dt)",
+                              cfg.t_final) from None
     rows = []
     for bounds in cfg.levels:
         for dt in dts:

@@ -1,0 +1,122 @@
+"""Numbers a user can trust: run lengths, bounds, file names, config size, stderr (issue 12)."""
+
+import pytest
+from typer.testing import CliRunner
+
+from bench import config as cfg_mod
+from bench import simulate as sim
+from bench import studies
+from bench.cli import app
+from bench.controllers import CONTROLLERS, InputBounds
+from bench.errors import ConfigError
+from bench.plants import PLANTS
+from bench.simulate import simulate
+from tests.conftest import CONFIGS
+
+runner = CliRunner()
+
+BASE = """
+[experiment]
+name = "trust"
+dt = 0.01
+t_final = {t_final}
+output = "{out}"
+timeseries = false
+plots = false
+
+[plant]
+name = "flexjoint"
+
+[reference]
+y = 0.6
+
+[[controller]]
+name = "mpc_fl"
+p = 0.5
+N = 5
+Tp = 100.0
+
+[constraints]
+levels = [4.5]
+"""
+
+
+def write(tmp_path, t_final=0.2, text=None, name="c.toml"):
+    path = tmp_path / name
+    path.write_text(text or BASE.format(t_final=t_final, out=(tmp_path / "out").as_posix()))
+    return path
+
+
+# --- item 3: a run length that is not a whole number of intervals is refused -----------------
+@pytest.mark.parametrize("t_final,near", [(0.025, ("0.02", "0.03")), (0.035, ("0.03", "0.04")),
+                                          (0.2049, ("0.2", "0.21"))])
+def test_t_final_off_the_sample_grid_is_refused_naming_the_nearest_lengths(tmp_path, t_final,
+                                                                           near):
+    path = write(tmp_path, t_final)
+    with pytest.raises(ConfigError) as info:
+        cfg_mod.load(path)
+    assert info.value.key == "experiment.t_final"
+    assert all(n in info.value.expected for n in near), info.value.expected
+
+
+@pytest.mark.parametrize("t_final,dt,n", [(100.0, 0.01, 10000), (200.0, 0.01, 20000),
+                                          (0.3, 0.1, 3), (0.7, 0.1, 7), (2.0, 0.005, 400)])
+def test_whole_lengths_pass_despite_float_division(t_final, dt, n):
+    # in floats 0.3 / 0.1 is 2.9999999999999996 and 0.7 / 0.1 is 6.999999999999999
+    assert sim.intervals(t_final, dt) == n
+
+
+def test_shipped_configs_still_load():
+    for f in sorted(CONFIGS.glob("*.toml")):
+        cfg = cfg_mod.load(f)
+        for c in [cfg] + [c for _, c in cfg.points]:
+            assert sim.intervals(c.t_final, c.dt) * c.dt == pytest.approx(c.t_final)
+
+
+def test_simulate_refuses_rather_than_rounds():
+    with pytest.raises(ValueError, match="nearest valid lengths are 0.02 or 0.03"):
+        simulate(PLANTS["flexjoint"](), CONTROLLERS["lqt_fl"](), InputBounds.none(1), [0.6],
+                 0.01, 0.025, 0.0025)
+    tr = simulate(PLANTS["flexjoint"](), CONTROLLERS["lqt_fl"](), InputBounds.none(1), [0.6],
+                  0.01, 0.03, 0.0025)
+    assert len(tr.u) == 3 and tr.t[-1] == pytest.approx(0.03)
+
+
+def test_bench_run_refuses_it_in_one_line(tmp_path):
+    path = write(tmp_path, 0.035)
+    res = runner.invoke(app, ["run", str(path), "-q"])
+    assert res.exit_code == 2
+    assert res.stderr.splitlines() == [
+        f"{path}: experiment.t_final: expected a whole number of intervals dt = 0.01 "
+        "(t_final / dt = 3.5; the nearest valid lengths are 0.03 or 0.04), got 0.035"]
+    assert not (tmp_path / "out").exists()
+
+
+def test_hold_study_refuses_a_dt_that_does_not_divide_t_final(tmp_path):
+    cfg = cfg_mod.load(write(tmp_path, 0.2))
+    with pytest.raises(ConfigError, match="hold-study dt") as info:
+        studies.hold_study(cfg, dts=(0.01, 0.003))  # 0.2 / 0.003 = 66.7: checked before any run
+    assert info.value.key == "experiment.t_final"
+
+
+# --- item 4: the applied input never leaves the bounds, however narrow ----------------------
+@pytest.mark.parametrize("lo,hi", [(0.0, 1e-12), (0.3, 0.3 + 1e-11)])
+@pytest.mark.parametrize("hold", ["u", "v"])
+def test_a_bound_narrower_than_the_tolerance_is_never_exceeded(lo, hi, hold):
+    b = InputBounds((lo,), (hi,))
+    tr = simulate(PLANTS["flexjoint"](), CONTROLLERS["mpc_fl"](), b, [0.6], 0.01, 0.5, 0.0025,
+                  hold)
+    assert tr.status == "ok" and len(tr.u) == 50
+    for a in (tr.u, tr.u_lo, tr.u_hi):
+        assert (a >= lo).all() and (a <= hi).all(), (a.min() - lo, a.max() - hi)
+    assert tr.bound_share.min() == 1.0  # the input sat on the bound throughout
+    if hold == "v":  # the linearizing law asked for more than the bound allows
+        assert tr.u_law_hi.max() > hi
+
+
+def test_a_narrow_level_is_accepted_and_an_empty_one_refused(tmp_path):
+    text = BASE.format(t_final=0.2, out=(tmp_path / "out").as_posix())
+    cfg = cfg_mod.load(write(tmp_path, text=text.replace("[4.5]", "[[0.0, 1e-12]]")))
+    assert cfg.levels == (InputBounds((0.0,), (1e-12,)),)
+    with pytest.raises(ConfigError, match="lo < hi"):
+        cfg_mod.load(write(tmp_path, text=text.replace("[4.5]", "[[0.3, 0.3]]")))
