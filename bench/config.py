@@ -36,6 +36,8 @@ _STRICT = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=Fal
 _SAFE_NAME = r"^[A-Za-z0-9_.\-\[\]]+$"
 #: Largest RK4 sub-step unless the config says otherwise [s].
 DEFAULT_MAX_STEP = 0.0025
+#: Largest config file read [bytes]: the shipped ones are a few kB; more is not a config.
+MAX_CONFIG_BYTES = 1 << 20
 
 
 class _Section(BaseModel):
@@ -207,7 +209,7 @@ def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
     """
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+        data = tomllib.loads(_read_capped(path).decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(path, "", "an existing config file", show_got=False) from None
     except IsADirectoryError:
@@ -228,6 +230,20 @@ def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
     if "sweep" not in data:
         return resolve(data, path)
     return _resolve_sweep(data, path)
+
+
+def _read_capped(path: Path) -> bytes:
+    """Return the bytes of ``path``, refusing more than :data:`MAX_CONFIG_BYTES` of them.
+
+    At most one byte beyond the cap is read, so that a stream that never ends
+    (``/dev/zero``) is refused as soon as it is known to be too long.
+    """
+    with path.open("rb") as f:
+        text = f.read(MAX_CONFIG_BYTES + 1)
+    if len(text) > MAX_CONFIG_BYTES:
+        raise ConfigError(path, "", f"a config file of at most {MAX_CONFIG_BYTES >> 20} MiB",
+                          show_got=False)
+    return text
 
 
 def _resolve_sweep(data: dict, path: Path) -> ExperimentConfig:

@@ -120,3 +120,24 @@ def test_a_narrow_level_is_accepted_and_an_empty_one_refused(tmp_path):
     assert cfg.levels == (InputBounds((0.0,), (1e-12,)),)
     with pytest.raises(ConfigError, match="lo < hi"):
         cfg_mod.load(write(tmp_path, text=text.replace("[4.5]", "[[0.3, 0.3]]")))
+
+
+# --- item 13: what is read of a config file is capped ---------------------------------------
+def test_a_config_that_never_ends_is_refused_in_one_line():
+    with pytest.raises(ConfigError) as info:
+        cfg_mod.load("/dev/zero")
+    assert str(info.value) == "/dev/zero: expected a config file of at most 1 MiB"
+    res = runner.invoke(app, ["run", "/dev/zero"])
+    assert res.exit_code == 2
+    assert res.stderr.splitlines() == ["/dev/zero: expected a config file of at most 1 MiB"]
+
+
+def test_a_config_above_the_cap_is_refused_and_one_at_it_read(tmp_path):
+    text = BASE.format(t_final=0.2, out=(tmp_path / "out").as_posix()) + "#"
+    pad = cfg_mod.MAX_CONFIG_BYTES - len(text.encode())
+    at_cap = write(tmp_path, text=text + "#" * pad, name="at.toml")
+    assert at_cap.stat().st_size == 1 << 20
+    assert cfg_mod.load(at_cap).name == "trust"
+    above = write(tmp_path, text=text + "#" * (pad + 1), name="above.toml")
+    with pytest.raises(ConfigError, match="at most 1 MiB"):
+        cfg_mod.load(above)
