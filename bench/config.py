@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import os
 import tomllib
 import types
 import typing
@@ -344,6 +345,7 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
         raise ConfigError(path, "metrics.rise_limits", "two fractions 0 <= lo < hi <= 1",
                           [lo, hi])
     output = Path(e.output) if e.output else Path("results") / e.name
+    _check_name_lengths(path, e.name, controllers, levels, output)
     return ExperimentConfig(
         source=path, name=e.name, dt=e.dt, t_final=e.t_final, max_step=max_step,
         clip_step=clip_step, switch_step=switch_step, state_limit=e.state_limit,
@@ -412,6 +414,51 @@ def _dataclass_from(cls, values: dict, path: Path, key: str, extra_keys=()):
             k, expected, got = exc.args
             raise ConfigError(path, f"{key}.{k}", expected, got) from None
         raise ConfigError(path, key, str(exc), show_got=False) from None
+
+
+def _name_max(output: Path) -> int:
+    """Return the longest file name the file system of ``output`` allows [bytes] (or 255)."""
+    for p in (output, *output.parents):
+        if p.exists():
+            try:
+                return os.pathconf(p, "PC_NAME_MAX")
+            except (OSError, ValueError, AttributeError):  # not known, or not POSIX
+                break
+    return 255
+
+
+def _check_name_lengths(path: Path, name: str, controllers, levels, output: Path) -> None:
+    """Refuse a name or label that would make a result file name too long, before any run.
+
+    The names are those a run writes (``<label>__<level>__<run key>`` ``.csv`` for its time
+    series and ``.npz`` for its QPs, whether or not they are switched on) and the figures
+    (``<experiment>__<level>.png``), each under the temporary name of
+    :func:`bench.results.atomic_write`, against the limit of the output folder's file system.
+    The key named is the longer of the two parts of the name: the label or experiment
+    name, or the level.
+    """
+    from bench.results import temporary_name
+    from bench.sweep import KEY_LENGTH
+
+    limit = _name_max(output)
+    run_key = "k" * KEY_LENGTH
+    for j, b in enumerate(levels):
+        named = [(f"{name}__{b.slug}.png", "experiment.name", name, f"<name>__{b.slug}.png")]
+        named += [(f"{c.label}__{b.slug}__{run_key}.npz", f"controller[{i}].label", c.label,
+                   f"timeseries/<label>__{b.slug}__<run key>.csv")
+                  for i, c in enumerate(controllers)]
+        for file_name, key, part, example in named:
+            size = len(os.fsencode(temporary_name(file_name)))
+            if size <= limit:
+                continue
+            if len(b.slug) > len(part):  # the level makes the name long
+                key, part, example = f"constraints.levels[{j}]", b.slug, file_name.replace(
+                    b.slug, "<level>")
+            most = limit - (size - len(os.fsencode(part)))
+            raise ConfigError(path, key, f"at most {max(most, 0)} characters (it becomes part "
+                              f"of file names such as {example}, written first under a name "
+                              f"{size - len(file_name)} longer, and file names under {output} "
+                              f"have at most {limit}), got one of {len(part)}", show_got=False)
 
 
 def _level(level, n_u: int, path: Path, key: str) -> InputBounds:

@@ -73,6 +73,15 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
         raise
 
 
+def temporary_name(name: str) -> str:
+    """Return the longest temporary name :func:`atomic_write` gives a file called ``name``.
+
+    ``.<name>.<random>.tmp``: mkstemp's prefix and suffix there, and the 8 random
+    characters of :mod:`tempfile`. It is longer than ``name`` and must fit the file system too.
+    """
+    return f".{name}.{'x' * 8}.tmp"
+
+
 def metrics_frame(rows: list[dict]) -> pd.DataFrame:
     """Return ``rows`` as a frame with the schema's columns and dtypes.
 

@@ -1,11 +1,13 @@
 """Numbers a user can trust: run lengths, bounds, file names, config size, stderr (issue 12)."""
 
+import os
+
 import pytest
 from typer.testing import CliRunner
 
 from bench import config as cfg_mod
+from bench import results, studies
 from bench import simulate as sim
-from bench import studies
 from bench.cli import app
 from bench.controllers import CONTROLLERS, InputBounds
 from bench.errors import ConfigError
@@ -141,3 +143,55 @@ def test_a_config_above_the_cap_is_refused_and_one_at_it_read(tmp_path):
     above = write(tmp_path, text=text + "#" * (pad + 1), name="above.toml")
     with pytest.raises(ConfigError, match="at most 1 MiB"):
         cfg_mod.load(above)
+
+
+# --- item 8: names that become file names are checked against the file system's limit -------
+def _with(tmp_path, name="trust", label=None, timeseries=False):
+    text = BASE.format(t_final=0.2, out=(tmp_path / "out").as_posix()).replace(
+        'name = "trust"', f'name = "{name}"')
+    if label:
+        text = text.replace('name = "mpc_fl"', f'name = "mpc_fl"\nlabel = "{label}"')
+    if timeseries:
+        text = text.replace("timeseries = false", "timeseries = true")
+    return write(tmp_path, text=text)
+
+
+def test_a_250_character_label_is_refused_when_the_config_is_read(tmp_path):
+    path = _with(tmp_path, label="a" * 250)
+    res = runner.invoke(app, ["run", str(path), "-q"])
+    assert res.exit_code == 2
+    (line,) = res.stderr.splitlines()
+    limit = os.pathconf(tmp_path, "PC_NAME_MAX")
+    assert line.startswith(f"{path}: controller[0].label: expected at most {limit - 39} "
+                           "characters"), line
+    assert f"have at most {limit})" in line and line.endswith("got one of 250")
+    assert not (tmp_path / "out").exists()  # refused before any work
+
+
+def test_the_longest_label_allowed_runs_and_writes_its_files(tmp_path):
+    # <label>__pm4.5__<12-digit key>.npz is 27 characters more than the label, and its
+    # temporary name 14 more again: the file system's limit less 39 is the longest label
+    most = os.pathconf(tmp_path, "PC_NAME_MAX") - 39
+    with pytest.raises(ConfigError, match=f"at most {most} characters"):
+        cfg_mod.load(_with(tmp_path, label="a" * (most + 1), timeseries=True))
+    path = _with(tmp_path, label="a" * most, timeseries=True)
+    res = runner.invoke(app, ["run", str(path), "-q", "--record-qp"])
+    assert res.exit_code == 0, res.stderr
+    assert len(list((tmp_path / "out" / "timeseries").glob("a*__pm4.5__*.csv"))) == 1
+    assert len(list((tmp_path / "out" / "qp").glob("a*.npz"))) == 1
+
+
+def test_a_long_experiment_name_is_refused_naming_it(tmp_path):
+    most = os.pathconf(tmp_path, "PC_NAME_MAX") - len(".__pm4.5.png.12345678.tmp")
+    assert cfg_mod.load(_with(tmp_path, name="b" * most)).name == "b" * most
+    with pytest.raises(ConfigError) as info:
+        cfg_mod.load(_with(tmp_path, name="b" * (most + 1)))
+    assert info.value.key == "experiment.name" and f"at most {most} " in info.value.expected
+
+
+def test_the_temporary_name_is_the_one_atomic_write_uses(tmp_path):
+    seen = []
+    results.atomic_write(tmp_path / "x__pm4.5.csv", lambda p: seen.append(p.name) or
+                         p.write_text(""))
+    assert len(seen[0]) == len(results.temporary_name("x__pm4.5.csv"))
+    assert seen[0].startswith(".x__pm4.5.csv.") and seen[0].endswith(".tmp")
