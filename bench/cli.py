@@ -88,7 +88,8 @@ def run(config: ConfigArg,
         return sum((where / experiments.RUNS_DIR / f"{s.key}.json").exists() for _, s in pairs)
     try:
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                      TimeElapsedColumn(), console=err, disable=quiet, transient=True) as bar:
+                      TimeElapsedColumn(), console=err, disable=quiet or not err.is_terminal,
+                      transient=True) as bar:
             task = bar.add_task(f"{cfg.name}", total=n_runs,
                                 completed=saved() if resume else 0)
 
@@ -158,7 +159,8 @@ def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's 
     t0 = time.perf_counter()
     try:
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                      TimeElapsedColumn(), console=err, transient=True) as bar:
+                      TimeElapsedColumn(), console=err, disable=not err.is_terminal,
+                      transient=True) as bar:
             task = bar.add_task("bench compare", total=None)
             written, res = cmp.compare(configs, out_dir, jobs, reuse,
                                        lambda i, n: bar.update(task, completed=i, total=n),

@@ -27,7 +27,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS, InputBounds
-from bench.errors import ConfigError
+from bench.errors import ConfigError, quiet_checks
 from bench.plants import PLANTS
 from bench.qp import QP_BACKENDS, backend_options, check_options
 from bench.simulate import STATE_LIMIT, intervals
@@ -198,6 +198,7 @@ class ExperimentConfig:
 
 
 # --- reading -------------------------------------------------------------------------------
+@quiet_checks
 def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
     """Read, check and resolve a config file.
 

@@ -6,6 +6,8 @@ prints its one-line message and exits with code 2.
 
 from __future__ import annotations
 
+import functools
+import warnings
 from pathlib import Path
 
 
@@ -39,3 +41,21 @@ class ConfigError(BenchError, ValueError):
         what = f"unknown key{expected}" if unknown else f"expected {expected}{tail}"
         super().__init__(f"{where}{what}")
 
+
+
+def quiet_checks(check):
+    """Run ``check`` (reading or trying out a config) with warnings held back.
+
+    What a check computes is a trial: a config's controllers built once, a QP back end's
+    options tried on a small QP. The warnings numpy, scipy or a solver give there would
+    come before the one-line error on stderr, and if the config passes, the runs meet the
+    same values again and warn then.
+    """
+    @functools.wraps(check)
+    def quiet(*args, **kwargs):
+        import numpy as np
+
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore")
+            return check(*args, **kwargs)
+    return quiet

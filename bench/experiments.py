@@ -19,7 +19,7 @@ import numpy as np
 
 from bench.config import ControllerConfig, ExperimentConfig
 from bench.controllers import CONTROLLERS, InputBounds
-from bench.errors import BenchError, ConfigError
+from bench.errors import BenchError, ConfigError, quiet_checks
 from bench.metrics import output_metrics
 from bench.simulate import Trajectory, simulate
 
@@ -93,6 +93,7 @@ def plan_runs(cfg: ExperimentConfig) -> list[tuple[ExperimentConfig, RunSpec]]:
     return out
 
 
+@quiet_checks
 def check(cfg: ExperimentConfig, out: Path | None = None) -> None:
     """Build every controller on the plant once, so that a bad setting fails before any run.
 

@@ -1,6 +1,8 @@
 """Numbers a user can trust: run lengths, bounds, file names, config size, stderr (issue 12)."""
 
 import os
+import subprocess
+import sys
 
 import pytest
 from typer.testing import CliRunner
@@ -195,3 +197,38 @@ def test_the_temporary_name_is_the_one_atomic_write_uses(tmp_path):
                          p.write_text(""))
     assert len(seen[0]) == len(results.temporary_name("x__pm4.5.csv"))
     assert seen[0].startswith(".x__pm4.5.csv.") and seen[0].endswith(".tmp")
+
+
+# --- item 15: the one-line error is the first line of stderr --------------------------------
+def _bench(*args, cwd):
+    """Run the command in a process of its own, stderr a pipe (not a terminal), as in CI."""
+    env = {**os.environ, "PYTHONPATH": str(CONFIGS.parent), "PYTHONWARNINGS": "default"}
+    return subprocess.run([sys.executable, "-m", "bench.cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_warnings_while_checking_do_not_come_before_the_error(tmp_path):
+    # Q = 1e308 overflows in the weight's symmetry check (a RuntimeWarning), then the
+    # controller cannot be built on the plant: a config error, found by experiments.check
+    text = BASE.format(t_final=0.2, out=(tmp_path / "out").as_posix()).replace(
+        "Tp = 100.0", "Tp = 100.0\nQ = 1e308")
+    path = write(tmp_path, text=text)
+    res = _bench("run", str(path), cwd=tmp_path)
+    assert res.returncode == 2
+    assert res.stderr.splitlines() == [
+        f"{path}: controller[0]: expected settings that fit plant 'flexjoint' (Eigenvalues did "
+        "not converge)"], res.stderr
+
+
+def test_an_error_after_the_progress_bar_is_the_first_line(tmp_path):
+    # the second config finds the first one's results in its output folder: refused after
+    # the progress bar has started, which on a pipe printed a blank line before the error
+    path = write(tmp_path, 0.05)
+    first = _bench("run", str(path), cwd=tmp_path)
+    assert first.returncode == 0 and first.stderr == ""
+    write(tmp_path, 0.06)
+    res = _bench("run", str(path), cwd=tmp_path)
+    assert res.returncode == 2
+    assert res.stderr.startswith(f"{path}: experiment.output: expected a folder without "
+                                 "another config's results"), repr(res.stderr[:200])
+    assert len(res.stderr.splitlines()) == 1
