@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import os
 import tomllib
 import types
 import typing
@@ -26,17 +27,19 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS, InputBounds
-from bench.errors import ConfigError
+from bench.errors import ConfigError, quiet_checks
 from bench.plants import PLANTS
 from bench.plants.base import lacking
 from bench.qp import QP_BACKENDS, backend_options, check_options
-from bench.simulate import STATE_LIMIT
+from bench.simulate import STATE_LIMIT, intervals
 
 _STRICT = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 #: Names and labels become parts of file names: letters, digits and ``_ . - [ ]`` only.
 _SAFE_NAME = r"^[A-Za-z0-9_.\-\[\]]+$"
 #: Largest RK4 sub-step unless the config says otherwise [s].
 DEFAULT_MAX_STEP = 0.0025
+#: Largest config file read [bytes]: the shipped ones are a few kB; more is not a config.
+MAX_CONFIG_BYTES = 1 << 20
 
 
 class _Section(BaseModel):
@@ -196,6 +199,7 @@ class ExperimentConfig:
 
 
 # --- reading -------------------------------------------------------------------------------
+@quiet_checks
 def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
     """Read, check and resolve a config file.
 
@@ -208,7 +212,7 @@ def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
     """
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+        data = tomllib.loads(_read_capped(path).decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(path, "", "an existing config file", show_got=False) from None
     except IsADirectoryError:
@@ -229,6 +233,20 @@ def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
     if "sweep" not in data:
         return resolve(data, path)
     return _resolve_sweep(data, path)
+
+
+def _read_capped(path: Path) -> bytes:
+    """Return the bytes of ``path``, refusing more than :data:`MAX_CONFIG_BYTES` of them.
+
+    At most one byte beyond the cap is read, so that a stream that never ends
+    (``/dev/zero``) is refused as soon as it is known to be too long.
+    """
+    with path.open("rb") as f:
+        text = f.read(MAX_CONFIG_BYTES + 1)
+    if len(text) > MAX_CONFIG_BYTES:
+        raise ConfigError(path, "", f"a config file of at most {MAX_CONFIG_BYTES >> 20} MiB",
+                          show_got=False)
+    return text
 
 
 def _resolve_sweep(data: dict, path: Path) -> ExperimentConfig:
@@ -285,6 +303,10 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     e = raw.experiment
     if e.t_final < e.dt:
         raise ConfigError(path, "experiment.t_final", f"at least dt = {e.dt}", e.t_final)
+    try:
+        intervals(e.t_final, e.dt)
+    except ValueError as exc:
+        raise ConfigError(path, "experiment.t_final", exc.args[1], e.t_final) from None
     max_step = min(DEFAULT_MAX_STEP, e.dt) if e.max_step is None else e.max_step
     if max_step > e.dt:
         raise ConfigError(path, "experiment.max_step", f"at most dt = {e.dt}", e.max_step)
@@ -330,6 +352,7 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
         raise ConfigError(path, "metrics.rise_limits", "two fractions 0 <= lo < hi <= 1",
                           [lo, hi])
     output = Path(e.output) if e.output else Path("results") / e.name
+    _check_name_lengths(path, e.name, controllers, levels, output)
     return ExperimentConfig(
         source=path, name=e.name, dt=e.dt, t_final=e.t_final, max_step=max_step,
         clip_step=clip_step, switch_step=switch_step, state_limit=e.state_limit,
@@ -398,6 +421,51 @@ def _dataclass_from(cls, values: dict, path: Path, key: str, extra_keys=()):
             k, expected, got = exc.args
             raise ConfigError(path, f"{key}.{k}", expected, got) from None
         raise ConfigError(path, key, str(exc), show_got=False) from None
+
+
+def _name_max(output: Path) -> int:
+    """Return the longest file name the file system of ``output`` allows [bytes] (or 255)."""
+    for p in (output, *output.parents):
+        if p.exists():
+            try:
+                return os.pathconf(p, "PC_NAME_MAX")
+            except (OSError, ValueError, AttributeError):  # not known, or not POSIX
+                break
+    return 255
+
+
+def _check_name_lengths(path: Path, name: str, controllers, levels, output: Path) -> None:
+    """Refuse a name or label that would make a result file name too long, before any run.
+
+    The names are those a run writes (``<label>__<level>__<run key>`` ``.csv`` for its time
+    series and ``.npz`` for its QPs, whether or not they are switched on) and the figures
+    (``<experiment>__<level>.png``), each under the temporary name of
+    :func:`bench.results.atomic_write`, against the limit of the output folder's file system.
+    The key named is the longer of the two parts of the name: the label or experiment
+    name, or the level.
+    """
+    from bench.results import temporary_name
+    from bench.sweep import KEY_LENGTH
+
+    limit = _name_max(output)
+    run_key = "k" * KEY_LENGTH
+    for j, b in enumerate(levels):
+        named = [(f"{name}__{b.slug}.png", "experiment.name", name, f"<name>__{b.slug}.png")]
+        named += [(f"{c.label}__{b.slug}__{run_key}.npz", f"controller[{i}].label", c.label,
+                   f"timeseries/<label>__{b.slug}__<run key>.csv")
+                  for i, c in enumerate(controllers)]
+        for file_name, key, part, example in named:
+            size = len(os.fsencode(temporary_name(file_name)))
+            if size <= limit:
+                continue
+            if len(b.slug) > len(part):  # the level makes the name long
+                key, part, example = f"constraints.levels[{j}]", b.slug, file_name.replace(
+                    b.slug, "<level>")
+            most = limit - (size - len(os.fsencode(part)))
+            raise ConfigError(path, key, f"at most {max(most, 0)} characters (it becomes part "
+                              f"of file names such as {example}, written first under a name "
+                              f"{size - len(file_name)} longer, and file names under {output} "
+                              f"have at most {limit}), got one of {len(part)}", show_got=False)
 
 
 def _level(level, n_u: int, path: Path, key: str) -> InputBounds:

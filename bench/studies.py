@@ -24,7 +24,7 @@ import time
 import numpy as np
 import scipy.linalg as sla
 
-from bench.config import ExperimentConfig
+from bench.config import ExperimentConfig, intervals
 from bench.controllers import InputBounds
 from bench.controllers.feedback_linearization import brunovsky
 from bench.errors import ConfigError
@@ -38,12 +38,6 @@ def _mpc_fl(cfg: ExperimentConfig):
             return cc
     raise ConfigError(cfg.source, "controller", "an mpc_fl controller to study",
                       [c.name for c in cfg.controllers])
-
-
-def _whole_intervals(t_final: float, dt: float, rtol: float = 1e-9) -> bool:
-    """Whether ``t_final`` is a whole number of intervals ``dt`` (to ``rtol`` of the count)."""
-    n = t_final / dt
-    return round(n) >= 1 and abs(n - round(n)) <= rtol * n
 
 
 def check_hold_study(cfg: ExperimentConfig, dts) -> None:
@@ -61,9 +55,12 @@ def check_hold_study(cfg: ExperimentConfig, dts) -> None:
     for dt in dts:
         if not (math.isfinite(dt) and dt > 0):
             raise ConfigError("--dt", "", "positive finite control intervals [s]", dt)
-        if not _whole_intervals(cfg.t_final, dt):
-            raise ConfigError("--dt", "", f"control intervals of which t_final = {cfg.t_final:g}"
-                              f" s of {cfg.source} is a whole number", dt)
+        try:
+            intervals(cfg.t_final, dt)
+        except ValueError as exc:
+            raise ConfigError("--dt", "", f"control intervals of which t_final = "
+                              f"{cfg.t_final:g} s of {cfg.source} is a whole number "
+                              f"({exc.args[1]})", dt) from None
 
 
 def check_speed(cfg: ExperimentConfig) -> None:

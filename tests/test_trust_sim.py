@@ -1,0 +1,234 @@
+"""Numbers a user can trust: run lengths, bounds, file names, config size, stderr (issue 12)."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from bench import config as cfg_mod
+from bench import results, studies
+from bench import simulate as sim
+from bench.cli import app
+from bench.controllers import CONTROLLERS, InputBounds
+from bench.errors import ConfigError
+from bench.plants import PLANTS
+from bench.simulate import simulate
+from tests.conftest import CONFIGS
+
+runner = CliRunner()
+
+BASE = """
+[experiment]
+name = "trust"
+dt = 0.01
+t_final = {t_final}
+output = "{out}"
+timeseries = false
+plots = false
+
+[plant]
+name = "flexjoint"
+
+[reference]
+y = 0.6
+
+[[controller]]
+name = "mpc_fl"
+p = 0.5
+N = 5
+Tp = 100.0
+
+[constraints]
+levels = [4.5]
+"""
+
+
+def write(tmp_path, t_final=0.2, text=None, name="c.toml"):
+    path = tmp_path / name
+    path.write_text(text or BASE.format(t_final=t_final, out=(tmp_path / "out").as_posix()))
+    return path
+
+
+# --- item 3: a run length that is not a whole number of intervals is refused -----------------
+@pytest.mark.parametrize("t_final,near", [(0.025, ("0.02", "0.03")), (0.035, ("0.03", "0.04")),
+                                          (0.2049, ("0.2", "0.21"))])
+def test_t_final_off_the_sample_grid_is_refused_naming_the_nearest_lengths(tmp_path, t_final,
+                                                                           near):
+    path = write(tmp_path, t_final)
+    with pytest.raises(ConfigError) as info:
+        cfg_mod.load(path)
+    assert info.value.key == "experiment.t_final"
+    assert all(n in info.value.expected for n in near), info.value.expected
+
+
+@pytest.mark.parametrize("t_final,dt,n", [(100.0, 0.01, 10000), (200.0, 0.01, 20000),
+                                          (0.3, 0.1, 3), (0.7, 0.1, 7), (2.0, 0.005, 400)])
+def test_whole_lengths_pass_despite_float_division(t_final, dt, n):
+    # in floats 0.3 / 0.1 is 2.9999999999999996 and 0.7 / 0.1 is 6.999999999999999
+    assert sim.intervals(t_final, dt) == n
+
+
+def test_shipped_configs_still_load():
+    for f in sorted(CONFIGS.glob("*.toml")):
+        cfg = cfg_mod.load(f)
+        for c in [cfg] + [c for _, c in cfg.points]:
+            assert sim.intervals(c.t_final, c.dt) * c.dt == pytest.approx(c.t_final)
+
+
+def test_simulate_refuses_rather_than_rounds():
+    with pytest.raises(ValueError, match="nearest valid lengths are 0.02 or 0.03"):
+        simulate(PLANTS["flexjoint"](), CONTROLLERS["lqt_fl"](), InputBounds.none(1), [0.6],
+                 0.01, 0.025, 0.0025)
+    tr = simulate(PLANTS["flexjoint"](), CONTROLLERS["lqt_fl"](), InputBounds.none(1), [0.6],
+                  0.01, 0.03, 0.0025)
+    assert len(tr.u) == 3 and tr.t[-1] == pytest.approx(0.03)
+
+
+def test_bench_run_refuses_it_in_one_line(tmp_path):
+    path = write(tmp_path, 0.035)
+    res = runner.invoke(app, ["run", str(path), "-q"])
+    assert res.exit_code == 2
+    assert res.stderr.splitlines() == [
+        f"{path}: experiment.t_final: expected a whole number of intervals dt = 0.01 "
+        "(t_final / dt = 3.5; the nearest valid lengths are 0.03 or 0.04), got 0.035"]
+    assert not (tmp_path / "out").exists()
+
+
+def test_hold_study_refuses_a_dt_that_does_not_divide_t_final(tmp_path):
+    cfg = cfg_mod.load(write(tmp_path, 0.2))
+    with pytest.raises(ConfigError, match="nearest valid lengths") as info:
+        studies.hold_study(cfg, dts=(0.01, 0.003))  # 0.2 / 0.003 = 66.7: checked before any run
+    assert info.value.file == "--dt"
+
+
+# --- item 4: the applied input never leaves the bounds, however narrow ----------------------
+@pytest.mark.parametrize("lo,hi", [(0.0, 1e-12), (0.3, 0.3 + 1e-11)])
+@pytest.mark.parametrize("hold", ["u", "v"])
+def test_a_bound_narrower_than_the_tolerance_is_never_exceeded(lo, hi, hold):
+    b = InputBounds((lo,), (hi,))
+    tr = simulate(PLANTS["flexjoint"](), CONTROLLERS["mpc_fl"](), b, [0.6], 0.01, 0.5, 0.0025,
+                  hold)
+    assert tr.status == "ok" and len(tr.u) == 50
+    for a in (tr.u, tr.u_lo, tr.u_hi):
+        assert (a >= lo).all() and (a <= hi).all(), (a.min() - lo, a.max() - hi)
+    assert tr.bound_share.min() == 1.0  # the input sat on the bound throughout
+    if hold == "v":  # the linearizing law asked for more than the bound allows
+        assert tr.u_law_hi.max() > hi
+
+
+def test_a_narrow_level_is_accepted_and_an_empty_one_refused(tmp_path):
+    text = BASE.format(t_final=0.2, out=(tmp_path / "out").as_posix())
+    cfg = cfg_mod.load(write(tmp_path, text=text.replace("[4.5]", "[[0.0, 1e-12]]")))
+    assert cfg.levels == (InputBounds((0.0,), (1e-12,)),)
+    with pytest.raises(ConfigError, match="lo < hi"):
+        cfg_mod.load(write(tmp_path, text=text.replace("[4.5]", "[[0.3, 0.3]]")))
+
+
+# --- item 13: what is read of a config file is capped ---------------------------------------
+def test_a_config_that_never_ends_is_refused_in_one_line():
+    with pytest.raises(ConfigError) as info:
+        cfg_mod.load("/dev/zero")
+    assert str(info.value) == "/dev/zero: expected a config file of at most 1 MiB"
+    res = runner.invoke(app, ["run", "/dev/zero"])
+    assert res.exit_code == 2
+    assert res.stderr.splitlines() == ["/dev/zero: expected a config file of at most 1 MiB"]
+
+
+def test_a_config_above_the_cap_is_refused_and_one_at_it_read(tmp_path):
+    text = BASE.format(t_final=0.2, out=(tmp_path / "out").as_posix()) + "#"
+    pad = cfg_mod.MAX_CONFIG_BYTES - len(text.encode())
+    at_cap = write(tmp_path, text=text + "#" * pad, name="at.toml")
+    assert at_cap.stat().st_size == 1 << 20
+    assert cfg_mod.load(at_cap).name == "trust"
+    above = write(tmp_path, text=text + "#" * (pad + 1), name="above.toml")
+    with pytest.raises(ConfigError, match="at most 1 MiB"):
+        cfg_mod.load(above)
+
+
+# --- item 8: names that become file names are checked against the file system's limit -------
+def _with(tmp_path, name="trust", label=None, timeseries=False):
+    text = BASE.format(t_final=0.2, out=(tmp_path / "out").as_posix()).replace(
+        'name = "trust"', f'name = "{name}"')
+    if label:
+        text = text.replace('name = "mpc_fl"', f'name = "mpc_fl"\nlabel = "{label}"')
+    if timeseries:
+        text = text.replace("timeseries = false", "timeseries = true")
+    return write(tmp_path, text=text)
+
+
+def test_a_250_character_label_is_refused_when_the_config_is_read(tmp_path):
+    path = _with(tmp_path, label="a" * 250)
+    res = runner.invoke(app, ["run", str(path), "-q"])
+    assert res.exit_code == 2
+    (line,) = res.stderr.splitlines()
+    limit = os.pathconf(tmp_path, "PC_NAME_MAX")
+    assert line.startswith(f"{path}: controller[0].label: expected at most {limit - 39} "
+                           "characters"), line
+    assert f"have at most {limit})" in line and line.endswith("got one of 250")
+    assert not (tmp_path / "out").exists()  # refused before any work
+
+
+def test_the_longest_label_allowed_runs_and_writes_its_files(tmp_path):
+    # <label>__pm4.5__<12-digit key>.npz is 27 characters more than the label, and its
+    # temporary name 14 more again: the file system's limit less 39 is the longest label
+    most = os.pathconf(tmp_path, "PC_NAME_MAX") - 39
+    with pytest.raises(ConfigError, match=f"at most {most} characters"):
+        cfg_mod.load(_with(tmp_path, label="a" * (most + 1), timeseries=True))
+    path = _with(tmp_path, label="a" * most, timeseries=True)
+    res = runner.invoke(app, ["run", str(path), "-q", "--record-qp"])
+    assert res.exit_code == 0, res.stderr
+    assert len(list((tmp_path / "out" / "timeseries").glob("a*__pm4.5__*.csv"))) == 1
+    assert len(list((tmp_path / "out" / "qp").glob("a*.npz"))) == 1
+
+
+def test_a_long_experiment_name_is_refused_naming_it(tmp_path):
+    most = os.pathconf(tmp_path, "PC_NAME_MAX") - len(".__pm4.5.png.12345678.tmp")
+    assert cfg_mod.load(_with(tmp_path, name="b" * most)).name == "b" * most
+    with pytest.raises(ConfigError) as info:
+        cfg_mod.load(_with(tmp_path, name="b" * (most + 1)))
+    assert info.value.key == "experiment.name" and f"at most {most} " in info.value.expected
+
+
+def test_the_temporary_name_is_the_one_atomic_write_uses(tmp_path):
+    seen = []
+    results.atomic_write(tmp_path / "x__pm4.5.csv", lambda p: seen.append(p.name) or
+                         p.write_text(""))
+    assert len(seen[0]) == len(results.temporary_name("x__pm4.5.csv"))
+    assert seen[0].startswith(".x__pm4.5.csv.") and seen[0].endswith(".tmp")
+
+
+# --- item 15: the one-line error is the first line of stderr --------------------------------
+def _bench(*args, cwd):
+    """Run the command in a process of its own, stderr a pipe (not a terminal), as in CI."""
+    env = {**os.environ, "PYTHONPATH": str(CONFIGS.parent), "PYTHONWARNINGS": "default"}
+    return subprocess.run([sys.executable, "-m", "bench.cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_warnings_while_checking_do_not_come_before_the_error(tmp_path):
+    # Q = 1e308 overflows in the weight's symmetry check (a RuntimeWarning), then the
+    # controller cannot be built on the plant: a config error, found by experiments.check
+    text = BASE.format(t_final=0.2, out=(tmp_path / "out").as_posix()).replace(
+        "Tp = 100.0", "Tp = 100.0\nQ = 1e308")
+    path = write(tmp_path, text=text)
+    res = _bench("run", str(path), cwd=tmp_path)
+    assert res.returncode == 2
+    assert res.stderr.splitlines() == [
+        f"{path}: controller[0]: expected settings that fit plant 'flexjoint' (Eigenvalues did "
+        "not converge)"], res.stderr
+
+
+def test_an_error_after_the_progress_bar_is_the_first_line(tmp_path):
+    # the second config finds the first one's results in its output folder: refused after
+    # the progress bar has started, which on a pipe printed a blank line before the error
+    path = write(tmp_path, 0.05)
+    first = _bench("run", str(path), cwd=tmp_path)
+    assert first.returncode == 0 and first.stderr == ""
+    write(tmp_path, 0.06)
+    res = _bench("run", str(path), cwd=tmp_path)
+    assert res.returncode == 2
+    assert res.stderr.startswith(f"{path}: experiment.output: expected a folder without "
+                                 "another config's results"), repr(res.stderr[:200])
+    assert len(res.stderr.splitlines()) == 1
