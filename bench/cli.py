@@ -102,8 +102,16 @@ def run(config: ConfigArg,
     except BenchError as exc:
         _fail(exc)
     except KeyboardInterrupt:
+        import shlex
+
+        again = ["bench", "run", str(config)]  # the command as given, and --resume
+        for flag, value in (("--out", out_dir), ("--qp", qp), ("--jobs", jobs),
+                            ("--scheduler", scheduler)):
+            if value is not None:
+                again += [flag, str(value)]
+        again += ["--record-qp"] * record_qp + ["-q"] * quiet + ["--resume"]
         print(f"interrupted: {saved()} of {n_runs} runs saved under {where}; "
-              f"`bench run {config} --resume` does the rest", file=sys.stderr)
+              f"`{shlex.join(again)}` does the rest", file=sys.stderr)
         raise typer.Exit(code=130) from None
     except OSError as exc:
         print(f"{config}: experiment.output: could not write under {where} ({exc})",

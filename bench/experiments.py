@@ -11,7 +11,7 @@ import os
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,6 +56,7 @@ class RunResult:
     traceback: str = ""
     qps: list | None = None
     resumed: bool = False  # read back from a saved run (``--resume``), not run now
+    lost: bool = False  # failed for want of a worker process, not by itself: not saved
 
 
 def build_controller(cc: ControllerConfig):
@@ -259,19 +260,162 @@ def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 
             if progress is not None:
                 progress(spec, res)
         return out
+    return _run_pool(jobs_list, jobs, progress, record_qp)
+
+
+#: The start method of the worker processes: ``forkserver`` where there is one (Linux; the
+#: default from Python 3.14 on), else ``spawn``. Not ``fork``: the parent has threads (the
+#: progress bar's), and a process forked while one of them holds a lock can hang.
+START_METHOD = "forkserver" if os.name == "posix" and __import__("sys").platform != "darwin" \
+    else "spawn"
+#: What a worker process found wrong when it started (see :func:`_start_worker`).
+_WORKER_ERROR: list[str] = []
+
+
+def _run_pool(jobs_list, jobs, progress, record_qp) -> list[RunResult]:
+    """:func:`run_many` in a pool of ``jobs`` worker processes.
+
+    A run that cannot go to a worker (its config does not pickle), that a worker cannot
+    take (it cannot import what the run needs), or whose worker dies, is recorded as failed,
+    with a status saying why (``lost``: not saved, so that ``--resume`` runs it again), and
+    the other runs go on.
+    """
+    import multiprocessing
+    import pickle
+    from concurrent.futures import FIRST_COMPLETED, wait
+
     results: list[RunResult | None] = [None] * len(jobs_list)
-    pool = ProcessPoolExecutor(max_workers=jobs, initializer=_pin_blas_threads)
+
+    def lose(i, why):
+        spec = jobs_list[i][1]
+        results[i] = RunResult(spec, None, status=f"failed: {why}".splitlines()[0], lost=True)
+        results[i].rows = _rows(jobs_list[i][0], spec, jobs_list[i][0].make_plant(), None,
+                                results[i].status)
+        if progress is not None:
+            progress(spec, results[i])
+
+    blobs = {}
+    for i, (cfg, spec) in enumerate(jobs_list):
+        try:
+            blobs[i] = pickle.dumps((cfg, spec))
+        except Exception as exc:  # e.g. a plant class defined inside a function
+            lose(i, f"cannot send the run to a worker process ({type(exc).__name__}: {exc}); "
+                    "define the plant at the top level of an importable module, or use "
+                    "--jobs 1")
+    ctx = multiprocessing.get_context(START_METHOD)
+    if START_METHOD == "forkserver":
+        ctx.set_forkserver_preload(["__main__", "bench.experiments"])
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_start_worker,
+                               initargs=(os.getpid(), _registry_blob()))
     try:
-        futures = {pool.submit(run_one, cfg, spec, record_qp): i
-                   for i, (cfg, spec) in enumerate(jobs_list)}
-        for fut in as_completed(futures):
-            i = futures[fut]
-            results[i] = fut.result()
-            if progress is not None:
-                progress(jobs_list[i][1], results[i])
+        futures = {pool.submit(_run_in_worker, blob, record_qp): i for i, blob in blobs.items()}
+        pending = set(futures)
+        while pending:
+            # bounded waits: a pool whose workers died is found broken within a second
+            ready, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
+            for fut in ready:
+                i = futures[fut]
+                try:
+                    got = fut.result()
+                except Exception as exc:  # the pool broke (a worker died) or a result
+                    lose(i, f"the worker process failed ({type(exc).__name__}: {exc})")
+                    continue
+                if isinstance(got, str):
+                    lose(i, got)
+                    continue
+                results[i] = got
+                if progress is not None:
+                    progress(jobs_list[i][1], results[i])
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
     return results
+
+
+def _registry_blob() -> bytes:
+    """Return the plants and controllers registered in this process, pickled (by name)."""
+    import pickle
+
+    from bench.plants import PLANTS
+
+    out = {}
+    for name, registry in (("PLANTS", PLANTS), ("CONTROLLERS", CONTROLLERS)):
+        for k, v in registry.items():
+            try:
+                out[(name, k)] = pickle.dumps(v)
+            except Exception:  # not picklable: the worker will say so if a run needs it
+                pass
+    return pickle.dumps(out)
+
+
+def _start_worker(parent: int, registry: bytes) -> None:
+    """Set up a worker process: one BLAS thread, the parent's registrations, its death.
+
+    The worker dies with its parent: on Linux by ``prctl(PR_SET_PDEATHSIG, SIGKILL)``, and
+    anywhere by a watchdog thread that ends the process once the parent is gone. Nothing
+    here raises: what goes wrong is kept for :func:`_run_in_worker` to report.
+    """
+    import pickle
+    import signal
+    import threading
+
+    ppid = os.getppid()
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):  # not Linux
+        pass
+
+    def alive(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except OSError:
+            return True
+        return True
+
+    def watch():
+        while os.getppid() == ppid and alive(parent):
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="bench-parent-watch").start()
+    try:
+        _pin_blas_threads()
+    except Exception as exc:
+        _WORKER_ERROR.append(f"pinning BLAS threads: {type(exc).__name__}: {exc}")
+    from bench.plants import PLANTS
+
+    registries = {"PLANTS": PLANTS, "CONTROLLERS": CONTROLLERS}
+    try:
+        entries = pickle.loads(registry)
+    except Exception as exc:
+        entries = {}
+        _WORKER_ERROR.append(f"{type(exc).__name__}: {exc}")
+    for (name, key), blob in entries.items():
+        try:
+            registries[name][key] = pickle.loads(blob)
+        except Exception as exc:  # a module that only the parent can import
+            _WORKER_ERROR.append(f"{name[:-1].lower()} {key!r}: {type(exc).__name__}: {exc}")
+
+
+def _run_in_worker(blob: bytes, record_qp: bool) -> RunResult | str:
+    """Run one pickled ``(config, spec)`` in a worker; a string says why it could not."""
+    import pickle
+
+    try:
+        cfg, spec = pickle.loads(blob)
+        cfg.make_plant()
+        build_controller(spec.controller)
+    except Exception as exc:
+        why = f"{type(exc).__name__}: {exc}"
+        if _WORKER_ERROR:
+            why += f"; on start-up: {'; '.join(_WORKER_ERROR)}"
+        return (f"the worker process could not load what the run needs ({why}); make the "
+                "module that defines it importable, or use --jobs 1")
+    return run_one(cfg, spec, record_qp)
 
 
 def run_experiment(cfg: ExperimentConfig,
@@ -372,6 +516,10 @@ def _curves(r: RunResult, out: Path, plant):
     if r.trajectory is not None:
         return r.trajectory
     path = out / "timeseries" / f"{r.spec.slug}.csv"
+    saved = out / RUNS_DIR / f"{r.spec.key}{CURVES}"
+    if not path.exists() and saved.exists():
+        with np.load(saved) as z:
+            return Curves(z["t"], z["y"], z["u"])
     if not path.exists():
         return None
     import pandas as pd
@@ -431,16 +579,123 @@ def guard_output(cfg: ExperimentConfig, out: Path, resume: bool, overwrite: bool
                       f"match, --overwrite to replace them, or another --out)", show_got=False)
 
 
+#: The lock file that keeps a second writer out of an output folder while one writes there.
+LOCK = ".bench.lock"
+#: The sub-folders that bench writes files into (besides the output folder itself).
+WRITTEN_DIRS = (RUNS_DIR, "timeseries", "qp")
+
+
+def lock_output(out: Path, cfg: ExperimentConfig):
+    """Take the output folder's lock (``<out>/.bench.lock``) and return its open file.
+
+    The lock is an exclusive :func:`fcntl.flock` that the caller holds while it writes; the
+    OS releases it when the process ends, however it ends, so a killed writer leaves no
+    stale lock. Without ``fcntl`` (Windows) there is no lock and ``None`` is returned.
+
+    Raises
+    ------
+    BenchError
+        When another process holds the lock, naming its pid and when it started.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not on POSIX
+        return None
+    import json
+    import sys
+    from datetime import datetime
+
+    fh = open(out / LOCK, "a+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.seek(0)
+        try:
+            other = json.loads(fh.read())
+        except ValueError:
+            other = {}
+        fh.close()
+        raise BenchError(f"{out}: another bench process (pid {other.get('pid', '?')}, started "
+                         f"{other.get('started', '?')}) is writing here; wait for it, or use "
+                         f"another --out") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(json.dumps({"pid": os.getpid(), "started": datetime.now().isoformat(
+        timespec="seconds"), "command": sys.argv, "config": str(cfg.source)}) + "\n")
+    fh.flush()
+    return fh
+
+
 def _clean_partials(out: Path) -> None:
-    """Remove temporary files that a killed writer left (``.<name>.*.tmp``)."""
-    for p in out.rglob(".*.tmp"):
-        p.unlink(missing_ok=True)
+    """Remove bench's temporary files that a killed writer left (``.*.bench.tmp``).
+
+    Only in the folders bench writes (the output folder, ``runs/``, ``timeseries/``,
+    ``qp/``), and only with the folder's lock held, so that no live writer's file goes.
+    """
+    from bench.results import TMP_SUFFIX
+
+    for sub in (".", *WRITTEN_DIRS):
+        if (out / sub).is_dir():
+            for p in (out / sub).glob(f".*{TMP_SUFFIX}"):
+                p.unlink(missing_ok=True)
 
 
-def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant) -> None:
+def _planned_files(cfg: ExperimentConfig, pairs: Sequence, record_qp: bool) -> list[str]:
+    """Return the files (relative to the output folder) that a sweep of ``pairs`` writes."""
+    files = ["metrics.csv", "metrics.meta.json"]
+    for c, spec in pairs:
+        files.append(f"{RUNS_DIR}/{spec.key}.json")
+        if cfg.plots and not cfg.points and not c.timeseries:
+            files.append(f"{RUNS_DIR}/{spec.key}{CURVES}")
+        if c.timeseries:
+            files.append(f"timeseries/{spec.slug}.csv")
+        if record_qp:
+            files.append(f"qp/{spec.slug}.npz")
+    if cfg.plots and not cfg.points:
+        files += [f"{cfg.name}__{b.slug}.png" for b in cfg.levels]
+    return files
+
+
+def _recorded_files(out: Path, old: dict) -> list[str]:
+    """Return the files that the folder's stamp ``old`` says bench wrote there.
+
+    A stamp written before the stamp listed them (no ``files``) implies them from the saved
+    runs (``runs/*.json``, each naming its key and slug) and the experiment's name.
+    """
+    import json
+
+    if isinstance(old.get("files"), list):
+        return [str(f) for f in old["files"]]
+    files = ["metrics.csv", "metrics.meta.json"]
+    for p in (out / RUNS_DIR).glob("*.json"):
+        try:
+            rec = json.loads(p.read_text())
+            key, slug = str(rec["key"]), str(rec["run"])
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        files += [f"{RUNS_DIR}/{p.name}", f"timeseries/{slug}.csv", f"qp/{slug}.npz"]
+        parts = slug.rsplit("__", 2)
+        if "name" in old and len(parts) == 3 and parts[2] == key:
+            files.append(f"{old['name']}__{parts[1]}.png")
+    return files
+
+
+def _remove_recorded(out: Path, files: Sequence[str]) -> None:
+    """Remove the listed files (bench's own) from the output folder, and nothing else."""
+    root = out.resolve()
+    for f in files:
+        p = (out / f).resolve()
+        if root in p.parents and p.name not in (STAMP, LOCK):  # never outside the folder
+            p.unlink(missing_ok=True)
+
+
+def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant,
+              figures: bool = False) -> None:
     """Write a finished run's time series (if configured), then its rows.
 
-    The rows last, so that a run counts as done only when all its files are in place.
+    With ``figures`` (the sweep draws figures) and no time series, the curves a figure
+    needs go to ``runs/<key>.curves.npz``, so that a resumed run is drawn too. The rows
+    last, so that a run counts as done only when all its files are in place.
     """
     import json
 
@@ -449,6 +704,14 @@ def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant) -> None:
     if cfg.timeseries and res.trajectory is not None:
         res_io.write_timeseries(out / "timeseries" / f"{res.spec.slug}.csv", res.trajectory,
                                 plant)
+    elif figures and res.trajectory is not None:
+        tr = res.trajectory
+
+        def write(p):
+            with open(p, "wb") as fh:
+                np.savez(fh, t=tr.t, y=tr.y, u=tr.u)
+
+        res_io.atomic_write(out / RUNS_DIR / f"{res.spec.key}{CURVES}", write)
     record = {"key": res.spec.key, "run": res.spec.slug, "status": res.status,
               "wall_s": res.wall_s, "rows": res.rows,
               "has_timeseries": bool(cfg.timeseries and res.trajectory is not None)}
@@ -456,12 +719,19 @@ def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant) -> None:
                         lambda p: p.write_text(json.dumps(record, default=float)))
 
 
-def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant) -> RunResult | None:
+#: How the file with a run's curves for its figure ends (``runs/<key>.curves.npz``).
+CURVES = ".curves.npz"
+
+
+def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant,
+              figures: bool = False) -> RunResult | None:
     """Return the saved result of a run, or ``None`` if it has none (or a damaged one).
 
     What the run key does not cover (the experiment's name, the file names, the sweep
-    columns) is taken from the current config, as a fresh run would write it; a run whose
-    time series the config wants but which has none is not done.
+    columns) is taken from the current config, as a fresh run would write it. A run is not
+    done when it lacks what the current config wants written: a time series the config
+    wants (saved while ``timeseries`` was false, or its file gone), or, with ``figures``,
+    the curves its figure needs; nor when its rows are not one per output (damaged).
     """
     import json
 
@@ -470,10 +740,17 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant) -> RunResu
         record = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    if record.get("key") != spec.key or not isinstance(record.get("rows"), list):
+    rows = record.get("rows") if isinstance(record, dict) else None
+    if not isinstance(record, dict) or record.get("key") != spec.key or \
+            not isinstance(rows, list) or len(rows) != len(plant.output_names) or \
+            not all(isinstance(r, dict) for r in rows):
         return None
     ts = out / "timeseries" / f"{spec.slug}.csv"
-    if cfg.timeseries and record.get("has_timeseries") and not ts.exists():
+    ran = not str(record.get("status", "")).startswith("failed")  # it has a trajectory
+    if cfg.timeseries and ran and not (record.get("has_timeseries") and ts.exists()):
+        return None
+    if figures and ran and not ts.exists() and not (out / RUNS_DIR /
+                                                     f"{spec.key}{CURVES}").exists():
         return None
     from bench.results import METRIC_COLUMNS
 
@@ -507,45 +784,74 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
     series), atomically; ``metrics.csv`` is assembled from all runs at the end, in plan
     order, so that it does not depend on which process finished first. With ``resume``
     the runs that already have a saved result are not run again.
+
+    One writer at a time: the folder's lock (:func:`lock_output`) is held throughout, and
+    the stamp (``sweep.json``) lists the files bench writes there, which are all that
+    ``overwrite`` removes.
+
+    Raises
+    ------
+    BenchError
+        When another bench process is writing in ``out``.
     """
-    import json
-    import shutil
-    import time as _time
-
-    from bench import results as res_io
-
     out = Path(out or cfg.output)
     pairs = plan_runs(cfg)
     chash = config_hash(cfg, pairs)
     guard_output(cfg, out, resume, overwrite, chash)
-    if overwrite and not resume and (out / STAMP).exists():
-        # the old results go: a new run must not pick up any of them
-        for sub in (RUNS_DIR, "timeseries", "qp"):
-            shutil.rmtree(out / sub, ignore_errors=True)
-        for p in out.glob("*.png"):
-            p.unlink()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ConfigError(cfg.source, "experiment.output", "a folder that can be made",
                           f"{out} ({exc.strerror})") from None
+    lock = lock_output(out, cfg)  # one writer at a time, until this function returns
+    try:
+        return _run_sweep_locked(cfg, out, pairs, chash, jobs, scheduler, resume, overwrite,
+                                 progress, record_qp)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def _run_sweep_locked(cfg, out, pairs, chash, jobs, scheduler, resume, overwrite, progress,
+                      record_qp):
+    """:func:`run_sweep` with the output folder made and its lock held."""
+    import json
+    import time as _time
+
+    from bench import results as res_io
+
+    try:
+        old = json.loads((out / STAMP).read_text())
+        old = old if isinstance(old, dict) else {}
+    except (OSError, ValueError):
+        old = {}
+    recorded = _recorded_files(out, old) if (out / STAMP).exists() else []
+    if overwrite and not resume and recorded:
+        # the old results go (bench's own files, as the stamp lists them, and nothing
+        # else): a new run must not pick up any of them
+        _remove_recorded(out, recorded)
+        recorded = []
     _clean_partials(out)
     new_stamp = not (out / STAMP).exists()
+    files = list(dict.fromkeys(recorded + _planned_files(cfg, pairs, record_qp)))
     res_io.atomic_write(out / STAMP, lambda p: p.write_text(json.dumps(
-        {"config": chash, "source": str(cfg.source), "name": cfg.name}) + "\n"))
+        {"config": chash, "source": str(cfg.source), "name": cfg.name,
+         "files": files}) + "\n"))
     # names and sizes only: every sweep point has the same kind of plant
     plant = cfg.make_plant()
+    figures = bool(cfg.plots and not cfg.points)
     done = {}
     if resume:
         for c, spec in pairs:
-            r = _load_run(out, c, spec, plant)
+            r = _load_run(out, c, spec, plant, figures)
             if r is not None:
                 done[spec.key] = r
     todo = [(c, s) for c, s in pairs if s.key not in done]
     by_key = {s.key: c for c, s in pairs}
 
     def finished(spec, res):
-        _save_run(out, by_key[spec.key], res, plant)
+        if not res.lost:
+            _save_run(out, by_key[spec.key], res, plant, figures)
         if progress is not None:
             progress(spec, res)
 

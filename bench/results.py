@@ -56,10 +56,19 @@ PACKAGES = ("bench", "numpy", "scipy", "control", "qpsolvers", "osqp", "proxsuit
             "matplotlib", "typer", "pydantic")
 
 
+#: How the temporary files of :func:`atomic_write` end.
+TMP_SUFFIX = ".bench.tmp"
+
+
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Call ``write(tmp)`` on a temporary file beside ``path``, then move it into place."""
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then move it into place.
+
+    The temporary file is named ``.<name>.<pid>.<random>.bench.tmp`` (:data:`TMP_SUFFIX`),
+    so that bench's own leftovers can be told from anyone else's ``*.tmp`` files.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=TMP_SUFFIX,
+                               dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     umask = os.umask(0)
