@@ -12,6 +12,7 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -305,29 +306,44 @@ def _run_pool(jobs_list, jobs, progress, record_qp) -> list[RunResult]:
     ctx = multiprocessing.get_context(START_METHOD)
     if START_METHOD == "forkserver":
         ctx.set_forkserver_preload(["__main__", "bench.experiments"])
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_start_worker,
-                               initargs=(os.getpid(), _registry_blob()))
-    try:
-        futures = {pool.submit(_run_in_worker, blob, record_qp): i for i, blob in blobs.items()}
-        pending = set(futures)
-        while pending:
-            # bounded waits: a pool whose workers died is found broken within a second
-            ready, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
-            for fut in ready:
-                i = futures[fut]
-                try:
-                    got = fut.result()
-                except Exception as exc:  # the pool broke (a worker died) or a result
-                    lose(i, f"the worker process failed ({type(exc).__name__}: {exc})")
-                    continue
-                if isinstance(got, str):
-                    lose(i, got)
-                    continue
-                results[i] = got
-                if progress is not None:
-                    progress(jobs_list[i][1], results[i])
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+    init = (os.getpid(), _registry_blob())
+
+    def one_pool(indices, workers):
+        """Run ``indices`` in one pool; return those whose pool broke under them."""
+        broken = []
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                   initializer=_start_worker, initargs=init)
+        try:
+            futures = {pool.submit(_run_in_worker, blobs[i], record_qp): i for i in indices}
+            pending = set(futures)
+            while pending:
+                # bounded waits: a pool whose worker died is found broken within a second
+                ready, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
+                for fut in ready:
+                    i = futures[fut]
+                    try:
+                        got = fut.result()
+                    except BrokenProcessPool:
+                        broken.append(i)
+                        continue
+                    except Exception as exc:  # e.g. a result that does not pickle
+                        got = f"the worker process failed ({type(exc).__name__}: {exc})"
+                    if isinstance(got, str):
+                        lose(i, got)
+                        continue
+                    results[i] = got
+                    if progress is not None:
+                        progress(jobs_list[i][1], results[i])
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+        return broken
+
+    # a worker that died took the pool's other runs with it: those go again, each alone,
+    # so that only the run that kills its worker is lost
+    for i in one_pool(sorted(blobs), jobs):
+        for j in one_pool([i], 1):
+            lose(j, "its worker process died (killed, out of memory, or a crash in native "
+                    "code)")
     return results
 
 
