@@ -60,12 +60,12 @@ def test_a_second_writer_is_refused_and_the_first_loses_no_run(tmp_path):
         wait_for_saved(first, out, 2)
         second = subprocess.run([*BENCH, "run", str(path), "-q", "--jobs", "1", "--resume"],
                                 cwd=ROOT, capture_output=True, text=True, timeout=120)
-        assert first.poll() is None, "the first writer ended before the second started"
         assert second.returncode == 2, second.stderr
         line = second.stderr.strip()
         assert "\n" not in line
         assert line.startswith(f"{out}: another bench process (pid {first.pid}, started ")
         assert line.endswith("is writing here; wait for it, or use another --out")
+        assert first.poll() is None  # refused while the first was writing
         assert first.wait(timeout=300) == 0, first.stderr.read()
     finally:
         if first.poll() is None:
