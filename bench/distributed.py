@@ -22,7 +22,7 @@ def run_on_cluster(jobs_list: Sequence, address: str, progress: Callable | None 
     except ImportError:
         raise BenchError("--scheduler: needs dask and distributed "
                          "(pip install \"bench[dask]\")") from None
-    from bench.experiments import _pin_blas_threads, run_one
+    from bench.experiments import _pin_blas_threads, lost_run, run_one
 
     try:
         client = Client(address, timeout="10s")
@@ -36,7 +36,11 @@ def run_on_cluster(jobs_list: Sequence, address: str, progress: Callable | None 
         results = [None] * len(jobs_list)
         for fut in as_completed(futures):
             i = futures[fut]
-            results[i] = fut.result()
+            try:
+                results[i] = fut.result()
+            except Exception as exc:  # the task could not run there: that run fails alone
+                results[i] = lost_run(*jobs_list[i], f"the Dask worker failed "
+                                      f"({type(exc).__name__}: {exc})")
             if progress is not None:
                 progress(jobs_list[i][1], results[i])
         return results

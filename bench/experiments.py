@@ -288,12 +288,9 @@ def _run_pool(jobs_list, jobs, progress, record_qp) -> list[RunResult]:
     results: list[RunResult | None] = [None] * len(jobs_list)
 
     def lose(i, why):
-        spec = jobs_list[i][1]
-        results[i] = RunResult(spec, None, status=f"failed: {why}".splitlines()[0], lost=True)
-        results[i].rows = _rows(jobs_list[i][0], spec, jobs_list[i][0].make_plant(), None,
-                                results[i].status)
+        results[i] = lost_run(*jobs_list[i], why)
         if progress is not None:
-            progress(spec, results[i])
+            progress(jobs_list[i][1], results[i])
 
     blobs = {}
     for i, (cfg, spec) in enumerate(jobs_list):
@@ -345,6 +342,13 @@ def _run_pool(jobs_list, jobs, progress, record_qp) -> list[RunResult]:
             lose(j, "its worker process died (killed, out of memory, or a crash in native "
                     "code)")
     return results
+
+
+def lost_run(cfg: ExperimentConfig, spec: RunSpec, why: str) -> RunResult:
+    """Return a run that failed for want of a worker (``why``): its rows say so."""
+    res = RunResult(spec, None, status=f"failed: {why}".splitlines()[0], lost=True)
+    res.rows = _rows(cfg, spec, cfg.make_plant(), None, res.status)
+    return res
 
 
 def _registry_blob() -> bytes:

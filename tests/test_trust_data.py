@@ -395,6 +395,25 @@ def test_a_worker_that_dies_fails_only_its_own_run(tmp_path, monkeypatch):
     assert all(r.status.startswith("ok") for r in results if r not in dead)
 
 
+def test_a_run_a_dask_worker_cannot_load_fails_alone(tmp_path, monkeypatch):
+    distributed = pytest.importorskip("distributed")
+    from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS
+
+    path = sweep_config(tmp_path, t_final=0.3, grid='{ "mpc_fl.p" = [0.5] }')
+    path.write_text(path.read_text().replace('name = "lqt_fl"', 'name = "lqt_fl"\n'
+                                             '[[controller]]\nname = "dies"'))
+    monkeypatch.setitem(CONTROLLERS, "dies", Dies)  # in this process only, not on Dask's
+    monkeypatch.setitem(CONTROLLER_PARAMS, "dies", DiesParams)
+    monkeypatch.setenv("BENCH_TEST_PARENT", str(os.getpid()))
+    cfg = cfg_mod.load(path)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  host="127.0.0.1", dashboard_address=None) as cluster:
+        results, _ = run_sweep(cfg, scheduler=cluster.scheduler_address)
+    dead = [r for r in results if r.spec.controller.label == "dies"]
+    assert dead and all(r.status.startswith("failed: the Dask worker failed") for r in dead)
+    assert all(r.status.startswith("ok") for r in results if r not in dead)
+
+
 @dataclass(frozen=True)
 class DiesParams:
     """No parameters."""
