@@ -67,7 +67,7 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     so that bench's own leftovers can be told from anyone else's ``*.tmp`` files.
     """
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=TMP_SUFFIX,
+    fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path.name, os.getpid()), suffix=TMP_SUFFIX,
                                dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
@@ -110,13 +110,22 @@ def check_destination(path: Path, option: str, folder: bool = True) -> None:
         return
 
 
+def _tmp_prefix(name: str, pid: int) -> str:
+    return f".{name}.{pid}."
+
+
+#: The largest process id, for the longest temporary name (Linux allows up to 2**22).
+_PID_MAX = 2**22
+
+
 def temporary_name(name: str) -> str:
     """Return the longest temporary name :func:`atomic_write` gives a file called ``name``.
 
-    ``.<name>.<random>.tmp``: mkstemp's prefix and suffix there, and the 8 random
-    characters of :mod:`tempfile`. It is longer than ``name`` and must fit the file system too.
+    ``.<name>.<pid>.<random>.bench.tmp``: the prefix and suffix it gives mkstemp, the
+    largest pid, and the 8 random characters of :mod:`tempfile`. It is longer than
+    ``name`` and must fit the file system too.
     """
-    return f".{name}.{'x' * 8}.tmp"
+    return f"{_tmp_prefix(name, _PID_MAX)}{'x' * 8}{TMP_SUFFIX}"
 
 
 def metrics_frame(rows: list[dict]) -> pd.DataFrame:

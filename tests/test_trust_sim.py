@@ -158,22 +158,26 @@ def _with(tmp_path, name="trust", label=None, timeseries=False):
     return write(tmp_path, text=text)
 
 
+#: What a label's longest file name adds to it: ``<label>__pm4.5__<12-digit key>.npz`` under
+#: its temporary name (bench.results.temporary_name).
+EXTRA = len(results.temporary_name("__pm4.5__" + "k" * 12 + ".npz"))
+
+
 def test_a_250_character_label_is_refused_when_the_config_is_read(tmp_path):
     path = _with(tmp_path, label="a" * 250)
     res = runner.invoke(app, ["run", str(path), "-q"])
     assert res.exit_code == 2
     (line,) = res.stderr.splitlines()
     limit = os.pathconf(tmp_path, "PC_NAME_MAX")
-    assert line.startswith(f"{path}: controller[0].label: expected at most {limit - 39} "
+    assert line.startswith(f"{path}: controller[0].label: expected at most {limit - EXTRA} "
                            "characters"), line
     assert f"have at most {limit})" in line and line.endswith("got one of 250")
     assert not (tmp_path / "out").exists()  # refused before any work
 
 
 def test_the_longest_label_allowed_runs_and_writes_its_files(tmp_path):
-    # <label>__pm4.5__<12-digit key>.npz is 27 characters more than the label, and its
-    # temporary name 14 more again: the file system's limit less 39 is the longest label
-    most = os.pathconf(tmp_path, "PC_NAME_MAX") - 39
+    # the file system's limit less what the longest file name adds is the longest label
+    most = os.pathconf(tmp_path, "PC_NAME_MAX") - EXTRA
     with pytest.raises(ConfigError, match=f"at most {most} characters"):
         cfg_mod.load(_with(tmp_path, label="a" * (most + 1), timeseries=True))
     path = _with(tmp_path, label="a" * most, timeseries=True)
@@ -184,7 +188,7 @@ def test_the_longest_label_allowed_runs_and_writes_its_files(tmp_path):
 
 
 def test_a_long_experiment_name_is_refused_naming_it(tmp_path):
-    most = os.pathconf(tmp_path, "PC_NAME_MAX") - len(".__pm4.5.png.12345678.tmp")
+    most = os.pathconf(tmp_path, "PC_NAME_MAX") - len(results.temporary_name("__pm4.5.png"))
     assert cfg_mod.load(_with(tmp_path, name="b" * most)).name == "b" * most
     with pytest.raises(ConfigError) as info:
         cfg_mod.load(_with(tmp_path, name="b" * (most + 1)))
@@ -195,7 +199,9 @@ def test_the_temporary_name_is_the_one_atomic_write_uses(tmp_path):
     seen = []
     results.atomic_write(tmp_path / "x__pm4.5.csv", lambda p: seen.append(p.name) or
                          p.write_text(""))
-    assert len(seen[0]) == len(results.temporary_name("x__pm4.5.csv"))
+    longest = results.temporary_name("x__pm4.5.csv")
+    # the same name but for the pid, which temporary_name takes at its largest
+    assert len(seen[0]) - len(str(os.getpid())) == len(longest) - len(str(results._PID_MAX))
     assert seen[0].startswith(".x__pm4.5.csv.") and seen[0].endswith(".tmp")
 
 
