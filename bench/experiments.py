@@ -7,6 +7,7 @@ fails, is data: its rows carry the status and the sweep goes on.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 import traceback
@@ -191,21 +192,127 @@ def run_one(cfg: ExperimentConfig, spec: RunSpec, record_qp: bool = False) -> Ru
         res.traceback = traceback.format_exc()
         return res
     wall = time.perf_counter() - t0
-    return RunResult(spec, traj, _rows(cfg, spec, plant, traj, traj.status), traj.status, wall,
+    why: list[str] = []
+    rows = _rows(cfg, spec, plant, traj, traj.status, why)
+    return RunResult(spec, traj, rows, run_status(traj, why), wall,
                      qps=rec.qps if rec is not None else None)
 
 
-def _rows(cfg, spec, plant, traj, status) -> list[dict]:
+#: The first words of a run's status (see :func:`run_status`), most serious first.
+STATUS_WORDS = ("failed", "diverged", "degraded", "not tracking", "ok")
+
+#: The per-sample counts of a run that make it ``degraded``, and how a status names them.
+_COUNTED = (("qp_failures", "QP failure"), ("qp_max_iter_hits", "cap hit"),
+            ("qp_inaccurate", "inaccurate solve"), ("fallbacks", "fallback"))
+
+
+def sample_counts(traj: Trajectory) -> dict[str, int]:
+    """Return a run's counts of samples with a QP failure, a cap hit, an inaccurate solve, a fallback.
+
+    Each sample counts once, under the first that applies: a failed QP (the controller kept
+    its previous input) is not also a cap hit, and a capped solve that is also inaccurate is
+    a cap hit. A fallback (the controller's own method failed, a slower one answered) is
+    counted on its own.
+    """
+    failed = traj.qp_failed
+    capped = ~traj.qp_converged & ~failed
+    return {"qp_failures": int(np.sum(failed)), "qp_max_iter_hits": int(np.sum(capped)),
+            "qp_inaccurate": int(np.sum(traj.qp_inaccurate & ~capped & ~failed)),
+            "fallbacks": int(np.sum(traj.fallback))}
+
+
+def _is_tracking_reason(reason: str) -> bool:
+    """Whether a missing metric's reason means the output does not track (a no step does not)."""
+    return not reason.startswith("no step")
+
+
+def run_status(traj: Trajectory | None, reasons: Sequence[str] = (), failure: str = "") -> str:
+    """Return the status of a run (or of one output of it): its first word says what happened.
+
+    One of, the first that applies (details after the colon are for people):
+
+    ``failed: <why>``
+        the run raised (``failure``), or the controller did at a sample;
+    ``diverged: at t = <t> s[; <counts>]``
+        the state left the envelope (``experiment.state_limit``) at ``t``;
+    ``degraded: <counts> of <N> samples[; not tracking: <why>]``
+        some samples had a QP failure, a cap hit, an inaccurate solve or a fallback (only
+        the nonzero counts are named, see :func:`sample_counts`); the numbers of such a run
+        are not those of the controller as designed. If it does not track either, that
+        follows;
+    ``not tracking: <why>``
+        the output is not within the settling band at the end of the run, or another metric
+        does not exist (``reasons``, from :func:`bench.metrics.output_metrics`);
+    ``ok``
+        none of these. A run whose output starts at its reference (no step: no band to
+        settle in) is ``ok: no step: ...``.
+    """
+    if failure:
+        return failure if failure.startswith("failed") else f"failed: {failure}"
+    if traj is None:
+        return "ok"
+    if traj.status not in ("ok", "diverged"):
+        return f"failed: {traj.status}"
+    return status_of(sample_counts(traj), len(traj.qp_failed), reasons, traj.status,
+                     traj.diverged_at)
+
+
+def status_of(counts: dict[str, int], n_samples: int, reasons: Sequence[str] = (),
+              ended: str = "ok", diverged_at: float = math.nan) -> str:
+    """Return the status of :func:`run_status` from a run's counts and how it ended.
+
+    ``counts`` has the keys of :func:`sample_counts`, ``ended`` is ``"ok"`` or
+    ``"diverged"`` (at ``diverged_at``).
+    """
+    named = ", ".join(f"{n} {word}{'' if n == 1 else 's'}"
+                      for (key, word) in _COUNTED if (n := int(counts.get(key, 0))))
+    if named:
+        named = f"{named} of {n_samples} samples"
+    if ended == "diverged":
+        return f"diverged: at t = {diverged_at:g} s" + (f"; {named}" if named else "")
+    why = [r for r in reasons if _is_tracking_reason(r)]
+    tracking = f"not tracking: {'; '.join(why)}" if why else ""
+    if named:
+        return f"degraded: {named}" + (f"; {tracking}" if tracking else "")
+    if tracking:
+        return tracking
+    return f"ok: {'; '.join(reasons)}" if reasons else "ok"
+
+
+def _restated(row: dict, n_samples: int) -> str:
+    """Return a saved row's status in the present words (a run saved before they existed).
+
+    Before, a run was ``ok`` whatever its counts, with the missing metrics' reasons after
+    a colon, ``diverged`` without the time, or ``controller failed at ...``.
+    """
+    old = str(row.get("status", "ok"))
+    if old.startswith("controller failed"):
+        return f"failed: {old}"
+    if old == "diverged":
+        return status_of(row, n_samples, (), "diverged", float(row.get("diverged_at_s", math.nan)))
+    if old == "ok" or old.startswith("ok: "):
+        return status_of(row, n_samples, old[4:].split("; ") if old != "ok" else ())
+    return old
+
+
+def _rows(cfg, spec, plant, traj, status, why: list | None = None) -> list[dict]:
+    """Return the metric rows of a run, one per output, each with its output's status.
+
+    ``status`` is used as it is when there is no trajectory (a failed or a resumed run).
+    ``why``, if given, receives every output's reasons for missing metrics, named by the
+    output when the plant has several (for the run's own status).
+    """
     rows = []
     for i, out in enumerate(plant.output_names):
         row = {"experiment": cfg.name, "plant": cfg.plant, "controller": spec.controller.label,
                "qp": spec.controller.qp, "constraint": spec.bounds.label, "output": out,
                "fl_hold": cfg.fl_hold, "dt": cfg.dt, "qp_failures": 0, "qp_max_iter_hits": 0,
-               "fallbacks": 0, "status": status, "run_key": spec.key,
+               "qp_inaccurate": 0, "fallbacks": 0, "status": status, "run_key": spec.key,
                "timeseries": f"timeseries/{spec.slug}.csv" if cfg.timeseries and traj else ""}
         row.update(dict(spec.point))
         if traj is not None:
             row["diverged_at_s"] = traj.diverged_at
+            row["status"] = run_status(traj)
         if traj is not None and len(traj.t) > 1:
             j = min(i, plant.n_u - 1)  # the input paired with this output
             m = output_metrics(traj.t, traj.y[:, i], cfg.reference[i], traj.u_lo[:, j],
@@ -213,11 +320,10 @@ def _rows(cfg, spec, plant, traj, status) -> list[dict]:
                                cfg.settling_band, cfg.rise_limits, traj.clip_share[:, j])
             reasons = m.pop("reasons")
             row.update(m)
-            row["qp_failures"] = int(np.sum(traj.qp_failed))
-            row["qp_max_iter_hits"] = int(np.sum(~traj.qp_converged & ~traj.qp_failed))
-            row["fallbacks"] = int(np.sum(traj.fallback))
-            if reasons and status == "ok":
-                row["status"] = f"{status}: {'; '.join(reasons)}"
+            row.update(sample_counts(traj))
+            row["status"] = run_status(traj, reasons)
+            if why is not None:
+                why += [f"{out}: {r}" if plant.n_y > 1 else r for r in reasons]
         rows.append(row)
     return rows
 
@@ -486,15 +592,20 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant) -> RunResu
                      if k in METRIC_COLUMNS and (k not in new or k in _RESULT_KEYS)}
         row["timeseries"] = f"timeseries/{spec.slug}.csv" if cfg.timeseries and \
             record.get("has_timeseries") else ""
+        if "qp_inaccurate" not in old:  # saved before the statuses said what they say now
+            row["status"] = _restated(row, int(round(cfg.t_final / cfg.dt)))
         rows.append(row)
-    return RunResult(spec, None, rows, record.get("status", "ok"),
-                     float(record.get("wall_s", 0.0)), resumed=True)
+    status = record.get("status", "ok")
+    if rows and "qp_inaccurate" not in record["rows"][0]:  # the most serious of its outputs'
+        status = min((r["status"] for r in rows), key=lambda st: next(
+            (i for i, w in enumerate(STATUS_WORDS) if st.startswith(w)), len(STATUS_WORDS)))
+    return RunResult(spec, None, rows, status, float(record.get("wall_s", 0.0)), resumed=True)
 
 
 #: Row entries that are results of the run (kept from a saved run on resume); the others
 #: (names, labels, sweep values) are rebuilt from the current config.
-_RESULT_KEYS = frozenset({"status", "qp_failures", "qp_max_iter_hits", "fallbacks",
-                          "diverged_at_s", "timeseries"})
+_RESULT_KEYS = frozenset({"status", "qp_failures", "qp_max_iter_hits", "qp_inaccurate",
+                          "fallbacks", "diverged_at_s", "timeseries"})
 
 
 def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,

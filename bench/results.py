@@ -41,6 +41,7 @@ METRIC_COLUMNS: dict[str, str] = {
     "y_final": "float64",
     "qp_failures": "int64",  # samples where the QP back end failed (previous input kept)
     "qp_max_iter_hits": "int64",  # samples where it stopped at its iteration cap
+    "qp_inaccurate": "int64",  # samples where its solution missed the QP's KKT test (not capped)
     "fallbacks": "int64",  # samples where the controller's method failed, a slower one answered
     "diverged_at_s": "float64",  # when the state left the envelope (NaN: it did not)
     "status": "string",

@@ -66,6 +66,8 @@ class Trajectory:
     qp_converged : (n,) whether each QP met its stopping test
     qp_failed : (n,) whether the QP back end failed (the controller kept its previous input)
     fallback : (n,) whether the controller's own method failed and a slower one answered
+    qp_inaccurate : (n,) whether the QP's solution missed the QP's own optimality or
+        feasibility test (see :func:`bench.qp.problem.kkt_residuals`)
     status : ``"ok"``, ``"diverged"``, or why the run ended early
     diverged_at : when the state left the envelope [s] (NaN if it did not)
     """
@@ -91,6 +93,11 @@ class Trajectory:
     fallback: np.ndarray
     status: str = "ok"
     diverged_at: float = math.nan
+    qp_inaccurate: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.qp_inaccurate is None:
+            self.qp_inaccurate = np.zeros(len(self.qp_failed), dtype=bool)
 
 
 _ON_BOUND = 1e-9
@@ -260,7 +267,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     # each, a dozen times per sample) and become arrays once, at the end
     X, U_cmd, U, U_lo, U_hi, V, L_lo, L_hi, U_raw, clip_share, bound_share = \
         ([] for _ in range(11))
-    comp, qp_it, qp_ok, qp_bad, fell_back = [], [], [], [], []
+    comp, qp_it, qp_ok, qp_bad, fell_back, qp_off = [], [], [], [], [], []
     diverged_at = math.nan
     nan_v = (math.nan,) * nu
     controller.reset(plant, dt, bounds)
@@ -290,6 +297,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
         qp_ok.append(res.qp_converged)
         qp_bad.append(res.qp_failed)
         fell_back.append(res.fallback)
+        qp_off.append(res.qp_inaccurate)
         V.append(nan_v if res.v is None else _floats(res.v))
         if inner is not None and res.v is not None:
             inner.v = V[-1]
@@ -349,4 +357,4 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
                       arr(V), np.array(comp[:m]), np.array(qp_it[:m], dtype=np.int64),
                       np.array(qp_ok[:m], dtype=bool), np.array(qp_bad[:m], dtype=bool),
                       np.array(fell_back[:m], dtype=bool),
-                      status, diverged_at)
+                      status, diverged_at, np.array(qp_off[:m], dtype=bool))

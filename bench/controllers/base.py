@@ -105,6 +105,9 @@ class StepResult:
     fallback : bool
         Whether the controller's own method failed at this sample and a slower one gave
         the answer (SDRE: Newton-Kleinman, then ``solve_continuous_are``).
+    qp_inaccurate : bool
+        Whether that QP's solution missed the QP's own optimality or feasibility test
+        (:attr:`bench.qp.QPResult.inaccurate`) although it was used.
     """
 
     u: np.ndarray
@@ -114,6 +117,7 @@ class StepResult:
     u_raw: np.ndarray | None = None
     qp_failed: bool = False
     fallback: bool = False
+    qp_inaccurate: bool = False
 
 
 class Controller(Protocol):

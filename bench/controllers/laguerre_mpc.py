@@ -16,7 +16,9 @@ hands it a blended model at every sample, with ``v`` standing for ``u`` itself.
 taken as zero: the controller keeps its previous input ``v(t_i - dt)``, which met the
 bounds at the previous sample. The result then has status ``"failed"`` and
 ``extras["failed"] = True``; the closed loop counts such samples (``qp_failures``) and
-goes on. A solve that stops at its iteration cap is used as it is and counted apart.
+goes on. A solve that stops at its iteration cap is used as it is and counted apart, and
+so is one that the back end calls solved but that misses the QP's own optimality or
+feasibility test (``QPResult.inaccurate``).
 """
 
 from __future__ import annotations
@@ -213,11 +215,12 @@ class LaguerreMPC:
         if self.n_constraints:
             udot, res = self.rate(chi, u_prev.tolist(), bounds.u_min, bounds.u_max)
             it, ok, failed = res.iterations, res.converged, res.status == "failed"
+            bad = res.inaccurate
         else:
-            udot, it, ok, failed = self.rate_unconstrained(chi), 0, True, False
+            udot, it, ok, failed, bad = self.rate_unconstrained(chi), 0, True, False, False
         u_raw = u_prev + self.dt * udot
         return StepResult(saturate(u_raw, bounds), None, it, ok, u_raw=u_raw,
-                          qp_failed=failed)
+                          qp_failed=failed, qp_inaccurate=bad)
 
     def _record(self, q, G, h, res, family: str) -> None:
         """Keep this QP, its solution and how many rows are active at it."""

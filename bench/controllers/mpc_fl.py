@@ -134,12 +134,13 @@ class MpcFl:
                 vdot, res = self.mpc.rate_rows(chi, *self.coupled_rows(alpha, beta))
                 self.v = self.v + self.dt * vdot
                 return StepResult(alpha + beta @ self.v, self.v, res.iterations, res.converged,
-                                  qp_failed=res.status == "failed")
+                                  qp_failed=res.status == "failed",
+                                  qp_inaccurate=res.inaccurate)
             v_min, v_max = v_bounds(alpha.tolist(), beta.tolist(), self.bounds.u_min,
                                     self.bounds.u_max)
             vdot, res = self.mpc.rate(chi, self.v.tolist(), v_min, v_max)
             self.v = self.v + self.dt * vdot
             return StepResult(alpha + beta @ self.v, self.v, res.iterations, res.converged,
-                              qp_failed=res.status == "failed")
+                              qp_failed=res.status == "failed", qp_inaccurate=res.inaccurate)
         self.v = self.v + self.dt * self.mpc.rate_unconstrained(chi)
         return StepResult(np.array(self.plant.fl_input(x, self.v)), self.v)

@@ -18,7 +18,10 @@ grow without end: the procedure then stops at its iteration cap with
 
 The stopping test is the textbook's (Wang 2009, whose code uses 38 sweeps): the
 largest change of a multiplier in one sweep is at most ``tol`` times
-``max(1, max lam)``.
+``max(1, max lam)``. A converged solve with active rows is then checked against the QP
+(:func:`~bench.qp.problem.kkt_residuals`: primal feasibility and the duality gap, a few
+products with the rows; stationarity and ``lam >= 0`` hold by construction): a small
+change per sweep does not prove that the sweeps have arrived.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import numpy as np
 import scipy.linalg as sla
 from scipy.linalg.lapack import dtrtri
 
-from bench.qp.problem import QP, QPResult
+from bench.qp.problem import QP, QPResult, is_inaccurate, kkt_residuals
 
 MAX_ITER = 38
 TOL = 1e-10
@@ -181,7 +184,7 @@ class HildrethWorkspace:
                                         np.asarray(q, float), np.asarray(h, float),
                                         x_unc if has else self._empty(q), has,
                                         self.max_iter, self.tol)
-            return QPResult(x, lam, ok, it, "solved" if ok else "max_iter")
+            return self._checked(q, h, x, lam, ok, it)
         x0 = self.unconstrained(q) if x_unc is None else x_unc
         if m == 0:
             return QPResult(x0, np.zeros(0), True, 0, "solved")
@@ -191,7 +194,15 @@ class HildrethWorkspace:
         lam, it, ok = hildreth_dual(self._H, K, self.max_iter, self.tol)
         lam_a = np.array(lam)
         x = x0 - self._PinvGt @ lam_a  # Eq. (35)
-        return QPResult(x, lam_a, ok, it, "solved" if ok else "max_iter")
+        return self._checked(q, h, x, lam_a, ok, it)
+
+    def _checked(self, q, h, x, lam, ok: bool, it: int) -> QPResult:
+        """Return the result, a converged one checked against the QP (a capped one is not)."""
+        if not ok:
+            return QPResult(x, lam, False, it, "max_iter")
+        kkt = kkt_residuals(None, np.asarray(q, float), self.G, np.asarray(h, float), x, lam,
+                            stationarity=False)
+        return QPResult(x, lam, True, it, "solved", {"kkt": kkt}, is_inaccurate(kkt))
 
 
     @staticmethod

@@ -14,6 +14,10 @@ the accurate factor of ``Omega``), the QP is given to the solver in the coordina
 same multipliers, but with condition number 1 instead of ``cond(Omega)`` (2.5e11 for the
 joint). Every back end, Hildreth included, then works on equally conditioned data;
 ``precondition=False`` passes ``(P, q, G, h)`` as they are.
+
+Whatever the solver says, its answer is checked against the QP as the caller posed it
+(:func:`~bench.qp.problem.kkt_residuals`, in ``x``): one whose residuals exceed the
+stated tolerances is ``inaccurate`` (OSQP at its default tolerances is, on the joint).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import qpsolvers
 import scipy.sparse as sp
 from scipy.linalg.lapack import dtrtri
 
-from bench.qp.problem import QPResult
+from bench.qp.problem import QPResult, is_inaccurate, kkt_residuals
 
 
 def installed() -> list[str]:
@@ -66,6 +70,7 @@ class QpsolversWorkspace:
         self.solver, self.options = solver, options
         self._sparse = solver not in qpsolvers.dense_solvers
         n = np.shape(P)[0]
+        self._P0 = np.asarray(P, float)  # the caller's P, for the check of every answer
         self._Rinv = None
         if R is not None and precondition:
             Rinv, info = dtrtri(np.asarray(R, float), lower=0)
@@ -84,6 +89,7 @@ class QpsolversWorkspace:
         """Use the constraint matrix ``G`` from now on."""
         G = np.asarray(G, float).reshape(-1, self._n)
         self._m = G.shape[0]
+        self._G0 = G
         Gz = G @ self._Rinv if self._Rinv is not None else G
         self._G = self._fmt(Gz) if self._m else None
 
@@ -104,6 +110,8 @@ class QpsolversWorkspace:
         x = self._Rinv @ sol.x if self._Rinv is not None else np.asarray(sol.x, float)
         lam = np.asarray(sol.z, float) if sol.z is not None else np.zeros(self._m)
         found = bool(sol.found)
+        kkt = kkt_residuals(self._P0, q, self._G0, np.asarray(h, float), x, lam)
         return QPResult(x, lam, found, _iterations(self.solver, sol.extras),
                         "solved" if found else "not solved",
-                        {"solve_time": sol.solve_time, "build_time": sol.build_time})
+                        {"solve_time": sol.solve_time, "build_time": sol.build_time,
+                         "kkt": kkt}, is_inaccurate(kkt))
