@@ -36,6 +36,13 @@ def _fail(exc: BenchError) -> None:
     raise typer.Exit(code=2)
 
 
+def _warn(*cfgs) -> None:
+    """Print each config's warnings, one line each on stderr, after a successful check."""
+    for cfg in cfgs:
+        for w in cfg.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+
+
 def _fmt(v, digits=4) -> str:
     if isinstance(v, float):
         return "—" if math.isnan(v) else f"{v:.{digits}f}"
@@ -80,6 +87,7 @@ def run(config: ConfigArg,
         experiments.check(cfg, out_dir)
     except BenchError as exc:
         _fail(exc)
+    _warn(cfg)
     pairs = experiments.plan_runs(cfg)
     n_runs, where = len(pairs), Path(out_dir or cfg.output)
     t0 = time.perf_counter()
@@ -127,8 +135,8 @@ def run(config: ConfigArg,
                                 for c in cols])
         out.print(table)
     else:
-        bad = sum(not str(r.status).startswith("ok") for r in results)
-        out.print(f"{title}: {bad} run(s) not ok")
+        out.print(title)
+    out.print(f"runs: {experiments.status_summary(r.status for r in results)}")
     out.print(f"wrote {written['metrics']} and {len(written) - 1} more file(s) under "
               f"{written['metrics'].parent}")
 
@@ -174,6 +182,7 @@ def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's 
     out.print(f"bench compare: {n_runs} runs ({len(res)} configs, "
               f"{sum(r.runs is None for r in res.values())} reused) in {wall:.1f} s with {jobs} "
               f"process(es); wrote {len(written)} files under {out_dir}")
+    out.print(f"runs by status: {cmp.status_counts(res)} (the tables say which)")
     spent = cmp.time_by_controller(res)
     if spent:
         out.print("where the time went (run wall time, summed over the workers): "
@@ -203,6 +212,7 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
         cfgs = [cfg_mod.load(p) for p in paths]
     except BenchError as exc:
         _fail(exc)
+    _warn(*cfgs)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -233,6 +243,7 @@ def speed(config: ConfigArg,
         cfg = cfg_mod.load(config)
     except BenchError as exc:
         _fail(exc)
+    _warn(cfg)
     table = Table(title=f"MPC-FL speed, {cfg.name}: dt = {cfg.dt} s, t_final = {cfg.t_final} s, "
                         f"fl_hold = {cfg.fl_hold}")
     for c in ("bound", "samples", "QP active share", "run wall [s]", "step as configured [µs]",
@@ -267,6 +278,7 @@ def hold_study(config: ConfigArg,
         cfg = cfg_mod.load(config)
     except BenchError as exc:
         _fail(exc)
+    _warn(cfg)
     rows = studies.hold_study(cfg, tuple(dt or (0.01, 0.005, 0.001)))
     table = Table(title=f"FL hold study, {cfg.name}")
     cols = list(rows[0])

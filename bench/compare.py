@@ -35,7 +35,7 @@ import pandas as pd
 
 from bench import paper
 from bench.config import ExperimentConfig, load
-from bench.experiments import RunResult, plan, run_many
+from bench.experiments import RunResult, plan, run_many, status_summary, status_word
 
 CONTROLLERS = ("sdre", "mpc_tsf", "lqt_fl", "mpc_fl")  # the paper's row order
 LQT_FORMS = ("error", "integral", "augmented")
@@ -155,6 +155,11 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
     return out
 
 
+def status_counts(res: dict[str, CaseResult]) -> str:
+    """Return how many runs of every config have each status word: ``3 not tracking, 9 ok``."""
+    return status_summary(st for r in res.values() for st in _run_statuses(r.metrics).values())
+
+
 def time_by_controller(res: dict[str, CaseResult]) -> list[tuple[str, int, float]]:
     """Return ``(controller, runs, seconds)`` for the runs made now, most time first.
 
@@ -213,6 +218,48 @@ def comparison_table(table_no: int, stated: pd.DataFrame, variant: pd.DataFrame 
             row["physics"] = _physics(r, p, u_rest)
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _run_statuses(df: pd.DataFrame) -> dict[tuple[str, str], str]:
+    """Return, per ``(controller, constraint)``, the run's most serious status over its outputs."""
+    from bench.experiments import STATUS_WORDS
+
+    def rank(st: str) -> int:
+        w = status_word(st)
+        return STATUS_WORDS.index(w) if w in STATUS_WORDS else -1
+
+    out: dict[tuple[str, str], str] = {}
+    for r in df.itertuples(index=False):
+        key, st = (r.controller, r.constraint), str(r.status)
+        if key not in out or rank(st) < rank(out[key]):
+            out[key] = st
+    return out
+
+
+def with_status(table: pd.DataFrame, stated: pd.DataFrame, variant: pd.DataFrame | None
+                ) -> tuple[pd.DataFrame, str]:
+    """Return a comparison table with the status of each run that is not ``ok``, and its notes.
+
+    Columns ``status`` (and ``status_variant``) hold the first word(s) of the run's status
+    (``not tracking``, ``degraded``, ...) where it is not ``ok``; the notes list, per full
+    status, the runs that have it. For the Markdown tables (the CSV files keep their columns).
+    """
+    t = table.copy()
+    notes = []
+    for suffix, df in (("", stated), ("_variant", variant)):
+        if df is None:
+            continue
+        st = _run_statuses(df)
+        words = [status_word(st.get((r.controller, r.constraint), "ok"))
+                 for r in t.itertuples(index=False)]
+        t[f"status{suffix}"] = ["" if w == "ok" else w for w in words]
+        by: dict[str, list[str]] = {}
+        for (c, level), full in st.items():
+            if status_word(full) != "ok":
+                by.setdefault(full, []).append(f"{c} {level}")
+        which = " (variant)" if suffix else ""
+        notes += [f"- {', '.join(runs)}{which}: `{full}`" for full, runs in by.items()]
+    return t, ("Runs whose status is not `ok`:\n\n" + "\n".join(notes) + "\n") if notes else ""
 
 
 def _physics(r, value: float, u_rest: float) -> str:
@@ -722,8 +769,9 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
             note = _TABLE_NOTE.format(variant=st.variant_label) + (
                 _JOINT_PHYSICS if st is JOINT else _ARM_PHYSICS)
             put(f"table{tno}.csv", df.to_csv(index=False, float_format="%.4f"))
+            md, notes = with_status(df, stated[case], var.get(case))
             put(f"table{tno}.md", f"# Table {tno}, regenerated ({st.title})\n\n{note}\n\n"
-                + markdown(df))
+                + markdown(md) + (f"\n{notes}" if notes else ""))
         claims_md.append(f"## {st.title}\n\n" + markdown(claims_table(stated, var,
                                                                          st.variant_label)))
         unconstrained = next(c for c, lv in st.figures if lv == "none")
@@ -786,7 +834,9 @@ _TABLE_NOTE = ("`paper` is the published value (N/A: \"values much greater than 
                "`ours_variant` with the variant ({variant}); `diff` is ours minus the paper's; "
                "`mark` flags a cell where one side is N/A and the other is not. Our missing "
                "values (—) do not exist: the output never reached 90 % or never settled in "
-               "the 2 % band. ")
+               "the 2 % band. `status` (`status_variant`) is our run's status where it is not "
+               "`ok` (`not tracking`, `degraded`, ...; README \"What a run writes\"), the full "
+               "statuses listed below the table. ")
 _JOINT_PHYSICS = ("`physics` flags published values that cannot come from the stated "
                   "parameters: with Table 2, holding q1 = 0.6 rad at rest takes "
                   "M g L sin(0.6) = 5.539 N m, so no input range that stays below it and no "

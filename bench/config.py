@@ -23,6 +23,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS, InputBounds
@@ -162,6 +163,10 @@ class ExperimentConfig:
     points: tuple = ()
     #: Per point, where it is in the file and which resolved keys it set (for messages).
     point_keys: tuple = ()
+    #: What the check found that is allowed but worth saying, one line each (``bench``
+    #: prints them on stderr): options that ``--qp`` dropped, a bound that cannot hold the
+    #: reference at rest.
+    warnings: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.clip_step is None:
@@ -198,7 +203,10 @@ class ExperimentConfig:
 def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
     """Read, check and resolve a config file.
 
-    ``qp_override`` (``bench run --qp NAME``) replaces every controller's QP back end.
+    ``qp_override`` (``bench run --qp NAME``) replaces every controller's QP back end; the
+    QP options of the config (``qp.options``, each ``controller[i].qp_options``) that the
+    new back end accepts are kept and the others dropped, each drop (and each option kept
+    from another back end's settings) said in :attr:`ExperimentConfig.warnings`.
 
     Raises
     ------
@@ -219,15 +227,87 @@ def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
         raise ConfigError(path, "", f"valid TOML ({exc})", show_got=False) from None
     except OSError as exc:
         raise ConfigError(path, "", f"a readable file ({exc.strerror})", show_got=False) from None
+    notes: list[str] = []
     if qp_override is not None:
-        data = dict(data)
-        data["qp"] = {"backend": qp_override}
-        data["controller"] = [{k: v for k, v in c.items() if k not in ("qp", "qp_options")}
-                              if isinstance(c, dict) else c
-                              for c in data.get("controller", [])]
-    if "sweep" not in data:
-        return resolve(data, path)
-    return _resolve_sweep(data, path)
+        data, notes = _override_qp(data, qp_override, path)
+    cfg = resolve(data, path) if "sweep" not in data else _resolve_sweep(data, path)
+    if notes:
+        from dataclasses import replace
+
+        cfg = replace(cfg, warnings=tuple(notes) + cfg.warnings)
+    return cfg
+
+
+def _override_qp(data: dict, name: str, path: Path) -> tuple[dict, list[str]]:
+    """Return the document with every QP back end replaced by ``name``, and what that did.
+
+    An option is kept when back end ``name`` accepts it: for Hildreth, one of its own
+    options; for a qpsolvers back end, one that passes the trial of
+    :func:`~bench.qp.check_options` on its own. A key that is wrong in itself (not a table,
+    an unknown back end) is left for :func:`resolve` to report.
+    """
+    _lookup(QP_BACKENDS, name, path, "--qp", "QP back end")
+    notes: list[str] = []
+    data = dict(data)
+    qp = data.get("qp", {})
+    if not isinstance(qp, dict) or not isinstance(data.get("controller", []), list):
+        return data, notes  # not tables: resolve says so
+    default = qp.get("backend", "hildreth")
+    shared = qp.get("options", {})
+    if isinstance(shared, dict):
+        shared = _kept(shared, default, name, path, "qp.options", notes)
+    # the shared options go to the controllers that used the default back end, as before
+    data["qp"] = {**qp, "backend": name, "options": {}}
+    ctrls = []
+    for i, c in enumerate(data.get("controller", [])):
+        if isinstance(c, dict):
+            c = dict(c)
+            own = c.pop("qp", None)
+            opts = dict(shared) if own in (None, default) and isinstance(shared, dict) else {}
+            mine = c.get("qp_options", {})
+            if isinstance(mine, dict):
+                opts.update(_kept(mine, own or default, name, path,
+                                  f"controller[{i}].qp_options", notes))
+                c["qp_options"] = opts
+            if not isinstance(shared, dict):
+                data["qp"]["options"] = shared  # resolve says what is wrong with it
+        ctrls.append(c)
+    data["controller"] = ctrls
+    return data, notes
+
+
+def _accepts(backend: str, key: str, value) -> bool:
+    """Whether QP back end ``backend`` takes option ``key`` (with this value)."""
+    known = backend_options(backend)
+    if known is not None:
+        return key in known
+    try:
+        check_options(backend, {key: value})
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+def _kept(options: dict, was: str, name: str, path: Path, key: str, notes: list) -> dict:
+    """Return the ``options`` (written for back end ``was``) that back end ``name`` accepts.
+
+    What is dropped, and what is kept from another back end's options, goes to ``notes``.
+    """
+    if not options:
+        return options
+    if was == name:
+        return options  # its own options: checked, as ever, by resolve
+    kept = {k: v for k, v in options.items() if isinstance(k, str) and _accepts(name, k, v)}
+    dropped = [k for k in options if k not in kept]
+    said = []
+    if dropped:
+        said.append(f"drops {', '.join(dropped)} ({name} does not take "
+                    f"{'it' if len(dropped) == 1 else 'them'})")
+    if kept:
+        said.append(f"keeps {', '.join(f'{k} = {v!r}' for k, v in kept.items())} "
+                    f"(written for {was}; {name} takes {'it' if len(kept) == 1 else 'them'})")
+    notes.append(f"{path}: {key}: --qp {name} " + " and ".join(said))
+    return kept
 
 
 def _resolve_sweep(data: dict, path: Path) -> ExperimentConfig:
@@ -252,8 +332,13 @@ def _resolve_sweep(data: dict, path: Path) -> ExperimentConfig:
                                   show_got=exc.show_got, unknown=exc.unknown) from None
             raise
         resolved.append((tuple(pt.items()), c, where, keys))
+    notes = list(base.warnings)
+    for pt, c, where, _ in resolved:  # a point whose plant or reference needs another input
+        at = ", ".join(f"{k} = {v}" for k, v in pt)
+        notes += [f"{w} (at {where}: {at})" for w in c.warnings if w not in base.warnings]
     return replace(base, points=tuple((pt, c) for pt, c, _, _ in resolved), raw=data,
-                   point_keys=tuple((where, keys) for _, _, where, keys in resolved))
+                   point_keys=tuple((where, keys) for _, _, where, keys in resolved),
+                   warnings=tuple(dict.fromkeys(notes)))
 
 
 def resolve(data: dict, path: Path) -> ExperimentConfig:
@@ -324,6 +409,7 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
         raise ConfigError(path, "metrics.rise_limits", "two fractions 0 <= lo < hi <= 1",
                           [lo, hi])
     output = Path(e.output) if e.output else Path("results") / e.name
+    notes = _unholdable(plant_cls(plant_params, x0), levels, raw.reference.y, path)
     return ExperimentConfig(
         source=path, name=e.name, dt=e.dt, t_final=e.t_final, max_step=max_step,
         clip_step=clip_step, switch_step=switch_step, state_limit=e.state_limit,
@@ -331,7 +417,29 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
         plant=raw.plant.name, plant_params=plant_params, x0=x0, reference=tuple(ref),
         controllers=tuple(controllers), levels=levels,
         settling_band=raw.metrics.settling_band, rise_limits=(lo, hi),
-        raw=raw.model_dump(mode="json"))
+        raw=raw.model_dump(mode="json"), warnings=notes)
+
+
+def _unholdable(plant, levels, y_ref, path: Path) -> tuple[str, ...]:
+    """Say which constraint levels cannot hold the reference at rest.
+
+    The plant knows the input that holds its output at the reference at rest
+    (``equilibrium``); a level whose bounds exclude it cannot end at the reference, whatever
+    the controller does (the paper's Case B: 5.539 N m for the joint, above all five levels).
+    """
+    ref = y_ref if isinstance(y_ref, list) else [y_ref]
+    try:
+        _, u_e = plant.equilibrium(ref)
+    except (ArithmeticError, ValueError):
+        return ()
+    out = []
+    for i, b in enumerate(levels):
+        need = [f"{name} = {u:.4g}" for name, u, lo, hi in
+                zip(plant.input_names, np.ravel(u_e), b.u_min, b.u_max) if not lo <= u <= hi]
+        if need:
+            out.append(f"{path}: constraints.levels[{i}]: {b.label} cannot hold reference.y = "
+                       f"{y_ref} at rest (needs {', '.join(need)})")
+    return tuple(out)
 
 
 # --- helpers -------------------------------------------------------------------------------

@@ -206,6 +206,18 @@ _COUNTED = (("qp_failures", "QP failure"), ("qp_max_iter_hits", "cap hit"),
             ("qp_inaccurate", "inaccurate solve"), ("fallbacks", "fallback"))
 
 
+def status_word(status: str) -> str:
+    """Return the first word(s) of a status, one of :data:`STATUS_WORDS` (else the status)."""
+    return next((w for w in STATUS_WORDS if status == w or status.startswith(f"{w}:")), status)
+
+
+def status_summary(statuses) -> str:
+    """Return how many statuses have each first word, most serious first: ``2 degraded, 3 ok``."""
+    words = [status_word(str(st)) for st in statuses]
+    order = [w for w in STATUS_WORDS if w in words] + sorted(set(words) - set(STATUS_WORDS))
+    return ", ".join(f"{words.count(w)} {w}" for w in order)
+
+
 def sample_counts(traj: Trajectory) -> dict[str, int]:
     """Return a run's counts of samples with a QP failure, a cap hit, an inaccurate solve, a fallback.
 
