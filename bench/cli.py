@@ -87,7 +87,6 @@ def run(config: ConfigArg,
         experiments.check(cfg, out_dir)
     except BenchError as exc:
         _fail(exc)
-    _warn(cfg)
     pairs = experiments.plan_runs(cfg)
     n_runs, where = len(pairs), Path(out_dir or cfg.output)
     t0 = time.perf_counter()
@@ -118,6 +117,7 @@ def run(config: ConfigArg,
               file=sys.stderr)
         raise typer.Exit(code=2) from None
     wall = time.perf_counter() - t0
+    _warn(cfg)  # after the run: a bad output folder or scheduler is still one line on stderr
     reused = sum(r.resumed for r in results)
     title = f"{cfg.name} ({len(results)} runs" + (f", {reused} resumed" if reused else "") + \
         f", {wall:.2f} s)"

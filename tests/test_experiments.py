@@ -73,9 +73,9 @@ levels = ["none", 1.0]
     results = run_experiment(cfg)
     assert len(results) == 6
     status = {(r.spec.controller.label, r.spec.bounds.label): r.status for r in results}
-    assert status[("raises", "none")].startswith("controller failed at t=0.05")
-    assert status[("nan", "±1")].startswith("diverged")
-    assert status[("mpc_fl", "±1")] == "ok"
+    assert status[("raises", "none")].startswith("failed: controller failed at t=0.05")
+    assert status[("nan", "±1")].startswith("diverged: at t = ")
+    assert status[("mpc_fl", "±1")].startswith("not tracking: ")  # t_final too short to settle
     write_outputs(cfg, results)
     df = read_metrics(tmp_path / "o" / "metrics.csv")
     assert list(df.columns) == list(METRIC_COLUMNS) and len(df) == 6

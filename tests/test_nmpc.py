@@ -85,7 +85,8 @@ levels = [4.5]
 """)
     results, _ = run_sweep(cfg_mod.load(path), jobs=1)
     by = {r.spec.controller.label: r for r in results}
-    assert by["capped"].status == "ok" and by["capped"].rows[0]["qp_failures"] == 30
+    assert by["capped"].status.startswith("degraded: 30 QP failures of 30 samples")
+    assert by["capped"].rows[0]["qp_failures"] == 30
     assert by["nmpc"].rows[0]["qp_failures"] == 0
     assert np.all(np.abs(by["capped"].trajectory.u) <= 4.5)
 

@@ -301,11 +301,11 @@ def test_an_unstable_setting_is_recorded_as_diverged_and_the_sweep_goes_on(tmp_p
     results, _ = run_sweep(cfg, jobs=1)
     df = pd.read_csv(tmp_path / "o" / "metrics.csv")
     assert len(df) == 4  # every run of the sweep has its row
-    div = df[df.status == "diverged"]
+    div = df[df.status.str.startswith("diverged: at t = ")]
     assert "mpc_fl" in set(div.controller)
     assert np.all((div.diverged_at_s > 0) & (div.diverged_at_s < 100.0))
-    assert df[df.status != "diverged"].diverged_at_s.isna().all()
-    r = next(r for r in results if r.status == "diverged")
+    assert df[~df.status.str.startswith("diverged")].diverged_at_s.isna().all()
+    r = next(r for r in results if r.status.startswith("diverged"))
     tr = r.trajectory
     assert np.abs(tr.x[-1]).max() >= 5.0 > np.abs(tr.x[:-1]).max()
     row = df[df.run_key == r.spec.key].iloc[0]
@@ -343,7 +343,7 @@ def test_a_failing_qp_back_end_is_counted_and_the_previous_input_kept(tmp_path, 
     df = pd.read_csv(tmp_path / "o" / "metrics.csv")
     row = df[(df.controller == "mpc_fl") & (df.constraint == "±1")].iloc[0]
     assert row.qp_failures == sum(1 for n in range(1, 201) if n % 3)  # 2 of 3 of 200 solves
-    assert row.status.startswith("ok")
+    assert row.status.startswith(f"degraded: {row.qp_failures} QP failures of 200 samples")
     tr = next(r.trajectory for r in results
               if r.spec.controller.label == "mpc_fl" and r.spec.bounds.label == "±1")
     assert tr.qp_failed.sum() == row.qp_failures
