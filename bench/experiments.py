@@ -219,7 +219,7 @@ def status_summary(statuses) -> str:
 
 
 def sample_counts(traj: Trajectory) -> dict[str, int]:
-    """Return a run's counts of samples with a QP failure, a cap hit, an inaccurate solve, a fallback.
+    """Return how many samples had a QP failure, a cap hit, an inaccurate solve, a fallback.
 
     Each sample counts once, under the first that applies: a failed QP (the controller kept
     its previous input) is not also a cap hit, and a capped solve that is also inaccurate is
