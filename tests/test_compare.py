@@ -8,6 +8,7 @@ import pytest
 
 from bench import compare as cmp
 from bench import paper
+from bench.experiments import status_word
 from tests.conftest import CONFIGS, ROOT
 
 COMMITTED = ROOT / "results" / "paper"
@@ -61,7 +62,8 @@ def test_every_controller_keeps_u_within_the_bound_in_every_constrained_run(stud
     for res in results.values():
         for run in res.runs:
             b = run.spec.bounds
-            assert run.status == "ok", run.spec.slug
+            # no QP failure, cap hit, inaccurate solve or fallback (Case B cannot track)
+            assert status_word(run.status) in ("ok", "not tracking"), run.spec.slug
             if not b.active:
                 continue
             tr = run.trajectory
