@@ -36,6 +36,13 @@ def _fail(exc: BenchError) -> None:
     raise typer.Exit(code=2)
 
 
+def _warn(*cfgs) -> None:
+    """Print each config's warnings, one line each on stderr, after a successful check."""
+    for cfg in cfgs:
+        for w in cfg.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+
+
 def _fmt(v, digits=4) -> str:
     if isinstance(v, float):
         return "—" if math.isnan(v) else f"{v:.{digits}f}"
@@ -119,6 +126,7 @@ def run(config: ConfigArg,
               file=sys.stderr)
         raise typer.Exit(code=2) from None
     wall = time.perf_counter() - t0
+    _warn(cfg)  # after the run: a bad output folder or scheduler is still one line on stderr
     reused = sum(r.resumed for r in results)
     title = f"{cfg.name} ({len(results)} runs" + (f", {reused} resumed" if reused else "") + \
         f", {wall:.2f} s)"
@@ -136,8 +144,8 @@ def run(config: ConfigArg,
                                 for c in cols])
         out.print(table)
     else:
-        bad = sum(not str(r.status).startswith("ok") for r in results)
-        out.print(f"{title}: {bad} run(s) not ok")
+        out.print(title)
+    out.print(f"runs: {experiments.status_summary(r.status for r in results)}")
     out.print(f"wrote {written['metrics']} and {len(written) - 1} more file(s) under "
               f"{written['metrics'].parent}")
 
@@ -184,6 +192,7 @@ def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's 
     out.print(f"bench compare: {n_runs} runs ({len(res)} configs, "
               f"{sum(r.runs is None for r in res.values())} reused) in {wall:.1f} s with {jobs} "
               f"process(es); wrote {len(written)} files under {out_dir}")
+    out.print(f"runs by status: {cmp.status_counts(res)} (the tables say which)")
     spent = cmp.time_by_controller(res)
     if spent:
         out.print("where the time went (run wall time, summed over the workers): "
@@ -219,6 +228,7 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
             experiments.check(c, out_dir)
     except BenchError as exc:
         _fail(exc)
+    _warn(*cfgs)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -253,6 +263,7 @@ def speed(config: ConfigArg,
         studies.check_speed(cfg)
     except BenchError as exc:
         _fail(exc)
+    _warn(cfg)
     table = Table(title=f"MPC-FL speed, {cfg.name}: dt = {cfg.dt} s, t_final = {cfg.t_final} s, "
                         f"fl_hold = {cfg.fl_hold}")
     for c in ("bound", "samples", "QP active share", "run wall [s]", "step as configured [µs]",
@@ -288,6 +299,7 @@ def hold_study(config: ConfigArg,
         studies.check_hold_study(cfg, dts)
     except BenchError as exc:
         _fail(exc)
+    _warn(cfg)
     rows = studies.hold_study(cfg, dts)
     table = Table(title=f"FL hold study, {cfg.name}")
     cols = list(rows[0])

@@ -24,6 +24,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS, InputBounds
@@ -166,6 +167,10 @@ class ExperimentConfig:
     points: tuple = ()
     #: Per point, where it is in the file and which resolved keys it set (for messages).
     point_keys: tuple = ()
+    #: What the check found that is allowed but worth saying, one line each (``bench``
+    #: prints them on stderr): options that ``--qp`` dropped, a bound that cannot hold the
+    #: reference at rest.
+    warnings: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.clip_step is None:
@@ -203,7 +208,10 @@ class ExperimentConfig:
 def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
     """Read, check and resolve a config file.
 
-    ``qp_override`` (``bench run --qp NAME``) replaces every controller's QP back end.
+    ``qp_override`` (``bench run --qp NAME``) replaces every controller's QP back end; the
+    QP options of the config (``qp.options``, each ``controller[i].qp_options``) that the
+    new back end accepts are kept and the others dropped, each drop (and each option kept
+    from another back end's settings) said in :attr:`ExperimentConfig.warnings`.
 
     Raises
     ------
@@ -224,15 +232,67 @@ def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
         raise ConfigError(path, "", f"valid TOML ({exc})", show_got=False) from None
     except OSError as exc:
         raise ConfigError(path, "", f"a readable file ({exc.strerror})", show_got=False) from None
+    notes: list[str] = []
     if qp_override is not None:
-        data = dict(data)
-        data["qp"] = {"backend": qp_override}
-        data["controller"] = [{k: v for k, v in c.items() if k not in ("qp", "qp_options")}
-                              if isinstance(c, dict) else c
-                              for c in data.get("controller", [])]
-    if "sweep" not in data:
-        return resolve(data, path)
-    return _resolve_sweep(data, path)
+        data, notes = _override_qp(data, qp_override, path)
+    cfg = resolve(data, path) if "sweep" not in data else _resolve_sweep(data, path)
+    if notes:
+        from dataclasses import replace
+
+        cfg = replace(cfg, warnings=tuple(notes) + cfg.warnings)
+    return cfg
+
+
+def _override_qp(data: dict, name: str, path: Path) -> tuple[dict, list[str]]:
+    """Return the document with every QP back end replaced by ``name``, and what that did.
+
+    Options written for back end ``name`` are kept, the others dropped (see :func:`_kept`).
+    A key that is wrong in itself (not a table, an unknown back end) is left for
+    :func:`resolve` to report.
+    """
+    _lookup(QP_BACKENDS, name, path, "--qp", "QP back end")
+    notes: list[str] = []
+    data = dict(data)
+    qp = data.get("qp", {})
+    if not isinstance(qp, dict) or not isinstance(data.get("controller", []), list):
+        return data, notes  # not tables: resolve says so
+    default = qp.get("backend", "hildreth")
+    shared = qp.get("options", {})
+    if isinstance(shared, dict):
+        shared = _kept(shared, default, name, path, "qp.options", notes)
+    # the shared options go to the controllers that used the default back end, as before
+    data["qp"] = {**qp, "backend": name, "options": {}}
+    ctrls = []
+    for i, c in enumerate(data.get("controller", [])):
+        if isinstance(c, dict):
+            c = dict(c)
+            own = c.pop("qp", None)
+            opts = dict(shared) if own in (None, default) and isinstance(shared, dict) else {}
+            mine = c.get("qp_options", {})
+            if isinstance(mine, dict):
+                opts.update(_kept(mine, own or default, name, path,
+                                  f"controller[{i}].qp_options", notes))
+                c["qp_options"] = opts
+            if not isinstance(shared, dict):
+                data["qp"]["options"] = shared  # resolve says what is wrong with it
+        ctrls.append(c)
+    data["controller"] = ctrls
+    return data, notes
+
+
+def _kept(options: dict, was: str, name: str, path: Path, key: str, notes: list) -> dict:
+    """Return the ``options`` (written for back end ``was``) that back end ``name`` keeps.
+
+    A back end's options are its own settings: kept when ``--qp`` names the back end they
+    were written for, dropped otherwise, even where another back end has a setting of the
+    same name (Hildreth's ``max_iter`` counts sweeps, OSQP's ADMM iterations; carried over,
+    38 would starve OSQP, whose own default is 4000). What is dropped goes to ``notes``.
+    """
+    if not options or was == name:
+        return options  # its own options: checked, as ever, by resolve
+    notes.append(f"{path}: {key}: --qp {name} drops {', '.join(map(str, options))} "
+                 f"(written for {was}; {name} runs with its own defaults)")
+    return {}
 
 
 def _read_capped(path: Path) -> bytes:
@@ -271,8 +331,13 @@ def _resolve_sweep(data: dict, path: Path) -> ExperimentConfig:
                                   show_got=exc.show_got, unknown=exc.unknown) from None
             raise
         resolved.append((tuple(pt.items()), c, where, keys))
+    notes = list(base.warnings)
+    for pt, c, where, _ in resolved:  # a point whose plant or reference needs another input
+        at = ", ".join(f"{k} = {v}" for k, v in pt)
+        notes += [f"{w} (at {where}: {at})" for w in c.warnings if w not in base.warnings]
     return replace(base, points=tuple((pt, c) for pt, c, _, _ in resolved), raw=data,
-                   point_keys=tuple((where, keys) for _, _, where, keys in resolved))
+                   point_keys=tuple((where, keys) for _, _, where, keys in resolved),
+                   warnings=tuple(dict.fromkeys(notes)))
 
 
 def resolve(data: dict, path: Path) -> ExperimentConfig:
@@ -353,6 +418,7 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
                           [lo, hi])
     output = Path(e.output) if e.output else Path("results") / e.name
     _check_name_lengths(path, e.name, controllers, levels, output)
+    notes = _unholdable(plant_cls, plant_params, x0, levels, raw.reference.y, path)
     return ExperimentConfig(
         source=path, name=e.name, dt=e.dt, t_final=e.t_final, max_step=max_step,
         clip_step=clip_step, switch_step=switch_step, state_limit=e.state_limit,
@@ -360,7 +426,33 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
         plant=raw.plant.name, plant_params=plant_params, x0=x0, reference=tuple(ref),
         controllers=tuple(controllers), levels=levels,
         settling_band=raw.metrics.settling_band, rise_limits=(lo, hi),
-        raw=raw.model_dump(mode="json"))
+        raw=raw.model_dump(mode="json"), warnings=notes)
+
+
+def _unholdable(plant_cls, params, x0, levels, y_ref, path: Path) -> tuple[str, ...]:
+    """Say which constraint levels cannot hold the reference at rest.
+
+    The plant knows the input that holds its output at the reference at rest
+    (``equilibrium``); a level whose bounds exclude it cannot end at the reference, whatever
+    the controller does (the paper's Case B: 5.539 N m for the joint, above all five levels).
+    A plant that cannot say (no equilibrium there, or members missing, which
+    :func:`bench.experiments.check` reports) gets no warning.
+    """
+    ref = y_ref if isinstance(y_ref, list) else [y_ref]
+    try:
+        plant = plant_cls(params, x0)
+        _, u_e = plant.equilibrium(ref)
+        names = plant.input_names
+    except Exception:  # noqa: BLE001 - a warning only: the run's own checks say what is wrong
+        return ()
+    out = []
+    for i, b in enumerate(levels):
+        need = [f"{name} = {u:.4g}" for name, u, lo, hi in
+                zip(names, np.ravel(u_e), b.u_min, b.u_max) if not lo <= u <= hi]
+        if need:
+            out.append(f"{path}: constraints.levels[{i}]: {b.label} cannot hold reference.y = "
+                       f"{y_ref} at rest (needs {', '.join(need)})")
+    return tuple(out)
 
 
 # --- helpers -------------------------------------------------------------------------------

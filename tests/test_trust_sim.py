@@ -231,7 +231,10 @@ def test_an_error_after_the_progress_bar_is_the_first_line(tmp_path):
     # the progress bar has started, which on a pipe printed a blank line before the error
     path = write(tmp_path, 0.05)
     first = _bench("run", str(path), cwd=tmp_path)
-    assert first.returncode == 0 and first.stderr == ""
+    # a success prints nothing on stderr but its warnings (±4.5 cannot hold 0.6 rad), each
+    # one line: no blank line from the progress bar
+    assert first.returncode == 0
+    assert all(ln.startswith("warning: ") for ln in first.stderr.splitlines()), first.stderr
     write(tmp_path, 0.06)
     res = _bench("run", str(path), cwd=tmp_path)
     assert res.returncode == 2
