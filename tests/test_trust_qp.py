@@ -322,3 +322,20 @@ def test_the_comparison_tables_mark_runs_that_are_not_ok():
                      "of 10 samples; not tracking: x`\n")
     res = {"x": cmp.CaseResult(None, ours, None)}
     assert cmp.status_counts(res) == "1 degraded, 3 ok"
+
+
+def test_a_solvers_own_warnings_do_not_flood_stderr(tmp_path):
+    # OSQP at its defaults says "solved inaccurate" as a warning at every sample; the run
+    # records it (status, qp_inaccurate) and stderr carries only bench's own warning lines
+    import subprocess
+    import sys
+
+    path = _joint(tmp_path, 'backend = "osqp"\noptions = { max_iter = 5, eps_abs = 1e-12, '
+                  'eps_rel = 1e-12 }', t_final=0.3)
+    res = subprocess.run([sys.executable, "-m", "bench.cli", "run", str(path), "-q",
+                          "--jobs", "1"], capture_output=True, text=True, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert all(ln.startswith("warning: ") for ln in res.stderr.splitlines()), res.stderr
+    df = pd.read_csv(tmp_path / "o" / "metrics.csv")
+    assert df.status[0].startswith("degraded: ")
+    assert df.qp_max_iter_hits[0] + df.qp_inaccurate[0] > 0

@@ -22,6 +22,8 @@ stated tolerances is ``inaccurate`` (OSQP at its default tolerances is, on the j
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import qpsolvers
 import scipy.sparse as sp
@@ -100,7 +102,12 @@ class QpsolversWorkspace:
         problem = qpsolvers.Problem(self._P, qz, self._G if self._m else None,
                                     np.asarray(h, float) if self._m else None)
         try:
-            sol = qpsolvers.solve_problem(problem, solver=self.solver, **self.options)
+            # a solver's warnings ("OSQP exited with status 'solved inaccurate'") say what
+            # its result says: the status, the found flag and the KKT check record it per
+            # sample, where a warning would go to stderr thousands of times per run
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                sol = qpsolvers.solve_problem(problem, solver=self.solver, **self.options)
         except Exception as exc:  # a solver's own failure is a result, not a crash
             return QPResult(np.full(self._n, np.nan), np.full(self._m, np.nan), False, -1,
                             f"error: {type(exc).__name__}: {exc}".splitlines()[0])
