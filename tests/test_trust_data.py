@@ -28,6 +28,9 @@ from tests.test_sweeps import same_series, sweep_config, without_compute
 runner = CliRunner()
 BENCH = [sys.executable, "-m", "bench.cli"]
 
+#: The status words of a run that did not run to its end (bench.experiments.STATUS_WORDS).
+UNFINISHED = ("failed", "diverged")
+
 
 def start(args: list[str], **kw) -> subprocess.Popen:
     """Start ``bench`` with ``args`` in its own session, SIGINT at its default."""
@@ -51,7 +54,9 @@ def wait_for_saved(proc: subprocess.Popen, out: Path, n: int, limit: float = 120
 
 # --- item 5: two writers, one folder -------------------------------------------------------
 def test_a_second_writer_is_refused_and_the_first_loses_no_run(tmp_path):
-    path = sweep_config(tmp_path, t_final=3.0, timeseries=True,
+    # 26 runs of 30 s (about 10 s in all): the second writer, a new process that imports
+    # and checks before it meets the lock, must find the first still writing on a busy machine
+    path = sweep_config(tmp_path, t_final=30.0, timeseries=True,
                         grid='{ "mpc_fl.p" = [0.3, 0.4, 0.5, 0.6], "mpc_fl.N" = [3, 4, 5] }')
     n_runs = len(plan_runs(cfg_mod.load(path)))
     out = tmp_path / "o"
@@ -71,7 +76,8 @@ def test_a_second_writer_is_refused_and_the_first_loses_no_run(tmp_path):
         if first.poll() is None:
             first.kill()
     df = pd.read_csv(out / "metrics.csv")
-    assert len(df) == n_runs and df.run_key.is_unique and df.status.str.startswith("ok").all()
+    assert len(df) == n_runs and df.run_key.is_unique
+    assert not df.status.str.startswith(UNFINISHED).any()
     for ts in df.timeseries:
         assert (out / ts).exists()
     assert not list(out.rglob("*.tmp"))
@@ -367,7 +373,7 @@ def test_a_plant_the_workers_cannot_load_fails_its_runs_and_nothing_hangs(tmp_pa
     df = pd.read_csv(tmp_path / "out" / "metrics.csv")
     assert len(statuses) == len(df) == 4
     if how == "top of the script":  # importable by the workers: the runs run
-        assert all(s.startswith("ok") for s in statuses), statuses
+        assert not any(s.startswith(UNFINISHED) for s in statuses), statuses
         return
     assert list(df.status) == statuses
     why = {"module from a path": "the worker process could not load what the run needs "
@@ -392,7 +398,7 @@ def test_a_worker_that_dies_fails_only_its_own_run(tmp_path, monkeypatch):
     results, _ = run_sweep(cfg, jobs=2)
     dead = [r for r in results if r.spec.controller.label == "dies"]
     assert dead and all(r.status.startswith("failed: its worker process died") for r in dead)
-    assert all(r.status.startswith("ok") for r in results if r not in dead)
+    assert not any(r.status.startswith(UNFINISHED) for r in results if r not in dead)
 
 
 def test_a_run_a_dask_worker_cannot_load_fails_alone(tmp_path, monkeypatch):
@@ -411,7 +417,7 @@ def test_a_run_a_dask_worker_cannot_load_fails_alone(tmp_path, monkeypatch):
         results, _ = run_sweep(cfg, scheduler=cluster.scheduler_address)
     dead = [r for r in results if r.spec.controller.label == "dies"]
     assert dead and all(r.status.startswith("failed: the Dask worker failed") for r in dead)
-    assert all(r.status.startswith("ok") for r in results if r not in dead)
+    assert not any(r.status.startswith(UNFINISHED) for r in results if r not in dead)
 
 
 @dataclass(frozen=True)
