@@ -70,14 +70,30 @@ def run(config: ConfigArg,
         resume: Annotated[bool, typer.Option("--resume", help="Skip the runs that already "
                           "have results in the output folder.")] = False,
         overwrite: Annotated[bool, typer.Option("--overwrite", help="Write over results of "
-                             "another config in the output folder.")] = False):
+                             "another config in the output folder.")] = False,
+        yes: Annotated[bool, typer.Option("--yes", help="Run a config past the ceiling on "
+                       "work (100,000 runs, 2e8 samples or 2e9 RK4 sub-steps).")] = False):
     """Run every controller at every constraint level (and sweep point) of CONFIG."""
     from bench import config as cfg_mod
-    from bench import experiments
+    from bench import experiments, workload
+
+    def budget(c):  # before any sweep point is resolved
+        work = workload.estimate(c)
+        if not yes:
+            workload.refuse(work, c.source)
+        if work.seconds > workload.NOTE_S:
+            print(f"{config}: {work.describe()}", file=sys.stderr)
 
     try:
-        cfg = cfg_mod.load(config, qp_override=qp)
-        experiments.check(cfg, out_dir)
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                      TimeElapsedColumn(), console=err, disable=quiet, transient=True) as bar:
+            task = bar.add_task(f"{config}: reading", total=None)
+
+            def step(what):
+                return lambda i, n: bar.update(task, description=f"{config}: {what}",
+                                               completed=i, total=n)
+            cfg = cfg_mod.load(config, qp, step("resolving sweep points"), budget)
+            experiments.check(cfg, out_dir, step("checking sweep points"))
     except BenchError as exc:
         _fail(exc)
     pairs = experiments.plan_runs(cfg)

@@ -19,6 +19,7 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Literal
@@ -195,10 +196,16 @@ class ExperimentConfig:
 
 
 # --- reading -------------------------------------------------------------------------------
-def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
+def load(path: str | Path, qp_override: str | None = None,
+         progress: Callable[[int, int], None] | None = None,
+         budget: Callable[[ExperimentConfig], None] | None = None) -> ExperimentConfig:
     """Read, check and resolve a config file.
 
     ``qp_override`` (``bench run --qp NAME``) replaces every controller's QP back end.
+    ``progress(done, total)`` is called as each sweep point is resolved. ``budget(cfg)``
+    is called with the config resolved without its sweep points (its ``raw`` holds the
+    ``[sweep]`` section), before any point is: ``bench run`` passes one that estimates the
+    work (:func:`bench.workload.estimate`) and refuses it past the ceiling.
 
     Raises
     ------
@@ -226,19 +233,25 @@ def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
                               if isinstance(c, dict) else c
                               for c in data.get("controller", [])]
     if "sweep" not in data:
-        return resolve(data, path)
-    return _resolve_sweep(data, path)
+        cfg = resolve(data, path)
+        if budget is not None:
+            budget(cfg)
+        return cfg
+    return _resolve_sweep(data, path, progress, budget)
 
 
-def _resolve_sweep(data: dict, path: Path) -> ExperimentConfig:
+def _resolve_sweep(data: dict, path: Path, progress=None, budget=None) -> ExperimentConfig:
     """Resolve the config without its sweep, then every sweep point (see bench.sweep)."""
     from dataclasses import replace
 
     from bench import sweep as sw
 
     base_data = {k: v for k, v in data.items() if k != "sweep"}
-    pts = sw.points(data["sweep"], path)
+    n = sw.count(data["sweep"], path)  # checks the section; the points come after the budget
     base = resolve(base_data, path)
+    if budget is not None:
+        budget(replace(base, raw=data))
+    pts = sw.points(data["sweep"], path)
     resolved = []
     for j, pt in enumerate(pts):
         where = "sweep.grid" if "grid" in data["sweep"] else f"sweep.cases[{j}]"
@@ -252,6 +265,8 @@ def _resolve_sweep(data: dict, path: Path) -> ExperimentConfig:
                                   show_got=exc.show_got, unknown=exc.unknown) from None
             raise
         resolved.append((tuple(pt.items()), c, where, keys))
+        if progress is not None:
+            progress(j + 1, n)
     return replace(base, points=tuple((pt, c) for pt, c, _, _ in resolved), raw=data,
                    point_keys=tuple((where, keys) for _, _, where, keys in resolved))
 

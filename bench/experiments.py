@@ -93,11 +93,13 @@ def plan_runs(cfg: ExperimentConfig) -> list[tuple[ExperimentConfig, RunSpec]]:
     return out
 
 
-def check(cfg: ExperimentConfig, out: Path | None = None) -> None:
+def check(cfg: ExperimentConfig, out: Path | None = None,
+          progress: Callable[[int, int], None] | None = None) -> None:
     """Build every controller on the plant once, so that a bad setting fails before any run.
 
     With a sweep, every point's controllers are built too (each distinct one once), and a
-    failure names the sweep key that set the value.
+    failure names the sweep key that set the value; ``progress(done, total)`` is called as
+    each point is checked.
 
     Raises
     ------
@@ -116,8 +118,10 @@ def check(cfg: ExperimentConfig, out: Path | None = None) -> None:
             break
     seen: set[str] = set()
     _check_point(cfg, None, None, seen)
-    for (_, c), (where, keys) in zip(cfg.points, cfg.point_keys):
+    for j, ((_, c), (where, keys)) in enumerate(zip(cfg.points, cfg.point_keys)):
         _check_point(c, where, keys, seen)
+        if progress is not None:
+            progress(j + 1, len(cfg.points))
 
 
 def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,

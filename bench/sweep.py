@@ -29,6 +29,7 @@ import copy
 import hashlib
 import itertools
 import json
+import math
 from pathlib import Path
 
 from bench.errors import ConfigError
@@ -43,6 +44,23 @@ def points(sweep: dict | None, path: Path) -> list[dict]:
     """Return the sweep points of a ``[sweep]`` section (``[{}]`` without one)."""
     if sweep is None:
         return [{}]
+    kind, value = checked(sweep, path)
+    if kind == "grid":
+        keys = list(value)
+        return [dict(zip(keys, combo)) for combo in itertools.product(*value.values())]
+    return [dict(c) for c in value]
+
+
+def count(sweep: dict | None, path: Path) -> int:
+    """Return the number of sweep points of a ``[sweep]`` section, without listing them."""
+    if sweep is None:
+        return 1
+    kind, value = checked(sweep, path)
+    return math.prod(len(v) for v in value.values()) if kind == "grid" else len(value)
+
+
+def checked(sweep: dict, path: Path) -> tuple[str, dict | list]:
+    """Check a ``[sweep]`` section; return ``("grid", grid)`` or ``("cases", cases)``."""
     if not isinstance(sweep, dict) or not sweep:
         raise ConfigError(path, "sweep", "a table with `grid` or `cases`", sweep)
     unknown = set(sweep) - set(SWEEP_KEYS)
@@ -59,13 +77,12 @@ def points(sweep: dict | None, path: Path) -> list[dict]:
         for k, vals in grid.items():
             if not isinstance(vals, list) or not vals:
                 raise ConfigError(path, f"sweep.grid.{k}", "a non-empty list of values", vals)
-        keys = list(grid)
-        return [dict(zip(keys, combo)) for combo in itertools.product(*grid.values())]
+        return "grid", grid
     cases = sweep["cases"]
     if not isinstance(cases, list) or not cases or not all(
             isinstance(c, dict) and c for c in cases):
         raise ConfigError(path, "sweep.cases", "a non-empty list of non-empty tables", cases)
-    return [dict(c) for c in cases]
+    return "cases", cases
 
 
 def apply(data: dict, point: dict, path: Path, where: str) -> tuple[dict, dict]:

@@ -1,0 +1,180 @@
+"""How much work a config is, counted before any sweep point is resolved.
+
+A run of a config is ``round(t_final / dt)`` samples; at each the controller steps once
+and the plant is integrated over the interval with ``substeps(dt, max_step)`` RK4
+sub-steps (:mod:`bench.integrate`). With ``fl_hold = "v"`` an interval where the
+linearizing law reaches a bound is integrated again at ``clip_step``, and one where it
+moves onto or off a bound at ``switch_step`` (:func:`bench.simulate.simulate`); how many
+do is known only after the run. So two counts: the *estimate* integrates every interval
+once at ``max_step``, the *upper bound* refines every interval (one pass at
+``max_step``, one at ``clip_step``, one at ``switch_step``, where those are finer).
+
+The runs are counted from the ``[sweep]`` section as :func:`bench.experiments.plan_runs`
+makes them, without listing the points: a controller runs once per level for each
+distinct combination of the sweep keys that apply to it (its own and the plant's), the
+product of their list lengths for a grid.
+
+:func:`refuse` stops a config past the ceiling (:data:`MAX_RUNS` runs,
+:data:`MAX_SAMPLES` samples or :data:`MAX_SUBSTEPS` RK4 sub-steps at the upper bound),
+naming the key that drives it; ``bench run`` calls it unless ``--yes``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from bench.errors import ConfigError
+from bench.integrate import substeps
+
+#: Ceiling on the runs of one config (about 30 min of start-up and file writing alone).
+MAX_RUNS = 100_000
+#: Ceiling on the samples (controller steps) of all runs together (about 3 h at SAMPLE_S).
+MAX_SAMPLES = 200_000_000
+#: Ceiling on the RK4 sub-steps of all runs together, at the upper bound (about 3 h).
+MAX_SUBSTEPS = 2_000_000_000
+#: Rough cost of one RK4 sub-step [s]. Measured on this 2-core machine, one process,
+#: 10 s runs of configs/flexjoint_caseA.toml at max_step = dt and dt / 32: 3.0-3.3 us for
+#: mpc_fl, lqt_fl and sdre, 9.5 us for mpc_tsf (whose law is evaluated at every stage).
+SUBSTEP_S = 5e-6
+#: Rough cost of one sample besides the sub-steps, the controller's step and the loop's
+#: bookkeeping [s]. Measured as above: 17 us mpc_fl, 22 us lqt_fl, 54 us sdre, 79 us mpc_tsf.
+SAMPLE_S = 40e-6
+#: Rough cost of one run besides its samples [s]: resolving and checking its point, building
+#: it, writing its files (the 504 runs of configs/sweep_flexjoint_mpcfl.toml took 25.7 s
+#: with --jobs 1, about 20 ms a run beyond its samples).
+RUN_S = 0.02
+#: ``bench run`` notes the estimate on stderr when it is longer than this [s].
+NOTE_S = 60.0
+
+
+@dataclass(frozen=True)
+class Workload:
+    """The work of a config: runs, samples and RK4 sub-steps in all, and a rough time.
+
+    ``substeps`` is the estimate (every interval at ``max_step``), ``substeps_max`` the
+    upper bound (every interval refined); ``seconds`` is the estimate's time in one
+    process at :data:`SUBSTEP_S`, :data:`SAMPLE_S` and :data:`RUN_S`.
+    """
+
+    points: int
+    runs: int
+    samples_per_run: int
+    substeps_per_sample: int
+    substeps_per_sample_max: int
+    #: The config's key for each factor: runs, samples per run, sub-steps per sample
+    #: (at the estimate and at the upper bound).
+    keys: tuple[str, str, str, str]
+
+    @property
+    def samples(self) -> int:
+        return self.runs * self.samples_per_run
+
+    @property
+    def substeps(self) -> int:
+        return self.samples * self.substeps_per_sample
+
+    @property
+    def substeps_max(self) -> int:
+        return self.samples * self.substeps_per_sample_max
+
+    @property
+    def seconds(self) -> float:
+        return self.runs * RUN_S + self.samples * SAMPLE_S + self.substeps * SUBSTEP_S
+
+    def describe(self) -> str:
+        """Return the estimate in one line."""
+        bound = f" (up to {self.substeps_max:.3g} where intervals are refined)" \
+            if self.substeps_max > self.substeps else ""
+        return (f"{self.runs:,} run(s) of {self.samples_per_run:,} samples, "
+                f"{self.samples:.3g} samples and {self.substeps:.3g} RK4 sub-steps in all"
+                f"{bound}, about {_duration(self.seconds)} in one process")
+
+
+def estimate(cfg) -> Workload:
+    """Return the work of a config; its sweep points need not be resolved.
+
+    ``cfg`` is an :class:`~bench.config.ExperimentConfig`; its sweep section is read from
+    ``cfg.raw`` (see :func:`bench.config.load`), so that this can run before the points are.
+
+    Raises
+    ------
+    ConfigError
+        If the ``[sweep]`` section is malformed.
+    """
+    from bench import sweep as sw
+
+    section = (cfg.raw or {}).get("sweep")
+    n_levels = len(cfg.levels)
+    per_ctrl = [_runs_of(section, c.label, cfg.source) for c in cfg.controllers]
+    runs = n_levels * sum(per_ctrl)
+    if section is not None:
+        runs_key = "sweep.grid" if "grid" in section else "sweep.cases"
+    else:
+        runs_key = "constraints.levels" if n_levels >= len(cfg.controllers) else "controller"
+    samples = int(round(cfg.t_final / cfg.dt))
+    samples_key = "experiment.dt" if 0.01 / cfg.dt > cfg.t_final / 100 else "experiment.t_final"
+    nsub = substeps(cfg.dt, cfg.max_step)
+    nsub_max = nsub
+    finest_key = "experiment.max_step"
+    if cfg.fl_hold == "v":
+        clip = substeps(cfg.dt, min(cfg.clip_step, cfg.max_step))
+        switch = substeps(cfg.dt, min(cfg.switch_step, cfg.clip_step, cfg.max_step))
+        if switch > nsub:  # as simulate: the refinement happens only then
+            nsub_max = nsub + (clip if clip > nsub else 0) + switch
+            finest_key = "experiment.switch_step" if switch > clip else "experiment.clip_step"
+    return Workload(sw.count(section, cfg.source), runs, samples, nsub, nsub_max,
+                    (runs_key, samples_key, "experiment.max_step", finest_key))
+
+
+def refuse(work: Workload, path) -> None:
+    """Refuse work past the ceiling, naming the key that drives it.
+
+    Raises
+    ------
+    ConfigError
+        When the runs, the samples or the RK4 sub-steps (at the upper bound) are past
+        :data:`MAX_RUNS`, :data:`MAX_SAMPLES` or :data:`MAX_SUBSTEPS`.
+    """
+    runs_key, samples_key, step_key, finest_key = work.keys
+    factors = [(work.runs, runs_key, f"{work.runs:,} runs"),
+               (work.samples_per_run, samples_key, f"{work.samples_per_run:,} samples a run")]
+    if work.runs > MAX_RUNS:
+        what, key = f"at most {MAX_RUNS:,} runs", runs_key
+    elif work.samples > MAX_SAMPLES:
+        what, key = f"at most {MAX_SAMPLES:.3g} samples in all", max(factors)[1]
+    elif work.substeps_max > MAX_SUBSTEPS:
+        what = f"at most {MAX_SUBSTEPS:.3g} RK4 sub-steps in all"
+        per = work.substeps_per_sample_max
+        factors.append((per, step_key if work.substeps > MAX_SUBSTEPS else finest_key,
+                        f"{per:,} RK4 sub-steps a sample"))
+        key = max(factors)[1]
+    else:
+        return
+    raise ConfigError(path, key, f"{what} (the ceiling; `bench run --yes` runs past it), got "
+                      f"{work.describe()}", show_got=False)
+
+
+def _runs_of(section: dict | None, label: str, path) -> int:
+    """Return the distinct points of one controller: those of its own and the plant's keys."""
+    from bench import sweep as sw
+
+    if section is None:
+        return 1
+    kind, value = sw.checked(section, path)
+
+    def applies(key) -> bool:
+        return str(key).rpartition(".")[0] in ("plant", label)
+
+    if kind == "grid":
+        return math.prod(len(v) for k, v in value.items() if applies(k))
+    return len({repr(sorted((str(k), repr(v)) for k, v in c.items() if applies(k)))
+                for c in value})
+
+
+def _duration(seconds: float) -> str:
+    """Return a rough duration in words."""
+    for unit, size in (("days", 86400.0), ("h", 3600.0), ("min", 60.0)):
+        if seconds >= 2 * size:
+            return f"{seconds / size:.0f} {unit}"
+    return f"{seconds:.0f} s" if seconds >= 1 else "under 1 s"
