@@ -113,7 +113,8 @@ def estimate(cfg) -> Workload:
     else:
         runs_key = "constraints.levels" if n_levels >= len(cfg.controllers) else "controller"
     samples = int(round(cfg.t_final / cfg.dt))
-    samples_key = "experiment.dt" if 0.01 / cfg.dt > cfg.t_final / 100 else "experiment.t_final"
+    samples_key = "experiment.dt" if 0.01 / cfg.dt > max(1.0, cfg.t_final / 100) \
+        else "experiment.t_final"
     nsub = substeps(cfg.dt, cfg.max_step)
     nsub_max = nsub
     finest_key = "experiment.max_step"
