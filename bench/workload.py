@@ -68,18 +68,22 @@ class Workload:
 
     @property
     def samples(self) -> int:
+        """Samples of all runs together."""
         return self.runs * self.samples_per_run
 
     @property
     def substeps(self) -> int:
+        """RK4 sub-steps of all runs, every interval at ``max_step``."""
         return self.samples * self.substeps_per_sample
 
     @property
     def substeps_max(self) -> int:
+        """RK4 sub-steps of all runs, every interval refined."""
         return self.samples * self.substeps_per_sample_max
 
     @property
     def seconds(self) -> float:
+        """Rough time of the estimate in one process [s]."""
         return self.runs * RUN_S + self.samples * SAMPLE_S + self.substeps * SUBSTEP_S
 
     def describe(self) -> str:
