@@ -61,7 +61,10 @@ def run_on_cluster(jobs_list: Sequence, address: str, progress: Callable | None 
         results = [None] * len(jobs_list)
         pending, alone_since = set(futures), None
         while pending:
-            done, pending = wait(pending, timeout=1.0, return_when="FIRST_COMPLETED")
+            try:
+                done, pending = wait(pending, timeout=1.0, return_when="FIRST_COMPLETED")
+            except TimeoutError:  # nothing finished within the second
+                done = set()
             for fut in done:
                 i = futures[fut]
                 try:

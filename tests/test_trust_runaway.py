@@ -177,3 +177,23 @@ def test_a_scheduler_without_workers_is_a_one_line_error(tmp_path, monkeypatch):
     assert res.stderr.strip() == (f"--scheduler: the Dask scheduler at {addr} has no workers "
                                   f"(waited 1 s); start some with dask worker {addr}")
     assert not (tmp_path / "o" / "sweep.json").exists()
+
+
+def test_a_cluster_that_loses_its_workers_mid_run_is_an_error_not_a_wait(tmp_path,
+                                                                         monkeypatch):
+    distributed = pytest.importorskip("distributed")
+    from bench.distributed import run_on_cluster
+    from bench.errors import BenchError
+
+    monkeypatch.setenv("BENCH_WORKER_WAIT_S", "1")
+    cfg = cfg_mod.load(write_config(tmp_path, t_final=20.0))
+    jobs = [(cfg, spec) for spec in experiments.plan(cfg)] * 6
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        def finished(spec, res):  # the first run back: every worker goes
+            if cluster.workers:
+                cluster.scale(0)
+        with pytest.raises(BenchError, match=r"^--scheduler: the Dask cluster at .* lost all "
+                           r"its workers \(none for 1 s\), \d+ run\(s\) not finished; \d+ of 6 "
+                           r"runs finished and saved"):
+            run_on_cluster(jobs, cluster.scheduler_address, finished)
