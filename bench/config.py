@@ -20,6 +20,7 @@ import os
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Literal
@@ -205,13 +206,19 @@ class ExperimentConfig:
 
 # --- reading -------------------------------------------------------------------------------
 @quiet_checks
-def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
+def load(path: str | Path, qp_override: str | None = None,
+         progress: Callable[[int, int], None] | None = None,
+         budget: Callable[[ExperimentConfig], None] | None = None) -> ExperimentConfig:
     """Read, check and resolve a config file.
 
     ``qp_override`` (``bench run --qp NAME``) replaces every controller's QP back end; the
-    QP options of the config (``qp.options``, each ``controller[i].qp_options``) that the
-    new back end accepts are kept and the others dropped, each drop (and each option kept
-    from another back end's settings) said in :attr:`ExperimentConfig.warnings`.
+    QP options of the config (``qp.options``, each ``controller[i].qp_options``) written for
+    the new back end are kept and the others dropped, each drop said in
+    :attr:`ExperimentConfig.warnings`. ``progress(done, total)`` is called as each sweep
+    point is resolved. ``budget(cfg)`` is called with the config resolved without its sweep
+    points (its ``raw`` holds the ``[sweep]`` section), before any point is: ``bench run``
+    passes one that estimates the work (:func:`bench.workload.estimate`) and refuses it past
+    the ceiling.
 
     Raises
     ------
@@ -235,7 +242,12 @@ def load(path: str | Path, qp_override: str | None = None) -> ExperimentConfig:
     notes: list[str] = []
     if qp_override is not None:
         data, notes = _override_qp(data, qp_override, path)
-    cfg = resolve(data, path) if "sweep" not in data else _resolve_sweep(data, path)
+    if "sweep" not in data:
+        cfg = resolve(data, path)
+        if budget is not None:
+            budget(cfg)
+    else:
+        cfg = _resolve_sweep(data, path, progress, budget)
     if notes:
         from dataclasses import replace
 
@@ -309,15 +321,18 @@ def _read_capped(path: Path) -> bytes:
     return text
 
 
-def _resolve_sweep(data: dict, path: Path) -> ExperimentConfig:
+def _resolve_sweep(data: dict, path: Path, progress=None, budget=None) -> ExperimentConfig:
     """Resolve the config without its sweep, then every sweep point (see bench.sweep)."""
     from dataclasses import replace
 
     from bench import sweep as sw
 
     base_data = {k: v for k, v in data.items() if k != "sweep"}
-    pts = sw.points(data["sweep"], path)
+    n = sw.count(data["sweep"], path)  # checks the section; the points come after the budget
     base = resolve(base_data, path)
+    if budget is not None:
+        budget(replace(base, raw=data))
+    pts = sw.points(data["sweep"], path)
     resolved = []
     for j, pt in enumerate(pts):
         where = "sweep.grid" if "grid" in data["sweep"] else f"sweep.cases[{j}]"
@@ -331,6 +346,8 @@ def _resolve_sweep(data: dict, path: Path) -> ExperimentConfig:
                                   show_got=exc.show_got, unknown=exc.unknown) from None
             raise
         resolved.append((tuple(pt.items()), c, where, keys))
+        if progress is not None:
+            progress(j + 1, n)
     notes = list(base.warnings)
     for pt, c, where, _ in resolved:  # a point whose plant or reference needs another input
         at = ", ".join(f"{k} = {v}" for k, v in pt)
