@@ -23,7 +23,54 @@ from rich.table import Table
 
 from bench.errors import BenchError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+try:  # recent Typer carries its own copy of click
+    from typer._click import exceptions as _click_exc
+except ImportError:  # pragma: no cover - Typer on the click package
+    from click import exceptions as _click_exc
+#: Plain ``bench`` shows the help (click >= 8.2 raises this usage error for it).
+_NoArgsIsHelp = getattr(_click_exc, "NoArgsIsHelpError", ())
+
+
+def _usage(exc: _click_exc.UsageError, name: str | None = None) -> None:
+    """Print a usage error as one line naming the verb, and exit with 2.
+
+    A bad option value, an unknown option or verb, a missing argument:
+    ``bench run: Invalid value for '--jobs': ...``. ``name`` is the verb being parsed, for
+    the errors that carry no context of their own.
+    """
+    ctx = exc.ctx
+    if ctx is not None and ctx.parent is not None:
+        name = ctx.info_name
+    verb = f"bench {name}" if name else "bench"
+    message = " ".join(exc.format_message().split())
+    print(f"{verb}: {message} (see `{verb} --help`)", file=sys.stderr)
+    raise typer.Exit(code=2)
+
+
+class OneLineUsageErrors(typer.core.TyperGroup):
+    """The ``bench`` group, whose usage errors are one line (:func:`_usage`).
+
+    Not the boxed Rich message: both from the console script and through ``CliRunner``.
+    """
+
+    def make_context(self, info_name, args, parent=None, **extra):
+        """Parse the group's own options; a usage error there is one line."""
+        try:
+            return super().make_context(info_name, args, parent, **extra)
+        except _NoArgsIsHelp:
+            raise  # plain ``bench``: the help, exit code 2
+        except _click_exc.UsageError as exc:
+            _usage(exc)
+
+    def invoke(self, ctx):
+        """Run the verb; a usage error in its options or arguments is one line."""
+        try:
+            return super().invoke(ctx)
+        except _click_exc.UsageError as exc:  # the verb's options and arguments, an unknown verb
+            _usage(exc, ctx.invoked_subcommand)
+
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, cls=OneLineUsageErrors,
                   help="Benchmark harness for nonlinear MPC tracking control with input "
                        "constraints (Kuo & Pongpanyaporn 2022, reproduced).")
 # Rich falls back to 80 columns when not on a terminal (CI logs, pipes): too narrow for tables.
