@@ -754,6 +754,7 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
     results of every config.
     """
     from bench.errors import ConfigError
+    from bench.experiments import check
     from bench.results import atomic_write, check_destination
 
     def names(study):
@@ -775,6 +776,8 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
     if beyond and _have_casadi():
         extra = {BEYOND[st.title]: dataclasses.replace(
             load(config_dir / f"{BEYOND[st.title]}.toml"), timeseries=False) for st in studies}
+    for cfg in (*cfgs.values(), *extra.values()):
+        check(cfg, out)  # every controller builds on its plant, before any run
     res = run_cases({**cfgs, **forms, **extra}, out / "runs", jobs, reuse, progress)
     written: dict[str, Path] = {}
 

@@ -28,7 +28,7 @@ from bench.config import ExperimentConfig, intervals
 from bench.controllers import InputBounds
 from bench.controllers.feedback_linearization import brunovsky
 from bench.errors import ConfigError
-from bench.experiments import build_controller, simulate_config
+from bench.experiments import _check_point, build_controller, simulate_config
 from bench.metrics import output_metrics
 
 
@@ -40,6 +40,18 @@ def _mpc_fl(cfg: ExperimentConfig):
                       [c.name for c in cfg.controllers])
 
 
+def _builds(cfg: ExperimentConfig) -> None:
+    """Build the config's controllers on its plant at each level, as ``bench run`` does.
+
+    Sweep points too (a config ``bench run`` refuses is refused here), but not the output
+    folder, which the studies do not write.
+    """
+    seen: set[str] = set()
+    _check_point(cfg, None, None, seen)
+    for (_, c), (where, keys) in zip(cfg.points, cfg.point_keys):
+        _check_point(c, where, keys, seen)
+
+
 def check_hold_study(cfg: ExperimentConfig, dts) -> None:
     """Refuse, before any run, control intervals the hold study cannot use.
 
@@ -49,9 +61,11 @@ def check_hold_study(cfg: ExperimentConfig, dts) -> None:
     Raises
     ------
     ConfigError
-        Naming ``--dt``, or the config's ``controller`` when it has no mpc_fl.
+        Naming ``--dt``, or the config's ``controller`` when it has no mpc_fl, or the
+        controller entry whose settings the plant rejects.
     """
     _mpc_fl(cfg)
+    _builds(cfg)
     for dt in dts:
         if not (math.isfinite(dt) and dt > 0):
             raise ConfigError("--dt", "", "positive finite control intervals [s]", dt)
@@ -69,9 +83,11 @@ def check_speed(cfg: ExperimentConfig) -> None:
     Raises
     ------
     ConfigError
-        Naming the config's ``controller`` when it has no mpc_fl.
+        Naming the config's ``controller`` when it has no mpc_fl, or the controller entry
+        whose settings the plant rejects.
     """
     _mpc_fl(cfg)
+    _builds(cfg)
 
 
 def speed(cfg: ExperimentConfig, bounds: InputBounds, repeats: int = 3) -> dict:
