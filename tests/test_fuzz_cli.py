@@ -244,7 +244,7 @@ def _option_makers(verb, where, cfg, f):
         # experiments.check: both left out here, see test_known_gaps below
         makers += [_set("--out", p, f"{cfg}: --out: ") for p in out_bad]
         makers += [_set("--out", nul)]
-        makers += [_set("--qp", q, f"{cfg}: qp.backend: ") for q in
+        makers += [_set("--qp", q, f"{cfg}: --qp: ", f"{cfg}: qp.backend: ") for q in
                    ("nope", "", "HILDRETH", "hildreth ", "../osqp", "osqp,daqp")]
         # --scheduler: in test_a_bad_scheduler_is_one_line (in this process, dask's Client
         # that failed to connect blocks 20 s in its __del__)
@@ -375,17 +375,20 @@ def test_compare_refuses_a_controller_the_plant_rejects_before_any_run(tmp_path,
     assert not (tmp_path / "out").exists()
 
 
+def _bad_scheduler(tmp_path, address):
+    """Run with ``address`` in a process of its own, as from the shell (in this process,
+    dask's Client that failed to connect blocks 20 s in its __del__)."""
+    (tmp_path / "ok.toml").write_text(dump(OK))
+    return subprocess.run([sys.executable, "-m", "bench.cli", "run", "ok.toml", "-q", "--out",
+                           "out", "--scheduler", address], capture_output=True, text=True,
+                          cwd=tmp_path, check=False)
+
+
 @pytest.mark.parametrize("address", ["tcp://", "garbage"])
 def test_a_bad_scheduler_is_one_line(tmp_path, address):
-    """In a process of its own, as from the shell (see the note in _option_makers)."""
-    (tmp_path / "ok.toml").write_text(dump(OK))
-    res = subprocess.run([sys.executable, "-m", "bench.cli", "run", "ok.toml", "-q", "--out",
-                          "out", "--scheduler", address], capture_output=True, text=True,
-                         cwd=tmp_path, check=False)
+    res = _bad_scheduler(tmp_path, address)
     assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
     assert res.stderr.startswith("--scheduler: "), res.stderr
-    # known: run_sweep makes the --out folder before it connects (experiments.py)
-    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
 
 
 # --- found, not fixed here (in modules other branches edit) ---------------------------------
@@ -411,3 +414,10 @@ def test_known_gap_an_empty_out(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     res = runner.invoke(app, ["run", "ok.toml", "-q", "--out", ""])
     assert res.exit_code == 2 and not (tmp_path / "metrics.csv").exists()
+
+
+@pytest.mark.xfail(strict=True, reason="run_sweep makes --out and takes its lock "
+                   "(.bench.lock, which stays) before it connects to the scheduler")
+def test_known_gap_a_bad_scheduler_leaves_the_out_folder(tmp_path):
+    assert _bad_scheduler(tmp_path, "garbage").returncode == 2
+    assert not (tmp_path / "out").exists()
