@@ -96,6 +96,15 @@ def _fmt(v, digits=4) -> str:
     return escape(str(v))  # labels such as lqt_fl[integral] are not Rich markup
 
 
+def _path(value: str) -> Path:
+    """Parse a path option; an empty one (``--out ""``, an unset variable) is refused."""
+    if not value.strip():
+        raise typer.BadParameter("expected a path, got an empty one")
+    if "\0" in value:
+        raise typer.BadParameter("expected a path without a NUL byte")
+    return Path(value)
+
+
 ConfigArg = Annotated[Path, typer.Argument(help="Experiment config (TOML).")]
 
 
@@ -108,7 +117,7 @@ def _cores() -> int:
 
 @app.command()
 def run(config: ConfigArg,
-        out_dir: Annotated[Path | None, typer.Option("--out", help="Output folder "
+        out_dir: Annotated[Path | None, typer.Option("--out", parser=_path, help="Output folder "
                            "(default: the config's experiment.output).")] = None,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
         qp: Annotated[str | None, typer.Option("--qp", help="QP back end for every "
@@ -215,9 +224,10 @@ def run(config: ConfigArg,
 
 
 @app.command()
-def compare(configs: Annotated[Path, typer.Option(help="Folder with the paper's configs.")]
+def compare(configs: Annotated[Path, typer.Option(parser=_path,
+                                                  help="Folder with the paper's configs.")]
             = Path("configs"),
-            out_dir: Annotated[Path, typer.Option("--out", help="Output folder.")]
+            out_dir: Annotated[Path, typer.Option("--out", parser=_path, help="Output folder.")]
             = Path("results/paper"),
             jobs: Annotated[int, typer.Option(min=1, help="Processes.")] = 2,
             reuse: Annotated[bool, typer.Option(help="Reuse cached runs whose code and "
@@ -269,7 +279,7 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
                 help="Configs whose MPC controllers give the QPs (default: the paper's "
                      "constrained cases, Case B and Case D, and twolink_binding, where the "
                      "arm's rows bind).")] = None,
-            out_dir: Annotated[Path, typer.Option("--out", help="Output folder.")]
+            out_dir: Annotated[Path, typer.Option("--out", parser=_path, help="Output folder.")]
             = Path("results/solvers"),
             per_run: Annotated[int, typer.Option(min=1, help="Instances kept per run, evenly "
                                "spaced (and as many capped ones).")] = 20,
@@ -324,7 +334,7 @@ def speed(config: ConfigArg,
 
     try:
         cfg = cfg_mod.load(config)
-        studies.check_speed(cfg)
+        studies.check_speed(cfg, repeats)
     except BenchError as exc:
         _fail(exc)
     _warn(cfg)
@@ -348,7 +358,8 @@ def speed(config: ConfigArg,
 def hold_study(config: ConfigArg,
                dt: Annotated[list[float] | None, typer.Option(help="Control intervals [s].")]
                = None,
-               csv: Annotated[Path | None, typer.Option(help="Also write the table here.")]
+               csv: Annotated[Path | None, typer.Option(parser=_path,
+                                                        help="Also write the table here.")]
                = None):
     """Compare holding u and holding v (FL law in the integration) at several dt."""
     from bench import config as cfg_mod

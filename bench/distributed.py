@@ -32,16 +32,23 @@ def worker_wait() -> float:
         return WORKER_WAIT_S
 
 
-def run_on_cluster(jobs_list: Sequence, address: str, progress: Callable | None = None,
-                   record_qp: bool = False) -> list:
-    """Run ``(config, spec)`` pairs as tasks on the cluster at ``address``; keep the order."""
+def connect(address: str):
+    """Return a Dask client of the scheduler at ``address`` that has a worker.
+
+    Called before anything is written, so that a wrong address or a cluster without workers
+    leaves no output folder behind.
+
+    Raises
+    ------
+    BenchError
+        Without dask installed, when nothing answers at ``address``, or when no worker
+        joins within :func:`worker_wait` seconds.
+    """
     try:
-        from dask.distributed import Client, wait
+        from dask.distributed import Client
     except ImportError:
         raise BenchError("--scheduler: needs dask and distributed "
                          "(pip install \"bench[dask]\")") from None
-    from bench.experiments import _pin_blas_threads, lost_run, run_one
-
     try:
         client = Client(address, timeout="10s")
     except (OSError, TimeoutError, ValueError) as exc:
@@ -49,12 +56,30 @@ def run_on_cluster(jobs_list: Sequence, address: str, progress: Callable | None 
                          f"could not connect to {address!r} ({exc})") from None
     patience = worker_wait()
     try:
-        try:
-            client.wait_for_workers(n_workers=1, timeout=patience)
-        except TimeoutError:
-            raise BenchError(f"--scheduler: the Dask scheduler at {address} has no workers "
-                             f"(waited {patience:g} s); start some with dask worker "
-                             f"{address}") from None
+        client.wait_for_workers(n_workers=1, timeout=patience)
+    except TimeoutError:
+        client.close()
+        raise BenchError(f"--scheduler: the Dask scheduler at {address} has no workers "
+                         f"(waited {patience:g} s); start some with dask worker "
+                         f"{address}") from None
+    return client
+
+
+def run_on_cluster(jobs_list: Sequence, address, progress: Callable | None = None,
+                   record_qp: bool = False) -> list:
+    """Run ``(config, spec)`` pairs as tasks on a Dask cluster; keep the order.
+
+    ``address`` is the scheduler's address or a client from :func:`connect`, which this
+    closes when done.
+    """
+    from dask.distributed import wait
+
+    from bench.experiments import _pin_blas_threads, lost_run, run_one
+
+    client = connect(address) if isinstance(address, str) else address
+    address = client.scheduler.address
+    patience = worker_wait()
+    try:
         client.run(_pin_blas_threads)
         futures = {client.submit(run_one, cfg, spec, record_qp, pure=False): i
                    for i, (cfg, spec) in enumerate(jobs_list)}

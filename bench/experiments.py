@@ -113,15 +113,10 @@ def check(cfg: ExperimentConfig, out: Path | None = None,
         Naming the controller entry (or sweep key) whose settings the plant rejects, or an
         output path (``out``, that is ``--out``, else ``experiment.output``) in a file.
     """
+    from bench.results import check_destination
+
     key = "experiment.output" if out is None else "--out"
-    out = Path(out or cfg.output)
-    for p in (out, *out.parents):
-        if p.exists() and not p.is_dir():
-            where = "an existing file" if p == out else f"inside the existing file {p}"
-            raise ConfigError(cfg.source, key, "a folder (or a path to create one at), "
-                              f"not {where}", str(out))
-        if p.exists():
-            break
+    check_destination(cfg.output if out is None else out, key, source=cfg.source)
     seen: set[str] = set()
     _check_point(cfg, None, None, seen)
     for j, ((_, c), (where, keys)) in enumerate(zip(cfg.points, cfg.point_keys)):
@@ -381,7 +376,8 @@ def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 
              record_qp: bool = False, scheduler: str | None = None) -> list[RunResult]:
     """Run ``(config, spec)`` pairs, in ``jobs`` processes when ``jobs > 1``.
 
-    With ``scheduler`` (a Dask scheduler address) the runs go to that Dask cluster
+    With ``scheduler`` (a Dask scheduler address, or a client of one from
+    :func:`bench.distributed.connect`) the runs go to that Dask cluster
     instead, and ``jobs`` is ignored. ``progress(spec, result)`` is called in this
     process as each run finishes. Results come back in the order of ``jobs_list``
     whatever order the runs finish in.
@@ -969,18 +965,26 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
     pairs = plan_runs(cfg)
     chash = config_hash(cfg, pairs)
     guard_output(cfg, out, resume, overwrite, chash)
+    client = None
+    if scheduler is not None:  # before anything is written: a wrong address leaves nothing
+        from bench.distributed import connect
+
+        client = connect(scheduler)
+    lock = None
     try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(cfg.source, "experiment.output", "a folder that can be made",
-                          f"{out} ({exc.strerror})") from None
-    lock = lock_output(out, cfg)  # one writer at a time, until this function returns
-    try:
-        return _run_sweep_locked(cfg, out, pairs, chash, jobs, scheduler, resume, overwrite,
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(cfg.source, "experiment.output", "a folder that can be made",
+                              f"{out} ({exc.strerror})") from None
+        lock = lock_output(out, cfg)  # one writer at a time, until this function returns
+        return _run_sweep_locked(cfg, out, pairs, chash, jobs, client, resume, overwrite,
                                  progress, record_qp)
     finally:
         if lock is not None:
             lock.close()
+        if client is not None:
+            client.close()  # closed already when the runs went to it; closing twice is fine
 
 
 def _run_sweep_locked(cfg, out, pairs, chash, jobs, scheduler, resume, overwrite, progress,

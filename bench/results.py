@@ -83,31 +83,44 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
         raise
 
 
-def check_destination(path: Path, option: str, folder: bool = True) -> None:
+def check_destination(path: Path, option: str, folder: bool = True, source=None) -> None:
     """Refuse, before any work, a destination that cannot be written.
 
-    ``path`` is to be a folder (``folder``) or a file; it may not exist yet. An existing
-    file where a folder is wanted, a folder where a file is wanted, or a path inside an
-    existing file is refused.
+    ``path`` is to be a folder (``folder``) or a file; it may not exist yet. An empty path,
+    an existing file where a folder is wanted, a folder where a file is wanted, a path
+    inside an existing file, or one the file system cannot hold (a part longer than its
+    ``NAME_MAX``) is refused.
 
     Raises
     ------
     ConfigError
-        Naming ``option`` (e.g. ``--out``) and what was expected.
+        Naming ``option`` (e.g. ``--out``; in config file ``source``, if given) and what
+        was expected.
     """
     from bench.errors import ConfigError
 
+    def refuse(expected):
+        if source is None:
+            raise ConfigError(option, "", expected, str(path))
+        raise ConfigError(source, option, expected, str(path))
+
     what = "a folder (or a path to create one at)" if folder else "a file path"
+    if not str(path).strip():
+        refuse(f"{what}, not an empty one")
+    if "\0" in str(path):  # Path.exists says False, the first write raises
+        refuse(f"{what} without a NUL byte")
     path = Path(path)
     for p in (path, *path.parents):
-        if not p.exists():
+        try:
+            exists, is_dir = p.exists(), p.is_dir()
+        except OSError as exc:  # ENAMETOOLONG, EACCES, ...: the path cannot be there
+            refuse(f"{what} the file system can hold ({exc.strerror})")
+        if not exists:
             continue
-        if p == path and p.is_dir() != folder:
-            kind = "folder" if p.is_dir() else "file"
-            raise ConfigError(option, "", f"{what}, not an existing {kind}", str(path))
-        if p != path and not p.is_dir():
-            raise ConfigError(option, "", f"{what}, not a path inside the existing file {p}",
-                              str(path))
+        if p == path and is_dir != folder:
+            refuse(f"{what}, not an existing {'folder' if is_dir else 'file'}")
+        if p != path and not is_dir:
+            refuse(f"{what}, not a path inside the existing file {p}")
         return
 
 

@@ -52,11 +52,13 @@ def _builds(cfg: ExperimentConfig) -> None:
         _check_point(c, where, keys, seen)
 
 
-def check_hold_study(cfg: ExperimentConfig, dts) -> None:
+def check_hold_study(cfg: ExperimentConfig, dts, holds=("u", "v")) -> None:
     """Refuse, before any run, control intervals the hold study cannot use.
 
     Each must be a positive finite number and ``t_final`` a whole number (one or more) of
-    it, as of the config's own ``dt``.
+    it, as of the config's own ``dt``; all runs together must be within the ceiling on
+    work of ``bench run`` (:mod:`bench.workload`; an interval of 1e-300 s would be 1e302
+    samples).
 
     Raises
     ------
@@ -75,19 +77,48 @@ def check_hold_study(cfg: ExperimentConfig, dts) -> None:
             raise ConfigError("--dt", "", f"control intervals of which t_final = "
                               f"{cfg.t_final:g} s of {cfg.source} is a whole number "
                               f"({exc.args[1]})", dt) from None
+    runs = len(cfg.levels) * len(holds)
+    _within_ceiling([(runs, dataclasses.replace(cfg, dt=dt, max_step=min(cfg.max_step, dt)))
+                     for dt in dts], "--dt", list(dts))
 
 
-def check_speed(cfg: ExperimentConfig) -> None:
+def _within_ceiling(parts, option: str, value) -> None:
+    """Refuse ``(runs, config)`` parts whose samples or RK4 sub-steps pass the ceiling.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``option``, with the totals.
+    """
+    from bench import workload
+
+    samples = substeps = 0
+    for runs, c in parts:
+        w = workload.estimate(dataclasses.replace(c, raw={}, points=()))
+        samples += runs * w.samples_per_run
+        substeps += runs * w.samples_per_run * w.substeps_per_sample_max
+    if samples > workload.MAX_SAMPLES or substeps > workload.MAX_SUBSTEPS:
+        raise ConfigError(option, "", f"a study of at most {workload.MAX_SAMPLES:.3g} samples "
+                          f"and {workload.MAX_SUBSTEPS:.3g} RK4 sub-steps in all (the ceiling "
+                          f"of bench run), not {samples:.3g} samples and {substeps:.3g} "
+                          "sub-steps", value)
+
+
+def check_speed(cfg: ExperimentConfig, repeats: int = 3) -> None:
     """Refuse, before any run, a config :func:`speed` cannot time.
+
+    Its ``repeats`` whole runs at every level, and the run of each level whose steps are
+    timed, must be within the ceiling on work of ``bench run`` (:mod:`bench.workload`).
 
     Raises
     ------
     ConfigError
         Naming the config's ``controller`` when it has no mpc_fl, or the controller entry
-        whose settings the plant rejects.
+        whose settings the plant rejects; ``--repeats`` past the ceiling.
     """
     _mpc_fl(cfg)
     _builds(cfg)
+    _within_ceiling([((repeats + 1) * len(cfg.levels), cfg)], "--repeats", repeats)
 
 
 def speed(cfg: ExperimentConfig, bounds: InputBounds, repeats: int = 3) -> dict:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import itertools
+import os
 import shutil
 import subprocess
 import sys
@@ -52,8 +53,12 @@ PAPER = ("flexjoint_caseA", "flexjoint_caseB")
 #: Option values that are not integers at all, or not >= 1, for --jobs, --per-run, --repeats.
 BAD_INTS = ["0", "-1", "abc", "1e9", "1.5", "", " ", "0x10", "inf", "nan", "--", "1,2"]
 #: Values --dt refuses: not numbers, not positive and finite, or t_final = 0.02 s is not a
-#: whole number of them. (A tiny one like 1e-300 is a runaway: known, item 16, see below.)
-BAD_DTS = ["inf", "-inf", "nan", "-1", "0", "0.0", "-0.01", "abc", "", "1e9", "0.007", "0.03"]
+#: whole number of them, or so small that the study is past the ceiling on work (1e-300 s
+#: would be 2e298 samples).
+BAD_DTS = ["inf", "-inf", "nan", "-1", "0", "0.0", "-0.01", "abc", "", "1e9", "0.007", "0.03",
+           "1e-300", "1e-12"]
+#: A path component longer than any file system's NAME_MAX.
+LONG = "a" * 300
 #: Flags given a value, unknown options.
 UNKNOWN = ["--bogus", "-x", "--Out", "---out", "--out_dir", "--jobs-max", "--help-me"]
 VALUED_FLAGS = {"run": ["--quiet=yes", "--resume=1", "--record-qp=no", "--overwrite=x"],
@@ -228,7 +233,7 @@ def _valid(**over):
 def _option_makers(verb, where, cfg, f):
     inside = str(f["file"] / "x")
     nul = str(where / "a\0b")
-    out_bad = [str(f["file"]), inside]
+    out_bad = [str(f["file"]), inside, str(where / LONG)]
     makers = [_tail(u) for u in UNKNOWN] + [_tail(v) for v in VALUED_FLAGS[verb]]
     ints = {"run": ["--jobs"], "compare": ["--jobs"], "solvers": ["--jobs", "--per-run"],
             "speed": ["--repeats"], "hold-study": []}[verb]
@@ -240,10 +245,8 @@ def _option_makers(verb, where, cfg, f):
             return c.refused(c.usage)
         makers += [missing, _tail("surplus.toml"), _tail("-")]
     if verb == "run":
-        # --out "" is the working folder and a 300-character component fails in
-        # experiments.check: both left out here, see test_known_gaps below
         makers += [_set("--out", p, f"{cfg}: --out: ") for p in out_bad]
-        makers += [_set("--out", nul)]
+        makers += [_set("--out", nul), _set("--out", "")]
         makers += [_set("--qp", q, f"{cfg}: --qp: ", f"{cfg}: qp.backend: ") for q in
                    ("nope", "", "HILDRETH", "hildreth ", "../osqp", "osqp,daqp")]
         # --scheduler: in test_a_bad_scheduler_is_one_line (in this process, dask's Client
@@ -253,7 +256,8 @@ def _option_makers(verb, where, cfg, f):
         for flag in ("--resume", "--record-qp", "--overwrite"):
             makers += [lambda c, flag=flag: (c.flags.append(flag), _valid()(c))[1]]
     if verb in ("compare", "solvers"):
-        makers += [_set("--out", p, "--out: ") for p in out_bad] + [_set("--out", nul)]
+        makers += [_set("--out", p, "--out: ") for p in out_bad]
+        makers += [_set("--out", nul), _set("--out", "")]
     if verb == "compare":
         makers += [_set("--configs", p, "--configs: ") for p in
                    (str(f["file"]), str(where / "nope"), inside)]
@@ -268,13 +272,15 @@ def _option_makers(verb, where, cfg, f):
         makers += [defaults]
     if verb == "speed":
         makers += [_valid(), _valid(**{"--repeats": ["2"]})]
+        makers += [_set("--repeats", "1000000000", "--repeats: ")]  # past the ceiling
     if verb == "hold-study":
         makers += [_set("--dt", d, "--dt: " if d not in ("abc", "") else
                         "bench hold-study: ") for d in BAD_DTS]
         makers += [lambda c, d=d: (c.options["--dt"].append(d), c.refused("--dt: "))[1]
                    for d in ("nan", "-1", "0.007")]
-        makers += [_set("--csv", p, "--csv: ") for p in (str(f["folder"]), inside, "", ".")]
-        makers += [_set("--csv", nul)]
+        makers += [_set("--csv", p, "--csv: ") for p in (str(f["folder"]), inside, ".",
+                                                          str(where / LONG))]
+        makers += [_set("--csv", nul), _set("--csv", "")]
         makers += [_valid(), _valid(**{"--dt": ["0.02", "0.005"]}),
                    _valid(**{"--csv": [str(f["file"])]})]  # an existing file is replaced
     return makers
@@ -391,33 +397,29 @@ def test_a_bad_scheduler_is_one_line(tmp_path, address):
     assert res.stderr.startswith("--scheduler: "), res.stderr
 
 
-# --- found, not fixed here (in modules other branches edit) ---------------------------------
-LONG = "a" * 300
 
 
-@pytest.mark.xfail(strict=True, reason="a 300-character path component is an OSError "
-                   "(ENAMETOOLONG) traceback in experiments.check / results.check_destination")
 @pytest.mark.parametrize("verb", ["run", "solvers", "compare", "hold-study"])
-def test_known_gap_a_too_long_path_component(tmp_path, verb, no_work):
+def test_a_too_long_path_component(tmp_path, verb, no_work):
     case = Case(verb, tmp_path, tmp_path / "ok.toml")
     (tmp_path / "ok.toml").write_text(dump(OK))
     (tmp_path / "paper").mkdir()
     case.options["--csv" if verb == "hold-study" else "--out"] = [str(tmp_path / LONG)]
     res = runner.invoke(app, case.args())
     assert res.exit_code == 2 and "Traceback" not in res.output, res.exception
+    assert "the file system can hold (File name too long)" in res.stderr.splitlines()[0]
+    assert LONG not in os.listdir(tmp_path)
 
 
-@pytest.mark.xfail(strict=True, reason="--out '' is Path('.'): bench run writes its results "
-                   "into the working folder instead of refusing an empty --out")
-def test_known_gap_an_empty_out(tmp_path, monkeypatch):
+def test_an_empty_out_is_refused(tmp_path, monkeypatch):
     (tmp_path / "ok.toml").write_text(dump(OK))
     monkeypatch.chdir(tmp_path)
     res = runner.invoke(app, ["run", "ok.toml", "-q", "--out", ""])
     assert res.exit_code == 2 and not (tmp_path / "metrics.csv").exists()
+    assert res.stderr.splitlines() == ["bench run: Invalid value for '--out': expected a path, "
+                                       "got an empty one (see `bench run --help`)"]
 
 
-@pytest.mark.xfail(strict=True, reason="run_sweep makes --out and takes its lock "
-                   "(.bench.lock, which stays) before it connects to the scheduler")
-def test_known_gap_a_bad_scheduler_leaves_the_out_folder(tmp_path):
+def test_a_bad_scheduler_leaves_no_out_folder(tmp_path):
     assert _bad_scheduler(tmp_path, "garbage").returncode == 2
     assert not (tmp_path / "out").exists()
