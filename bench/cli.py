@@ -96,8 +96,9 @@ def _fmt(v, digits=4) -> str:
     return escape(str(v))  # labels such as lqt_fl[integral] are not Rich markup
 
 
-def _path(value: str) -> Path:
+def _path(value: str | Path) -> Path:
     """Parse a path option; an empty one (``--out ""``, an unset variable) is refused."""
+    value = str(value)  # the defaults come as paths
     if not value.strip():
         raise typer.BadParameter("expected a path, got an empty one")
     if "\0" in value:
