@@ -86,13 +86,14 @@ def plot_level(path: Path, runs: list, plant, bounds, reference, title: str) -> 
 def _drawn_bounds(bounds, u: np.ndarray) -> list[float]:
     """Return the finite bounds near enough to the inputs ``u`` to be drawn beside them.
 
-    A bound is drawn when it lies within the inputs' range widened by that range (at
-    least 1) on each side; one far beyond (1e6, 1e308) would squash the curves to a line,
-    or leave no axis matplotlib can draw.
+    A bound is drawn when it lies within the inputs' range widened by nine times that range
+    (at least 1) on each side, so that the curves keep a tenth of the axis or more (the
+    joint's ±4.5 beside the g = 1 variant's 0 to 0.57 N m is drawn); one far beyond (1e6,
+    1e308) would squash the curves to a line, or leave no axis matplotlib can draw.
     """
     u = u[np.isfinite(u)]
     lo, hi = (float(u.min()), float(u.max())) if len(u) else (0.0, 0.0)
-    margin = max(hi - lo, 1.0)
+    margin = max(9.0 * (hi - lo), 1.0)
     return [b for b in bounds if math.isfinite(b) and lo - margin <= b <= hi + margin]
 
 

@@ -127,7 +127,11 @@ def test_bound_lines_are_drawn_only_near_the_inputs():
     assert _drawn_bounds((-4.5, 4.5), u) == [-4.5, 4.5]
     assert _drawn_bounds((-1e6, 1e6), u) == []
     assert _drawn_bounds((-1e308, 1e308), u) == []
-    assert _drawn_bounds((-float("inf"), 9.0), u) == [9.0]  # within one range of the inputs
+    assert _drawn_bounds((-float("inf"), 9.0), u) == [9.0]
+    # the curves keep a tenth of the axis: 9 ranges (4.5 here) beyond the inputs at most
+    assert _drawn_bounds((-41.0, 45.0), u) == [45.0]
+    # the joint's ±4.5 beside the g = 1 variant's inputs (0 to 0.57 N m)
+    assert _drawn_bounds((-4.5, 4.5), np.array([0.0, 0.57])) == [-4.5, 4.5]
     assert _drawn_bounds((-0.5, 0.5), np.empty(0)) == [-0.5, 0.5]
 
 
