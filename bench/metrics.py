@@ -94,6 +94,27 @@ def rmse(y: np.ndarray, r: float) -> float:
     return float(np.sqrt(np.mean((y - r) ** 2)))
 
 
+#: A settling time in this last share of the run says the output entered the band, not that
+#: it stays there: a link swinging through the reference at the last samples would
+#: otherwise read as settled (its status is then ``not tracking``, the time is kept).
+SETTLED_TAIL = 0.05
+
+
+def settled_late(t: np.ndarray, settled_at: float, band: float = 0.02) -> str:
+    """Return why a settling time says too little (empty if it does not).
+
+    The output is within the band from ``settled_at`` to the end of the run; if that is only
+    the last :data:`SETTLED_TAIL` of the run, nothing says it stays there.
+    """
+    if math.isnan(settled_at) or len(t) < 2:
+        return ""
+    span = float(t[-1] - t[0])
+    if settled_at <= float(t[-1]) - SETTLED_TAIL * span:
+        return ""
+    return (f"within the {band:.0%} band only in the last {SETTLED_TAIL:.0%} of the run "
+            f"(from {settled_at:.4g} s of {float(t[-1]):.4g} s): not known to stay there")
+
+
 def output_metrics(t: np.ndarray, y: np.ndarray, r: float, u_lo: np.ndarray,
                    u_hi: np.ndarray, bound_share: np.ndarray, compute_s: np.ndarray,
                    band: float = 0.02, limits=(0.1, 0.9),
@@ -123,11 +144,12 @@ def output_metrics(t: np.ndarray, y: np.ndarray, r: float, u_lo: np.ndarray,
         Keys ``rise_time_s``, ``settling_time_s``, ``overshoot``, ``u_min``, ``u_max``,
         ``u_bound_share``, ``u_clip_share``, ``compute_time_s``, ``compute_per_step_us``
         (median), ``compute_p90_us``, ``rmse``, ``y_final`` and ``reasons`` (a list of why
-        metrics are missing).
+        metrics are missing, or say too little: :func:`settled_late`).
     """
     rt = rise_time(t, y, r, limits)
     st = settling_time(t, y, r, band)
-    reasons = [m.reason for m in (rt, st) if m.reason]
+    reasons = [m.reason for m in (rt, st) if m.reason] + [settled_late(t, st.value, band)]
+    reasons = [r for r in reasons if r]
     return {
         "rise_time_s": rt.value,
         "settling_time_s": st.value,

@@ -28,7 +28,7 @@ from bench.config import ExperimentConfig, intervals
 from bench.controllers import InputBounds
 from bench.controllers.feedback_linearization import brunovsky
 from bench.errors import ConfigError
-from bench.experiments import _check_point, build_controller, simulate_config
+from bench.experiments import _check_point, build_controller, run_status, simulate_config
 from bench.metrics import output_metrics
 
 
@@ -223,7 +223,8 @@ def hold_study(cfg: ExperimentConfig, dts=(0.01, 0.005, 0.001),
                                    tr.u_hi[:, 0], tr.bound_share[:, 0], tr.compute_s,
                                    c.settling_band, c.rise_limits)
                 rows.append({"constraint": bounds.label, "dt": dt, "fl_hold": hold,
-                             "status": tr.status, "rise_time_s": m["rise_time_s"],
+                             "status": run_status(tr, m["reasons"]),
+                             "rise_time_s": m["rise_time_s"],
                              "settling_time_s": m["settling_time_s"],
                              "overshoot": m["overshoot"], "u_min": m["u_min"],
                              "u_max": m["u_max"], "rmse": m["rmse"], "y_final": m["y_final"],

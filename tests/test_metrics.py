@@ -91,3 +91,19 @@ def test_no_step_is_reported():
     t = np.linspace(0, 1, 11)
     y = np.full(11, 0.6)
     assert "no step" in rise_time(t, y, 0.6).reason
+
+
+def test_a_settling_time_in_the_last_samples_says_the_output_does_not_track():
+    # a link swinging through the reference: inside the 2 % band only at the last samples
+    from bench.metrics import SETTLED_TAIL, output_metrics
+
+    t = np.linspace(0.0, 10.0, 1001)
+    swing = 0.6 + 0.5 * np.cos(2.0 * np.pi * 0.3 * t)
+    swing[-3:] = 0.6  # passing through at the end
+    z = np.zeros(len(t) - 1)
+    m = output_metrics(t, np.r_[0.0, swing[1:]], 0.6, z, z, z, z)
+    assert m["settling_time_s"] > 10.0 * (1 - SETTLED_TAIL)  # the time is kept
+    assert any("not known to stay there" in r for r in m["reasons"])
+    # a first-order response that settles at 3.9 s of 10 s is not flagged
+    y = 0.6 * (1 - np.exp(-t))
+    assert output_metrics(t, y, 0.6, z, z, z, z)["reasons"] == []

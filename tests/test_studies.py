@@ -29,3 +29,18 @@ def test_speed_and_hold_study_measure_what_they_say():
     assert [(r["dt"], r["fl_hold"]) for r in rows] == [(0.01, "u"), (0.01, "v")]
     assert rows[1]["chain_drift"] < rows[0]["chain_drift"]
     assert np.isfinite(rows[1]["rmse"])
+
+
+def test_hold_study_statuses_are_those_of_bench_run():
+    # 0.5 s of Case B: MPC-FL has not reached 90 % of 0.6 rad, which bench run calls
+    # "not tracking"; the hold study said "ok"
+    from bench import experiments
+
+    cfg = cfg_mod.load(CONFIGS / "flexjoint_caseB.toml")
+    cfg = dataclasses.replace(cfg, t_final=0.5, levels=cfg.levels[:1])
+    rows = studies.hold_study(cfg, dts=(0.01,))
+    (c, spec), *_ = [p for p in experiments.plan_runs(cfg) if p[1].controller.name == "mpc_fl"]
+    run = experiments.run_one(c, spec)
+    assert run.status.startswith("not tracking: ")
+    assert [r["status"] for r in rows if r["fl_hold"] == cfg.fl_hold] == [run.status]
+    assert all(r["status"].startswith("not tracking: ") for r in rows)
