@@ -12,6 +12,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 # ruff: noqa: E402 - the imports below come after the pinning on purpose
 import time
+import warnings
 from pathlib import Path
 from typing import Annotated
 
@@ -163,6 +164,17 @@ def run(config: ConfigArg,
         _fail(exc)
     pairs = experiments.plan_runs(cfg)
     n_runs, where = len(pairs), Path(out_dir or cfg.output)
+    try:  # refused input first (a scheduler that is not there too), then the warnings
+        experiments.guard_output(cfg, where, resume, overwrite,
+                                 experiments.config_hash(cfg, pairs))
+        experiments.check_unlocked(where)
+        if scheduler is not None:
+            from bench.distributed import connect
+
+            client = connect(scheduler)
+    except BenchError as exc:
+        _fail(exc)
+    _warn(cfg)
     t0 = time.perf_counter()
 
     def saved() -> int:
@@ -178,9 +190,11 @@ def run(config: ConfigArg,
                 bar.update(task, advance=1, description=f"{cfg.name}: "
                            f"{spec.controller.label} {spec.bounds.label}")
 
-            results, written = experiments.run_sweep(cfg, out_dir, jobs or _cores(),
-                                                     scheduler, resume, overwrite, tick,
-                                                     record_qp)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("default")  # each distinct one once, as a line below
+                results, written = experiments.run_sweep(cfg, out_dir, jobs or _cores(),
+                                                         client if scheduler else None,
+                                                         resume, overwrite, tick, record_qp)
     except BenchError as exc:
         _fail(exc)
     except KeyboardInterrupt:
@@ -191,16 +205,20 @@ def run(config: ConfigArg,
                             ("--scheduler", scheduler)):
             if value is not None:
                 again += [flag, str(value)]
-        again += ["--record-qp"] * record_qp + ["-q"] * quiet + ["--resume"]
+        again += ["--record-qp"] * record_qp + ["-q"] * quiet + ["--yes"] * yes + ["--resume"]
         print(f"interrupted: {saved()} of {n_runs} runs saved under {where}; "
               f"`{shlex.join(again)}` does the rest", file=sys.stderr)
         raise typer.Exit(code=130) from None
     except OSError as exc:
-        print(f"{config}: experiment.output: could not write under {where} ({exc})",
-              file=sys.stderr)
+        key = "--out" if out_dir is not None else "experiment.output"
+        print(f"{config}: {key}: could not write under {where} ({exc})", file=sys.stderr)
         raise typer.Exit(code=2) from None
     wall = time.perf_counter() - t0
-    _warn(cfg)  # after the run: a bad output folder or scheduler is still one line on stderr
+    said = list(dict.fromkeys(str(w.message).splitlines()[0] for w in caught))
+    for w in said[:10]:  # a figure not written, a numpy warning of a run in this process
+        print(f"warning: {w}", file=sys.stderr)
+    if len(said) > 10:
+        print(f"warning: and {len(said) - 10} more", file=sys.stderr)
     reused = sum(r.resumed for r in results)
     title = f"{cfg.name} ({len(results)} runs" + (f", {reused} resumed" if reused else "") + \
         f", {wall:.2f} s)"

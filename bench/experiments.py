@@ -771,21 +771,52 @@ def lock_output(out: Path, cfg: ExperimentConfig):
     try:
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
-        fh.seek(0)
-        try:
-            other = json.loads(fh.read())
-        except ValueError:
-            other = {}
-        fh.close()
-        raise BenchError(f"{out}: another bench process (pid {other.get('pid', '?')}, started "
-                         f"{other.get('started', '?')}) is writing here; wait for it, or use "
-                         f"another --out") from None
+        _refuse_locked(out, fh)
     fh.seek(0)
     fh.truncate()
     fh.write(json.dumps({"pid": os.getpid(), "started": datetime.now().isoformat(
         timespec="seconds"), "command": sys.argv, "config": str(cfg.source)}) + "\n")
     fh.flush()
     return fh
+
+
+def check_unlocked(out: Path) -> None:
+    """Refuse, before anything is printed or written, a folder another bench writes in.
+
+    A look only (a shared lock tried and let go at once); :func:`lock_output`, which takes
+    the lock, still decides. Nothing is created.
+
+    Raises
+    ------
+    BenchError
+        As :func:`lock_output`.
+    """
+    try:
+        import fcntl
+
+        fh = open(Path(out) / LOCK)
+    except (ImportError, OSError):  # no lock file, no folder, not POSIX: nobody writes
+        return
+    with fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError:
+            _refuse_locked(out, fh)
+
+
+def _refuse_locked(out: Path, fh) -> None:
+    """Raise the one-line error of a folder whose lock another process holds."""
+    import json
+
+    fh.seek(0)
+    try:
+        other = json.loads(fh.read())
+    except ValueError:
+        other = {}
+    fh.close()
+    raise BenchError(f"{out}: another bench process (pid {other.get('pid', '?')}, started "
+                     f"{other.get('started', '?')}) is writing here; wait for it, or use "
+                     f"another --out") from None
 
 
 def _clean_partials(out: Path) -> None:
@@ -947,6 +978,9 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
               record_qp: bool = False) -> tuple[list[RunResult], dict[str, Path]]:
     """Run every run of ``cfg`` (sweep points included) and write all its results.
 
+    ``scheduler`` is a Dask scheduler's address, or a client of one from
+    :func:`bench.distributed.connect` (``bench run`` connects before it prints anything).
+
     Each finished run is saved at once under ``<out>/runs/<key>.json`` (and its time
     series), atomically; ``metrics.csv`` is assembled from all runs at the end, in plan
     order, so that it does not depend on which process finished first. With ``resume``
@@ -965,8 +999,8 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
     pairs = plan_runs(cfg)
     chash = config_hash(cfg, pairs)
     guard_output(cfg, out, resume, overwrite, chash)
-    client = None
-    if scheduler is not None:  # before anything is written: a wrong address leaves nothing
+    client = scheduler
+    if isinstance(scheduler, str):  # before anything is written: a wrong address leaves nothing
         from bench.distributed import connect
 
         client = connect(scheduler)

@@ -143,9 +143,12 @@ def test_a_figure_that_fails_keeps_the_metrics_and_says_so(tmp_path, monkeypatch
 
     monkeypatch.setattr(plots, "plot_level", broken)
     path = _small(tmp_path, levels='["none", 4.5]')
-    with pytest.warns(UserWarning, match="figure not written"):
-        res = _invoke("run", path, "-q")
+    res = _invoke("run", path, "-q")
     assert res.exit_code == 0, res.output
+    # one warning line per figure, in bench's form (not Python's two-line warning)
+    said = [ln for ln in res.stderr.splitlines() if "figure not written" in ln]
+    assert len(said) == 2 and all(ln.startswith("warning: ") for ln in said), res.stderr
+    assert "UserWarning" not in res.stderr
     out = tmp_path / "out"
     assert len(pd.read_csv(out / "metrics.csv")) == 2
     meta = json.loads((out / "metrics.meta.json").read_text())
@@ -300,3 +303,20 @@ def test_a_damaged_cache_is_a_miss_and_the_runs_are_redone(cache, damage):
     cols = ["controller", "constraint", "output", "y_final", "rmse", "u_max"]
     pd.testing.assert_frame_equal(redone.metrics[cols], first[cols])
     assert cmp.run_cases(cfgs, where, jobs=1)["small"].runs is None  # the cache is whole again
+
+
+def test_warnings_come_when_the_config_is_read_and_the_hint_keeps_yes(tmp_path, monkeypatch):
+    # the warnings came only after every run, so an interrupted sweep never showed them;
+    # the interrupt hint dropped --yes, and the command it printed was then refused
+    from bench import experiments
+
+    def interrupted(*args, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(experiments, "run_sweep", interrupted)
+    path = _small(tmp_path, levels="[4.5]")
+    res = _invoke("run", path, "-q", "--yes")
+    assert res.exit_code == 130
+    lines = res.stderr.splitlines()
+    assert lines[0].startswith(f"warning: {path}: constraints.levels[0]: ±4.5 cannot hold")
+    assert lines[-1].startswith("interrupted: ") and "--yes --resume`" in lines[-1]
