@@ -280,7 +280,7 @@ def compare(configs: Annotated[Path, typer.Option(parser=_path,
     for name in ("table3.md", "table4.md", "table6.md", "table7.md", "claims.md", "timing.md",
                  "beyond.md"):
         if name in written:
-            out.print(written[name].read_text())
+            out.print(written[name].read_text(), markup=False, highlight=False)
     n_runs = sum(len(r.runs) for r in res.values() if r.runs is not None)
     out.print(f"bench compare: {n_runs} runs ({len(res)} configs, "
               f"{sum(r.runs is None for r in res.values())} reused) in {wall:.1f} s with {jobs} "

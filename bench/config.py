@@ -228,6 +228,9 @@ def load(path: str | Path, qp_override: str | None = None,
     path = Path(path)
     try:
         data = tomllib.loads(_read_capped(path).decode("utf-8"))
+    except RecursionError:
+        raise ConfigError(path, "", f"TOML nested at most {MAX_DEPTH} levels deep",
+                          show_got=False) from None
     except FileNotFoundError:
         raise ConfigError(path, "", "an existing config file", show_got=False) from None
     except IsADirectoryError:
@@ -239,6 +242,9 @@ def load(path: str | Path, qp_override: str | None = None,
         raise ConfigError(path, "", f"valid TOML ({exc})", show_got=False) from None
     except OSError as exc:
         raise ConfigError(path, "", f"a readable file ({exc.strerror})", show_got=False) from None
+    if _depth(data) > MAX_DEPTH:  # deep enough to exhaust the checks' recursion
+        raise ConfigError(path, "", f"TOML nested at most {MAX_DEPTH} levels deep",
+                          show_got=False)
     notes: list[str] = []
     if qp_override is not None:
         data, notes = _override_qp(data, qp_override, path)
@@ -307,12 +313,39 @@ def _kept(options: dict, was: str, name: str, path: Path, key: str, notes: list)
     return {}
 
 
+#: How deep tables and lists may nest in a config (the deepest real key is 4 levels down).
+MAX_DEPTH = 32
+
+
+def _depth(data) -> int:
+    """Return how deep tables and lists nest in ``data``, without recursion."""
+    deepest, todo = 0, [(data, 0)]
+    while todo:
+        d, level = todo.pop()
+        deepest = max(deepest, level)
+        if deepest > MAX_DEPTH:
+            break
+        if isinstance(d, dict):
+            todo += [(v, level + 1) for v in d.values()]
+        elif isinstance(d, list):
+            todo += [(v, level + 1) for v in d]
+    return deepest
+
+
 def _read_capped(path: Path) -> bytes:
     """Return the bytes of ``path``, refusing more than :data:`MAX_CONFIG_BYTES` of them.
 
     At most one byte beyond the cap is read, so that a stream that never ends
     (``/dev/zero``) is refused as soon as it is known to be too long.
     """
+    import stat
+
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        mode = 0  # open says what is wrong
+    if stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode):  # reading one waits for a writer
+        raise ConfigError(path, "", "a TOML file, not a pipe or a socket", show_got=False)
     with path.open("rb") as f:
         text = f.read(MAX_CONFIG_BYTES + 1)
     if len(text) > MAX_CONFIG_BYTES:

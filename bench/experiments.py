@@ -663,7 +663,7 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
                 written[f"figure {b.label}"] = p
     written["metadata"] = out / "metrics.meta.json"
     res_io.write_metadata(written["metadata"], cfg.raw, {
-        "resolved": cfg.resolved(),
+        "resolved": cfg.resolved() | {"output": str(out)},  # --out, if it was given
         "source": str(cfg.source), "wall_time_s": wall_s,
         "runs": [{"run": r.spec.slug, "key": r.spec.key, "status": r.status,
                   "wall_s": r.wall_s, "resumed": r.trajectory is None and r.resumed}

@@ -88,8 +88,9 @@ def check_destination(path: Path, option: str, folder: bool = True, source=None)
 
     ``path`` is to be a folder (``folder``) or a file; it may not exist yet. An empty path,
     an existing file where a folder is wanted, a folder where a file is wanted, a path
-    inside an existing file, or one the file system cannot hold (a part longer than its
-    ``NAME_MAX``) is refused.
+    inside an existing file, one the file system cannot hold (a part longer than its
+    ``NAME_MAX``), one under a folder that cannot be written, or a file whose folder does
+    not exist (a folder's missing parents are made; a file's are not) is refused.
 
     Raises
     ------
@@ -121,6 +122,11 @@ def check_destination(path: Path, option: str, folder: bool = True, source=None)
             refuse(f"{what}, not an existing {'folder' if is_dir else 'file'}")
         if p != path and not is_dir:
             refuse(f"{what}, not a path inside the existing file {p}")
+        if not folder and p != path.parent:
+            refuse(f"{what} in an existing folder ({path.parent} is not one)")
+        if not os.access(p if is_dir else p.parent, os.W_OK):
+            refuse(f"{what} under a folder that can be written ({p} cannot: read-only, or "
+                   "not this user's)")
         return
 
 

@@ -320,3 +320,31 @@ def test_warnings_come_when_the_config_is_read_and_the_hint_keeps_yes(tmp_path, 
     lines = res.stderr.splitlines()
     assert lines[0].startswith(f"warning: {path}: constraints.levels[0]: ±4.5 cannot hold")
     assert lines[-1].startswith("interrupted: ") and "--yes --resume`" in lines[-1]
+
+
+def test_hold_study_csv_in_a_missing_or_read_only_folder_is_refused_before_any_run(tmp_path):
+    # --csv /nonexistent/dir/x.csv made /nonexistent/dir; a read-only folder was a
+    # traceback after the whole study
+    path = _small(tmp_path, levels="[4.5]")
+    res = _invoke("hold-study", path, "--dt", "0.01", "--csv", tmp_path / "no" / "dir" / "x.csv")
+    assert res.exit_code == 2 and res.stderr.startswith("--csv: ") and "existing folder" in \
+        res.stderr and len(res.stderr.splitlines()) == 1
+    assert not (tmp_path / "no").exists()
+
+
+def test_a_destination_in_a_read_only_folder_is_refused(tmp_path, monkeypatch):
+    # root writes anywhere but on a read-only mount (EROFS), which a test cannot make: the
+    # access check is told the folder is not writable, as access(2) says of such a mount
+    import os
+
+    path = _small(tmp_path, levels="[4.5]")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: False if str(p) == str(ro) and
+                        mode == os.W_OK else real(p, mode))
+    res = _invoke("hold-study", path, "--dt", "0.01", "--csv", ro / "x.csv")
+    assert res.exit_code == 2 and "cannot: read-only" in res.stderr, res.stderr
+    res = _invoke("run", path, "-q", "--out", ro / "out")
+    assert res.exit_code == 2 and "cannot: read-only" in res.stderr, res.stderr
+    assert not (ro / "out").exists()

@@ -339,3 +339,25 @@ def test_a_solvers_own_warnings_do_not_flood_stderr(tmp_path):
     df = pd.read_csv(tmp_path / "o" / "metrics.csv")
     assert df.status[0].startswith("degraded: ")
     assert df.qp_max_iter_hits[0] + df.qp_inaccurate[0] > 0
+
+
+def test_ctrl_c_caught_by_osqp_is_passed_on(monkeypatch):
+    # OSQP catches SIGINT during a solve and returns "interrupted": the run went on with
+    # that solve (counted as a failure) and Ctrl-C never stopped bench
+    import types
+
+    import qpsolvers
+
+    from bench.qp.qpsolvers_backend import QpsolversWorkspace
+
+    def interrupted(problem, solver, **kw):
+        sol = qpsolvers.Solution(problem)
+        sol.extras = {"info": types.SimpleNamespace(status="interrupted", iter=3)}
+        sol.found = False
+        return sol
+
+    ws = QpsolversWorkspace(np.eye(2), np.ones((1, 2)), solver="osqp")
+    assert ws.solve(np.array([1.0, 1.0]), np.array([1.0])).x is not None
+    monkeypatch.setattr(qpsolvers, "solve_problem", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ws.solve(np.array([1.0, 1.0]), np.array([1.0]))

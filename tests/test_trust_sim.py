@@ -241,3 +241,23 @@ def test_an_error_after_the_progress_bar_is_the_first_line(tmp_path):
     assert res.stderr.startswith(f"{path}: experiment.output: expected a folder without "
                                  "another config's results"), repr(res.stderr[:200])
     assert len(res.stderr.splitlines()) == 1
+
+
+@pytest.mark.parametrize("depth", [100, 900])
+def test_a_deeply_nested_config_is_one_line(tmp_path, depth):
+    # 900 levels was a RecursionError with 1,100 lines of traceback
+    path = tmp_path / "deep.toml"
+    path.write_text("a = " + "[" * depth + "]" * depth + "\n")
+    res = runner.invoke(app, ["run", str(path), "-q"])
+    assert res.exit_code == 2
+    assert res.stderr.splitlines() == [f"{path}: expected TOML nested at most "
+                                       f"{cfg_mod.MAX_DEPTH} levels deep"]
+
+
+def test_a_pipe_as_config_is_refused_not_waited_on(tmp_path):
+    path = tmp_path / "fifo.toml"
+    os.mkfifo(path)
+    res = subprocess.run([sys.executable, "-m", "bench.cli", "run", str(path)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert res.stderr.splitlines() == [f"{path}: expected a TOML file, not a pipe or a socket"]

@@ -47,6 +47,13 @@ def _iterations(solver: str, extras: dict) -> int:
     return -1  # not reported
 
 
+def _interrupted(extras: dict) -> bool:
+    """Whether the solver stopped because of Ctrl-C (OSQP's own SIGINT handler)."""
+    info = extras.get("info")
+    status = getattr(info, "status", "") if info is not None else ""
+    return isinstance(status, str) and "interrupt" in status.lower()
+
+
 class QpsolversWorkspace:
     """A qpsolvers back end set up for fixed ``(P, G)``.
 
@@ -111,6 +118,8 @@ class QpsolversWorkspace:
         except Exception as exc:  # a solver's own failure is a result, not a crash
             return QPResult(np.full(self._n, np.nan), np.full(self._m, np.nan), False, -1,
                             f"error: {type(exc).__name__}: {exc}".splitlines()[0])
+        if _interrupted(sol.extras):  # OSQP catches Ctrl-C itself and returns; pass it on
+            raise KeyboardInterrupt
         if sol.x is None:
             return QPResult(np.full(self._n, np.nan), np.full(self._m, np.nan), False,
                             _iterations(self.solver, sol.extras), "failed")
