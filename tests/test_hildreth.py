@@ -104,3 +104,24 @@ def test_new_rows_and_a_given_unconstrained_optimum_give_the_reference(impl):
         x_ref, _ = active_set_reference(P, q, G, h)
         np.testing.assert_allclose(res.x, x_ref, atol=1e-7, rtol=1e-7)
         assert res.converged and (res.iterations == 1) == (min(slack) > 0)
+
+
+def test_the_compiled_solve_is_compiled_before_a_controller_is_timed():
+    # the first constrained sample of a run timed numba's compiler (1.5 s on a fresh
+    # install, in compute_time_s); the warm-up compiles the signature the workspace uses
+    import subprocess
+    import sys
+
+    code = """
+import numpy as np
+from bench.qp import hildreth
+solve = hildreth._compiled()
+warmed = list(solve.signatures)
+ws = hildreth.HildrethWorkspace(np.array([[4.0, 1.0], [1.0, 3.0]]), np.array([[1.0, 1.0]]))
+ws.solve(np.array([-8.0, -8.0]), np.array([1.0]))
+ws.solve(np.array([-8.0, -8.0]), np.array([1.0]), np.array([1.8, 2.1]))
+assert warmed and list(solve.signatures) == warmed, (warmed, solve.signatures)
+"""
+    pytest.importorskip("numba")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr

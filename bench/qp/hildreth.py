@@ -50,7 +50,25 @@ def _compiled():
         from bench.qp import hildreth_compiled
     except ImportError:
         return None
+    _warm_up(hildreth_compiled.solve)
     return hildreth_compiled.solve
+
+
+def _warm_up(solve) -> None:
+    """Compile (or load from numba's cache) the solve before any controller's step is timed.
+
+    Called on a QP laid out as :class:`HildrethWorkspace` lays out its arrays (the factor's
+    inverse from LAPACK, C-contiguous rows), with and without the unconstrained optimum,
+    so that a run's first constrained sample does not time numba's compiler: 1.5 s on a
+    fresh install, against a 40 µs step.
+    """
+    Rinv, _ = dtrtri(np.eye(2), lower=0)
+    G = np.ascontiguousarray(np.array([[1.0, 0.0], [-1.0, 0.0]]))
+    Y = np.ascontiguousarray(G @ Rinv).T
+    PinvGt, H = np.ascontiguousarray(Rinv @ Y), np.ascontiguousarray(Y.T @ Y)
+    q, h = np.array([-2.0, 0.0]), np.array([1.0, 1.0])
+    for x_unc, has in ((np.array([2.0, 0.0]), True), (np.empty(0), False)):
+        solve(Rinv, G, PinvGt, H, q, h, x_unc, has, MAX_ITER, TOL)
 
 
 def hildreth_dual(H: list[list[float]], K: list[float], max_iter: int = MAX_ITER,
