@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -261,3 +262,11 @@ def test_a_pipe_as_config_is_refused_not_waited_on(tmp_path):
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2
     assert res.stderr.splitlines() == [f"{path}: expected a TOML file, not a pipe or a socket"]
+
+
+def test_levels_that_differ_beyond_six_digits_are_two_levels():
+    # both were labelled ±1 (six digits), the second refused as a repeat of the first
+    a, b = (cfg_mod._level(v, 1, Path("c.toml"), "constraints.levels[0]")
+            for v in (1.000001, 1.000002))
+    assert (a.label, b.label) == ("±1.000001", "±1.000002") and a.slug != b.slug
+    assert cfg_mod._level(4.5, 1, Path("c.toml"), "k").label == "±4.5"  # the paper's as before

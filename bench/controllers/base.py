@@ -78,7 +78,13 @@ def saturate(u, bounds: InputBounds) -> np.ndarray:
 
 
 def _g(v: float) -> str:
-    return f"{v:g}"
+    """Return a bound in the fewest digits that give it back (``4.5``, ``1.000001``, ``100``).
+
+    ``:g`` kept six digits, so ``1.000001`` and ``1.000002`` were both ``±1`` and the
+    second was refused as a repeat; the label names files and enters the run key.
+    """
+    text = repr(float(v))
+    return text[:-2] if text.endswith(".0") else text
 
 
 @dataclass
