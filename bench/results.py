@@ -122,7 +122,7 @@ def check_destination(path: Path, option: str, folder: bool = True, source=None)
             refuse(f"{what}, not an existing {'folder' if is_dir else 'file'}")
         if p != path and not is_dir:
             refuse(f"{what}, not a path inside the existing file {p}")
-        if not folder and p != path.parent:
+        if not folder and p not in (path, path.parent):
             refuse(f"{what} in an existing folder ({path.parent} is not one)")
         if not os.access(p if is_dir else p.parent, os.W_OK):
             refuse(f"{what} under a folder that can be written ({p} cannot: read-only, or "

@@ -78,13 +78,15 @@ def saturate(u, bounds: InputBounds) -> np.ndarray:
 
 
 def _g(v: float) -> str:
-    """Return a bound in the fewest digits that give it back (``4.5``, ``1.000001``, ``100``).
+    """Return a bound as ``:g`` writes it (``4.5``, ``1e+06``) where that gives it back.
 
     ``:g`` kept six digits, so ``1.000001`` and ``1.000002`` were both ``±1`` and the
     second was refused as a repeat; the label names files and enters the run key.
     """
-    text = repr(float(v))
-    return text[:-2] if text.endswith(".0") else text
+    short = f"{v:g}"
+    if float(short) == v:  # six digits say it (every label before: the same run keys)
+        return short
+    return repr(float(v))
 
 
 @dataclass
