@@ -444,6 +444,7 @@ def _run_pool(jobs_list, jobs, progress, record_qp) -> list[RunResult]:
         broken = []
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                    initializer=_start_worker, initargs=init)
+        stopped = False
         try:
             futures = {pool.submit(_run_in_worker, blobs[i], record_qp): i for i in indices}
             pending = set(futures)
@@ -465,8 +466,13 @@ def _run_pool(jobs_list, jobs, progress, record_qp) -> list[RunResult]:
                     results[i] = got
                     if progress is not None:
                         progress(jobs_list[i][1], results[i])
+        except BaseException:  # Ctrl-C, or a crash here: the runs under way stop now
+            stopped = True
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()  # a shutdown that waits would wait for their runs
+            raise
         finally:
-            pool.shutdown(wait=True, cancel_futures=True)
+            pool.shutdown(wait=not stopped, cancel_futures=True)
         return broken
 
     # a worker that died took the pool's other runs with it: those go again, each alone,
@@ -504,6 +510,9 @@ def _registry_blob() -> bytes:
 def _start_worker(parent: int, registry: bytes) -> None:
     """Set up a worker process: one BLAS thread, the parent's registrations, its death.
 
+    It ignores SIGINT, which the terminal sends to the parent and the workers alike: the
+    parent stops the workers itself (:func:`_run_pool`).
+
     The worker dies with its parent: on Linux by ``prctl(PR_SET_PDEATHSIG, SIGKILL)``, and
     anywhere by a watchdog thread that ends the process once the parent is gone. Nothing
     here raises: what goes wrong is kept for :func:`_run_in_worker` to report.
@@ -536,6 +545,9 @@ def _start_worker(parent: int, registry: bytes) -> None:
         os._exit(1)
 
     threading.Thread(target=watch, daemon=True, name="bench-parent-watch").start()
+    # Ctrl-C reaches the whole process group; the parent decides (it stops the workers and
+    # saves what finished): a worker interrupted between two runs could hang the pool
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         _pin_blas_threads()
     except Exception as exc:
