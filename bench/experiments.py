@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import time
 import traceback
 import warnings
@@ -886,11 +887,21 @@ def _recorded_files(out: Path, old: dict) -> list[str]:
 
 
 def _remove_recorded(out: Path, files: Sequence[str]) -> None:
-    """Remove the listed files (bench's own) from the output folder, and nothing else."""
+    """Remove the listed files (bench's own) from the output folder, and nothing else.
+
+    Only paths inside the folder, and of the shapes bench writes: a listed file of another
+    shape is not bench's, whatever the folder's record says (a record edited by hand, or
+    another tool's), and stays.
+    """
+    shapes = re.compile(r"(metrics\.csv|metrics\.meta\.json|[^/]+__[^/]+\.png|"
+                        rf"{RUNS_DIR}/[0-9a-f]+(\.json|{re.escape(CURVES)})|"
+                        r"timeseries/[^/]+__[^/]+\.csv|qp/[^/]+__[^/]+\.npz)")
     root = out.resolve()
     for f in files:
         p = (out / f).resolve()
-        if root in p.parents and p.name not in (STAMP, LOCK):  # never outside the folder
+        if root not in p.parents or p.name in (STAMP, LOCK):  # never outside the folder
+            continue
+        if shapes.fullmatch(p.relative_to(root).as_posix()):
             p.unlink(missing_ok=True)
 
 

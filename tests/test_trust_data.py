@@ -123,6 +123,10 @@ def test_overwrite_and_start_up_remove_only_what_bench_wrote(tmp_path, old_stamp
     for f in USER_FILES:
         (out / f).parent.mkdir(parents=True, exist_ok=True)
         (out / f).write_text("the user's")
+    if not old_stamp:  # a record that lists a user's files (edited by hand, another tool's)
+        stamp = json.loads((out / "sweep.json").read_text())
+        stamp["files"] += ["notes.png", "timeseries/mine.csv", "qp/keep.npz", "../x.txt"]
+        (out / "sweep.json").write_text(json.dumps(stamp))
     leftover = out / "runs" / ".abc.json.4242.xyz.bench.tmp"  # what a killed bench left
     leftover.write_text("{")
     b = tmp_path / "b.toml"
