@@ -403,7 +403,8 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     if missing:
         raise ConfigError(path, "plant.name", f"a plant with {', '.join(missing)}, which every "
                           f"run needs (plant {raw.plant.name!r} lacks it)", show_got=False)
-    plant_params = _dataclass_from(plant_cls.Params, raw.plant.params, path, "plant.params")
+    plant_params = _dataclass_from(plant_cls.Params, raw.plant.params, path, "plant.params",
+                                   what=f"plant {raw.plant.name!r}")
     x0 = None
     if raw.plant.x0 is not None:
         if len(raw.plant.x0) != plant_cls.n_x:
@@ -446,7 +447,8 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
         opts.update(c.qp_options or {})
         _check_options(qp, opts, path, f"{key}.qp_options")
         params = _dataclass_from(CONTROLLER_PARAMS[c.name], dict(c.model_extra or {}), path,
-                                 key, extra_keys=("name", "label", "qp", "qp_options"))
+                                 key, extra_keys=("name", "label", "qp", "qp_options"),
+                                 what=f"controller {c.name!r}")
         controllers.append(ControllerConfig(c.name, c.label or c.name, params, qp, opts))
     labels = [c.label for c in controllers]
     for i, lab in enumerate(labels):
@@ -540,14 +542,17 @@ def _check_options(backend: str, options: dict, path: Path, key: str) -> None:
             raise ConfigError(path, f"{key}.{k}", kind, v)
 
 
-def _dataclass_from(cls, values: dict, path: Path, key: str, extra_keys=()):
-    """Check ``values`` against the fields of dataclass ``cls`` and build it."""
+def _dataclass_from(cls, values: dict, path: Path, key: str, extra_keys=(), what: str = ""):
+    """Check ``values`` against the fields of dataclass ``cls`` and build it.
+
+    ``what`` names the thing whose parameters they are in messages (``controller 'mpc_fl'``).
+    """
     hints = typing.get_type_hints(cls)
     names = [f.name for f in fields(cls)]
     for k in values:
         if k not in names:
             raise ConfigError(path, f"{key}.{k}", f"{_did_you_mean(k, names + list(extra_keys))}"
-                              f"; parameters of {cls.__name__}: {', '.join(names)}",
+                              f"; parameters of {what or cls.__name__}: {', '.join(names)}",
                               unknown=True)
     model = create_model(f"{cls.__name__}Check", __config__=_STRICT,
                          **{n: (hints[n], None) for n in names})

@@ -745,6 +745,8 @@ def guard_output(cfg: ExperimentConfig, out: Path, resume: bool, overwrite: bool
         if old.get("config") == config:
             return
         what = f"those of {old.get('source', 'another config')} with other settings"
+        if old.get("source") == str(cfg.source):
+            what += " (the file was edited since, or --qp changed its runs)"
     elif (out / "metrics.csv").exists():
         what = "results without a stamp"
     else:

@@ -90,7 +90,7 @@ class Workload:
         """Return the estimate in one line."""
         bound = f" (up to {self.substeps_max:.3g} where intervals are refined)" \
             if self.substeps_max > self.substeps else ""
-        return (f"{self.runs:,} run(s) of {self.samples_per_run:,} samples, "
+        return (f"{_n(self.runs)} run(s) of {_n(self.samples_per_run)} samples, "
                 f"{self.samples:.3g} samples and {self.substeps:.3g} RK4 sub-steps in all"
                 f"{bound}, about {_duration(self.seconds)} in one process")
 
@@ -142,8 +142,8 @@ def refuse(work: Workload, path) -> None:
         :data:`MAX_RUNS`, :data:`MAX_SAMPLES` or :data:`MAX_SUBSTEPS`.
     """
     runs_key, samples_key, step_key, finest_key = work.keys
-    factors = [(work.runs, runs_key, f"{work.runs:,} runs"),
-               (work.samples_per_run, samples_key, f"{work.samples_per_run:,} samples a run")]
+    factors = [(work.runs, runs_key, f"{_n(work.runs)} runs"),
+               (work.samples_per_run, samples_key, f"{_n(work.samples_per_run)} samples a run")]
     if work.runs > MAX_RUNS:
         what, key = f"at most {MAX_RUNS:,} runs", runs_key
     elif work.samples > MAX_SAMPLES:
@@ -152,7 +152,7 @@ def refuse(work: Workload, path) -> None:
         what = f"at most {MAX_SUBSTEPS:.3g} RK4 sub-steps in all"
         per = work.substeps_per_sample_max
         factors.append((per, step_key if work.substeps > MAX_SUBSTEPS else finest_key,
-                        f"{per:,} RK4 sub-steps a sample"))
+                        f"{_n(per)} RK4 sub-steps a sample"))
         key = max(factors)[1]
     else:
         return
@@ -177,9 +177,15 @@ def _runs_of(section: dict | None, label: str, path) -> int:
                 for c in value})
 
 
+def _n(count: int) -> str:
+    """Return a count for people: ``12,000``, or ``1e+300`` past a trillion (not 301 digits)."""
+    return f"{count:,}" if count < 10**12 else f"{float(count):.3g}"
+
+
 def _duration(seconds: float) -> str:
     """Return a rough duration in words."""
     for unit, size in (("days", 86400.0), ("h", 3600.0), ("min", 60.0)):
         if seconds >= 2 * size:
-            return f"{seconds / size:.0f} {unit}"
+            n = seconds / size
+            return f"{n:.0f} {unit}" if n < 1e6 else f"{n:.3g} {unit}"
     return f"{seconds:.0f} s" if seconds >= 1 else "under 1 s"

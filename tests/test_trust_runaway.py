@@ -197,3 +197,23 @@ def test_a_cluster_that_loses_its_workers_mid_run_is_an_error_not_a_wait(tmp_pat
                            r"its workers \(none for 1 s\), \d+ run\(s\) not finished; \d+ of 6 "
                            r"runs finished and saved"):
             run_on_cluster(jobs, cluster.scheduler_address, finished)
+
+
+def test_messages_name_things_as_the_config_does_and_stay_short(tmp_path):
+    # "parameters of MpcFlParams" named a class of bench's; t_final = 1e300 printed a
+    # 300-digit duration
+    import re
+
+    from bench import config as cfg_mod
+    from bench.errors import ConfigError
+
+    base = ('[experiment]\nname = "x"\ndt = 0.01\nt_final = {t}\n[plant]\nname = "flexjoint"\n'
+            '[reference]\ny = 0.6\n[[controller]]\nname = "mpc_fl"\n{extra}')
+    path = tmp_path / "c.toml"
+    path.write_text(base.format(t="1.0", extra="Np = 3\n"))
+    with pytest.raises(ConfigError, match="parameters of controller 'mpc_fl': p, N, Tp"):
+        cfg_mod.load(path)
+    path.write_text(base.format(t="1e300", extra=""))
+    res = runner.invoke(app, ["run", str(path), "-q"])
+    assert res.exit_code == 2 and "1e+302 samples" in res.stderr
+    assert not re.search(r"\d{16}", res.stderr), res.stderr
