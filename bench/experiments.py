@@ -118,6 +118,10 @@ def check(cfg: ExperimentConfig, out: Path | None = None,
 
     key = "experiment.output" if out is None else "--out"
     check_destination(cfg.output if out is None else out, key, source=cfg.source)
+    if out is not None:  # the config checked its names against its own folder's file system
+        from bench.config import _check_name_lengths
+
+        _check_name_lengths(cfg.source, cfg.name, cfg.controllers, cfg.levels, Path(out))
     seen: set[str] = set()
     _check_point(cfg, None, None, seen)
     for j, ((_, c), (where, keys)) in enumerate(zip(cfg.points, cfg.point_keys)):

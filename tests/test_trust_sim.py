@@ -270,3 +270,18 @@ def test_levels_that_differ_beyond_six_digits_are_two_levels():
             for v in (1.000001, 1.000002))
     assert (a.label, b.label) == ("±1.000001", "±1.000002") and a.slug != b.slug
     assert cfg_mod._level(4.5, 1, Path("c.toml"), "k").label == "±4.5"  # the paper's as before
+
+
+def test_names_are_checked_against_the_file_system_of_out(tmp_path, monkeypatch):
+    # the config checked them against its own output folder's file system only; --out may be
+    # on another, with a shorter NAME_MAX (a 60-byte one is played here)
+    small = tmp_path / "small"
+    small.mkdir()
+    real = cfg_mod._name_max
+    monkeypatch.setattr(cfg_mod, "_name_max", lambda p: 60 if str(p).startswith(str(small))
+                        else real(p))
+    path = _with(tmp_path, label="a" * 20)
+    assert runner.invoke(app, ["run", str(path), "-q", "--jobs", "1"]).exit_code == 0
+    res = runner.invoke(app, ["run", str(path), "-q", "--out", str(small / "o")])
+    assert res.exit_code == 2 and "controller[0].label: expected at most" in res.stderr
+    assert "have at most 60" in res.stderr and not (small / "o").exists()
