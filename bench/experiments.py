@@ -220,6 +220,10 @@ def run_one(cfg: ExperimentConfig, spec: RunSpec, record_qp: bool = False) -> Ru
                      qps=rec.qps if rec is not None else None)
 
 
+#: The version of the rules by which a run's status is given (:func:`run_status`,
+#: :func:`bench.metrics.output_metrics`, :func:`_unheld_band`); a run saved under other
+#: rules is run again on resume. Raise it when a rule changes.
+STATUS_RULES = 2
 #: The first words of a run's status (see :func:`run_status`), most serious first.
 STATUS_WORDS = ("failed", "diverged", "degraded", "not tracking", "ok")
 
@@ -257,7 +261,7 @@ def sample_counts(traj: Trajectory) -> dict[str, int]:
 
 def _is_tracking_reason(reason: str) -> bool:
     """Whether a missing metric's reason means the output does not track (a no step does not)."""
-    return not reason.startswith("no step")
+    return "no step" not in reason.split(": ", 2)[:2]  # also "theta1: no step: ..."
 
 
 def run_status(traj: Trajectory | None, reasons: Sequence[str] = (), failure: str = "") -> str:
@@ -278,8 +282,9 @@ def run_status(traj: Trajectory | None, reasons: Sequence[str] = (), failure: st
         the output is not within the settling band at the end of the run, or another metric
         does not exist (``reasons``, from :func:`bench.metrics.output_metrics`);
     ``ok``
-        none of these. A run whose output starts at its reference (no step: no band to
-        settle in) is ``ok: no step: ...``.
+        none of these. A run whose output starts at its reference (no step, no rise time)
+        is ``ok: no step: ...`` if it stays within the band about it
+        (:func:`bench.metrics.settling_time`).
     """
     if failure:
         return failure if failure.startswith("failed") else f"failed: {failure}"
@@ -313,20 +318,32 @@ def status_of(counts: dict[str, int], n_samples: int, reasons: Sequence[str] = (
     return f"ok: {'; '.join(reasons)}" if reasons else "ok"
 
 
-def _restated(row: dict, n_samples: int) -> str:
-    """Return a saved row's status in the present words (a run saved before they existed).
+def _unheld_band(plant, bounds: InputBounds, reference, y0, band: float) -> str:
+    """Return why no rest within the settling band fits the bounds (empty if one may).
 
-    Before, a run was ``ok`` whatever its counts, with the missing metrics' reasons after
-    a colon, ``diverged`` without the time, or ``controller failed at ...``.
+    The plant's equilibrium input (``plant.equilibrium``) at the reference and at the band's
+    edges, on each output (all combinations): if for some input even the range of those
+    misses its bounds, the output can be within the band only passing through it, however
+    long it stays there in a run (a link that cannot be held, at the top of its swing).
+    Unknown (no bounds, no equilibrium, no trajectory): empty.
     """
-    old = str(row.get("status", "ok"))
-    if old.startswith("controller failed"):
-        return f"failed: {old}"
-    if old == "diverged":
-        return status_of(row, n_samples, (), "diverged", float(row.get("diverged_at_s", math.nan)))
-    if old == "ok" or old.startswith("ok: "):
-        return status_of(row, n_samples, old[4:].split("; ") if old != "ok" else ())
-    return old
+    import itertools
+
+    if y0 is None or not bounds.active:
+        return ""
+    tols = [band * (abs(r - y) or max(abs(r), 1.0)) for r, y in zip(reference, y0)]
+    try:
+        us = [np.ravel(plant.equilibrium(list(ys))[1]) for ys in itertools.product(
+            *[(r - t, r, r + t) for r, t in zip(reference, tols)])]
+    except Exception:  # noqa: BLE001 - no verdict when the plant cannot say
+        return ""
+    for i, (lo, hi) in enumerate(zip(bounds.u_min, bounds.u_max)):
+        need = [u[i] for u in us]
+        if max(need) < lo or min(need) > hi:
+            name = plant.input_names[i]
+            return (f"the bounds cannot hold the output at rest anywhere in the band "
+                    f"({name} = {min(need):.4g} to {max(need):.4g} needed): it passes through")
+    return ""
 
 
 def _rows(cfg, spec, plant, traj, status, why: list | None = None) -> list[dict]:
@@ -337,6 +354,8 @@ def _rows(cfg, spec, plant, traj, status, why: list | None = None) -> list[dict]
     output when the plant has several (for the run's own status).
     """
     rows = []
+    unheld = _unheld_band(plant, spec.bounds, cfg.reference, traj.y[0] if traj is not None
+                          and len(traj.t) > 1 else None, cfg.settling_band)
     for i, out in enumerate(plant.output_names):
         row = {"experiment": cfg.name, "plant": cfg.plant, "controller": spec.controller.label,
                "qp": spec.controller.qp, "constraint": spec.bounds.label, "output": out,
@@ -353,6 +372,8 @@ def _rows(cfg, spec, plant, traj, status, why: list | None = None) -> list[dict]
                                traj.u_hi[:, j], traj.bound_share[:, j], traj.compute_s,
                                cfg.settling_band, cfg.rise_limits, traj.clip_share[:, j])
             reasons = m.pop("reasons")
+            if unheld and not math.isnan(m["settling_time_s"]):  # in the band, passing through
+                reasons.append(unheld)
             row.update(m)
             row.update(sample_counts(traj))
             row["status"] = run_status(traj, reasons)
@@ -449,7 +470,6 @@ def _run_pool(jobs_list, jobs, progress, record_qp) -> list[RunResult]:
         broken = []
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                    initializer=_start_worker, initargs=init)
-        stopped = False
         try:
             futures = {pool.submit(_run_in_worker, blobs[i], record_qp): i for i in indices}
             pending = set(futures)
@@ -472,12 +492,13 @@ def _run_pool(jobs_list, jobs, progress, record_qp) -> list[RunResult]:
                     if progress is not None:
                         progress(jobs_list[i][1], results[i])
         except BaseException:  # Ctrl-C, or a crash here: the runs under way stop now
-            stopped = True
             for proc in list(getattr(pool, "_processes", {}).values()):
                 proc.terminate()  # a shutdown that waits would wait for their runs
             raise
         finally:
-            pool.shutdown(wait=not stopped, cancel_futures=True)
+            # after terminate, the wait is short, and lets the pool's thread end before the
+            # interpreter does (else "Exception ignored ... Bad file descriptor" on stderr)
+            pool.shutdown(wait=True, cancel_futures=True)
         return broken
 
     # a worker that died took the pool's other runs with it: those go again, each alone,
@@ -936,7 +957,8 @@ def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant,
         res_io.atomic_write(out / RUNS_DIR / f"{res.spec.key}{CURVES}", write)
     record = {"key": res.spec.key, "run": res.spec.slug, "status": res.status,
               "wall_s": res.wall_s, "rows": res.rows,
-              "has_timeseries": bool(cfg.timeseries and res.trajectory is not None)}
+              "has_timeseries": bool(cfg.timeseries and res.trajectory is not None),
+              "status_rules": STATUS_RULES}
     res_io.atomic_write(out / RUNS_DIR / f"{res.spec.key}.json",
                         lambda p: p.write_text(json.dumps(record, default=float)))
 
@@ -946,14 +968,16 @@ CURVES = ".curves.npz"
 
 
 def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant,
-              figures: bool = False) -> RunResult | None:
+              figures: bool = False, record_qp: bool = False) -> RunResult | None:
     """Return the saved result of a run, or ``None`` if it has none (or a damaged one).
 
     What the run key does not cover (the experiment's name, the file names, the sweep
     columns) is taken from the current config, as a fresh run would write it. A run is not
     done when it lacks what the current config wants written: a time series the config
     wants (saved while ``timeseries`` was false, or its file gone), or, with ``figures``,
-    the curves its figure needs; nor when its rows are not one per output (damaged).
+    the curves its figure needs, or with ``record_qp`` its recorded QPs; nor when its rows
+    are not one per output (damaged); nor when it was saved under older status rules
+    (:data:`STATUS_RULES`), whose statuses would not say what a fresh run's say.
     """
     import json
 
@@ -967,6 +991,11 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant,
             not isinstance(rows, list) or len(rows) != len(plant.output_names) or \
             not all(isinstance(r, dict) for r in rows):
         return None
+    if record.get("status_rules") != STATUS_RULES:  # its status says what it said then
+        return None
+    if record_qp and not (out / "qp" / f"{spec.slug}.npz").exists() and \
+            not str(record.get("status", "")).startswith("failed"):
+        return None  # its recorded QPs were asked for and are not there
     ts = out / "timeseries" / f"{spec.slug}.csv"
     ran = not str(record.get("status", "")).startswith("failed")  # it has a trajectory
     if cfg.timeseries and ran and not (record.get("has_timeseries") and ts.exists()):
@@ -985,13 +1014,8 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant,
                      if k in METRIC_COLUMNS and (k not in new or k in _RESULT_KEYS)}
         row["timeseries"] = f"timeseries/{spec.slug}.csv" if cfg.timeseries and \
             record.get("has_timeseries") else ""
-        if "qp_inaccurate" not in old:  # saved before the statuses said what they say now
-            row["status"] = _restated(row, int(round(cfg.t_final / cfg.dt)))
         rows.append(row)
     status = record.get("status", "ok")
-    if rows and "qp_inaccurate" not in record["rows"][0]:  # the most serious of its outputs'
-        status = min((r["status"] for r in rows), key=lambda st: next(
-            (i for i, w in enumerate(STATUS_WORDS) if st.startswith(w)), len(STATUS_WORDS)))
     return RunResult(spec, None, rows, status, float(record.get("wall_s", 0.0)), resumed=True)
 
 
@@ -1081,7 +1105,7 @@ def _run_sweep_locked(cfg, out, pairs, chash, jobs, scheduler, resume, overwrite
     done = {}
     if resume:
         for c, spec in pairs:
-            r = _load_run(out, c, spec, plant, figures)
+            r = _load_run(out, c, spec, plant, figures, record_qp)
             if r is not None:
                 done[spec.key] = r
     todo = [(c, s) for c, s in pairs if s.key not in done]

@@ -66,11 +66,15 @@ def rise_time(t: np.ndarray, y: np.ndarray, r: float, limits=(0.1, 0.9)) -> Meas
 
 
 def settling_time(t: np.ndarray, y: np.ndarray, r: float, band: float = 0.02) -> Measured:
-    """Return the time after which ``|y - r| <= band |r - y0|`` for good [s]."""
+    """Return the time after which ``|y - r| <= band |r - y0|`` for good [s].
+
+    With no step (``y0 = r``) the band is ``band * max(|r|, 1)`` in the output's unit, so that
+    an output that starts at its reference and leaves it does not read as settled.
+    """
     y0 = float(y[0])
     tol = band * abs(r - y0)
-    if tol == 0:
-        return Measured(math.nan, "no step: the output starts at the reference")
+    if tol == 0:  # no step: it must still stay about the reference, within band * max(|r|, 1)
+        tol = band * max(abs(r), 1.0)
     err = np.abs(y - r)
     outside = err > tol
     if not outside.any():

@@ -28,7 +28,15 @@ from bench.config import ExperimentConfig, intervals
 from bench.controllers import InputBounds
 from bench.controllers.feedback_linearization import brunovsky
 from bench.errors import ConfigError
-from bench.experiments import _check_point, build_controller, run_status, simulate_config
+from bench.experiments import (
+    STATUS_WORDS,
+    RunSpec,
+    _check_point,
+    _rows,
+    build_controller,
+    simulate_config,
+    status_word,
+)
 from bench.metrics import output_metrics
 
 
@@ -68,6 +76,7 @@ def check_hold_study(cfg: ExperimentConfig, dts, holds=("u", "v")) -> None:
     """
     _mpc_fl(cfg)
     _builds(cfg)
+    _no_sweep(cfg, "hold-study")
     for dt in dts:
         if not (math.isfinite(dt) and dt > 0):
             raise ConfigError("--dt", "", "positive finite control intervals [s]", dt)
@@ -118,7 +127,16 @@ def check_speed(cfg: ExperimentConfig, repeats: int = 3) -> None:
     """
     _mpc_fl(cfg)
     _builds(cfg)
+    _no_sweep(cfg, "speed")
     _within_ceiling([((repeats + 1) * len(cfg.levels), cfg)], "--repeats", repeats)
+
+
+def _no_sweep(cfg: ExperimentConfig, verb: str) -> None:
+    """Refuse a config with a ``[sweep]``: the study runs the config's own settings only."""
+    if cfg.points:
+        raise ConfigError(cfg.source, "sweep", f"a config without [sweep] (bench {verb} runs "
+                          "the config's own settings, which no sweep point is; run one "
+                          "point's settings as a config of its own)", show_got=False)
 
 
 def speed(cfg: ExperimentConfig, bounds: InputBounds, repeats: int = 3) -> dict:
@@ -222,8 +240,12 @@ def hold_study(cfg: ExperimentConfig, dts=(0.01, 0.005, 0.001),
                 m = output_metrics(tr.t, tr.y[:, 0], c.reference[0], tr.u_lo[:, 0],
                                    tr.u_hi[:, 0], tr.bound_share[:, 0], tr.compute_s,
                                    c.settling_band, c.rise_limits)
+                # the status of bench run's rows, the most serious over the outputs
+                statuses = [r["status"] for r in _rows(c, RunSpec(cc, bounds), plant, tr,
+                                                        tr.status)]
                 rows.append({"constraint": bounds.label, "dt": dt, "fl_hold": hold,
-                             "status": run_status(tr, m["reasons"]),
+                             "status": min(statuses, key=lambda st: STATUS_WORDS.index(
+                                 status_word(st)) if status_word(st) in STATUS_WORDS else 0),
                              "rise_time_s": m["rise_time_s"],
                              "settling_time_s": m["settling_time_s"],
                              "overshoot": m["overshoot"], "u_min": m["u_min"],

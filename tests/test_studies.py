@@ -44,3 +44,22 @@ def test_hold_study_statuses_are_those_of_bench_run():
     assert run.status.startswith("not tracking: ")
     assert [r["status"] for r in rows if r["fl_hold"] == cfg.fl_hold] == [run.status]
     assert all(r["status"].startswith("not tracking: ") for r in rows)
+
+
+def test_hold_study_takes_the_worst_status_of_the_outputs_and_refuses_a_sweep(tmp_path):
+    # the arm's theta2 did not track while hold-study read theta1 alone (ok: no step); a
+    # sweep's points were not run, the base config's settings were (a point bench run
+    # never runs)
+    import pytest
+
+    from bench.errors import ConfigError
+
+    cfg = cfg_mod.load(CONFIGS / "twolink_caseC.toml")
+    cfg = dataclasses.replace(cfg, t_final=0.5, x0=(0.5, 0.0, 0.0, 0.0), reference=(0.5, 3.0))
+    (row,) = [r for r in studies.hold_study(cfg, dts=(0.01,), holds=("v",))]
+    assert row["status"].startswith("not tracking: ")  # theta2 does not track; theta1 is ok
+    sweep = tmp_path / "s.toml"
+    sweep.write_text((CONFIGS / "flexjoint_caseA.toml").read_text() +
+                     '\n[sweep]\ngrid = { "mpc_fl.p" = [0.3] }\n')
+    with pytest.raises(ConfigError, match="a config without \\[sweep\\]"):
+        studies.check_hold_study(cfg_mod.load(sweep), (0.01,))

@@ -256,7 +256,7 @@ def test_the_status_words_are_written_once(tmp_path):
 
 
 # --- the metrics file and resume -----------------------------------------------------------
-def test_metrics_csv_counts_inaccurate_solves_and_resume_reads_an_older_run(tmp_path):
+def test_metrics_csv_counts_inaccurate_solves_and_resume_reruns_an_older_run(tmp_path):
     path = _joint(tmp_path, 'backend = "osqp"', level="0.56")
     cfg = cfg_mod.load(path)
     experiments.run_sweep(cfg, jobs=1)
@@ -264,22 +264,25 @@ def test_metrics_csv_counts_inaccurate_solves_and_resume_reads_an_older_run(tmp_
     cols = list(df.columns)
     assert cols.index("qp_inaccurate") == cols.index("qp_max_iter_hits") + 1
     assert df.qp_inaccurate.iloc[0] == 100
-    # a run saved before the column and the statuses: ok whatever its counts
+    fresh = df.status.iloc[0]
+    # a run saved under older status rules ("ok" whatever its counts, no qp_inaccurate):
+    # its status cannot be trusted, so it runs again and gets today's
     (saved,) = (tmp_path / "o" / "runs").glob("*.json")
     record = json.loads(saved.read_text())
     for row in record["rows"]:
         del row["qp_inaccurate"]
-        row["qp_max_iter_hits"] = 7
         row["status"] = "ok: not within the 2% band at the end of the run"
     record["status"] = "ok"
+    del record["status_rules"]
     saved.write_text(json.dumps(record))
     results, _ = experiments.run_sweep(cfg, jobs=1, resume=True)
-    assert results[0].resumed
+    assert not results[0].resumed
     df = pd.read_csv(tmp_path / "o" / "metrics.csv")
-    assert df.qp_inaccurate.iloc[0] == 0  # the default for a run saved without it
-    want = "degraded: 7 cap hits of 100 samples; not tracking: not within the 2% band at the " \
-           "end of the run"
-    assert df.status.iloc[0] == results[0].status == want
+    assert df.status.iloc[0] == results[0].status == fresh
+    assert fresh.startswith("degraded: 100 inaccurate solves of 100 samples")
+    # saved under today's rules, it is read back as it is
+    results, _ = experiments.run_sweep(cfg, jobs=1, resume=True)
+    assert results[0].resumed and results[0].status == fresh
 
 
 # --- the bound warning, and where statuses are shown ---------------------------------------
@@ -361,3 +364,67 @@ def test_ctrl_c_caught_by_osqp_is_passed_on(monkeypatch):
     monkeypatch.setattr(qpsolvers, "solve_problem", interrupted)
     with pytest.raises(KeyboardInterrupt):
         ws.solve(np.array([1.0, 1.0]), np.array([1.0]))
+
+
+_STATUS_CFG = """
+[experiment]
+name = "st"
+dt = 0.01
+t_final = {t_final}
+output = "{out}"
+timeseries = false
+plots = false
+[plant]
+name = "flexjoint"
+x0 = {x0}
+[reference]
+y = 0.6
+[[controller]]
+name = "lqt_fl"
+[constraints]
+levels = [{level}]
+"""
+
+
+def _status(tmp_path, **kw):
+    path = tmp_path / "st.toml"
+    path.write_text(_STATUS_CFG.format(out=(tmp_path / "o").as_posix(), **kw))
+    return _run(path)[1].status
+
+
+def test_a_run_that_starts_at_its_reference_and_leaves_it_is_not_ok(tmp_path):
+    # "no step" made every such run ok, though the link ended 77 rad away
+    st = _status(tmp_path, t_final=3.0, x0="[0.6, 8.0, 0.6, 0.0]", level='"none"')
+    assert st.startswith("not tracking: ") and "not within the 2% band at the end" in st
+    # at rest there: the spring carries M g L sin(0.6) = 5.539 N m, q2 = q1 + 5.539 / K
+    rest = f"[0.6, 0.0, {0.6 + 9.81 * math.sin(0.6) / 100.0!r}, 0.0]"
+    assert _status(tmp_path, t_final=3.0, x0=rest, level='"none"').startswith("ok: no step")
+
+
+def test_a_level_that_cannot_hold_the_band_is_not_ok_however_long_the_output_stays(tmp_path):
+    # a link at the top of its swing stayed in the band for 0.15 s of a 1.55 s run: ok
+    st = _status(tmp_path, t_final=1.55, x0="[-0.6, 0.0, -0.6, 0.0]", level="0.01")
+    # the band is 0.6 ± 0.024 rad: u = M g L sin(q1) from 9.81 sin(0.576) to 9.81 sin(0.624)
+    low, high = 9.81 * math.sin(0.576), 9.81 * math.sin(0.624)
+    assert st.startswith("not tracking: the bounds cannot hold the output at rest anywhere "
+                         f"in the band (u = {low:.4g} to {high:.4g} needed)"), st
+
+
+def test_an_output_without_a_step_is_not_a_tracking_failure_on_a_mimo_plant():
+    # "theta1: no step: ..." was read as a tracking failure (the output's name before it)
+    assert experiments._is_tracking_reason("theta1: never reached 90% of the reference")
+    assert not experiments._is_tracking_reason("theta1: no step: the output starts at the "
+                                               "reference")
+    assert not experiments._is_tracking_reason("no step: the output starts at the reference")
+
+
+def test_resume_with_record_qp_reruns_the_runs_whose_qps_are_missing(tmp_path):
+    # a folder written without --record-qp (or interrupted before the QP files, written at
+    # the end): --resume --record-qp said every run was done and wrote no QP file
+    cfg = cfg_mod.load(_joint(tmp_path, 'backend = "hildreth"', t_final=0.3))
+    experiments.run_sweep(cfg, jobs=1)
+    results, _ = experiments.run_sweep(cfg, jobs=1, resume=True, record_qp=True)
+    assert not results[0].resumed
+    assert len(list((tmp_path / "o" / "qp").glob("*.npz"))) == 1
+    results, _ = experiments.run_sweep(cfg, jobs=1, resume=True, record_qp=True)
+    assert results[0].resumed  # now it has them

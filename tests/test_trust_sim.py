@@ -285,3 +285,14 @@ def test_names_are_checked_against_the_file_system_of_out(tmp_path, monkeypatch)
     res = runner.invoke(app, ["run", str(path), "-q", "--out", str(small / "o")])
     assert res.exit_code == 2 and "controller[0].label: expected at most" in res.stderr
     assert "have at most 60" in res.stderr and not (small / "o").exists()
+
+
+@pytest.mark.parametrize("output", ["", "b" * 300])
+def test_an_empty_or_impossible_experiment_output_is_one_line(tmp_path, output):
+    # "" wrote to results/<name>; a 300-character part was an OSError traceback
+    path = write(tmp_path)
+    path.write_text(path.read_text().replace(f'output = "{(tmp_path / "out").as_posix()}"',
+                                             f'output = "{output}"'))
+    res = runner.invoke(app, ["run", str(path), "-q"], catch_exceptions=False)
+    assert res.exit_code == 2 and res.stderr.startswith(f"{path}: experiment.output: ")
+    assert len(res.stderr.splitlines()) == 1
