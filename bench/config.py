@@ -227,7 +227,7 @@ def load(path: str | Path, qp_override: str | None = None,
     """
     path = Path(path)
     try:
-        data = tomllib.loads(_read_capped(path).decode("utf-8"))
+        data = tomllib.loads(_read_capped(path).decode("utf-8-sig"))  # a BOM is no error
     except RecursionError:
         raise ConfigError(path, "", f"TOML nested at most {MAX_DEPTH} levels deep",
                           show_got=False) from None

@@ -296,3 +296,10 @@ def test_an_empty_or_impossible_experiment_output_is_one_line(tmp_path, output):
     res = runner.invoke(app, ["run", str(path), "-q"], catch_exceptions=False)
     assert res.exit_code == 2 and res.stderr.startswith(f"{path}: experiment.output: ")
     assert len(res.stderr.splitlines()) == 1
+
+
+def test_a_config_saved_with_a_byte_order_mark_reads(tmp_path):
+    # Windows editors write one; TOML's parser called it an "Invalid statement"
+    path = write(tmp_path)
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    assert cfg_mod.load(path).name == "trust"
