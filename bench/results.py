@@ -54,7 +54,7 @@ METRIC_COLUMNS: dict[str, str] = {
 }
 
 PACKAGES = ("bench", "numpy", "scipy", "control", "qpsolvers", "osqp", "proxsuite", "pandas",
-            "matplotlib", "typer", "pydantic")
+            "matplotlib", "typer", "pydantic", "numba")
 
 
 #: How the temporary files of :func:`atomic_write` end.
