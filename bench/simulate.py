@@ -326,7 +326,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
         qp_ok.append(res.qp_converged)
         qp_bad.append(res.qp_failed)
         fell_back.append(res.fallback)
-        qp_off.append(res.qp_inaccurate)
+        qp_off.append(res.inaccurate())  # after the step's time was taken: a measurement
         V.append(nan_v if res.v is None else _floats(res.v))
         if inner is not None and res.v is not None:
             inner.v = V[-1]

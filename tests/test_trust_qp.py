@@ -162,7 +162,9 @@ def test_a_qpsolvers_answer_is_checked_in_the_callers_coordinates():
     ws = setup("osqp", P, np.zeros((0, 2)), np.sqrt(P))
     good = ws.solve(np.array([-1e6, 1.0]), np.zeros(0))
     np.testing.assert_allclose(good.x, [1.0, -1.0], atol=1e-3)
-    assert "kkt" in good.extras and good.inaccurate == is_inaccurate(good.extras["kkt"])
+    # the residuals are worked out when first asked for (after the step is timed), then kept
+    assert "kkt" not in good.extras
+    assert good.inaccurate == is_inaccurate(good.extras["kkt"])
 
 
 # --- item 2: statuses ----------------------------------------------------------------------
@@ -428,3 +430,19 @@ def test_resume_with_record_qp_reruns_the_runs_whose_qps_are_missing(tmp_path):
     assert len(list((tmp_path / "o" / "qp").glob("*.npz"))) == 1
     results, _ = experiments.run_sweep(cfg, jobs=1, resume=True, record_qp=True)
     assert results[0].resumed  # now it has them
+
+
+def test_the_accuracy_check_is_left_out_of_the_timed_step():
+    # the KKT check is a measurement: done inside the step it was timed as the controller's
+    # work (MPC-FL's constrained step went from 14 to 35 us); the loop does it after timing
+    from bench.controllers import MpcFl
+    from bench.controllers.base import InputBounds
+    from bench.plants import FlexJoint
+
+    ctrl, plant = MpcFl(), FlexJoint()
+    ctrl.reset(plant, 0.01, InputBounds((-0.56,), (0.56,)))
+    # far from the reference the bound is active and Hildreth sweeps
+    res = ctrl.step(0.0, np.array([-3.0, 0.0, -3.0, 0.0]), np.array([0.6]))
+    assert res.qp_iterations > 1
+    assert callable(res.qp_inaccurate)  # left for later, not done in the step
+    assert res.inaccurate() in (True, False)

@@ -113,9 +113,11 @@ class StepResult:
     fallback : bool
         Whether the controller's own method failed at this sample and a slower one gave
         the answer (SDRE: Newton-Kleinman, then ``solve_continuous_are``).
-    qp_inaccurate : bool
+    qp_inaccurate : bool or callable
         Whether that QP's solution missed the QP's own optimality or feasibility test
-        (:attr:`bench.qp.QPResult.inaccurate`) although it was used.
+        (:attr:`bench.qp.QPResult.inaccurate`) although it was used; or a callable that
+        says so (:func:`later`), which the sampled loop calls after it has timed the step:
+        the check is a measurement, not part of the controller's work.
     """
 
     u: np.ndarray
@@ -125,7 +127,20 @@ class StepResult:
     u_raw: np.ndarray | None = None
     qp_failed: bool = False
     fallback: bool = False
-    qp_inaccurate: bool = False
+    qp_inaccurate: object = False
+
+    def inaccurate(self) -> bool:
+        """Return :attr:`qp_inaccurate`, working it out if it was left for later."""
+        bad = self.qp_inaccurate
+        return bool(bad()) if callable(bad) else bool(bad)
+
+
+def later(res) -> object:
+    """Return what :attr:`StepResult.qp_inaccurate` takes for a QP result ``res``.
+
+    Its check, to be done once the step's time is taken (``False``: nothing to check).
+    """
+    return (lambda: res.inaccurate) if getattr(res, "check", None) is not None else False
 
 
 class Controller(Protocol):

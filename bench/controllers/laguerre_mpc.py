@@ -33,6 +33,7 @@ from bench.controllers.base import (
     InputBounds,
     StepResult,
     check_weight,
+    later,
     saturate,
     weight_matrix,
 )
@@ -215,7 +216,7 @@ class LaguerreMPC:
         if self.n_constraints:
             udot, res = self.rate(chi, u_prev.tolist(), bounds.u_min, bounds.u_max)
             it, ok, failed = res.iterations, res.converged, res.status == "failed"
-            bad = res.inaccurate
+            bad = later(res)
         else:
             udot, it, ok, failed, bad = self.rate_unconstrained(chi), 0, True, False, False
         u_raw = u_prev + self.dt * udot

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bench.controllers.base import InputBounds, StepResult
+from bench.controllers.base import InputBounds, StepResult, later
 from bench.controllers.feedback_linearization import brunovsky, v_bounds
 from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
 from bench.plants.base import FL_NEEDS, FeedbackLinearizable
@@ -137,12 +137,12 @@ class MpcFl:
                 self.v = self.v + self.dt * vdot
                 return StepResult(alpha + beta @ self.v, self.v, res.iterations, res.converged,
                                   qp_failed=res.status == "failed",
-                                  qp_inaccurate=res.inaccurate)
+                                  qp_inaccurate=later(res))
             v_min, v_max = v_bounds(alpha.tolist(), beta.tolist(), self.bounds.u_min,
                                     self.bounds.u_max)
             vdot, res = self.mpc.rate(chi, self.v.tolist(), v_min, v_max)
             self.v = self.v + self.dt * vdot
             return StepResult(alpha + beta @ self.v, self.v, res.iterations, res.converged,
-                              qp_failed=res.status == "failed", qp_inaccurate=res.inaccurate)
+                              qp_failed=res.status == "failed", qp_inaccurate=later(res))
         self.v = self.v + self.dt * self.mpc.rate_unconstrained(chi)
         return StepResult(np.array(self.plant.fl_input(x, self.v)), self.v)

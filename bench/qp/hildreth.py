@@ -32,7 +32,7 @@ import numpy as np
 import scipy.linalg as sla
 from scipy.linalg.lapack import dtrtri
 
-from bench.qp.problem import QP, QPResult, is_inaccurate, kkt_residuals
+from bench.qp.problem import QP, QPResult, kkt_residuals
 
 MAX_ITER = 38
 TOL = 1e-10
@@ -218,9 +218,9 @@ class HildrethWorkspace:
         """Return the result, a converged one checked against the QP (a capped one is not)."""
         if not ok:
             return QPResult(x, lam, False, it, "max_iter")
-        kkt = kkt_residuals(None, np.asarray(q, float), self.G, np.asarray(h, float), x, lam,
-                            stationarity=False)
-        return QPResult(x, lam, True, it, "solved", {"kkt": kkt}, is_inaccurate(kkt))
+        G = self.G
+        return QPResult(x, lam, True, it, "solved", {}, lambda: kkt_residuals(
+            None, np.asarray(q, float), G, np.asarray(h, float), x, lam, stationarity=False))
 
 
     @staticmethod

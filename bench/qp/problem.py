@@ -80,7 +80,12 @@ class QPResult:
         they were computed).
     inaccurate : bool
         The solution misses the QP's own optimality or feasibility test
-        (:func:`is_inaccurate`), whatever the back end said about it.
+        (:func:`is_inaccurate`), whatever the back end said about it. Worked out when first
+        read, from ``check`` (the residuals are a measurement, not the algorithm: the
+        sampled loop reads it after the controller's step is timed).
+    check : callable or None
+        Returns the residuals of :func:`kkt_residuals` for this solution; ``None``: nothing
+        to check (``inaccurate`` is then false).
     """
 
     x: np.ndarray
@@ -89,7 +94,16 @@ class QPResult:
     iterations: int
     status: str
     extras: dict = field(default_factory=dict)
-    inaccurate: bool = False
+    check: object = None
+
+    @property
+    def inaccurate(self) -> bool:
+        """Whether the solution misses the QP's own tests (the residuals kept in extras)."""
+        if self.check is None:
+            return False
+        if "kkt" not in self.extras:
+            self.extras["kkt"] = self.check()
+        return is_inaccurate(self.extras["kkt"])
 
     def primal_residual(self, G: np.ndarray, h: np.ndarray) -> float:
         """Return ``max(0, max(G x - h))``, the largest constraint violation."""

@@ -29,7 +29,7 @@ import qpsolvers
 import scipy.sparse as sp
 from scipy.linalg.lapack import dtrtri
 
-from bench.qp.problem import QPResult, is_inaccurate, kkt_residuals
+from bench.qp.problem import QPResult, kkt_residuals
 
 
 def installed() -> list[str]:
@@ -126,8 +126,8 @@ class QpsolversWorkspace:
         x = self._Rinv @ sol.x if self._Rinv is not None else np.asarray(sol.x, float)
         lam = np.asarray(sol.z, float) if sol.z is not None else np.zeros(self._m)
         found = bool(sol.found)
-        kkt = kkt_residuals(self._P0, q, self._G0, np.asarray(h, float), x, lam)
+        P0, G0, h = self._P0, self._G0, np.asarray(h, float)
         return QPResult(x, lam, found, _iterations(self.solver, sol.extras),
                         "solved" if found else "not solved",
-                        {"solve_time": sol.solve_time, "build_time": sol.build_time,
-                         "kkt": kkt}, is_inaccurate(kkt))
+                        {"solve_time": sol.solve_time, "build_time": sol.build_time},
+                        lambda: kkt_residuals(P0, q, G0, h, x, lam))
