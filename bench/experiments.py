@@ -1052,6 +1052,10 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
     pairs = plan_runs(cfg)
     chash = config_hash(cfg, pairs)
     guard_output(cfg, out, resume, overwrite, chash)
+    for sub in (RUNS_DIR, "timeseries", "qp"):  # found before a run, not after the first one
+        if (out / sub).is_dir() and not os.access(out / sub, os.W_OK):
+            raise ConfigError(cfg.source, "experiment.output", f"a folder whose {sub}/ can "
+                              "be written (read-only, or not this user's)", str(out / sub))
     client = scheduler
     if isinstance(scheduler, str):  # before anything is written: a wrong address leaves nothing
         from bench.distributed import connect

@@ -77,9 +77,12 @@ def check_hold_study(cfg: ExperimentConfig, dts, holds=("u", "v")) -> None:
     _mpc_fl(cfg)
     _builds(cfg)
     _no_sweep(cfg, "hold-study")
-    for dt in dts:
+    for j, dt in enumerate(dts):
         if not (math.isfinite(dt) and dt > 0):
             raise ConfigError("--dt", "", "positive finite control intervals [s]", dt)
+        if dt in dts[:j]:
+            raise ConfigError("--dt", "", "control intervals given once each (the same runs "
+                              "twice would be two rows of one result)", dt)
         try:
             intervals(cfg.t_final, dt)
         except ValueError as exc:

@@ -348,3 +348,29 @@ def test_a_destination_in_a_read_only_folder_is_refused(tmp_path, monkeypatch):
     res = _invoke("run", path, "-q", "--out", ro / "out")
     assert res.exit_code == 2 and "cannot: read-only" in res.stderr, res.stderr
     assert not (ro / "out").exists()
+
+
+def test_hold_study_refuses_a_dt_given_twice():
+    from bench import config as cfg_mod
+    from bench import studies
+    from bench.errors import ConfigError
+    from tests.conftest import CONFIGS
+
+    cfg = cfg_mod.load(CONFIGS / "flexjoint_caseB.toml")
+    with pytest.raises(ConfigError, match="given once each"):
+        studies.check_hold_study(cfg, (0.01, 0.005, 0.01))
+
+
+def test_a_read_only_subfolder_of_out_is_refused_before_any_run(tmp_path, monkeypatch):
+    # found after the first run was computed, leaving sweep.json and the lock file behind
+    import os
+
+    path = _small(tmp_path, levels="[4.5]")
+    ts = tmp_path / "out" / "timeseries"
+    ts.mkdir(parents=True)
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: False if str(p) == str(ts) and
+                        mode == os.W_OK else real(p, mode))
+    res = _invoke("run", path, "-q")
+    assert res.exit_code == 2 and "timeseries/ can be written" in res.stderr, res.stderr
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["timeseries"]
