@@ -35,7 +35,14 @@ import pandas as pd
 
 from bench import paper
 from bench.config import ExperimentConfig, load
-from bench.experiments import RunResult, plan, run_many, status_summary, status_word
+from bench.experiments import (
+    RunResult,
+    most_serious,
+    plan,
+    run_many,
+    status_summary,
+    status_word,
+)
 
 CONTROLLERS = ("sdre", "mpc_tsf", "lqt_fl", "mpc_fl")  # the paper's row order
 LQT_FORMS = ("error", "integral", "augmented")
@@ -242,17 +249,10 @@ def comparison_table(table_no: int, stated: pd.DataFrame, variant: pd.DataFrame 
 
 def _run_statuses(df: pd.DataFrame) -> dict[tuple[str, str], str]:
     """Return, per ``(controller, constraint)``, the run's most serious status over its outputs."""
-    from bench.experiments import STATUS_WORDS
-
-    def rank(st: str) -> int:
-        w = status_word(st)
-        return STATUS_WORDS.index(w) if w in STATUS_WORDS else -1
-
     out: dict[tuple[str, str], str] = {}
     for r in df.itertuples(index=False):
         key, st = (r.controller, r.constraint), str(r.status)
-        if key not in out or rank(st) < rank(out[key]):
-            out[key] = st
+        out[key] = most_serious([out[key], st]) if key in out else st
     return out
 
 

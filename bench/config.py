@@ -399,10 +399,8 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
 
     plant_cls = _lookup(PLANTS, raw.plant.name, path, "plant.name", "plant")
     # what is read here of the class itself; bench.experiments.check looks for the rest
-    missing = lacking(plant_cls, ("Params", "n_x", "n_u", "n_y", "state_names", "output_names"))
-    if missing:
-        raise ConfigError(path, "plant.name", f"a plant with {', '.join(missing)}, which every "
-                          f"run needs (plant {raw.plant.name!r} lacks it)", show_got=False)
+    require_members(path, raw.plant.name, plant_cls,
+                    ("Params", "n_x", "n_u", "n_y", "state_names", "output_names"))
     plant_params = _dataclass_from(plant_cls.Params, raw.plant.params, path, "plant.params",
                                    what=f"plant {raw.plant.name!r}")
     x0 = None
@@ -489,6 +487,17 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
         controllers=tuple(controllers), levels=levels,
         settling_band=raw.metrics.settling_band, rise_limits=(lo, hi),
         raw=raw.model_dump(mode="json"), warnings=notes)
+
+
+def require_members(path: Path, name: str, plant, needs) -> None:
+    """Refuse a plant (or plant class) ``name`` that lacks one of ``needs``.
+
+    ``needs`` as :data:`bench.plants.base.RUN_NEEDS`; the error is one line at ``plant.name``.
+    """
+    missing = lacking(plant, needs)
+    if missing:
+        raise ConfigError(path, "plant.name", f"a plant with {', '.join(missing)}, which every "
+                          f"run needs (plant {name!r} lacks it)", show_got=False)
 
 
 def _unholdable(plant_cls, params, x0, levels, y_ref, path: Path) -> tuple[str, ...]:

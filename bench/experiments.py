@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.config import ControllerConfig, ExperimentConfig
+from bench.config import ControllerConfig, ExperimentConfig, require_members
 from bench.controllers import CONTROLLERS, InputBounds
 from bench.errors import BenchError, ConfigError, quiet_checks
 from bench.metrics import output_metrics
@@ -136,10 +136,7 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
     from bench import sweep
 
     plant = cfg.make_plant()
-    missing = lacking(plant, RUN_NEEDS)
-    if missing:
-        raise ConfigError(cfg.source, "plant.name", f"a plant with {', '.join(missing)}, which "
-                          f"every run needs (plant {cfg.plant!r} lacks it)", show_got=False)
+    require_members(cfg.source, cfg.plant, plant, RUN_NEEDS)
     for i, cc in enumerate(cfg.controllers):
         sig = repr((cfg.plant_params, cc))
         if sig in seen:
@@ -235,6 +232,17 @@ _COUNTED = (("qp_failures", "QP failure"), ("qp_max_iter_hits", "cap hit"),
 def status_word(status: str) -> str:
     """Return the first word(s) of a status, one of :data:`STATUS_WORDS` (else the status)."""
     return next((w for w in STATUS_WORDS if status == w or status.startswith(f"{w}:")), status)
+
+
+def most_serious(statuses) -> str:
+    """Return the most serious of some statuses.
+
+    In :data:`STATUS_WORDS` order; a status of no known word counts as the most serious.
+    """
+    def rank(st: str) -> int:
+        w = status_word(st)
+        return STATUS_WORDS.index(w) if w in STATUS_WORDS else -1
+    return min(statuses, key=rank)
 
 
 def status_summary(statuses) -> str:
@@ -1052,7 +1060,7 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
     pairs = plan_runs(cfg)
     chash = config_hash(cfg, pairs)
     guard_output(cfg, out, resume, overwrite, chash)
-    for sub in (RUNS_DIR, "timeseries", "qp"):  # found before a run, not after the first one
+    for sub in WRITTEN_DIRS:  # found before a run, not after the first one
         if (out / sub).is_dir() and not os.access(out / sub, os.W_OK):
             raise ConfigError(cfg.source, "experiment.output", f"a folder whose {sub}/ can "
                               "be written (read-only, or not this user's)", str(out / sub))

@@ -29,13 +29,12 @@ from bench.controllers import InputBounds
 from bench.controllers.feedback_linearization import brunovsky
 from bench.errors import ConfigError
 from bench.experiments import (
-    STATUS_WORDS,
     RunSpec,
     _check_point,
     _rows,
     build_controller,
+    most_serious,
     simulate_config,
-    status_word,
 )
 from bench.metrics import output_metrics
 
@@ -247,8 +246,7 @@ def hold_study(cfg: ExperimentConfig, dts=(0.01, 0.005, 0.001),
                 statuses = [r["status"] for r in _rows(c, RunSpec(cc, bounds), plant, tr,
                                                         tr.status)]
                 rows.append({"constraint": bounds.label, "dt": dt, "fl_hold": hold,
-                             "status": min(statuses, key=lambda st: STATUS_WORDS.index(
-                                 status_word(st)) if status_word(st) in STATUS_WORDS else 0),
+                             "status": most_serious(statuses),
                              "rise_time_s": m["rise_time_s"],
                              "settling_time_s": m["settling_time_s"],
                              "overshoot": m["overshoot"], "u_min": m["u_min"],
