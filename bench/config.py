@@ -470,13 +470,12 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
         raise ConfigError(path, "experiment.output", "a folder, not an empty path (leave the "
                           "key out for results/<name>)", e.output)
     output = Path(e.output) if e.output else Path("results") / e.name
-    try:  # a path no file system can hold (whether it may be written is bench run's check)
-        if "\0" in str(output):
-            raise ValueError("a NUL byte")
-        [p.exists() for p in (output, *output.parents)]
-    except (OSError, ValueError) as exc:
+    from bench.results import unreachable
+
+    why = unreachable(output)  # whether it may be written is bench run's check (--out)
+    if why:
         raise ConfigError(path, "experiment.output", "a folder path the file system can hold "
-                          f"({getattr(exc, 'strerror', None) or exc})", str(output)) from None
+                          f"({why})", str(output))
     _check_name_lengths(path, e.name, controllers, levels, output)
     notes = _unholdable(plant_cls, plant_params, x0, levels, raw.reference.y, path)
     return ExperimentConfig(

@@ -108,14 +108,12 @@ def check_destination(path: Path, option: str, folder: bool = True, source=None)
     what = "a folder (or a path to create one at)" if folder else "a file path"
     if not str(path).strip():
         refuse(f"{what}, not an empty one")
-    if "\0" in str(path):  # Path.exists says False, the first write raises
-        refuse(f"{what} without a NUL byte")
+    why = unreachable(path)
+    if why:
+        refuse(f"{what} the file system can hold ({why})")
     path = Path(path)
     for p in (path, *path.parents):
-        try:
-            exists, is_dir = p.exists(), p.is_dir()
-        except OSError as exc:  # ENAMETOOLONG, EACCES, ...: the path cannot be there
-            refuse(f"{what} the file system can hold ({exc.strerror})")
+        exists, is_dir = p.exists(), p.is_dir()
         if not exists:
             continue
         if p == path and is_dir != folder:
@@ -128,6 +126,22 @@ def check_destination(path: Path, option: str, folder: bool = True, source=None)
             refuse(f"{what} under a folder that can be written ({p} cannot: read-only, or "
                    "not this user's)")
         return
+
+
+def unreachable(path) -> str:
+    """Return why no file system can hold ``path`` (empty if one may).
+
+    A NUL byte (``Path.exists`` says False, the first write raises), or a part the file
+    system refuses (``ENAMETOOLONG``, ...), found by looking at it and at its parents.
+    """
+    if "\0" in str(path):
+        return "a NUL byte"
+    try:
+        for p in (Path(path), *Path(path).parents):
+            p.exists()
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return ""
 
 
 def _tmp_prefix(name: str, pid: int) -> str:

@@ -1,12 +1,12 @@
 """How much work a config is, counted before any sweep point is resolved.
 
-A run of a config is ``round(t_final / dt)`` samples; at each the controller steps once
-and the plant is integrated over the interval with ``substeps(dt, max_step)`` RK4
-sub-steps (:mod:`bench.integrate`). With ``fl_hold = "v"`` an interval where the
-linearizing law reaches a bound is integrated again at ``clip_step``, and one where it
-moves onto or off a bound at ``switch_step`` (:func:`bench.simulate.simulate`); how many
-do is known only after the run. So two counts: the *estimate* integrates every interval
-once at ``max_step``, the *upper bound* refines every interval (one pass at
+A run of a config is ``t_final / dt`` samples (:func:`bench.simulate.intervals`); at each
+the controller steps once and the plant is integrated over the interval with
+``substeps(dt, max_step)`` RK4 sub-steps (:mod:`bench.integrate`). With ``fl_hold = "v"``
+an interval where the linearizing law reaches a bound is integrated again at ``clip_step``, and one
+where it moves onto or off a bound at ``switch_step`` (:func:`bench.simulate.simulate`);
+how many do is known only after the run. So two counts: the *estimate* integrates every
+interval once at ``max_step``, the *upper bound* refines every interval (one pass at
 ``max_step``, one at ``clip_step``, one at ``switch_step``, where those are finer).
 
 The runs are counted from the ``[sweep]`` section as :func:`bench.experiments.plan_runs`
@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 from bench.errors import ConfigError
 from bench.integrate import substeps
+from bench.simulate import intervals
 
 #: Ceiling on the runs of one config (about 30 min of start-up and file writing alone).
 MAX_RUNS = 100_000
@@ -116,7 +117,7 @@ def estimate(cfg) -> Workload:
         runs_key = "sweep.grid" if "grid" in section else "sweep.cases"
     else:
         runs_key = "constraints.levels" if n_levels >= len(cfg.controllers) else "controller"
-    samples = int(round(cfg.t_final / cfg.dt))
+    samples = intervals(cfg.t_final, cfg.dt)  # a whole number: the config checked it
     samples_key = "experiment.dt" if 0.01 / cfg.dt > max(1.0, cfg.t_final / 100) \
         else "experiment.t_final"
     nsub = substeps(cfg.dt, cfg.max_step)
