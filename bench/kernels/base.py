@@ -1,0 +1,102 @@
+"""What a plant or controller hands the compiled engine: its kernels and their data.
+
+A **plant kernel** is a set of functions of arrays, each writing its result into the
+last argument(s) (no allocation in the sampled loop), with the plant's parameters in a
+float array ``p``:
+
+``dynamics(t, x, u, p, xdot)``
+    ``x' = f(t, x, u)``;
+``output(x, p, y)``
+    ``y = h(x)``;
+``fl_state(x, p, z)``, ``linearizing_law(x, p, alpha, beta)``, ``fl_input(x, v, p, u)``
+    the Brunovsky coordinates, ``(alpha(x), beta(x))`` and ``u = alpha + beta v``;
+``sdc_error(x, x_ref, u_ref, p, A, B)``
+    the state-dependent coefficients of the error dynamics (SDRE);
+``ts_memberships(x, p, h)``
+    the Takagi-Sugeno rules' weights at ``x`` (MPC-TSF).
+
+A plant that lacks one leaves it ``None``; a controller that needs it has then no
+compiled form on that plant.
+
+A **controller kernel** is one function, called at each sample::
+
+    code = step(*plant_functions, t, x, r, p, data, u_cmd, u_raw, v, stats)
+
+``plant_functions`` are the plant kernel's functions the controller named (in
+:attr:`ControllerKernel.plant_functions`), ``p`` the plant's parameters, ``data`` a
+tuple of arrays made when the run is set up (constant matrices and the controller's
+state, such as ``v(t_i - dt)``, updated in place). It writes the input it commands into
+``u_cmd`` (after its own saturation), the input before that saturation into ``u_raw``,
+the new input ``v`` of a feedback-linearizing controller into ``v`` (NaN otherwise), and
+into the int array ``stats``: ``[qp_iterations, qp_converged, qp_failed, fallback]``.
+It returns 0, or ``k > 0`` when the step failed for the reason
+``ControllerKernel.failures[k - 1]`` (the run then ends, as a controller that raises
+does on the Python engine). ``check(data)``, if given, returns whether the QP solved at
+the last step missed its own optimality or feasibility test; the loop calls it after the
+step's time is taken.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+#: The plant kernel functions, in the order :class:`PlantKernel` holds them.
+PLANT_FUNCTIONS = ("dynamics", "output", "fl_state", "linearizing_law", "fl_input",
+                   "sdc_error", "ts_memberships")
+
+
+def kernel(fn):
+    """Compile ``fn`` with numba (cached on disk); ``.py_func`` is the uncompiled original."""
+    return njit(cache=True)(fn)
+
+
+class NoCompiledForm(Exception):
+    """A plant or controller (or a setting of one) has no compiled form; the text says why."""
+
+
+@dataclass(frozen=True)
+class PlantKernel:
+    """A plant's compiled form: its kernel functions (``None`` where absent) and parameters."""
+
+    name: str
+    params: np.ndarray
+    dynamics: object
+    output: object
+    fl_state: object = None
+    linearizing_law: object = None
+    fl_input: object = None
+    sdc_error: object = None
+    ts_memberships: object = None
+
+    def function(self, name: str):
+        """Return the kernel function ``name``, or raise :class:`NoCompiledForm`."""
+        fn = getattr(self, name, None)
+        if fn is None:
+            raise NoCompiledForm(f"plant {self.name!r} has no compiled {name}")
+        return fn
+
+
+@dataclass(frozen=True)
+class ControllerKernel:
+    """A controller's compiled form for one run (see the module docstring).
+
+    Attributes
+    ----------
+    step : the per-sample kernel
+    data : tuple of arrays handed to ``step`` (and ``check``) at every sample
+    plant_functions : names of the plant kernel functions ``step`` takes first, in order
+    holds_v : whether ``v`` is a new input realised by the plant's ``fl_input`` between
+        samples (``fl_hold = "v"``); otherwise ``u_cmd`` is held
+    check : ``check(data) -> bool`` or ``None`` (no QP to check)
+    failures : the reasons of the step's nonzero return codes, in order
+    """
+
+    step: object
+    data: tuple
+    plant_functions: tuple[str, ...] = ()
+    holds_v: bool = False
+    check: object = None
+    failures: tuple[str, ...] = ()
