@@ -207,3 +207,9 @@ class FlexJoint:
     def fl_input(self, x: Vector, v: Vector) -> tuple[float, ...]:
         """Return ``u = alpha(x) + beta v`` (Eq. 6)."""
         return ((v[0] - self._a(x)) / self._b,)
+
+    def kernel(self):
+        """Return the compiled form (:mod:`bench.kernels.flexjoint`)."""
+        from bench.kernels.flexjoint import plant_kernel
+
+        return plant_kernel(self)

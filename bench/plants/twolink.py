@@ -248,3 +248,9 @@ class TwoLink:
         A[0, 2] = A[1, 3] = 1.0
         A[2:, 2:] = -Minv @ S
         return A, np.vstack([np.zeros((2, 2)), Minv])
+
+    def kernel(self):
+        """Return the compiled form (:mod:`bench.kernels.twolink`)."""
+        from bench.kernels.twolink import plant_kernel
+
+        return plant_kernel(self)

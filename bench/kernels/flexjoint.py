@@ -1,0 +1,74 @@
+"""The flexible joint's kernels (Eq. 42): dynamics, output and feedback linearization.
+
+The same arithmetic, in the same order, as :class:`bench.plants.flexjoint.FlexJoint`'s
+methods. ``p`` is :func:`params`: ``[mgl_i, k_i, k_j, b, K, 1/J]`` with ``mgl_i = MgL/I``,
+``k_i = K/I``, ``k_j = K/J`` and ``b = K/(IJ)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from bench.kernels.base import PlantKernel, kernel
+
+
+def params(plant) -> np.ndarray:
+    """Return the parameter array of ``plant`` (a :class:`~bench.plants.flexjoint.FlexJoint`)."""
+    return np.array([plant._mgl_i, plant._k_i, plant._k_j, plant._b, plant.params.K,
+                     plant.params.J])
+
+
+@kernel
+def dynamics(t, x, u, p, xdot):
+    """``x'`` of Eq. (42)."""
+    s = x[0] - x[2]
+    xdot[0] = x[1]
+    xdot[1] = -p[0] * math.sin(x[0]) - p[1] * s
+    xdot[2] = x[3]
+    xdot[3] = p[2] * s + u[0] / p[5]
+
+
+@kernel
+def output(x, p, y):
+    """``y = q1``."""
+    y[0] = x[0]
+
+
+@kernel
+def fl_state(x, p, z):
+    """``z = [q1, q1', q1'', q1''']`` (Eq. 5)."""
+    q1, w1, q2, w2 = x[0], x[1], x[2], x[3]
+    z[0] = q1
+    z[1] = w1
+    z[2] = -p[0] * math.sin(q1) - p[1] * (q1 - q2)
+    z[3] = -p[0] * math.cos(q1) * w1 - p[1] * (w1 - w2)
+
+
+@kernel
+def drift(x, p):
+    """``L_f^4 z1``, the drift of ``z4' = a(x) + b u``."""
+    q1, w1, q2 = x[0], x[1], x[2]
+    sq, cq = math.sin(q1), math.cos(q1)
+    z3 = -p[0] * sq - p[1] * (q1 - q2)
+    return p[0] * sq * w1 * w1 - (p[0] * cq + p[1]) * z3 + p[3] * p[4] * (q1 - q2)
+
+
+@kernel
+def linearizing_law(x, p, alpha, beta):
+    """``alpha = -a/b``, ``beta = 1/b`` (Eq. 7)."""
+    alpha[0] = -drift(x, p) / p[3]
+    beta[0, 0] = 1.0 / p[3]
+
+
+@kernel
+def fl_input(x, v, p, u):
+    """``u = alpha(x) + beta v`` (Eq. 6)."""
+    u[0] = (v[0] - drift(x, p)) / p[3]
+
+
+def plant_kernel(plant) -> PlantKernel:
+    """Return the compiled form of ``plant``."""
+    return PlantKernel("flexjoint", params(plant), dynamics, output, fl_state,
+                       linearizing_law, fl_input)

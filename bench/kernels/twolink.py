@@ -1,0 +1,88 @@
+"""The two-link arm's kernels (Eqs. 47-48): dynamics, output and feedback linearization.
+
+The same arithmetic, in the same order, as :class:`bench.plants.twolink.TwoLink`'s
+methods. ``p`` is :func:`params`: ``[a, b, d, textbook]`` with ``M11 = a + 2 b cos th2``,
+``M12 = d + b cos th2``, ``M22 = d``, and ``textbook`` 1.0 for the textbook Coriolis
+vector (0.0: Eq. 48 as printed).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from bench.kernels.base import PlantKernel, kernel
+
+
+def params(plant) -> np.ndarray:
+    """Return the parameter array of ``plant`` (a :class:`~bench.plants.twolink.TwoLink`)."""
+    return np.array([plant._a, plant._b, plant._d, 1.0 if plant._textbook else 0.0])
+
+
+@kernel
+def coriolis(x, p):
+    """``C(theta, theta')`` as a pair."""
+    th2, w1, w2 = x[1], x[2], x[3]
+    h = p[1] * math.sin(th2)
+    if p[3] != 0.0:
+        return -h * (2.0 * w1 * w2 + w2 * w2), h * w1 * w1
+    return -h * (2.0 * w1 * w2 + w1 * w1), -h * w1 * w2
+
+
+@kernel
+def dynamics(t, x, u, p, xdot):
+    """``x' = [theta', M^-1 (u - C)]`` (Eq. 47)."""
+    c = math.cos(x[1])
+    m11, m12, m22 = p[0] + 2.0 * p[1] * c, p[2] + p[1] * c, p[2]
+    c1, c2 = coriolis(x, p)
+    r1, r2 = u[0] - c1, u[1] - c2
+    det = m11 * m22 - m12 * m12
+    xdot[0] = x[2]
+    xdot[1] = x[3]
+    xdot[2] = (m22 * r1 - m12 * r2) / det
+    xdot[3] = (m11 * r2 - m12 * r1) / det
+
+
+@kernel
+def output(x, p, y):
+    """``y = theta``."""
+    y[0] = x[0]
+    y[1] = x[1]
+
+
+@kernel
+def fl_state(x, p, z):
+    """``z = [theta1, theta1', theta2, theta2']``."""
+    z[0] = x[0]
+    z[1] = x[2]
+    z[2] = x[1]
+    z[3] = x[3]
+
+
+@kernel
+def linearizing_law(x, p, alpha, beta):
+    """``alpha = C(theta, theta')``, ``beta = M(theta)``."""
+    c = math.cos(x[1])
+    c1, c2 = coriolis(x, p)
+    alpha[0] = c1
+    alpha[1] = c2
+    beta[0, 0] = p[0] + 2.0 * p[1] * c
+    beta[0, 1] = beta[1, 0] = p[2] + p[1] * c
+    beta[1, 1] = p[2]
+
+
+@kernel
+def fl_input(x, v, p, u):
+    """``u = M(theta) v + C(theta, theta')``."""
+    c = math.cos(x[1])
+    m11, m12, m22 = p[0] + 2.0 * p[1] * c, p[2] + p[1] * c, p[2]
+    c1, c2 = coriolis(x, p)
+    u[0] = m11 * v[0] + m12 * v[1] + c1
+    u[1] = m12 * v[0] + m22 * v[1] + c2
+
+
+def plant_kernel(plant) -> PlantKernel:
+    """Return the compiled form of ``plant``."""
+    return PlantKernel("twolink", params(plant), dynamics, output, fl_state,
+                       linearizing_law, fl_input)
