@@ -146,3 +146,19 @@ class MpcFl:
                               qp_failed=res.status == "failed", qp_inaccurate=later(res))
         self.v = self.v + self.dt * self.mpc.rate_unconstrained(chi)
         return StepResult(np.array(self.plant.fl_input(x, self.v)), self.v)
+
+    def kernel(self, plant, plant_kernel, dt: float, bounds: InputBounds, reference):
+        """Set up a run and return its compiled form (:mod:`bench.kernels.mpc_fl`).
+
+        Raises :class:`~bench.kernels.base.NoCompiledForm` for a QP back end other than
+        Hildreth's (the others are Python libraries).
+        """
+        from bench.kernels.base import NoCompiledForm
+        from bench.kernels.mpc_fl import controller_kernel
+
+        if self.qp != "hildreth":
+            raise NoCompiledForm(f"mpc_fl with qp backend {self.qp!r} (compiled: hildreth)")
+        if self.qp_options.get("impl", "auto") == "python":
+            raise NoCompiledForm("mpc_fl with qp option impl = 'python'")
+        self.reset(plant, dt, bounds)
+        return controller_kernel(self)

@@ -38,10 +38,49 @@ step's time is taken.
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
+import numba
 import numpy as np
 from numba import njit
+
+_PACKAGE = Path(__file__).resolve().parent.parent
+#: The sources whose machine code the compiled loops contain.
+_SOURCES = ("engine", "kernels", "qp/hildreth_compiled.py")
+
+
+@functools.cache
+def code_key() -> str:
+    """Return a hash of bench's compiled sources and numba's version."""
+    h = hashlib.sha256(numba.__version__.encode())
+    for part in _SOURCES:
+        root = _PACKAGE / part
+        for path in sorted(root.rglob("*.py") if root.is_dir() else [root]):
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def cache_dir() -> Path:
+    """Return where compiled kernels and the generated loops live.
+
+    ``BENCH_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/bench`` (``~/.cache/bench``); in it
+    one folder per :func:`code_key`, so that an edit of any kernel cannot replay stale
+    machine code of a kernel it calls (numba checks only a function's own file). numba's
+    cache is pointed there (unless ``NUMBA_CACHE_DIR`` is set), before any kernel is
+    decorated.
+    """
+    root = os.environ.get("BENCH_CACHE_DIR") or \
+        Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "bench"
+    return Path(root) / code_key()
+
+
+if not os.environ.get("NUMBA_CACHE_DIR"):
+    numba.config.CACHE_DIR = str(cache_dir())
 
 #: The plant kernel functions, in the order :class:`PlantKernel` holds them.
 PLANT_FUNCTIONS = ("dynamics", "output", "fl_state", "linearizing_law", "fl_input",
@@ -51,6 +90,17 @@ PLANT_FUNCTIONS = ("dynamics", "output", "fl_state", "linearizing_law", "fl_inpu
 def kernel(fn):
     """Compile ``fn`` with numba (cached on disk); ``.py_func`` is the uncompiled original."""
     return njit(cache=True)(fn)
+
+
+def template(fn):
+    """Compile ``fn``, a kernel that takes other kernels as arguments, inlined where called.
+
+    numba passes a kernel handed as an argument by its address in this process, and machine
+    code holding an address cannot be cached. Inlined (numba's ``inline="always"``), the
+    argument becomes the caller's own reference to the kernel, fixed at compile time: the
+    loop that binds the kernels (:mod:`bench.engine.build`) can then be cached.
+    """
+    return njit(cache=True, inline="always")(fn)
 
 
 class NoCompiledForm(Exception):

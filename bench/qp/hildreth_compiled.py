@@ -9,10 +9,10 @@ iterates; ``tests/test_hildreth.py`` checks that they agree.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from bench.kernels.base import kernel
 
 
-@njit(cache=True)
+@kernel
 def solve(Rinv, G, PinvGt, H, q, h, x_unc, has_unc, max_iter, tol):  # pragma: no cover
     """Return ``(x, lam, iterations, converged)`` for ``min 1/2 x'Px + q'x``, ``Gx <= h``.
 

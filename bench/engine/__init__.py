@@ -1,0 +1,150 @@
+"""The one way into the closed loop: the compiled engine or the Python one.
+
+:func:`run` runs a plant and a controller in closed loop and returns a
+:class:`bench.simulate.Trajectory`. ``engine`` is
+
+``"compiled"``
+    the whole sampled loop in machine code (numba): the plant's and the controller's
+    kernels (:mod:`bench.kernels`) bound into :func:`bench.engine.loop.closed_loop`.
+    A plant or controller without a compiled form is refused
+    (:class:`~bench.kernels.base.NoCompiledForm`).
+``"python"``
+    :func:`bench.simulate.simulate`, the loop in Python, which runs any plant and
+    controller that follow the protocols of :mod:`bench.plants.base` and
+    :mod:`bench.controllers.base` (users' own, NMPC, the qpsolvers back ends).
+``"auto"``
+    compiled wherever every part of the run has a compiled form, else Python.
+
+The engine that ran, the compiler's version and the seconds spent compiling (or loading
+the compiled loop from the disk cache) are recorded on the trajectory.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+ENGINES = ("auto", "compiled", "python")
+
+
+def compiled_form(plant, controller, bounds, reference, dt):
+    """Return ``(plant_kernel, controller_kernel)``, or raise ``NoCompiledForm``.
+
+    The controller is set up for the run on the way (its ``kernel`` calls its ``reset``).
+    """
+    from bench.kernels.base import NoCompiledForm
+
+    if not callable(getattr(plant, "kernel", None)):
+        raise NoCompiledForm(f"plant {getattr(plant, 'name', plant)!r} has no compiled form")
+    if not callable(getattr(controller, "kernel", None)):
+        raise NoCompiledForm(f"controller {getattr(controller, 'name', controller)!r} has "
+                             f"no compiled form")
+    pk = plant.kernel()
+    ck = controller.kernel(plant, pk, dt, bounds, np.asarray(reference, float))
+    for name in ck.plant_functions:
+        pk.function(name)
+    return pk, ck
+
+
+def run(plant, controller, bounds, reference, dt: float, t_final: float, max_step: float,
+        fl_hold: str = "u", clip_step: float | None = None, state_limit: float | None = None,
+        switch_step: float | None = None, engine: str = "auto"):
+    """Run ``controller`` on ``plant`` in closed loop; see :func:`bench.simulate.simulate`.
+
+    Returns the :class:`~bench.simulate.Trajectory` with ``engine`` and ``compile_s`` set.
+    """
+    from bench import simulate as sim
+    from bench.kernels.base import NoCompiledForm
+
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    limit = sim.STATE_LIMIT if state_limit is None else state_limit
+    if engine != "python":
+        try:
+            pk, ck = compiled_form(plant, controller, bounds, reference, dt)
+        except NoCompiledForm:
+            if engine == "compiled":
+                raise
+        else:
+            return _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step,
+                                 fl_hold, clip_step, limit, switch_step)
+    traj = sim.simulate(plant, controller, bounds, reference, dt, t_final, max_step, fl_hold,
+                        clip_step, limit, switch_step)
+    traj.engine = "python"
+    return traj
+
+
+def _limits(bounds) -> np.ndarray:
+    """Per input ``[u_min, at-or-below, clipped-below, u_max, at-or-above, clipped-above]``."""
+    from bench.engine.loop import ON_BOUND
+
+    rows = []
+    for lo, hi in zip(bounds.u_min, bounds.u_max):
+        tl = ON_BOUND * max(1.0, abs(lo)) if math.isfinite(lo) else 0.0
+        th = ON_BOUND * max(1.0, abs(hi)) if math.isfinite(hi) else 0.0
+        rows.append([lo, lo + tl, lo - tl, hi, hi - th, hi + th])
+    return np.array(rows, float).reshape(-1, 6)
+
+
+def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_hold,
+                  clip_step, state_limit, switch_step):
+    """Run the loop compiled from the kernels; see :func:`run`."""
+    import numba
+
+    from bench import simulate as sim
+    from bench.engine.build import compiled_loop
+    from bench.engine.loop import hold_input, no_check
+    from bench.integrate import substeps
+
+    if fl_hold not in ("u", "v"):
+        raise ValueError(f"fl_hold must be 'u' or 'v', got {fl_hold!r}")
+    n = sim.intervals(t_final, dt)
+    use_v = bool(ck.holds_v and fl_hold == "v")
+    nsub = substeps(dt, max_step)
+    if use_v:
+        clip_step = max_step if clip_step is None else min(clip_step, max_step)
+        nsub_clip = substeps(dt, clip_step)
+        nsub_switch = substeps(dt, clip_step if switch_step is None
+                               else min(switch_step, clip_step))
+    else:  # a held input: the interval's right-hand side is smooth, nothing to redo
+        nsub_clip = nsub_switch = nsub
+    law = pk.fl_input if use_v else hold_input
+    run_loop, compile_s = compiled_loop(pk.dynamics, pk.output, law, ck.step,
+                                        [pk.function(f) for f in ck.plant_functions],
+                                        ck.check or no_check)
+    nx, nu, ny = plant.n_x, plant.n_u, plant.n_y
+    r = np.asarray(reference, float).reshape(ny)
+    x0 = np.array(plant.initial_state(), float)
+    lim = _limits(bounds)
+
+    def records(k):
+        f = np.zeros
+        return (f((k + 1, nx)), f((k + 1, ny)), *(f((k, nu)) for _ in range(10)), f(k),
+                np.zeros(k, dtype=np.int64), np.zeros((k, 4), dtype=bool))
+
+    args = (x0, r, pk.params, ck.data, np.array([dt, state_limit], float),
+            np.array([nsub, nsub_clip, nsub_switch, int(use_v)], dtype=np.int64), lim)
+    import time
+
+    t0 = time.perf_counter()
+    run_loop(*args, records(0))  # compiles, or loads from the cache: timed apart
+    compile_s += time.perf_counter() - t0
+    rec = records(n)
+    m, code = run_loop(*args, rec)
+    X, Y, U_cmd, U_raw, U, U_lo, U_hi, L_lo, L_hi, clip, bound, V, comp, qp_it, flags = rec
+    status, diverged_at = "ok", math.nan
+    if code == -1:
+        status, diverged_at = "diverged", float(m * dt)
+    elif code > 0:
+        why = ck.failures[code - 1] if code <= len(ck.failures) else f"failure code {code}"
+        status = f"controller failed at t={m * dt:g}: {why}"
+    t = np.arange(n + 1) * dt
+    cut = slice(0, m)
+    traj = sim.Trajectory(t[: m + 1], X[: m + 1], Y[: m + 1], r, U_cmd[cut], U_raw[cut],
+                          U[cut], U_lo[cut], U_hi[cut], L_lo[cut], L_hi[cut], clip[cut],
+                          bound[cut], V[cut], comp[cut], qp_it[cut], flags[cut, 0],
+                          flags[cut, 1], flags[cut, 2], status, diverged_at, flags[cut, 3])
+    traj.engine, traj.compile_s, traj.compiler = "compiled", compile_s, \
+        f"numba {numba.__version__}"
+    return traj
