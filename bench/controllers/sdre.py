@@ -172,3 +172,31 @@ class Sdre:
         K = self.Rinv @ (B.T @ self.P)
         u = u_ref - K @ (np.asarray(x, float) - x_ref)
         return StepResult(saturate(u, self.bounds), u_raw=u, fallback=fell_back)
+
+    def kernel(self, plant, plant_kernel, dt: float, bounds: InputBounds, reference):
+        """Return the compiled form of this run (:mod:`bench.kernels.sdre`).
+
+        Sets the run up as :meth:`reset` and the first :meth:`step` do: the reference
+        equilibrium, ``R^-1``, and the first sample's ``P`` by ``solve_continuous_are`` at
+        the plant's initial state.
+        """
+        from bench.kernels import sdre as ks
+        from bench.kernels.base import ControllerKernel, NoCompiledForm
+
+        if self.params.riccati != "newton-kleinman":
+            raise NoCompiledForm(f"sdre with riccati = {self.params.riccati!r} (only "
+                                 "'newton-kleinman' has a compiled form)")
+        plant_kernel.function("sdc_error")  # NoCompiledForm if the plant has none
+        self.reset(plant, dt, bounds)
+        r = np.asarray(reference, float).reshape(plant.n_y)
+        x_ref, u_ref = plant.equilibrium(r)
+        x0 = np.array(plant.initial_state(), float)
+        A, B = plant.sdc_error(x0, x_ref, u_ref)
+        try:
+            P0 = sla.solve_continuous_are(A, B, self.Q, self.R)
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError, RuntimeError):
+            P0 = None  # the first sample tries again, and fails as step does
+        lo, hi = bounds.arrays
+        data = ks.make_data(x_ref, u_ref, r, self.Q, self.R, self.Rinv, lo, hi, P0, x0)
+        return ControllerKernel(step=ks.step, data=data, plant_functions=("sdc_error",),
+                                holds_v=False, check=None, failures=ks.FAILURES)

@@ -1,7 +1,7 @@
-"""The flexible joint's kernels (Eq. 42): dynamics, output and feedback linearization.
+"""The flexible joint's kernels (Eq. 42): dynamics, output, feedback linearization, SDC.
 
 The same arithmetic, in the same order, as :class:`bench.plants.flexjoint.FlexJoint`'s
-methods. ``p`` is :func:`params`: ``[mgl_i, k_i, k_j, b, K, 1/J]`` with ``mgl_i = MgL/I``,
+methods. ``p`` is :func:`params`: ``[mgl_i, k_i, k_j, b, K, J]`` with ``mgl_i = MgL/I``,
 ``k_i = K/I``, ``k_j = K/J`` and ``b = K/(IJ)``.
 """
 
@@ -68,7 +68,34 @@ def fl_input(x, v, p, u):
     u[0] = (v[0] - drift(x, p)) / p[3]
 
 
+@kernel
+def sinc(a):
+    """``sin(a)/a``, with its limit 1 at ``a = 0``."""
+    return math.sin(a) / a if abs(a) > 1e-8 else 1.0 - a * a / 6.0
+
+
+@kernel
+def sdc_error(x, x_ref, u_ref, p, A, B):
+    """``(A(x), B)`` of the error dynamics ``x' = A (x - x_ref) + B (u - u_ref)`` (SDRE).
+
+    The gravity term's coefficient is ``(sin(r + e1) - sin(r)) / e1``, written as
+    ``cos(r + e1/2) sinc(e1/2)``.
+    """
+    r = x_ref[0]
+    e = x[0] - r
+    a = p[0] * (math.cos(r + 0.5 * e) * sinc(0.5 * e))
+    A[:, :] = 0.0
+    A[0, 1] = 1.0
+    A[1, 0] = -a - p[1]
+    A[1, 2] = p[1]
+    A[2, 3] = 1.0
+    A[3, 0] = p[2]
+    A[3, 2] = -p[2]
+    B[:, :] = 0.0
+    B[3, 0] = 1.0 / p[5]
+
+
 def plant_kernel(plant) -> PlantKernel:
     """Return the compiled form of ``plant``."""
     return PlantKernel("flexjoint", params(plant), dynamics, output, fl_state,
-                       linearizing_law, fl_input)
+                       linearizing_law, fl_input, sdc_error)

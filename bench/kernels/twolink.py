@@ -1,4 +1,4 @@
-"""The two-link arm's kernels (Eqs. 47-48): dynamics, output and feedback linearization.
+"""The two-link arm's kernels (Eqs. 47-48): dynamics, output, feedback linearization, SDC.
 
 The same arithmetic, in the same order, as :class:`bench.plants.twolink.TwoLink`'s
 methods. ``p`` is :func:`params`: ``[a, b, d, textbook]`` with ``M11 = a + 2 b cos th2``,
@@ -82,7 +82,38 @@ def fl_input(x, v, p, u):
     u[1] = m12 * v[0] + m22 * v[1] + c2
 
 
+@kernel
+def sdc_error(x, x_ref, u_ref, p, A, B):
+    """``(A(x), B(x))`` with ``x' = A (x - x_ref) + B (u - u_ref)`` exactly (SDRE).
+
+    ``A = [[0, I], [0, -M^-1 S]]``, ``B = [[0], [M^-1]]`` with ``C = S(theta, theta')
+    theta'`` (:meth:`bench.plants.twolink.TwoLink._coriolis_factor`).
+    """
+    th2, w1, w2 = x[1], x[2], x[3]
+    c = math.cos(th2)
+    m11, m12, m22 = p[0] + 2.0 * p[1] * c, p[2] + p[1] * c, p[2]
+    det = m11 * m22 - m12 * m12
+    i11, i12, i22 = m22 / det, -m12 / det, m11 / det
+    h = p[1] * math.sin(th2)
+    if p[3] != 0.0:
+        s11, s12, s21, s22 = -2.0 * h * w2, -h * w2, h * w1, 0.0
+    else:
+        s11, s12, s21, s22 = -h * (2.0 * w2 + w1), 0.0, -h * w2, 0.0
+    A[:, :] = 0.0
+    A[0, 2] = 1.0
+    A[1, 3] = 1.0
+    A[2, 2] = -(i11 * s11 + i12 * s21)
+    A[2, 3] = -(i11 * s12 + i12 * s22)
+    A[3, 2] = -(i12 * s11 + i22 * s21)
+    A[3, 3] = -(i12 * s12 + i22 * s22)
+    B[:, :] = 0.0
+    B[2, 0] = i11
+    B[2, 1] = i12
+    B[3, 0] = i12
+    B[3, 1] = i22
+
+
 def plant_kernel(plant) -> PlantKernel:
     """Return the compiled form of ``plant``."""
     return PlantKernel("twolink", params(plant), dynamics, output, fl_state,
-                       linearizing_law, fl_input)
+                       linearizing_law, fl_input, sdc_error)
