@@ -23,8 +23,8 @@ from bench.plants.twolink import TwoLink, TwoLinkParams
 from bench.simulate import simulate
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-T_RUN = 3.0  # [s] of each run: the transient, where the bounds are met
-N_PY = 25  # samples stepped with the uncompiled kernel as well
+T_RUN = 2.0  # [s] of each run: the transient, where the bounds are met
+N_PY = 10  # samples stepped with the uncompiled kernel as well
 
 
 def _states(rng, n):

@@ -214,14 +214,26 @@ def newton_kleinman(A, B, Q, Rinv, P, BtP, K, Ak, a, rhs, L, i1, i2, sol, Pn, W)
 
 @kernel
 def step(sdc_error, t, x, r, p, data, u_cmd, u_raw, v, stats):
-    """One SDRE sample: ``u = sat(u_ref - R^-1 B(x)^T P(x) (x - x_ref))``."""
-    (x_ref, u_ref, r_ref, Q, R, Rinv, lo, hi, P, P_start, x_start, done, A, B, BtP, K,
-     Ak, a, rhs, L, i1, i2, sol, Pn, W) = data
-    n, m = B.shape
+    """One SDRE sample: ``u = sat(u_ref - R^-1 B(x)^T P(x) (x - x_ref))``.
+
+    The plant's ``sdc_error`` gives ``(A(x), B(x))``; :func:`sample` does the rest (a
+    kernel of its own: numba's disk cache does not keep a function that takes another as
+    an argument, so this one is compiled in each process and is kept small).
+    """
+    r_ref = data[2]
     for i in range(r.shape[0]):
         if r[i] != r_ref[i]:
             return 1
-    sdc_error(x, x_ref, u_ref, p, A, B)
+    sdc_error(x, data[0], data[1], p, data[12], data[13])
+    return sample(x, data, u_cmd, u_raw, v, stats)
+
+
+@kernel
+def sample(x, data, u_cmd, u_raw, v, stats):
+    """Solve the Riccati equation at ``(A(x), B(x))`` (in ``data``); write the input."""
+    (x_ref, u_ref, r_ref, Q, R, Rinv, lo, hi, P, P_start, x_start, done, A, B, BtP, K,
+     Ak, a, rhs, L, i1, i2, sol, Pn, W) = data
+    n, m = B.shape
     fell_back = 0
     if done[0] == 0:  # the first sample: CARE (solved at set-up if x is the initial state)
         same = True
