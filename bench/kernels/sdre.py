@@ -10,10 +10,11 @@ the bounds.
 
 The Kronecker system (16 x 16 for the paper's plants, at most 7 nonzeros a row) is
 solved by :func:`lu_solve`, ``dgesv``'s elimination written out, not by
-``np.linalg.solve`` (LAPACK's ``dgesv`` in numba): that allocates three arrays per call
-and took twice the time per step (flexjoint_caseB, 2 Newton steps a sample: 24 against
-73 us per step in a compiled loop, on a loaded 2-core machine); the inputs it gives agree
-with the Python step's ``dgesv`` bit for bit on the joint and to 3e-13 on the arm.
+``np.linalg.solve`` (LAPACK's ``dgesv`` in numba), which allocates three arrays a call
+and made the step two to three times slower (in a compiled loop over a run's states, 2
+Newton steps a sample: 24 against 73 us on flexjoint_caseB, 38 against 68 us on
+twolink_caseD, on a loaded 2-core machine). Its inputs agree with the Python step's
+bit for bit on the joint and to 3e-13 relative on the arm.
 
 ``solve_continuous_are`` gives the first sample's ``P`` (solved when the run is set up,
 at the plant's initial state) and the fallback when the iteration fails; the fallback is
