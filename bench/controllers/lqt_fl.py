@@ -120,3 +120,19 @@ class LqtFl:
         alpha, beta = self.plant.linearizing_law(x)
         u = alpha + beta @ self.v
         return StepResult(saturate(u, self.bounds), self.v, u_raw=u)
+
+    def kernel(self, plant, plant_kernel, dt: float, bounds: InputBounds, reference):
+        """Return the compiled form of this controller for a run (:mod:`bench.kernels.lqt_fl`).
+
+        Set up by :meth:`reset` (the gain ``K``), with ``v`` and ``xi`` at zero in its data.
+        """
+        from bench.kernels import lqt_fl
+        from bench.kernels.base import ControllerKernel
+
+        names = ("fl_state", "linearizing_law")
+        for name in names:
+            plant_kernel.function(name)
+        self.reset(plant, dt, bounds)
+        data = lqt_fl.pack(self.K, self._A, self._B, self._C, bounds, self.dt,
+                           FORMS.index(self.params.form))
+        return ControllerKernel(lqt_fl.step, data, names, holds_v=True)

@@ -59,10 +59,7 @@ class MpcJl:
         """Return ``u``, the Laguerre MPC's on the linearized model."""
         key = tuple(r.tolist())
         if self._ref is None or self._ref[0] != key:
-            x_e, u_e = self.plant.equilibrium(r)
-            A, B, C = jacobians(self.plant, x_e, u_e)
-            self.mpc.set_model(A, B, C)
-            self._ref = (key, np.asarray(x_e, float), np.asarray(u_e, float), A, B)
+            self._linearize(r)
         _, x_e, u_e, A, B = self._ref
         xa = np.asarray(x, float)
         chi = np.concatenate((A @ (xa - x_e) + B @ (self.u - u_e),
@@ -70,3 +67,32 @@ class MpcJl:
         res = self.mpc.input_step(chi, self.u, self.bounds)
         self.u = res.u.copy()
         return res
+
+    def _linearize(self, r: np.ndarray) -> None:
+        """Build the model at the equilibrium holding ``r`` and hand it to the MPC."""
+        x_e, u_e = self.plant.equilibrium(r)
+        A, B, C = jacobians(self.plant, x_e, u_e)
+        self.mpc.set_model(A, B, C)
+        self._ref = (tuple(r.tolist()), np.asarray(x_e, float), np.asarray(u_e, float), A, B)
+
+    def kernel(self, plant, plant_kernel, dt: float, bounds: InputBounds, reference):
+        """Return the compiled form of this controller for a run (:mod:`bench.kernels.mpc_jl`).
+
+        The reference is known here, so the linearization the first sample would build is
+        built now (:meth:`reset`, then the same model); Hildreth runs compiled inside the
+        step, whatever its ``impl`` option. Another QP back end has no compiled form.
+        """
+        from bench.kernels import mpc_jl
+        from bench.kernels.base import ControllerKernel, NoCompiledForm
+
+        if self.qp != "hildreth":
+            raise NoCompiledForm(f"mpc_jl has a compiled form with qp = 'hildreth' only, "
+                                 f"not {self.qp!r}")
+        names = ("output",)
+        for name in names:
+            plant_kernel.function(name)
+        self.reset(plant, dt, bounds)
+        self._linearize(np.asarray(reference, float).reshape(plant.n_y))
+        _, x_e, u_e, A, B = self._ref
+        data = mpc_jl.pack(self.mpc, A, B, x_e, u_e, bounds)
+        return ControllerKernel(mpc_jl.step, data, names, holds_v=False, check=mpc_jl.check)
