@@ -19,7 +19,7 @@ import math
 import numpy as np
 
 from bench.kernels.base import ControllerKernel, kernel, template
-from bench.kernels.qp import inaccurate
+from bench.kernels.qp import kkt_inaccurate
 from bench.qp.hildreth_compiled import solve as hildreth_solve
 
 #: Why a step failed, by its return code - 1.
@@ -159,7 +159,7 @@ def check(data):
         data[16], data[20]
     if i[3] == 0:
         return False
-    return inaccurate(Psi @ chi, G, h, last_x, last_lam)
+    return kkt_inaccurate(Psi @ chi, G, h, last_x, last_lam)
 
 
 def controller_kernel(ctrl) -> ControllerKernel:
