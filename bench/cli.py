@@ -108,6 +108,9 @@ def _path(value: str | Path) -> Path:
 
 
 ConfigArg = Annotated[Path, typer.Argument(help="Experiment config (TOML).")]
+EngineOpt = Annotated[str | None, typer.Option(
+    "--engine", help="auto, compiled or python: which engine runs the closed loop, overriding "
+    "the config's experiment.engine (auto: compiled where every part has a compiled form).")]
 
 
 def _cores() -> int:
@@ -127,6 +130,7 @@ def run(config: ConfigArg,
                       "qpsolvers solver).")] = None,
         record_qp: Annotated[bool, typer.Option("--record-qp", help="Save every QP the MPC "
                              "controllers solve to <output>/qp/*.npz.")] = False,
+        engine: EngineOpt = None,
         jobs: Annotated[int | None, typer.Option(min=1, help="Processes (default: the "
                         "number of cores).")] = None,
         scheduler: Annotated[str | None, typer.Option(help="Address of a Dask scheduler "
@@ -158,7 +162,7 @@ def run(config: ConfigArg,
             def step(what):
                 return lambda i, n: bar.update(task, description=f"{config}: {what}",
                                                completed=i, total=n)
-            cfg = cfg_mod.load(config, qp, step("resolving sweep points"), budget)
+            cfg = cfg_mod.load(config, qp, step("resolving sweep points"), budget, engine)
             experiments.check(cfg, out_dir, step("checking sweep points"))
     except BenchError as exc:
         _fail(exc)
@@ -201,7 +205,8 @@ def run(config: ConfigArg,
         import shlex
 
         again = ["bench", "run", str(config)]  # the command as given, and --resume
-        for flag, value in (("--out", out_dir), ("--qp", qp), ("--jobs", jobs),
+        for flag, value in (("--out", out_dir), ("--qp", qp), ("--engine", engine),
+                            ("--jobs", jobs),
                             ("--scheduler", scheduler)):
             if value is not None:
                 again += [flag, str(value)]
@@ -257,13 +262,17 @@ def compare(configs: Annotated[Path, typer.Option(parser=_path,
             study: Annotated[str, typer.Option(help="joint, arm or all.")] = "all",
             beyond: Annotated[bool, typer.Option(help="Also run NMPC and MPC-JL beside "
                                                       "MPC-FL and write beyond.md (needs "
-                                                      "the nmpc extra).")] = True):
+                                                      "the nmpc extra).")] = True,
+            engine: EngineOpt = None):
     """Regenerate the paper's Tables 3, 4, 6 and 7, its claims and figures beside its values."""
     from bench import compare as cmp
 
     chosen = {"joint": (cmp.JOINT,), "arm": (cmp.ARM,), "all": cmp.STUDIES}.get(study)
     if chosen is None:
         print(f"--study: expected joint, arm or all, got {study!r}", file=sys.stderr)
+        raise typer.Exit(code=2)
+    if engine not in (None, "auto", "compiled", "python"):
+        print(f"--engine: expected auto, compiled or python, got {engine!r}", file=sys.stderr)
         raise typer.Exit(code=2)
     t0 = time.perf_counter()
     try:
@@ -273,7 +282,7 @@ def compare(configs: Annotated[Path, typer.Option(parser=_path,
             task = bar.add_task("bench compare", total=None)
             written, res = cmp.compare(configs, out_dir, jobs, reuse,
                                        lambda i, n: bar.update(task, completed=i, total=n),
-                                       variant, chosen, beyond)
+                                       variant, chosen, beyond, engine or "auto")
     except BenchError as exc:
         _fail(exc)
     wall = time.perf_counter() - t0

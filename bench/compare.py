@@ -126,7 +126,8 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
     """
     from bench.results import atomic_write, metrics_frame
 
-    key = {name: {"code": code_hash(), "config": _config_hash(c)} for name, c in cfgs.items()}
+    key = {name: {"code": code_hash(), "config": _config_hash(c), "engine": c.engine}
+           for name, c in cfgs.items()}
     out: dict[str, CaseResult] = {}
     todo = []
     for name, cfg in cfgs.items():
@@ -744,14 +745,15 @@ def energy_audit(cfg: ExperimentConfig, seconds: float = 10.0) -> pd.DataFrame:
 # --- everything ---------------------------------------------------------------------------
 def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
             progress: Callable[[int, int], None] | None = None, variant: bool = True,
-            studies: tuple[Study, ...] = STUDIES, beyond: bool = True
+            studies: tuple[Study, ...] = STUDIES, beyond: bool = True, engine: str = "auto"
             ) -> tuple[dict[str, Path], dict[str, CaseResult]]:
     """Run the paper's studies and write every table, claim, audit and figure.
 
     With ``variant=False`` only the paper's stated parameters are run, and the tables have
     no variant columns. With ``beyond`` (and CasADi installed) the controllers beyond the
-    paper run too and ``beyond.md`` is written. Returns the files written, by name, and the
-    results of every config.
+    paper run too and ``beyond.md`` is written. ``engine`` runs every config on that engine
+    (:mod:`bench.engine`). Returns the files written, by name, and the results of every
+    config.
     """
     from bench.errors import ConfigError
     from bench.experiments import check
@@ -766,7 +768,8 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
                           str(config_dir))
 
     # compare keeps metrics and figures, not time series
-    cfgs = {n: dataclasses.replace(load(config_dir / f"{n}.toml"), timeseries=False)
+    cfgs = {n: dataclasses.replace(load(config_dir / f"{n}.toml"), timeseries=False,
+                                   engine=engine)
             for st in studies for n in names(st)}
     forms = {}
     if JOINT in studies:
@@ -775,7 +778,8 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
     extra = {}
     if beyond and _have_casadi():
         extra = {BEYOND[st.title]: dataclasses.replace(
-            load(config_dir / f"{BEYOND[st.title]}.toml"), timeseries=False) for st in studies}
+            load(config_dir / f"{BEYOND[st.title]}.toml"), timeseries=False, engine=engine)
+            for st in studies}
     for cfg in (*cfgs.values(), *extra.values()):
         check(cfg, out)  # every controller builds on its plant, before any run
     res = run_cases({**cfgs, **forms, **extra}, out / "runs", jobs, reuse, progress)

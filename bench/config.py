@@ -60,6 +60,7 @@ class ExperimentSection(_Section):
     switch_step: float | None = Field(default=None, gt=0)
     state_limit: float = Field(default=STATE_LIMIT, gt=0)
     fl_hold: Literal["u", "v"] = "v"
+    engine: Literal["auto", "compiled", "python"] = "auto"
     timeseries: bool = True
     plots: bool = True
 
@@ -163,6 +164,9 @@ class ExperimentConfig:
     switch_step: float | None = None
     #: A run whose state has an entry beyond this magnitude stops as diverged.
     state_limit: float = STATE_LIMIT
+    #: ``"auto"``, ``"compiled"`` or ``"python"``: which engine runs the loop
+    #: (:mod:`bench.engine`).
+    engine: str = "auto"
     #: The sweep points (see :mod:`bench.sweep`): ``(point, config)`` pairs, each point a
     #: tuple of ``(key, value)``; empty without a ``[sweep]`` section.
     points: tuple = ()
@@ -191,7 +195,7 @@ class ExperimentConfig:
             "name": self.name, "dt": self.dt, "t_final": self.t_final,
             "max_step": self.max_step, "clip_step": self.clip_step,
             "switch_step": self.switch_step, "fl_hold": self.fl_hold,
-            "state_limit": self.state_limit, "output": str(self.output),
+            "engine": self.engine, "state_limit": self.state_limit, "output": str(self.output),
             "plant": {"name": self.plant, "params": asdict(self.plant_params),
                       "x0": list(self.make_plant().initial_state())},
             "reference": list(self.reference),
@@ -208,7 +212,8 @@ class ExperimentConfig:
 @quiet_checks
 def load(path: str | Path, qp_override: str | None = None,
          progress: Callable[[int, int], None] | None = None,
-         budget: Callable[[ExperimentConfig], None] | None = None) -> ExperimentConfig:
+         budget: Callable[[ExperimentConfig], None] | None = None,
+         engine: str | None = None) -> ExperimentConfig:
     """Read, check and resolve a config file.
 
     ``qp_override`` (``bench run --qp NAME``) replaces every controller's QP back end; the
@@ -218,7 +223,7 @@ def load(path: str | Path, qp_override: str | None = None,
     point is resolved. ``budget(cfg)`` is called with the config resolved without its sweep
     points (its ``raw`` holds the ``[sweep]`` section), before any point is: ``bench run``
     passes one that estimates the work (:func:`bench.workload.estimate`) and refuses it past
-    the ceiling.
+    the ceiling. ``engine`` (``--engine``) replaces ``experiment.engine``.
 
     Raises
     ------
@@ -248,6 +253,9 @@ def load(path: str | Path, qp_override: str | None = None,
     notes: list[str] = []
     if qp_override is not None:
         data, notes = _override_qp(data, qp_override, path)
+    if engine is not None:
+        if isinstance(data.get("experiment"), dict):
+            data = dict(data, experiment=dict(data["experiment"], engine=engine))
     if "sweep" not in data:
         cfg = resolve(data, path)
         if budget is not None:
@@ -481,7 +489,8 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     return ExperimentConfig(
         source=path, name=e.name, dt=e.dt, t_final=e.t_final, max_step=max_step,
         clip_step=clip_step, switch_step=switch_step, state_limit=e.state_limit,
-        fl_hold=e.fl_hold, output=output, timeseries=e.timeseries, plots=e.plots,
+        fl_hold=e.fl_hold, engine=e.engine, output=output, timeseries=e.timeseries,
+        plots=e.plots,
         plant=raw.plant.name, plant_params=plant_params, x0=x0, reference=tuple(ref),
         controllers=tuple(controllers), levels=levels,
         settling_band=raw.metrics.settling_band, rise_limits=(lo, hi),

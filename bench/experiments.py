@@ -21,12 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import engine
 from bench.config import ControllerConfig, ExperimentConfig, require_members
 from bench.controllers import CONTROLLERS, InputBounds
 from bench.errors import BenchError, ConfigError, quiet_checks
 from bench.metrics import output_metrics
 from bench.plants.base import RUN_NEEDS, lacking
-from bench.simulate import Trajectory, simulate
+from bench.simulate import Trajectory
 
 
 @dataclass(frozen=True)
@@ -167,6 +168,21 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
             raise ConfigError(cfg.source, f"controller[{i}]", f"a plant with "
                               f"{', '.join(missing)}, which {cc.name} needs (plant "
                               f"{cfg.plant!r} lacks it)", show_got=False)
+        if cfg.engine == "compiled":
+            _check_compiled(cfg, plant, cc, i)
+
+
+def _check_compiled(cfg: ExperimentConfig, plant, cc: ControllerConfig, i: int) -> None:
+    """Refuse ``engine = "compiled"`` for a controller (or plant) without a compiled form."""
+    from bench.kernels.base import NoCompiledForm
+
+    for b in {b.label: b for b in cfg.levels}.values():
+        try:
+            engine.compiled_form(plant, build_controller(cc), b, cfg.reference, cfg.dt)
+        except NoCompiledForm as exc:
+            raise ConfigError(cfg.source, "experiment.engine", f"a run with a compiled form "
+                              f"for engine = 'compiled' (controller[{i}]: {exc}); 'auto' runs "
+                              f"it on the Python engine", "compiled") from None
 
 
 class _Recording:
@@ -187,10 +203,13 @@ class _Recording:
 
 
 def simulate_config(cfg: ExperimentConfig, plant, controller, bounds) -> Trajectory:
-    """Run one closed loop with the config's reference, sampling and integration settings."""
-    return simulate(plant, controller, bounds, cfg.reference, cfg.dt, cfg.t_final,
-                    cfg.max_step, cfg.fl_hold, cfg.clip_step, cfg.state_limit,
-                    cfg.switch_step)
+    """Run one closed loop with the config's reference, sampling, integration and engine.
+
+    The one way into the closed loop for every study (:func:`bench.engine.run`).
+    """
+    return engine.run(plant, controller, bounds, cfg.reference, cfg.dt, cfg.t_final,
+                      cfg.max_step, cfg.fl_hold, cfg.clip_step, cfg.state_limit,
+                      cfg.switch_step, cfg.engine)
 
 
 def run_one(cfg: ExperimentConfig, spec: RunSpec, record_qp: bool = False) -> RunResult:
@@ -372,6 +391,7 @@ def _rows(cfg, spec, plant, traj, status, why: list | None = None) -> list[dict]
                "timeseries": f"timeseries/{spec.slug}.csv" if cfg.timeseries and traj else ""}
         row.update(dict(spec.point))
         if traj is not None:
+            row["engine"], row["compile_s"] = traj.engine, traj.compile_s
             row["diverged_at_s"] = traj.diverged_at
             row["status"] = run_status(traj)
         if traj is not None and len(traj.t) > 1:
@@ -711,10 +731,20 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
     res_io.write_metadata(written["metadata"], cfg.raw, {
         "resolved": cfg.resolved() | {"output": str(out)},  # --out, if it was given
         "source": str(cfg.source), "wall_time_s": wall_s,
+        "engine": cfg.engine, "compiler": _compiler(),
         "runs": [{"run": r.spec.slug, "key": r.spec.key, "status": r.status,
-                  "wall_s": r.wall_s, "resumed": r.trajectory is None and r.resumed}
+                  "wall_s": r.wall_s, "resumed": r.trajectory is None and r.resumed,
+                  "engine": getattr(r.trajectory, "engine", None),
+                  "compile_s": getattr(r.trajectory, "compile_s", None)}
                  for r in results], "figures": figures})
     return written
+
+
+def _compiler() -> str:
+    """Return the compiler of the compiled engine and its version."""
+    import numba
+
+    return f"numba {numba.__version__}"
 
 
 def _curves(r: RunResult, out: Path, plant):

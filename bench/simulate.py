@@ -70,6 +70,9 @@ class Trajectory:
         feasibility test (see :func:`bench.qp.problem.kkt_residuals`)
     status : ``"ok"``, ``"diverged"``, or why the run ended early
     diverged_at : when the state left the envelope [s] (NaN if it did not)
+    engine : ``"python"`` or ``"compiled"``, which engine ran it (:mod:`bench.engine`)
+    compile_s : seconds spent compiling the loop, or loading it from the disk cache
+    compiler : the compiler and its version (empty for the Python engine)
     """
 
     t: np.ndarray
@@ -94,6 +97,9 @@ class Trajectory:
     status: str = "ok"
     diverged_at: float = math.nan
     qp_inaccurate: np.ndarray | None = None
+    engine: str = "python"
+    compile_s: float = 0.0
+    compiler: str = ""
 
     def __post_init__(self):
         if self.qp_inaccurate is None:

@@ -18,6 +18,7 @@ import time
 
 from bench.kernels.base import cache_dir
 
+
 def _name(fn) -> tuple[str, str]:
     """Return ``(module, name)`` of a kernel (a numba dispatcher or a plain function)."""
     py = getattr(fn, "py_func", fn)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.kernels.base import kernel
+from bench.kernels.base import template
 
 ERROR, INTEGRAL, AUGMENTED = 0, 1, 2
 
@@ -35,7 +35,7 @@ def pack(K, A, B, C, bounds, dt: float, form: int) -> tuple:
             np.array([float(dt), float(form)]))
 
 
-@kernel
+@template
 def step(fl_state, linearizing_law, t, x, r, p, data, u_cmd, u_raw, v, stats):
     """LQT-FL at one sample: ``v`` of the chosen form, ``u = alpha + beta v``, saturated."""
     K, A, B, C, lo, hi, vs, xi, z, w, alpha, beta, consts = data

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from bench.kernels import laguerre_mpc
-from bench.kernels.base import kernel
+from bench.kernels.base import kernel, template
 
 
 def pack(mpc, A, B, x_e, u_e, bounds) -> tuple:
@@ -28,7 +28,7 @@ def pack(mpc, A, B, x_e, u_e, bounds) -> tuple:
             laguerre_mpc.pack(mpc, bounds))
 
 
-@kernel
+@template
 def step(output, t, x, r, p, data, u_cmd, u_raw, v, stats):
     """MPC-JL at one sample: ``chi`` on the linearized model, the Laguerre MPC's ``u``."""
     A, B, x_e, u_e, u_prev, y, chi, lag = data

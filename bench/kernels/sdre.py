@@ -31,7 +31,7 @@ import scipy.linalg as sla
 from numba import objmode
 
 from bench.controllers.sdre import NK_MAX_ITER, NK_TOL, _lyapunov_map
-from bench.kernels.base import kernel
+from bench.kernels.base import kernel, template
 
 #: The step's failure reasons (return code ``k`` is ``FAILURES[k - 1]``).
 FAILURES = ("the reference differs from the one the compiled SDRE step was set up for",
@@ -213,7 +213,7 @@ def newton_kleinman(A, B, Q, Rinv, P, BtP, K, Ak, a, rhs, L, i1, i2, sol, Pn, W)
     return 0
 
 
-@kernel
+@template
 def step(sdc_error, t, x, r, p, data, u_cmd, u_raw, v, stats):
     """One SDRE sample: ``u = sat(u_ref - R^-1 B(x)^T P(x) (x - x_ref))``.
 

@@ -9,6 +9,7 @@ iterates; ``tests/test_hildreth.py`` checks that they agree.
 from __future__ import annotations
 
 import numpy as np
+
 from bench.kernels.base import kernel
 
 
