@@ -366,20 +366,31 @@ def speed(config: ConfigArg,
     except BenchError as exc:
         _fail(exc)
     _warn(cfg)
+    engines = ("compiled", "python")
     table = Table(title=f"MPC-FL speed, {cfg.name}: dt = {cfg.dt} s, t_final = {cfg.t_final} s, "
-                        f"fl_hold = {cfg.fl_hold}")
-    for c in ("bound", "samples", "QP active share", "run wall [s]", "step as configured [µs]",
-              "step closed form (Eq. 40) [µs]", "ratio", "K_MPC chi alone [µs]",
-              "FL law, one stage [µs]"):
+                        f"fl_hold = {cfg.fl_hold}; medians of {repeats} runs per engine, "
+                        "interleaved")
+    for c in ("bound", "engine", "samples", "QP active", "run wall [ms]", "step [µs]",
+              "closed form (Eq. 40) [µs]", "ratio", "compile or load [s]"):
         table.add_column(c)
+    floor = None
     for b in cfg.levels:
-        s = studies.speed(cfg, b, repeats)
-        table.add_row(b.label, str(s["samples"]), f"{s['active_share']:.2f}",
-                      f"{s['run_wall_s']:.3f}", f"{s['step_qp_us']:.1f}",
-                      f"{s['step_closed_form_us']:.1f}",
-                      f"{s['step_qp_us'] / s['step_closed_form_us']:.2f}",
-                      f"{s['matvec_us']:.2f}", f"{s['fl_law_us']:.2f}")
+        s = studies.speed(cfg, b, repeats, engines)
+        floor = s["timer_floor_us"]
+        for e in engines:
+            d = s[e]
+            table.add_row(b.label, e, str(s["samples"]), f"{s['active_share']:.2f}",
+                          f"{d['run_wall_s'] * 1e3:.1f}", f"{d['step_qp_us']:.2f}",
+                          f"{d['step_closed_form_us']:.2f}",
+                          f"{d['step_qp_us'] / d['step_closed_form_us']:.2f}",
+                          f"{d['compile_s']:.2f}")
+        c, p = s["compiled"], s["python"]
+        table.add_row(b.label, "python / compiled", "", "", f"{p['run_wall_s'] / c['run_wall_s']:.0f}x",
+                      f"{p['step_qp_us'] / c['step_qp_us']:.0f}x",
+                      f"{p['step_closed_form_us'] / c['step_closed_form_us']:.0f}x", "", "")
     out.print(table)
+    out.print(f"timer floor (an empty step timed as the compiled loop times one): {floor:.3f} µs; "
+              "step times include it")
 
 
 @app.command("hold-study")

@@ -73,6 +73,9 @@ class Trajectory:
     engine : ``"python"`` or ``"compiled"``, which engine ran it (:mod:`bench.engine`)
     compile_s : seconds spent compiling the loop, or loading it from the disk cache
     compiler : the compiler and its version (empty for the Python engine)
+    loop_s : wall time of the sampled loop, integration included [s]: the Python engine's
+        whole :func:`simulate`, the compiled engine's call of its loop (without the
+        controller's set-up and the compiler)
     """
 
     t: np.ndarray
@@ -100,6 +103,7 @@ class Trajectory:
     engine: str = "python"
     compile_s: float = 0.0
     compiler: str = ""
+    loop_s: float = math.nan
 
     def __post_init__(self):
         if self.qp_inaccurate is None:

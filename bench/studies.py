@@ -141,63 +141,51 @@ def _no_sweep(cfg: ExperimentConfig, verb: str) -> None:
                           "point's settings as a config of its own)", show_got=False)
 
 
-def speed(cfg: ExperimentConfig, bounds: InputBounds, repeats: int = 3) -> dict:
-    """Time the MPC-FL step against its closed-form floor, and whole runs.
+def speed(cfg: ExperimentConfig, bounds: InputBounds, repeats: int = 3,
+          engines: tuple[str, ...] = ("compiled", "python")) -> dict:
+    """Time MPC-FL's whole runs and steps on each engine, side by side.
+
+    The engines' runs alternate (``repeats`` each), so that a machine's changing load
+    falls on both alike. Per engine the medians are of the controller's step as the loop
+    times it (:mod:`bench.engine.loop`): ``step_qp_us`` at ``bounds``, ``step_closed_form_us``
+    in a run without bounds (Eq. 40: the same step without its QP), and ``run_wall_s`` of
+    the whole closed loop, integration included (``Trajectory.loop_s``: the controller's
+    set-up and the compiler not counted).
 
     Returns
     -------
     dict
-        ``run_wall_s`` (median wall time of the whole closed loop, integration
-        included), ``samples``, and the medians per sample in microseconds:
-        ``step_qp_us``, ``step_closed_form_us``, ``matvec_us``, with
-        ``active_share`` (share of samples with an active constraint) and ``fl_law_us``
-        (one evaluation of ``u = alpha(x) + beta(x) v``, which ``fl_hold = "v"`` does at
-        every RK4 stage, 16 times per sample by default, outside the controller's timing).
+        ``samples``, ``active_share`` (share of samples with an active constraint),
+        ``timer_floor_us`` (an empty step timed as the compiled loop times one), and per
+        engine ``{"run_wall_s", "step_qp_us", "step_closed_form_us", "compile_s"}``; the
+        compile time is the first run's (compiling, or loading from the disk cache).
     """
+    from bench.engine.loop import timer_floor_ns
+
     cc = _mpc_fl(cfg)
-    walls = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        traj = simulate_config(cfg, cfg.make_plant(), build_controller(cc), bounds)
-        walls.append(time.perf_counter() - t0)
     plant = cfg.make_plant()
-    ctrl_qp, ctrl_cf = build_controller(cc), build_controller(cc)
-    ctrl_qp.reset(plant, cfg.dt, bounds)
-    ctrl_cf.reset(plant, cfg.dt, InputBounds.none(plant.n_u))
-    r = np.asarray(cfg.reference, float)
-    K, chi0 = ctrl_cf.mpc.K_mpc, ctrl_cf.chi(traj.x[0], r)
-    perf = time.perf_counter_ns
-    n = len(traj.u)
-    t_qp, t_cf, t_mv = np.empty(n), np.empty(n), np.empty(n)
-    active = 0
-    v_prev = np.zeros(plant.n_u)
-    for k in range(n):
-        x = traj.x[k]
-        ctrl_qp.v = v_prev.copy()
-        t0 = perf()
-        res = ctrl_qp.step(0.0, x, r)
-        t_qp[k] = perf() - t0
-        ctrl_cf.v = v_prev.copy()
-        t0 = perf()
-        ctrl_cf.step(0.0, x, r)
-        t_cf[k] = perf() - t0
-        t0 = perf()
-        K @ chi0
-        t_mv[k] = perf() - t0
-        active += res.qp_iterations > 1
-        v_prev = traj.v[k]
-    # the FL law that fl_hold = "v" evaluates at every RK4 stage, outside the step's timing
-    x_mid, v_mid = traj.x[n // 2].tolist(), traj.v[n // 2].tolist()
-    t_law = []
-    for _ in range(2000):
-        t0 = perf()
-        plant.fl_input(x_mid, v_mid)
-        t_law.append(perf() - t0)
-    return {"run_wall_s": float(np.median(walls)), "samples": n,
-            "fl_law_us": float(np.median(t_law) / 1e3),
-            "step_qp_us": float(np.median(t_qp) / 1e3),
-            "step_closed_form_us": float(np.median(t_cf) / 1e3),
-            "matvec_us": float(np.median(t_mv) / 1e3), "active_share": active / max(n, 1)}
+    none = InputBounds.none(plant.n_u)
+    per = {e: {"walls": [], "qp": [], "cf": [], "compile_s": None} for e in engines}
+    traj = None
+    for _ in range(repeats):
+        for e in engines:
+            c = dataclasses.replace(cfg, engine=e)
+            traj = simulate_config(c, cfg.make_plant(), build_controller(cc), bounds)
+            d = per[e]
+            if d["compile_s"] is None:
+                d["compile_s"] = traj.compile_s
+            d["walls"].append(traj.loop_s)
+            d["qp"].append(np.median(traj.compute_s))
+            free = simulate_config(c, cfg.make_plant(), build_controller(cc), none)
+            d["cf"].append(np.median(free.compute_s))
+    out = {"samples": len(traj.u), "active_share": float(np.mean(traj.qp_iterations > 1)),
+           "timer_floor_us": float(timer_floor_ns(20001)) / 1e3}
+    for e, d in per.items():
+        out[e] = {"run_wall_s": float(np.median(d["walls"])),
+                  "step_qp_us": float(np.median(d["qp"])) * 1e6,
+                  "step_closed_form_us": float(np.median(d["cf"])) * 1e6,
+                  "compile_s": float(d["compile_s"])}
+    return out
 
 
 def chain_drift(traj, plant, dt: float) -> float:

@@ -22,6 +22,7 @@ the compiled loop from the disk cache) are recorded on the trajectory.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -69,9 +70,10 @@ def run(plant, controller, bounds, reference, dt: float, t_final: float, max_ste
         else:
             return _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step,
                                  fl_hold, clip_step, limit, switch_step)
+    t0 = time.perf_counter()
     traj = sim.simulate(plant, controller, bounds, reference, dt, t_final, max_step, fl_hold,
                         clip_step, limit, switch_step)
-    traj.engine = "python"
+    traj.engine, traj.loop_s = "python", time.perf_counter() - t0
     return traj
 
 
@@ -125,13 +127,13 @@ def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_ho
 
     args = (x0, r, pk.params, ck.data, np.array([dt, state_limit], float),
             np.array([nsub, nsub_clip, nsub_switch, int(use_v)], dtype=np.int64), lim)
-    import time
-
     t0 = time.perf_counter()
     run_loop(*args, records(0))  # compiles, or loads from the cache: timed apart
     compile_s += time.perf_counter() - t0
     rec = records(n)
+    t0 = time.perf_counter()
     m, code = run_loop(*args, rec)
+    loop_s = time.perf_counter() - t0
     X, Y, U_cmd, U_raw, U, U_lo, U_hi, L_lo, L_hi, clip, bound, V, comp, qp_it, flags = rec
     status, diverged_at = "ok", math.nan
     if code == -1:
@@ -147,4 +149,5 @@ def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_ho
                           flags[cut, 1], flags[cut, 2], status, diverged_at, flags[cut, 3])
     traj.engine, traj.compile_s, traj.compiler = "compiled", compile_s, \
         f"numba {numba.__version__}"
+    traj.loop_s = loop_s
     return traj

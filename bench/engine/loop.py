@@ -33,14 +33,14 @@ ON_BOUND = 1e-9
 
 @kernel
 def hold_input(x, w, p, u):
-    """The hold law of a controller that holds its input: ``u = w``."""
+    """Write ``u = w``: the hold law of a controller that holds its input."""
     for i in range(u.shape[0]):
         u[i] = w[i]
 
 
 @kernel
 def no_check(data):
-    """The QP check of a controller that solves none."""
+    """Return False: the QP check of a controller that solves none."""
     return False
 
 
