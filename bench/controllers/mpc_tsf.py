@@ -98,3 +98,49 @@ class MpcTsf:
         res = self.mpc.input_step(chi, self.u, self.bounds)
         self.u = res.u.copy()
         return res
+
+    def kernel(self, plant, plant_kernel, dt: float, bounds: InputBounds, reference):
+        """Return the compiled form (:mod:`bench.kernels.mpc_tsf`) for a run on ``plant``.
+
+        Set up by :meth:`reset`; ``data`` holds the rules' augmented models side by side,
+        the parts of Van Loan's block matrix that do not depend on the model, the rows
+        ``M_bar`` and ``u(t_i - dt)``. Needs the Hildreth back end, the Van Loan Gramian
+        and the plant's compiled ``ts_memberships``.
+        """
+        from bench.kernels import mpc_tsf as k
+        from bench.kernels.base import ControllerKernel, NoCompiledForm
+        from bench.qp.hildreth import MAX_ITER, TOL
+
+        if self.qp != "hildreth":
+            raise NoCompiledForm(f"mpc_tsf has a compiled form with the hildreth QP back end "
+                                 f"only, not {self.qp!r}")
+        if self.params.gramian != "van-loan":
+            raise NoCompiledForm("mpc_tsf has a compiled form with gramian = 'van-loan' only")
+        unknown = set(self.qp_options) - {"max_iter", "tol", "impl"}
+        if unknown:
+            raise NoCompiledForm(f"mpc_tsf's compiled form takes no QP option(s) "
+                                 f"{sorted(unknown)}")
+        plant_kernel.function("ts_memberships")
+        self.reset(plant, dt, bounds)
+        mpc, build = self.mpc, self.mpc.build
+        n_in, n_chi, n_eta = build.n_in, build.n_chi, build.n_eta
+        n_rules = len(self._ts_aug.A)
+        m = mpc.n_constraints
+        opts = self.qp_options
+        fpar = np.array([self.params.premise_range, build._h_vl, self.dt,
+                         float(opts.get("tol", TOL))])
+        ipar = np.array([build._m_vl, int(opts.get("max_iter", MAX_ITER)), n_chi, n_in],
+                        dtype=np.int64)
+        W = np.ascontiguousarray(self._ts_aug._W)
+        lo, hi = bounds.arrays
+        data = (fpar, ipar, W, np.zeros(n_rules), np.zeros(W.shape[1]), build._M.copy(),
+                np.zeros_like(build._M), np.zeros_like(build._M),
+                np.ascontiguousarray(build._L0T_h), np.ascontiguousarray(mpc._L0T),
+                np.ascontiguousarray(mpc.M_bar.reshape(m, n_eta)),
+                np.array(mpc._row_input, dtype=np.int64).reshape(m),
+                np.array(mpc._row_sign, float).reshape(m), lo.copy(), hi.copy(),
+                self.u.copy(), np.zeros(n_eta), np.zeros(m), np.zeros(n_eta), np.zeros(m),
+                np.zeros(1, dtype=np.int64))
+        return ControllerKernel(k.step, data, plant_functions=("ts_memberships",),
+                                holds_v=False, check=k.check,
+                                failures=("Omega is not positive definite",))

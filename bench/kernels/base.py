@@ -12,8 +12,9 @@ float array ``p``:
     the Brunovsky coordinates, ``(alpha(x), beta(x))`` and ``u = alpha + beta v``;
 ``sdc_error(x, x_ref, u_ref, p, A, B)``
     the state-dependent coefficients of the error dynamics (SDRE);
-``ts_memberships(x, p, h)``
-    the Takagi-Sugeno rules' weights at ``x`` (MPC-TSF).
+``ts_memberships(x, p, premise_range, h)``
+    the Takagi-Sugeno rules' weights at ``x`` (MPC-TSF), for the model the plant's
+    ``ts_model(premise_range)`` builds (the range is the controller's setting, a float).
 
 A plant that lacks one leaves it ``None``; a controller that needs it has then no
 compiled form on that plant.

@@ -3,6 +3,9 @@
 The same arithmetic, in the same order, as :class:`bench.plants.flexjoint.FlexJoint`'s
 methods. ``p`` is :func:`params`: ``[mgl_i, k_i, k_j, b, K, 1/J]`` with ``mgl_i = MgL/I``,
 ``k_i = K/I``, ``k_j = K/J`` and ``b = K/(IJ)``.
+
+:func:`ts_memberships` gives the two rules' weights of
+:meth:`~bench.plants.flexjoint.FlexJoint.ts_model` (MPC-TSF).
 """
 
 from __future__ import annotations
@@ -68,7 +71,28 @@ def fl_input(x, v, p, u):
     u[0] = (v[0] - drift(x, p)) / p[3]
 
 
+@kernel
+def sinc(a):
+    """``sin(a)/a``, with its limit near ``a = 0`` (:func:`bench.plants.flexjoint.sinc`)."""
+    return math.sin(a) / a if abs(a) > 1e-8 else 1.0 - a * a / 6.0
+
+
+@kernel
+def ts_memberships(x, p, premise_range, h):
+    """Write the two rules' weights at ``x`` into ``h`` (the sector of ``sin(q1)``).
+
+    ``h1 = (w(q1) - w_min)/(1 - w_min)`` clipped to ``[0, 1]``, ``w = sin(q1)/q1``,
+    ``w_min = sinc(premise_range)``; ``h2 = 1 - h1``.
+    """
+    w_min = sinc(premise_range)
+    z = (sinc(x[0]) - w_min) / (1.0 - w_min)
+    z = z if z > 0.0 else 0.0  # min(1, max(0, z)) as Python takes it
+    h1 = z if z < 1.0 else 1.0
+    h[0] = h1
+    h[1] = 1.0 - h1
+
+
 def plant_kernel(plant) -> PlantKernel:
     """Return the compiled form of ``plant``."""
     return PlantKernel("flexjoint", params(plant), dynamics, output, fl_state,
-                       linearizing_law, fl_input)
+                       linearizing_law, fl_input, ts_memberships=ts_memberships)

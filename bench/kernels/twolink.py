@@ -4,6 +4,9 @@ The same arithmetic, in the same order, as :class:`bench.plants.twolink.TwoLink`
 methods. ``p`` is :func:`params`: ``[a, b, d, textbook]`` with ``M11 = a + 2 b cos th2``,
 ``M12 = d + b cos th2``, ``M22 = d``, and ``textbook`` 1.0 for the textbook Coriolis
 vector (0.0: Eq. 48 as printed).
+
+:func:`ts_memberships` gives the eight rules' weights of
+:meth:`~bench.plants.twolink.TwoLink.ts_model` (MPC-TSF).
 """
 
 from __future__ import annotations
@@ -82,7 +85,34 @@ def fl_input(x, v, p, u):
     u[1] = m12 * v[0] + m22 * v[1] + c2
 
 
+@kernel
+def _high(v, a, w):
+    """Return the membership of "high": ``(v - a)/w`` clipped to ``[0, 1]`` as Python does."""
+    z = (v - a) / w
+    z = z if z > 0.0 else 0.0
+    return z if z < 1.0 else 1.0
+
+
+@kernel
+def ts_memberships(x, p, premise_range, h):
+    """Write the eight rules' weights at ``x`` into ``h`` (Eq. 15: products of memberships).
+
+    Premises ``cos(theta2)`` on ``[-1, 1]`` and ``sin(theta2) theta_i'`` on
+    ``[-premise_range, premise_range]``; rule ``i`` takes "high" for premise ``j`` where bit
+    ``j`` of ``i`` is set.
+    """
+    s2 = math.sin(x[1])
+    lo = -premise_range
+    w = -lo - lo  # hi - lo, as the plant forms the span
+    f0 = _high(math.cos(x[1]), -1.0, 2.0)
+    f1 = _high(s2 * x[2], lo, w)
+    f2 = _high(s2 * x[3], lo, w)
+    g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
+    for i in range(8):
+        h[i] = ((f0 if i & 1 else g0) * (f1 if i & 2 else g1)) * (f2 if i & 4 else g2)
+
+
 def plant_kernel(plant) -> PlantKernel:
     """Return the compiled form of ``plant``."""
     return PlantKernel("twolink", params(plant), dynamics, output, fl_state,
-                       linearizing_law, fl_input)
+                       linearizing_law, fl_input, ts_memberships=ts_memberships)
