@@ -178,17 +178,28 @@ def _solve_upper(R, B, X):
 
 @kernel
 def step(ts_memberships, t, x, r, p, data, u_cmd, u_raw, v, stats):
-    """One sample of MPC-TSF; returns 0, or 1 when ``Omega`` is not positive definite."""
+    """Take one sample of MPC-TSF; return 0, or 1 when ``Omega`` is not positive definite.
+
+    The rules' weights at ``x``, then :func:`step_blended`. (Kept this thin: numba keys
+    the compiled ``step`` by the identity of the plant's function it is handed, so it
+    is compiled again in every process; ``step_blended`` is compiled once and cached.)
+    """
+    ts_memberships(x, p, data[0][0], data[3])
+    return step_blended(x, r, data, u_cmd, u_raw, v, stats)
+
+
+@kernel
+def step_blended(x, r, data, u_cmd, u_raw, v, stats):
+    """Take the step once the weights ``h`` of the rules at ``x`` are in ``data``."""
     (fpar, ipar, W, h, flat, M0, M, E, L0T_h, L0T, M_bar, row_input, row_sign, u_min,
      u_max, u_prev, last_q, last_h, last_x, last_lam, last) = data
-    premise_range, h_vl, dt, tol = fpar[0], fpar[1], fpar[2], fpar[3]
+    h_vl, dt, tol = fpar[1], fpar[2], fpar[3]
     m_vl, max_iter, n_chi, n_in = ipar[0], ipar[1], ipar[2], ipar[3]
     n_eta = L0T.shape[1]
     n = n_eta + n_chi
     n_x = x.shape[0]
     last[0] = 0
     # the rules blended at x (Eqs. 14-15), augmented (Eq. 25)
-    ts_memberships(x, p, premise_range, h)
     flat[:] = np.dot(h, W)
     na = n_chi * n_chi
     A_g = flat[:na].reshape((n_chi, n_chi))
