@@ -13,16 +13,19 @@ own triangular solves) agrees to a few 1e-8 (``RTOL``).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from bench.config import load
 from bench.controllers.base import InputBounds
+from bench.controllers.mpc_tsf import MpcTsf
 from bench.experiments import build_controller
 from bench.kernels.base import NoCompiledForm
 from bench.simulate import simulate
 
-#: (config, bounds, largest relative difference of u, samples)
+#: (config, bounds, largest relative difference of u)
 CASES = {
     "flexjoint-bounded": ("configs/flexjoint_caseB.toml", ((-0.56,), (0.56,)), 1e-12),
     "flexjoint-none": ("configs/flexjoint_caseB.toml", None, 1e-12),
@@ -86,4 +89,7 @@ def test_no_compiled_form():
     ctrl = build_controller(cc)
     ctrl.qp = "osqp"
     with pytest.raises(NoCompiledForm, match="hildreth"):
+        ctrl.kernel(plant, plant.kernel(), cfg.dt, b, cfg.reference)
+    ctrl = MpcTsf(replace(ctrl.params, gramian="square-root"))
+    with pytest.raises(NoCompiledForm, match="van-loan"):
         ctrl.kernel(plant, plant.kernel(), cfg.dt, b, cfg.reference)

@@ -15,7 +15,18 @@ exponential, the doubling, the Cholesky factor and the triangular solves.
 
 The exponential is :func:`expm`, a scaling-and-squaring Padé approximant in numba
 (Higham 2005, orders 3 to 13); scipy's ``expm`` (Al-Mohy and Higham 2009) called through
-``numba.objmode`` is :func:`expm_scipy`. Both were measured (see :data:`EXPM`).
+``numba.objmode`` is :func:`expm_scipy`. Both were measured; the Padé is the faster
+(see :data:`EXPM`).
+
+How closely it agrees with the Python step: to 1e-14 on the joint, whose models give
+``cond(Omega)`` near 30; to a few 1e-8 on the arm, where ``cond(Omega)`` is near 1.7e9 and
+a relative change of 1e-16 in the exponential alone moves the Python step's ``u`` by
+1e-9 to 5e-9 (``tests/test_kernel_mpc_tsf.py``).
+
+numba keys a compiled function by the identity of a function it is handed, so
+:func:`step` (handed the plant's ``ts_memberships``) is compiled again in every process
+(about 10 s here: LLVM optimises it together with what it calls); the work is in
+:func:`step_blended`, compiled once and cached on disk.
 
 ``data`` is made by :meth:`bench.controllers.mpc_tsf.MpcTsf.kernel`, in the order of
 :data:`DATA`.
@@ -125,8 +136,13 @@ def expm_scipy(A, out):
         out[:, :] = sla.expm(A)
 
 
-#: The exponential the step uses. Measured per step (``EXPERIMENTS`` in the test's
-#: docstring): the numba Padé is faster than scipy's through ``objmode`` on both plants.
+#: The exponential the step uses. Measured (median of 2000 steps along a closed loop, one
+#: BLAS thread, a shared 2-core machine): with the Padé the step took 105 µs on the joint
+#: (20 x 20 block matrix) and 262-284 µs on the arm (40 x 40); with scipy's ``expm`` through
+#: ``objmode`` 190-199 µs and 408-522 µs (the Python step: 376-385 and 507-571 µs). It is
+#: not more accurate either: scipy's exponential, bit for bit that of the Python step,
+#: leaves the arm's ``u`` 6e-8 apart (the Padé 4e-8), the rest of the difference being the
+#: Cholesky factor and solves on an ``Omega`` with ``cond`` near 1.7e9.
 EXPM = expm
 
 
