@@ -140,32 +140,11 @@ def expm_scipy(A, out):
 #: BLAS thread, a shared 2-core machine): with the Padé the step took 105 µs on the joint
 #: (20 x 20 block matrix) and 262-284 µs on the arm (40 x 40); with scipy's ``expm`` through
 #: ``objmode`` 190-199 µs and 408-522 µs (the Python step: 376-385 and 507-571 µs). It is
-#: not more accurate either: scipy's exponential, bit for bit that of the Python step,
-#: leaves the arm's ``u`` 6e-8 apart (the Padé 4e-8), the rest of the difference being the
-#: Cholesky factor and solves on an ``Omega`` with ``cond`` near 1.7e9.
+#: not more accurate either: with scipy's exponential (bit for bit that of the Python step)
+#: and a hand-written Cholesky the arm's ``u`` was 6e-8 apart, with the Padé 4e-8; the
+#: factor is now LAPACK's (bit for bit that of the Python step) and the Padé leaves 5e-8 on
+#: an ``Omega`` with ``cond`` near 1.7e9.
 EXPM = expm
-
-
-@kernel
-def _cholesky_upper(A, R):
-    """Write the upper factor ``R`` (``A = R^T R``) into ``R``; return whether ``A > 0``."""
-    n = A.shape[0]
-    for j in range(n):
-        s = A[j, j]
-        for k in range(j):
-            s -= R[k, j] * R[k, j]
-        if not s > 0.0:
-            return False
-        d = math.sqrt(s)
-        R[j, j] = d
-        for i in range(j + 1, n):
-            t = A[j, i]
-            for k in range(j):
-                t -= R[k, j] * R[k, i]
-            R[j, i] = t / d
-        for i in range(j):
-            R[j, i] = 0.0
-    return True
 
 
 @kernel
@@ -243,8 +222,9 @@ def step_blended(x, r, data, u_cmd, u_raw, v, stats):
             Phi = np.dot(Phi, Phi)
     Omega = (G[:n_eta, :n_eta] + G[:n_eta, :n_eta].T) / 2
     Psi = np.ascontiguousarray(G[:n_eta, n_eta:])
-    R11 = np.empty((n_eta, n_eta))
-    if not _cholesky_upper(Omega, R11):
+    try:  # LAPACK's potrf, as the Python step's dpotrf: the same factor, bit for bit
+        R11 = np.ascontiguousarray(np.linalg.cholesky(Omega).T)
+    except Exception:  # noqa: BLE001 - numba raises LinAlgError: not positive definite
         return 1
     R12 = np.empty((n_eta, n_chi))
     _solve_upper_t(R11, Psi, R12)
