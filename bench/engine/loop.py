@@ -44,49 +44,6 @@ def no_check(data):
     return False
 
 
-@template
-def _rhs(dyn, law, t, x, w, p, lim, cnt, ext, u, xdot):
-    """``x' = f(t, x, clip(law(x, w)))``, counting clips and bound contacts per input.
-
-    ``lim[i] = [u_min, at-or-below, clipped-below, u_max, at-or-above, clipped-above]``;
-    ``cnt[0] = evaluations``, ``cnt[1 + 3 i + (0, 1, 2)]`` the clips and the contacts
-    with the lower and the upper bound of input ``i``; ``ext[:, i]`` the least and
-    greatest applied input and the least and greatest law value.
-    """
-    law(x, w, p, u)
-    cnt[0] += 1
-    for i in range(u.shape[0]):
-        ui = u[i]
-        if ui < ext[2, i]:
-            ext[2, i] = ui
-        if ui > ext[3, i]:
-            ext[3, i] = ui
-        b_lo, at_lo, below, b_hi, at_hi, above = lim[i, 0], lim[i, 1], lim[i, 2], \
-            lim[i, 3], lim[i, 4], lim[i, 5]
-        if ui <= at_lo:
-            if ui < below:
-                cnt[1 + 3 * i] += 1
-            if ui < b_lo:
-                ui = b_lo
-            elif ui > b_hi:  # a bound narrower than the tolerance: clip to it all the same
-                if ui > above:
-                    cnt[1 + 3 * i] += 1
-                ui = b_hi
-            cnt[2 + 3 * i] += 1
-        elif ui >= at_hi:
-            if ui > above:
-                cnt[1 + 3 * i] += 1
-            if ui > b_hi:
-                ui = b_hi
-            cnt[3 + 3 * i] += 1
-        u[i] = ui
-        if ui < ext[0, i]:
-            ext[0, i] = ui
-        if ui > ext[1, i]:
-            ext[1, i] = ui
-    dyn(t, x, u, p, xdot)
-
-
 @kernel
 def _reset(cnt, ext):
     cnt[:] = 0
@@ -97,10 +54,19 @@ def _reset(cnt, ext):
 
 @template
 def _rk4(dyn, law, t0, x0, dt, n, w, p, lim, cnt, ext, u, x, s):
-    """Integrate over ``dt`` from ``x0`` with ``n`` RK4 steps into ``x`` (``s``: scratch).
+    """Integrate over ``dt`` from ``x0`` with ``n`` RK4 steps into ``x``.
+
+    ``s`` (5 x n_x, scratch) holds the stages' derivatives and a stage's state.
 
     The arithmetic of :func:`bench.integrate.rk4`, written with one evaluation of the
-    right-hand side in the source (stage by stage), so that it is compiled once.
+    right-hand side in the source (stage by stage), so that it is compiled once. At each
+    stage the right-hand side is ``x' = f(t, x, clip(law(x, w)))``, counting clips and bound
+    contacts per input: ``lim[i] = [u_min, at-or-below, clipped-below, u_max, at-or-above,
+    clipped-above]``; ``cnt[0]`` the evaluations, ``cnt[1 + 3 i + (0, 1, 2)]`` the clips and
+    the contacts with the lower and the upper bound of input ``i``; ``ext[:, i]`` the least
+    and greatest applied input and the least and greatest law value. It is written into the
+    stage loop, not called: a call handing seven arrays cost 150 ns of reference counting
+    per evaluation, three times the plant's own arithmetic.
     """
     h = dt / n
     h2, h6 = 0.5 * h, h / 6.0
@@ -123,7 +89,38 @@ def _rk4(dyn, law, t0, x0, dt, n, w, p, lim, cnt, ext, u, x, s):
                 tt = t + h
                 for j in range(nx):
                     xs[j] = x[j] + h * s[2, j]
-            _rhs(dyn, law, tt, xs, w, p, lim, cnt, ext, u, s[st])
+            law(xs, w, p, u)
+            cnt[0] += 1
+            for i in range(u.shape[0]):
+                ui = u[i]
+                if ui < ext[2, i]:
+                    ext[2, i] = ui
+                if ui > ext[3, i]:
+                    ext[3, i] = ui
+                b_lo, at_lo, below, b_hi, at_hi, above = lim[i, 0], lim[i, 1], lim[i, 2], \
+                    lim[i, 3], lim[i, 4], lim[i, 5]
+                if ui <= at_lo:
+                    if ui < below:
+                        cnt[1 + 3 * i] += 1
+                    if ui < b_lo:
+                        ui = b_lo
+                    elif ui > b_hi:  # a bound narrower than the tolerance: clip to it
+                        if ui > above:
+                            cnt[1 + 3 * i] += 1
+                        ui = b_hi
+                    cnt[2 + 3 * i] += 1
+                elif ui >= at_hi:
+                    if ui > above:
+                        cnt[1 + 3 * i] += 1
+                    if ui > b_hi:
+                        ui = b_hi
+                    cnt[3 + 3 * i] += 1
+                u[i] = ui
+                if ui < ext[0, i]:
+                    ext[0, i] = ui
+                if ui > ext[1, i]:
+                    ext[1, i] = ui
+            dyn(tt, xs, u, p, s[st])
         for j in range(nx):
             x[j] = x[j] + h6 * (s[0, j] + 2.0 * (s[1, j] + s[2, j]) + s[3, j])
         t = t0 + h * (k + 1)

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from bench.kernels.base import PlantKernel, kernel
+from bench.kernels.base import PlantKernel, template
 
 
 def params(plant) -> np.ndarray:
@@ -23,7 +23,7 @@ def params(plant) -> np.ndarray:
                      plant.params.J])
 
 
-@kernel
+@template
 def dynamics(t, x, u, p, xdot):
     """``x'`` of Eq. (42)."""
     s = x[0] - x[2]
@@ -33,13 +33,13 @@ def dynamics(t, x, u, p, xdot):
     xdot[3] = p[2] * s + u[0] / p[5]
 
 
-@kernel
+@template
 def output(x, p, y):
     """``y = q1``."""
     y[0] = x[0]
 
 
-@kernel
+@template
 def fl_state(x, p, z):
     """``z = [q1, q1', q1'', q1''']`` (Eq. 5)."""
     q1, w1, q2, w2 = x[0], x[1], x[2], x[3]
@@ -49,7 +49,7 @@ def fl_state(x, p, z):
     z[3] = -p[0] * math.cos(q1) * w1 - p[1] * (w1 - w2)
 
 
-@kernel
+@template
 def drift(x, p):
     """``L_f^4 z1``, the drift of ``z4' = a(x) + b u``."""
     q1, w1, q2 = x[0], x[1], x[2]
@@ -58,26 +58,26 @@ def drift(x, p):
     return p[0] * sq * w1 * w1 - (p[0] * cq + p[1]) * z3 + p[3] * p[4] * (q1 - q2)
 
 
-@kernel
+@template
 def linearizing_law(x, p, alpha, beta):
     """``alpha = -a/b``, ``beta = 1/b`` (Eq. 7)."""
     alpha[0] = -drift(x, p) / p[3]
     beta[0, 0] = 1.0 / p[3]
 
 
-@kernel
+@template
 def fl_input(x, v, p, u):
     """``u = alpha(x) + beta v`` (Eq. 6)."""
     u[0] = (v[0] - drift(x, p)) / p[3]
 
 
-@kernel
+@template
 def sinc(a):
     """``sin(a)/a``, with its limit near ``a = 0`` (:func:`bench.plants.flexjoint.sinc`)."""
     return math.sin(a) / a if abs(a) > 1e-8 else 1.0 - a * a / 6.0
 
 
-@kernel
+@template
 def sdc_error(x, x_ref, u_ref, p, A, B):
     """``(A(x), B)`` of the error dynamics ``x' = A (x - x_ref) + B (u - u_ref)`` (SDRE).
 
@@ -98,7 +98,7 @@ def sdc_error(x, x_ref, u_ref, p, A, B):
     B[3, 0] = 1.0 / p[5]
 
 
-@kernel
+@template
 def ts_memberships(x, p, premise_range, h):
     """Write the two rules' weights at ``x`` into ``h`` (the sector of ``sin(q1)``).
 

@@ -14,13 +14,10 @@ answer (one sweep), else Hildreth's sweeps (:func:`bench.qp.hildreth_compiled.so
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from bench.kernels import qp
 from bench.kernels.base import ControllerKernel, kernel, template
-from bench.kernels.qp import kkt_inaccurate
-from bench.qp.hildreth_compiled import solve as hildreth_solve
 
 #: Why a step failed, by its return code - 1.
 FAILURES = ("beta has a zero on its diagonal: the linearizing law is singular",)
@@ -40,57 +37,67 @@ def data(ctrl) -> tuple:
     PinvGt, H = np.ascontiguousarray(Rinv @ Y), np.ascontiguousarray(Y.T @ Y)
     qp = mpc.qp_options
     f = np.array([ctrl.dt, float(qp.get("tol", 1e-10))])
-    i = np.array([int(qp.get("max_iter", 38)), int(ctrl._constrained), int(ctrl._coupled),
-                  0], dtype=np.int64)
+    i = np.array([int(qp.get("max_iter", 38)), int(ctrl._constrained), int(ctrl._coupled)],
+                 dtype=np.int64)
     rows = G.shape[0]
     lo, hi = ctrl.bounds.arrays
-    return (np.ascontiguousarray(pred.Psi), np.ascontiguousarray(pred.K_eta),
-            np.ascontiguousarray(pred.K_mpc), np.ascontiguousarray(mpc._L0T), Rinv, G,
-            PinvGt, H, np.array(mpc._row_input, dtype=np.int64),
-            np.array(mpc._row_sign, dtype=float), np.ascontiguousarray(ctrl._row_select),
-            np.ascontiguousarray(ctrl._row_bound, dtype=float),
+    c = np.ascontiguousarray
+    return (c(pred.Psi), c(pred.K_eta), c(pred.K_mpc), c(mpc._L0T), Rinv, G, PinvGt, H,
+            np.array(mpc._row_input, dtype=np.int64), np.array(mpc._row_sign, dtype=float),
+            c(ctrl._row_select), c(ctrl._row_bound, dtype=float),
             np.array(ctrl._zdot_src, dtype=np.int64), np.array(ctrl._y_src, dtype=np.int64),
             ctrl.v.astype(float).copy(), f, i, lo.copy(), hi.copy(),
             np.zeros(len(ctrl._zdot_src)), np.zeros(n_chi), np.zeros(m), np.zeros((m, m)),
-            np.zeros(rows), np.zeros(n_eta), np.zeros(rows))
+            np.zeros(rows), np.zeros(n_eta), np.zeros(n_eta), np.zeros(n_eta),
+            np.zeros(rows), np.zeros(4, dtype=np.int64))
 
 
 @template
 def step(fl_state, linearizing_law, fl_input, t, x, r, p, data, u_cmd, u_raw, v_out, stats):
     """Return 0 and write ``u``, ``v`` and the QP's counts for this sample (see the module)."""
     (Psi, K_eta, K_mpc, L0T, Rinv, G, PinvGt, H, row_input, row_sign, S, row_bound,
-     zdot_src, y_src, v, f, i, u_min, u_max, z, chi, alpha, beta, h, last_x, last_lam) = data
+     zdot_src, y_src, v, f, i, u_min, u_max, z, chi, alpha, beta, h, q, x_unc, eta, lam,
+     info) = data
     dt, tol = f[0], f[1]
     max_iter, constrained, coupled = i[0], i[1], i[2]
-    m = v.shape[0]
-    n_z = z.shape[0]
+    m, n_z, n_chi, n_eta, rows = v.shape[0], z.shape[0], chi.shape[0], eta.shape[0], h.shape[0]
     fl_state(x, p, z)
-    for j in range(n_z):
+    for j in range(n_z):  # z' = A z + B v, gathered by index from [z, v]
         s = zdot_src[j]
         chi[j] = z[s] if s < n_z else v[s - n_z]
-    for k in range(y_src.shape[0]):
+    for k in range(y_src.shape[0]):  # e = y - r
         s = y_src[k]
         chi[n_z + k] = (z[s] if s < n_z else v[s - n_z]) - r[k]
     stats[0], stats[1], stats[2], stats[3] = 0, 1, 0, 0
-    i[3] = 0  # no QP to check
-    if constrained == 0:
-        vdot = -(K_mpc @ chi)
+    info[3] = 0  # no QP to check
+    if constrained == 0:  # v' = -K_mpc chi (Eq. 40)
         for k in range(m):
-            v[k] = v[k] + dt * vdot[k]
+            s = 0.0
+            for j in range(n_chi):
+                s += K_mpc[k, j] * chi[j]
+            v[k] = v[k] + dt * -s
         fl_input(x, v, p, u_cmd)
     else:
         linearizing_law(x, p, alpha, beta)
-        if coupled != 0:
-            T = dt * (beta @ L0T)
-            w = alpha + beta @ v
-            Gc = S @ T
-            hc = row_bound - S @ w
-            for a in range(Gc.shape[0]):
-                h[a] = hc[a]
-                for b in range(Gc.shape[1]):
-                    G[a, b] = Gc[a, b]
+        if coupled != 0:  # the exact rows of MpcFl.coupled_rows: G = S T, h = b - S w
+            for a in range(rows):
+                for b in range(n_eta):
+                    s = 0.0
+                    for k in range(m):  # (S T)[a, b] with T = dt beta L0^T
+                        bl = 0.0
+                        for j in range(m):
+                            bl += beta[k, j] * L0T[j, b]
+                        s += S[a, k] * (dt * bl)
+                    G[a, b] = s
+                s = 0.0
+                for k in range(m):  # S w with w = alpha + beta v
+                    bv = 0.0
+                    for j in range(m):
+                        bv += beta[k, j] * v[j]
+                    s += S[a, k] * (alpha[k] + bv)
+                h[a] = row_bound[a] - s
         else:
-            for k in range(m):
+            for k in range(m):  # the v-bounds of Eq. (17), then gamma_bar (Eq. 31)
                 d = beta[k, k]
                 if d == 0.0:
                     return 1
@@ -98,54 +105,41 @@ def step(fl_state, linearizing_law, fl_input, t, x, r, p, data, u_cmd, u_raw, v_
                 hi = (u_max[k] - alpha[k]) / d
                 if d < 0.0:
                     lo, hi = hi, lo
-                # gamma_bar (Eq. 31), rows as M_bar's: per bounded input, upper then lower
-                for a in range(row_input.shape[0]):
+                for a in range(rows):
                     if row_input[a] == k:
                         h[a] = hi - v[k] if row_sign[a] > 0 else v[k] - lo
-        q = Psi @ chi
-        x_unc = -(K_eta @ chi)
-        Kv = h - G @ x_unc
-        feasible = True
-        for a in range(Kv.shape[0]):
-            if Kv[a] < 0.0:
-                feasible = False
-        if feasible:
-            eta = x_unc.copy()
-            stats[0] = 1
-        else:
-            if coupled != 0:  # the rows changed with the state: their dual matrices too
-                Y = Rinv.T @ G.T
-                PG = Rinv @ Y
-                HH = Y.T @ Y
-                for a in range(PG.shape[0]):
-                    for b in range(PG.shape[1]):
-                        PinvGt[a, b] = PG[a, b]
-                for a in range(HH.shape[0]):
-                    for b in range(HH.shape[1]):
-                        H[a, b] = HH[a, b]
-            eta, lam, it, ok = hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, True,
-                                              max_iter, tol)
-            finite = True
-            for a in range(eta.shape[0]):
-                if not math.isfinite(eta[a]):
-                    finite = False
-            if not finite:  # the previous v kept: eta = 0
-                eta = np.zeros(eta.shape[0])
-                stats[0], stats[1], stats[2] = 0, 0, 1
-            else:
-                stats[0], stats[1] = it, 1 if ok else 0
-                if ok:
-                    i[3] = 1
-                    for a in range(eta.shape[0]):
-                        last_x[a] = eta[a]
-                    for a in range(lam.shape[0]):
-                        last_lam[a] = lam[a]
-        vdot = L0T @ eta
-        for k in range(m):
-            v[k] = v[k] + dt * vdot[k]
-        uu = alpha + beta @ v
-        for k in range(m):
-            u_cmd[k] = uu[k]
+        for k in range(n_eta):  # q = Psi chi, x_unc = -K_eta chi
+            s = 0.0
+            for j in range(n_chi):
+                s += Psi[k, j] * chi[j]
+            q[k] = s
+            s = 0.0
+            for j in range(n_chi):
+                s += K_eta[k, j] * chi[j]
+            x_unc[k] = -s
+        if coupled != 0 and not _feasible(G, h, x_unc):
+            # the rows changed with the state, and the sweeps need their dual matrices
+            Y = Rinv.T @ G.T
+            PG = Rinv @ Y
+            HH = Y.T @ Y
+            for a in range(n_eta):
+                for b in range(rows):
+                    PinvGt[a, b] = PG[a, b]
+            for a in range(rows):
+                for b in range(rows):
+                    H[a, b] = HH[a, b]
+        qp.hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info)
+        stats[0], stats[1], stats[2] = info[0], info[1], info[2]
+        for k in range(m):  # v(t_i) = v(t_i - dt) + dt L0^T eta
+            s = 0.0
+            for j in range(n_eta):
+                s += L0T[k, j] * eta[j]
+            v[k] = v[k] + dt * s
+        for k in range(m):  # u = alpha + beta v (Eq. 6)
+            s = 0.0
+            for j in range(m):
+                s += beta[k, j] * v[j]
+            u_cmd[k] = alpha[k] + s
     for k in range(m):
         u_raw[k] = u_cmd[k]
         v_out[k] = v[k]
@@ -153,13 +147,22 @@ def step(fl_state, linearizing_law, fl_input, t, x, r, p, data, u_cmd, u_raw, v_
 
 
 @kernel
+def _feasible(G, h, x):
+    """Whether ``G x <= h`` holds (a NaN fails it)."""
+    for a in range(G.shape[0]):
+        s = 0.0
+        for b in range(x.shape[0]):
+            s += G[a, b] * x[b]
+        if not h[a] - s >= 0.0:
+            return False
+    return True
+
+
+@kernel
 def check(data):
     """Whether the last step's QP (if it needed Hildreth's sweeps) missed its own tests."""
-    Psi, G, h, last_x, last_lam, i, chi = data[0], data[5], data[23], data[24], data[25], \
-        data[16], data[20]
-    if i[3] == 0:
-        return False
-    return kkt_inaccurate(Psi @ chi, G, h, last_x, last_lam)
+    G, h, q, eta, lam, info = data[5], data[23], data[24], data[26], data[27], data[28]
+    return qp.pending_inaccurate(info, q, G, h, eta, lam)
 
 
 def controller_kernel(ctrl) -> ControllerKernel:

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from bench.kernels.base import PlantKernel, kernel
+from bench.kernels.base import PlantKernel, template
 
 
 def params(plant) -> np.ndarray:
@@ -23,7 +23,7 @@ def params(plant) -> np.ndarray:
     return np.array([plant._a, plant._b, plant._d, 1.0 if plant._textbook else 0.0])
 
 
-@kernel
+@template
 def coriolis(x, p):
     """``C(theta, theta')`` as a pair."""
     th2, w1, w2 = x[1], x[2], x[3]
@@ -33,7 +33,7 @@ def coriolis(x, p):
     return -h * (2.0 * w1 * w2 + w1 * w1), -h * w1 * w2
 
 
-@kernel
+@template
 def dynamics(t, x, u, p, xdot):
     """``x' = [theta', M^-1 (u - C)]`` (Eq. 47)."""
     c = math.cos(x[1])
@@ -47,14 +47,14 @@ def dynamics(t, x, u, p, xdot):
     xdot[3] = (m11 * r2 - m12 * r1) / det
 
 
-@kernel
+@template
 def output(x, p, y):
     """``y = theta``."""
     y[0] = x[0]
     y[1] = x[1]
 
 
-@kernel
+@template
 def fl_state(x, p, z):
     """``z = [theta1, theta1', theta2, theta2']``."""
     z[0] = x[0]
@@ -63,7 +63,7 @@ def fl_state(x, p, z):
     z[3] = x[3]
 
 
-@kernel
+@template
 def linearizing_law(x, p, alpha, beta):
     """``alpha = C(theta, theta')``, ``beta = M(theta)``."""
     c = math.cos(x[1])
@@ -75,7 +75,7 @@ def linearizing_law(x, p, alpha, beta):
     beta[1, 1] = p[2]
 
 
-@kernel
+@template
 def fl_input(x, v, p, u):
     """``u = M(theta) v + C(theta, theta')``."""
     c = math.cos(x[1])
@@ -85,7 +85,7 @@ def fl_input(x, v, p, u):
     u[1] = m12 * v[0] + m22 * v[1] + c2
 
 
-@kernel
+@template
 def sdc_error(x, x_ref, u_ref, p, A, B):
     """``(A(x), B(x))`` with ``x' = A (x - x_ref) + B (u - u_ref)`` exactly (SDRE).
 
@@ -116,7 +116,7 @@ def sdc_error(x, x_ref, u_ref, p, A, B):
     B[3, 1] = i22
 
 
-@kernel
+@template
 def _high(v, a, w):
     """Return the membership of "high": ``(v - a)/w`` clipped to ``[0, 1]`` as Python does."""
     z = (v - a) / w
@@ -124,7 +124,7 @@ def _high(v, a, w):
     return z if z < 1.0 else 1.0
 
 
-@kernel
+@template
 def ts_memberships(x, p, premise_range, h):
     """Write the eight rules' weights at ``x`` into ``h`` (Eq. 15: products of memberships).
 
