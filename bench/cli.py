@@ -385,7 +385,8 @@ def speed(config: ConfigArg,
                           f"{d['step_qp_us'] / d['step_closed_form_us']:.2f}",
                           f"{d['compile_s']:.2f}")
         c, p = s["compiled"], s["python"]
-        table.add_row(b.label, "python / compiled", "", "", f"{p['run_wall_s'] / c['run_wall_s']:.0f}x",
+        table.add_row(b.label, "python / compiled", "", "",
+                      f"{p['run_wall_s'] / c['run_wall_s']:.0f}x",
                       f"{p['step_qp_us'] / c['step_qp_us']:.0f}x",
                       f"{p['step_closed_form_us'] / c['step_closed_form_us']:.0f}x", "", "")
     out.print(table)

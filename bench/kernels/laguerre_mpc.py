@@ -32,7 +32,8 @@ def pack(mpc, bounds) -> tuple:
             np.array(mpc._row_sign, float), f(lo, float), f(hi, float),
             np.zeros(n_eta), np.zeros(m), np.zeros(n_eta),  # q, h, x_unc
             np.zeros(n_eta), np.zeros(m), np.zeros(4, np.int64),  # eta, lam, info
-            np.array([float(mpc.dt), float(ws.tol)]), np.array([ws.max_iter], np.int64))
+            np.array([float(mpc.dt), float(ws.tol)]), np.array([ws.max_iter], np.int64),
+            np.zeros(m))  # scratch of the sweeps
 
 
 @kernel
@@ -42,7 +43,7 @@ def input_step(lag, chi, u_prev, u_cmd, u_raw, stats):
     Writes ``u_cmd``, ``u_raw`` and ``stats[:3]``; ``u_prev`` is left as it was.
     """
     (K_mpc, K_eta, Psi, L0T, G, Rinv, PinvGt, H, row_input, row_sign, lo, hi,
-     q, h, x_unc, eta, lam, info, consts, iconsts) = lag
+     q, h, x_unc, eta, lam, info, consts, iconsts, K) = lag
     dt = consts[0]
     n_u, n_eta, n_chi, m = L0T.shape[0], K_eta.shape[0], chi.shape[0], G.shape[0]
     if m:
@@ -59,7 +60,7 @@ def input_step(lag, chi, u_prev, u_cmd, u_raw, stats):
             a = row_input[i]
             h[i] = hi[a] - u_prev[a] if row_sign[i] > 0 else u_prev[a] - lo[a]
         qp.hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, iconsts[0], consts[1], eta, lam,
-                          info)
+                          info, K)
         for i in range(n_u):  # u'(0) = L0^T eta
             s = 0.0
             for k in range(n_eta):
@@ -84,5 +85,5 @@ def input_step(lag, chi, u_prev, u_cmd, u_raw, stats):
 def check(lag):
     """Whether the QP of the last :func:`input_step`, if one to check, missed its tests."""
     (K_mpc, K_eta, Psi, L0T, G, Rinv, PinvGt, H, row_input, row_sign, lo, hi,
-     q, h, x_unc, eta, lam, info, consts, iconsts) = lag
+     q, h, x_unc, eta, lam, info, consts, iconsts, K) = lag
     return qp.pending_inaccurate(info, q, G, h, eta, lam)

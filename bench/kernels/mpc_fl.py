@@ -7,7 +7,7 @@ gathered by index from ``[z, v]``; without bounds the closed form ``v' = -K_mpc 
 v-bounds of Eq. (17) and the rows ``M_bar eta <= gamma_bar`` of Eqs. (30-31); with several
 inputs the exact coupled rows of :meth:`~bench.controllers.mpc_fl.MpcFl.coupled_rows`. The
 QP is solved from the unconstrained optimum ``-K_eta chi``: when it meets the rows it is the
-answer (one sweep), else Hildreth's sweeps (:func:`bench.qp.hildreth_compiled.solve`).
+answer (one sweep), else Hildreth's sweeps (:func:`bench.kernels.qp.hildreth_solve`).
 
 ``data`` is made by :func:`data`; its last entries hold the last QP for :func:`check`.
 """
@@ -49,7 +49,7 @@ def data(ctrl) -> tuple:
             ctrl.v.astype(float).copy(), f, i, lo.copy(), hi.copy(),
             np.zeros(len(ctrl._zdot_src)), np.zeros(n_chi), np.zeros(m), np.zeros((m, m)),
             np.zeros(rows), np.zeros(n_eta), np.zeros(n_eta), np.zeros(n_eta),
-            np.zeros(rows), np.zeros(4, dtype=np.int64))
+            np.zeros(rows), np.zeros(4, dtype=np.int64), np.zeros(rows))
 
 
 @template
@@ -57,7 +57,7 @@ def step(fl_state, linearizing_law, fl_input, t, x, r, p, data, u_cmd, u_raw, v_
     """Return 0 and write ``u``, ``v`` and the QP's counts for this sample (see the module)."""
     (Psi, K_eta, K_mpc, L0T, Rinv, G, PinvGt, H, row_input, row_sign, S, row_bound,
      zdot_src, y_src, v, f, i, u_min, u_max, z, chi, alpha, beta, h, q, x_unc, eta, lam,
-     info) = data
+     info, K) = data
     dt, tol = f[0], f[1]
     max_iter, constrained, coupled = i[0], i[1], i[2]
     m, n_z, n_chi, n_eta, rows = v.shape[0], z.shape[0], chi.shape[0], eta.shape[0], h.shape[0]
@@ -128,7 +128,7 @@ def step(fl_state, linearizing_law, fl_input, t, x, r, p, data, u_cmd, u_raw, v_
             for a in range(rows):
                 for b in range(rows):
                     H[a, b] = HH[a, b]
-        qp.hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info)
+        qp.hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info, K)
         stats[0], stats[1], stats[2] = info[0], info[1], info[2]
         for k in range(m):  # v(t_i) = v(t_i - dt) + dt L0^T eta
             s = 0.0

@@ -31,11 +31,11 @@ from bench.qp.problem import GAP_TOL, KKT_TOL
 
 
 @kernel
-def hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, x, lam, info):
+def hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, x, lam, info, K):
     """Solve ``min 1/2 x'Px + q'x``, ``G x <= h`` from ``lam = 0`` into ``x``, ``lam``, ``info``.
 
     ``Rinv``, ``PinvGt = P^-1 G^T`` and ``H = G P^-1 G^T`` are the workspace's (Eq. 39);
-    ``x_unc = -P^-1 q`` is the unconstrained optimum.
+    ``x_unc = -P^-1 q`` is the unconstrained optimum; ``K`` is scratch, one entry per row.
     """
     m, n = G.shape[0], x_unc.shape[0]
     info[0], info[1], info[2], info[3] = 0, 0, 0, 0
@@ -61,16 +61,12 @@ def hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, x, lam, info)
                 return
             _fail(x, lam, info)
             return
-    xs, ls, it, ok = hildreth_compiled.solve(Rinv, G, PinvGt, H, q, h, x_unc, True,
-                                             max_iter, tol)
+    it, ok = hildreth_compiled.solve_into(Rinv, G, PinvGt, H, q, h, x_unc, True, max_iter,
+                                          tol, x, lam, K)
     for j in range(n):
-        if not math.isfinite(xs[j]):
+        if not math.isfinite(x[j]):
             _fail(x, lam, info)
             return
-    for j in range(n):
-        x[j] = xs[j]
-    for i in range(m):
-        lam[i] = ls[i]
     info[0] = it
     if ok:
         info[1], info[3] = 1, 1

@@ -19,25 +19,49 @@ def solve(Rinv, G, PinvGt, H, q, h, x_unc, has_unc, max_iter, tol):  # pragma: n
 
     ``Rinv`` is the inverse of the upper-triangular factor of ``P``; ``PinvGt = P^-1 G^T``
     and ``H = G P^-1 G^T``. With ``has_unc`` the unconstrained minimiser is ``x_unc``.
+    The arrays are new; :func:`solve_into` writes into the caller's.
+    """
+    x, lam, K = np.empty(Rinv.shape[0]), np.empty(G.shape[0]), np.empty(G.shape[0])
+    it, ok = solve_into(Rinv, G, PinvGt, H, q, h, x_unc, has_unc, max_iter, tol, x, lam, K)
+    return x, lam, it, ok
+
+
+@kernel
+def solve_into(Rinv, G, PinvGt, H, q, h, x_unc, has_unc, max_iter, tol, x, lam, K
+               ):  # pragma: no cover
+    """Solve as :func:`solve` into ``x`` and ``lam`` (``K``: scratch, one entry per row).
+
+    Returns ``(iterations, converged)``. Allocates nothing: the compiled loop calls it at
+    every sample whose unconstrained optimum misses a row.
     """
     n = Rinv.shape[0]
     m = G.shape[0]
     if has_unc:
-        x0 = x_unc.copy()
+        for k in range(n):
+            x[k] = x_unc[k]
     else:
-        y = Rinv.T @ q
-        x0 = -(Rinv @ y)
-    lam = np.zeros(m)
+        for k in range(n):  # x = -Rinv (Rinv^T q)
+            s = 0.0
+            for j in range(k, n):
+                y = 0.0
+                for i in range(j + 1):
+                    y += Rinv[i, j] * q[i]
+                s += Rinv[k, j] * y
+            x[k] = -s
+    for i in range(m):
+        lam[i] = 0.0
     if m == 0:
-        return x0, lam, 0, True
-    K = h - G @ x0
+        return 0, True
     feasible = True
     for i in range(m):
+        s = 0.0
+        for k in range(n):
+            s += G[i, k] * x[k]
+        K[i] = h[i] - s
         if K[i] < 0.0:
             feasible = False
-            break
     if feasible:
-        return x0, lam, 1, True
+        return 1, True
     it_used, ok = max_iter, False
     for it in range(1, max_iter + 1):
         change, scale = 0.0, 1.0
@@ -62,10 +86,9 @@ def solve(Rinv, G, PinvGt, H, q, h, x_unc, has_unc, max_iter, tol):  # pragma: n
         if change <= tol * scale:
             it_used, ok = it, True
             break
-    x = x0.copy()
     for k in range(n):
         s = 0.0
         for i in range(m):
             s += PinvGt[k, i] * lam[i]
         x[k] -= s
-    return x, lam, it_used, ok
+    return it_used, ok
