@@ -569,11 +569,14 @@ def audit_table(cfgs: dict[str, ExperimentConfig], published: pd.DataFrame | Non
 
 # --- timing -------------------------------------------------------------------------------
 def timing_table(stated: pd.DataFrame, table_no: int = 3,
-                 published: pd.DataFrame | None = None) -> pd.DataFrame:
+                 published: pd.DataFrame | None = None,
+                 python: pd.DataFrame | None = None) -> pd.DataFrame:
     """Return compute time per controller without constraints, with ratios to MPC-FL.
 
     ``stated`` holds the unconstrained case's metrics; the paper's times come from table
     ``table_no`` (3 for the joint, 6 for the arm, where they sit on joint 1's row).
+    ``python``, if given, holds the same runs on the Python engine, whose medians are set
+    beside (the ``engine`` column says which engine ran ``stated``).
     """
     pub = paper.load() if published is None else published
     t = pub[(pub.table == table_no) & (pub.metric == "compute_time_s")]
@@ -581,11 +584,19 @@ def timing_table(stated: pd.DataFrame, table_no: int = 3,
     first = stated.output.iloc[0]
     ours = {c: _ours(stated, c, "none", first, "compute_time_s") for c in CONTROLLERS}
     per = {c: _ours(stated, c, "none", first, "compute_per_step_us") for c in CONTROLLERS}
+    eng = {c: stated[(stated.controller == c) & (stated.output == first)].engine.iloc[0]
+           if "engine" in stated else "python" for c in CONTROLLERS}
     # Ratios from the medians: the totals carry every hiccup of a shared machine.
-    return pd.DataFrame([{"controller": c, "paper [s]": p[c], "paper / MPC-FL": p[c] / p["mpc_fl"],
-                          "ours, whole run [s]": ours[c], "ours, median per step [µs]": per[c],
-                          "ours / MPC-FL (medians)": per[c] / per["mpc_fl"]}
-                         for c in CONTROLLERS])
+    rows = [{"controller": c, "paper [s]": p[c], "paper / MPC-FL": p[c] / p["mpc_fl"],
+             "engine": eng[c], "ours, whole run [s]": ours[c],
+             "ours, median per step [µs]": per[c],
+             "ours / MPC-FL (medians)": per[c] / per["mpc_fl"]} for c in CONTROLLERS]
+    if python is not None:
+        py = {c: _ours(python, c, "none", first, "compute_per_step_us") for c in CONTROLLERS}
+        for row, c in zip(rows, CONTROLLERS):
+            row["Python engine, median per step [µs]"] = py[c]
+            row["Python engine / MPC-FL"] = py[c] / py["mpc_fl"]
+    return pd.DataFrame(rows)
 
 
 # --- figures ------------------------------------------------------------------------------
@@ -780,9 +791,15 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
         extra = {BEYOND[st.title]: dataclasses.replace(
             load(config_dir / f"{BEYOND[st.title]}.toml"), timeseries=False, engine=engine)
             for st in studies}
+    # the unconstrained cases once more on the Python engine, for timing.md
+    python = {} if engine == "python" else {
+        f"{n}_python_engine": dataclasses.replace(cfgs[n], name=f"{n}_python_engine",
+                                                  engine="python")
+        for st in studies for (c, lv) in st.figures if lv == "none"
+        for n in (st.stated[c],)}
     for cfg in (*cfgs.values(), *extra.values()):
         check(cfg, out)  # every controller builds on its plant, before any run
-    res = run_cases({**cfgs, **forms, **extra}, out / "runs", jobs, reuse, progress)
+    res = run_cases({**cfgs, **forms, **extra, **python}, out / "runs", jobs, reuse, progress)
     written: dict[str, Path] = {}
 
     def put(name: str, text: str) -> None:
@@ -808,9 +825,11 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
         claims_md.append(f"## {st.title}\n\n" + markdown(claims_table(stated, var,
                                                                          st.variant_label)))
         unconstrained = next(c for c, lv in st.figures if lv == "none")
+        py = res.get(f"{st.stated[unconstrained]}_python_engine")
         timing_md.append(f"## {st.title} (Table {st.tables[unconstrained]})\n\n"
                          + markdown(timing_table(stated[unconstrained],
-                                                 st.tables[unconstrained]), 2))
+                                                 st.tables[unconstrained],
+                                                 python=py.metrics if py else None), 2))
         fig_tasks += figure_tasks(out, res, st)
         if variant:
             fig_tasks += figure_tasks(out, res, st, variant=True)
@@ -840,8 +859,10 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
         + "\n".join(claims_md))
     put("audit.md", "# Physical consistency audit\n\n" + "\n".join(audit_md))
     put("timing.md", "# Compute time, without constraints\n\nMeasured in this run; it varies "
-        "from run to run (the machine is shared), the ratios less so.\n\n"
-        + "\n".join(timing_md))
+        "from run to run (the machine is shared), the ratios less so. The step is timed "
+        "around the controller's step alone, on the engine named (see README, \"Speed\"); "
+        "the Python engine's columns are the same runs on the Python engine, in the same "
+        "session.\n\n" + "\n".join(timing_md))
     return written, res
 
 

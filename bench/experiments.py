@@ -449,7 +449,34 @@ def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 
             if progress is not None:
                 progress(spec, res)
         return out
+    warm(jobs_list, record_qp)
     return _run_pool(jobs_list, jobs, progress, record_qp)
+
+
+def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool = False
+         ) -> float:
+    """Compile the loop of each distinct kind of compiled run once, here, before a pool starts.
+
+    A kind is a plant, a controller and its hold; the workers then load the loops from the
+    disk cache (:mod:`bench.engine.build`) instead of each compiling them again. A kind
+    that fails to compile is left to its runs, which record the failure as their status.
+    Returns the seconds spent.
+    """
+    t0 = time.perf_counter()
+    if record_qp:  # recorded runs take the Python engine
+        return 0.0
+    seen = set()
+    for cfg, spec in jobs_list:
+        kind = (cfg.plant, spec.controller.name, cfg.fl_hold, cfg.engine, spec.bounds.active)
+        if kind in seen or cfg.engine == "python":
+            continue
+        seen.add(kind)
+        try:
+            engine.compile_only(cfg.make_plant(), build_controller(spec.controller),
+                                spec.bounds, cfg.reference, cfg.dt, cfg.fl_hold)
+        except Exception:  # noqa: BLE001 - the run itself says what went wrong
+            continue
+    return time.perf_counter() - t0
 
 
 #: The start method of the worker processes: ``forkserver`` where there is one (Linux; the

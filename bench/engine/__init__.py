@@ -77,6 +77,17 @@ def run(plant, controller, bounds, reference, dt: float, t_final: float, max_ste
     return traj
 
 
+def compile_only(plant, controller, bounds, reference, dt: float, fl_hold: str) -> float:
+    """Compile (or load) the loop that :func:`run` would use, run nothing; return seconds.
+
+    Raises ``NoCompiledForm`` if the run has no compiled form.
+    """
+    pk, ck = compiled_form(plant, controller, bounds, reference, dt)
+    traj = _run_compiled(plant, pk, ck, bounds, reference, dt, dt, dt, fl_hold, None, 1e6,
+                         None, samples=0)
+    return traj.compile_s
+
+
 def _limits(bounds) -> np.ndarray:
     """Per input ``[u_min, at-or-below, clipped-below, u_max, at-or-above, clipped-above]``."""
     from bench.engine.loop import ON_BOUND
@@ -90,8 +101,8 @@ def _limits(bounds) -> np.ndarray:
 
 
 def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_hold,
-                  clip_step, state_limit, switch_step):
-    """Run the loop compiled from the kernels; see :func:`run`."""
+                  clip_step, state_limit, switch_step, samples=None):
+    """Run the loop compiled from the kernels; see :func:`run` (``samples = 0``: none)."""
     import numba
 
     from bench import simulate as sim
@@ -101,7 +112,7 @@ def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_ho
 
     if fl_hold not in ("u", "v"):
         raise ValueError(f"fl_hold must be 'u' or 'v', got {fl_hold!r}")
-    n = sim.intervals(t_final, dt)
+    n = sim.intervals(t_final, dt) if samples is None else samples
     use_v = bool(ck.holds_v and fl_hold == "v")
     nsub = substeps(dt, max_step)
     if use_v:
