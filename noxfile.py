@@ -37,15 +37,25 @@ def smoke(session):
 
 @nox.session(python=PY)
 def speed(session):
-    """The README's speed figures: whole runs, and MPC-FL's step against the closed form."""
+    """The README's speed figures: both engines side by side, cold and warm compile caches."""
+    import time
+
     session.install("-e", ".")
-    session.run("python", "-c", "import time, subprocess; t = time.perf_counter(); "
-                "subprocess.run(['bench', 'run', '-q', 'configs/flexjoint_caseA.toml'], "
-                "check=True, stdout=subprocess.DEVNULL); "
-                "print(f'bench run configs/flexjoint_caseA.toml: {time.perf_counter() - t:.2f} s "
-                "wall, start-up and file writing included')")
-    session.run("bench", "speed", "configs/flexjoint_caseA.toml")
+    tmp = session.create_tmp()
+    cold = f"{tmp}/cache"
+    for label, env in (("cold cache, compile included", {"BENCH_CACHE_DIR": cold}),
+                       ("warm cache", {"BENCH_CACHE_DIR": cold})):
+        for engine in ("compiled", "python"):
+            if engine == "python" and label.startswith("cold"):
+                continue
+            t0 = time.perf_counter()
+            session.run("bench", "run", "-q", "configs/flexjoint_caseB.toml", "--engine",
+                        engine, "--out", f"{tmp}/caseB_{engine}", "--overwrite", env=env,
+                        silent=True)
+            session.log(f"bench run configs/flexjoint_caseB.toml --engine {engine} ({label}): "
+                        f"{time.perf_counter() - t0:.2f} s wall, start-up and files included")
     session.run("bench", "speed", "configs/flexjoint_caseB.toml")
+    session.run("bench", "speed", "configs/flexjoint_caseA.toml")
 
 
 @nox.session(python=PY)

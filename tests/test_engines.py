@@ -77,3 +77,110 @@ def test_engines_agree(cfg, spec):
         for k in TIMES:
             a, b = rc.get(k, math.nan), rp.get(k, math.nan)
             assert (math.isnan(a) and math.isnan(b)) or abs(a - b) <= 1e-6, k
+
+
+SMALL = """
+[experiment]
+name = "small"
+dt = 0.01
+t_final = 0.2
+output = "{out}"
+timeseries = false
+plots = false
+{engine}
+[plant]
+name = "flexjoint"
+[reference]
+y = 0.6
+[qp]
+backend = "{qp}"
+[[controller]]
+name = "mpc_fl"
+p = 0.5
+N = 3
+Tp = 10.0
+[[controller]]
+name = "lqt_fl"
+[constraints]
+levels = [4.5]
+"""
+
+
+def _write(tmp_path, engine="", qp="hildreth"):
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL.format(out=tmp_path / "out", engine=engine, qp=qp))
+    return path
+
+
+def _invoke(*args):
+    from typer.testing import CliRunner
+
+    from bench.cli import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def test_engine_is_recorded(tmp_path):
+    """Each row names its engine, and the metadata the config's engine and the compiler."""
+    import json
+
+    import pandas as pd
+
+    res = _invoke("run", _write(tmp_path), "-q", "--jobs", "1")
+    assert res.exit_code == 0, res.output
+    df = pd.read_csv(tmp_path / "out" / "metrics.csv")
+    assert set(df.engine) == {"compiled"} and (df.compile_s >= 0).all()
+    meta = json.loads((tmp_path / "out" / "metrics.meta.json").read_text())
+    assert meta["engine"] == "auto" and meta["compiler"].startswith("numba ")
+    assert {r["engine"] for r in meta["runs"]} == {"compiled"}
+    res = _invoke("run", _write(tmp_path), "-q", "--jobs", "1", "--engine", "python",
+                  "--overwrite")
+    assert res.exit_code == 0, res.output
+    assert set(pd.read_csv(tmp_path / "out" / "metrics.csv").engine) == {"python"}
+
+
+def test_auto_takes_python_where_no_compiled_form(tmp_path):
+    """A qpsolvers back end has no compiled form: auto runs it on the Python engine."""
+    import pandas as pd
+
+    res = _invoke("run", _write(tmp_path, qp="daqp"), "-q", "--jobs", "1")
+    assert res.exit_code == 0, res.output
+    df = pd.read_csv(tmp_path / "out" / "metrics.csv")
+    assert dict(zip(df.controller, df.engine)) == {"mpc_fl": "python", "lqt_fl": "compiled"}
+
+
+def test_compiled_without_a_compiled_form_is_one_line(tmp_path):
+    """engine = "compiled" with a controller that has no compiled form: one line, exit 2."""
+    res = _invoke("run", _write(tmp_path, engine='engine = "compiled"', qp="daqp"), "-q")
+    assert res.exit_code == 2
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and "experiment.engine" in lines[0] and "daqp" in lines[0]
+    assert not (tmp_path / "out").exists()
+    res = _invoke("run", _write(tmp_path), "--engine", "fast")
+    assert res.exit_code == 2 and "experiment.engine" in res.output
+    assert len(res.output.strip().splitlines()) == 1
+
+
+def test_a_compile_failure_is_the_runs_status(tmp_path, monkeypatch):
+    """A loop that fails to compile fails its run, recorded; the other runs go on."""
+    from bench import experiments
+    from bench.engine import build
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("numba could not compile the loop")
+
+    monkeypatch.setattr(build, "compiled_loop", broken)
+    cfg = config.load(_write(tmp_path))
+    res = [experiments.run_one(cfg, spec) for spec in experiments.plan(cfg)]
+    assert [r.status.split(":")[0] for r in res] == ["failed", "failed"]
+    assert "could not compile" in res[0].status
+    py = dataclasses.replace(cfg, engine="python")
+    assert not any(experiments.run_one(py, s).status.startswith("failed")
+               for s in experiments.plan(py))
+
+
+def test_timer_floor_is_small():
+    """The compiled loop's timer: an empty step timed as a step is timed costs under 1 µs."""
+    from bench.engine.loop import timer_floor_ns
+
+    assert 0 < timer_floor_ns(1001) < 1000
