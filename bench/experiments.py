@@ -201,6 +201,11 @@ class _Recording:
     def step(self, t, x, r):
         return self.ctrl.step(t, x, r)
 
+    @property
+    def hold_law(self):
+        """The controller's own (a recorded run takes the Python engine: no ``kernel``)."""
+        return getattr(self.ctrl, "hold_law", None)
+
 
 def simulate_config(cfg: ExperimentConfig, plant, controller, bounds) -> Trajectory:
     """Run one closed loop with the config's reference, sampling, integration and engine.

@@ -11,7 +11,8 @@ is held, the config's ``simulation.fl_hold``:
     for feedback-linearizing controllers, ``v_k`` held and the law
     ``u(t) = alpha(x(t)) + beta(x(t)) v_k`` evaluated continuously inside the
     plant integration: an inner loop much faster than the MPC, under which
-    ``z`` follows the linear chain exactly.
+    ``z`` follows the linear chain exactly. The controller hands the loop that law
+    (its ``hold_law()``, the plant's ``fl_input``); a controller without one holds ``u``.
 
 Either way the applied input is the commanded one clipped to the bounds: the
 actuator saturates. Clipping is recorded (``u_cmd`` beside ``u``, and per
@@ -160,11 +161,11 @@ class _InnerLoop:
     input over the interval.
     """
 
-    def __init__(self, plant, bounds: InputBounds):
+    def __init__(self, plant, bounds: InputBounds, law):
         self.plant, self.bounds = plant, bounds
         self.v = None
         m = plant.n_u
-        self._fl, self._dyn = plant.fl_input, plant.dynamics
+        self._fl, self._dyn = law, plant.dynamics
         # per input: (bound, at or below it within the tolerance, clipped below it) for the
         # lower bound, likewise for the upper one
         self._limits = [(lo, lo + tl, lo - tl, hi, hi - th, hi + th)
@@ -310,7 +311,9 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     diverged_at = math.nan
     nan_v = (math.nan,) * nu
     controller.reset(plant, dt, bounds)
-    inner = _InnerLoop(plant, bounds) if fl_hold == "v" else None
+    # the law that realises a held v between samples is the controller's to hand over
+    law = controller.hold_law() if callable(getattr(controller, "hold_law", None)) else None
+    inner = _InnerLoop(plant, bounds, law) if fl_hold == "v" and law is not None else None
     x = list(plant.initial_state())
     X.append(x)
     status = "ok"
@@ -341,7 +344,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
         if inner is not None and res.v is not None:
             inner.v = V[-1]
             inner.reset_stats()
-            U.append(bounds.clip(plant.fl_input(x, inner.v)))
+            U.append(bounds.clip(law(x, inner.v)))
             x0 = x
             x = rk4(inner.rhs, tk, x0, dt, nsub)
             if nsub_switch > nsub and inner.touched():

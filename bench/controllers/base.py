@@ -144,7 +144,14 @@ def later(res) -> object:
 
 
 class Controller(Protocol):
-    """A sampled controller: set up once per run by ``reset``, called at each sample."""
+    """A sampled controller: set up once per run by ``reset``, called at each sample.
+
+    Optional members: ``hold_law()``, for a controller that returns a new input ``v``: the
+    law ``u = law(x, v)`` that realises a held ``v`` between samples (``fl_hold = "v"``; the
+    feedback-linearizing controllers hand the plant's ``fl_input``); without it the loop
+    holds ``u``. ``kernel(plant, plant_kernel, dt, bounds, reference)``: the compiled form
+    (:mod:`bench.kernels.base`), for the compiled engine.
+    """
 
     name: str
 

@@ -121,6 +121,13 @@ class LqtFl:
         u = alpha + beta @ self.v
         return StepResult(saturate(u, self.bounds), self.v, u_raw=u)
 
+    def hold_law(self):
+        """Return the law that realises a held ``v`` between samples: ``u = alpha + beta v``.
+
+        The sampled loop evaluates it at every integration stage with ``fl_hold = "v"``.
+        """
+        return self.plant.fl_input
+
     def kernel(self, plant, plant_kernel, dt: float, bounds: InputBounds, reference):
         """Return the compiled form of this controller for a run (:mod:`bench.kernels.lqt_fl`).
 

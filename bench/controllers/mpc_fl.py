@@ -147,6 +147,13 @@ class MpcFl:
         self.v = self.v + self.dt * self.mpc.rate_unconstrained(chi)
         return StepResult(np.array(self.plant.fl_input(x, self.v)), self.v)
 
+    def hold_law(self):
+        """Return the law that realises a held ``v`` between samples: ``u = alpha + beta v``.
+
+        The sampled loop evaluates it at every integration stage with ``fl_hold = "v"``.
+        """
+        return self.plant.fl_input
+
     def kernel(self, plant, plant_kernel, dt: float, bounds: InputBounds, reference):
         """Set up a run and return its compiled form (:mod:`bench.kernels.mpc_fl`).
 
