@@ -3,6 +3,10 @@
 Every form on both plants (Cases B and C), bounded and unbounded: the Python controller and
 the kernel (compiled, and uncompiled for the first samples) are stepped through the states of
 a short closed-loop run.
+
+The steps are called uncompiled (``step.py_func``; the kernels they call are compiled and
+cached): compiled from Python, a step that takes plant kernels is compiled anew in every
+process. The compiled loop's agreement with the Python engine is ``tests/test_engines.py``.
 """
 
 from __future__ import annotations
@@ -63,7 +67,7 @@ def test_kernel_matches_step(plant_name, form, bounded):
     saturated = 0
     for k in range(len(tr.t) - 1):
         res = ctrl.step(tr.t[k], tr.x[k], r)
-        assert ck.step(*fns, tr.t[k], tr.x[k], r, pk.params, ck.data, *out) == 0
+        assert ck.step.py_func(*fns, tr.t[k], tr.x[k], r, pk.params, ck.data, *out) == 0
         u_cmd, u_raw, v, stats = out
         _close(u_cmd, res.u)
         _close(u_raw, res.u_raw)

@@ -9,6 +9,10 @@ Takagi-Sugeno models have ``cond(Omega)`` near 30 and the two steps agree to 1e-
 arm's have 1.7e9, and there a relative change of 1e-16 in the exponential alone moves the
 Python step's ``u`` by 1e-9 to 5e-9, so the compiled step (its own Padé exponential, its
 own triangular solves) agrees to a few 1e-8 (``RTOL``).
+
+The steps are called uncompiled (``step.py_func``; the kernels they call are compiled and
+cached): compiled from Python, a step that takes plant kernels is compiled anew in every
+process. The compiled loop's agreement with the Python engine is ``tests/test_engines.py``.
 """
 
 from __future__ import annotations
@@ -59,15 +63,13 @@ def test_compiled_step_agrees(case):
     n_u = plant.n_u
     u_prev = ck.data[15]
     out = {name: (np.zeros(n_u), np.zeros(n_u), np.zeros(n_u), np.zeros(4, np.int64))
-           for name in ("compiled", "python")}
+           for name in ("uncompiled",)}
     active = 0
     for k, x in enumerate(traj.x[:-1]):
         t = k * cfg.dt
         before = oo.u.copy()
         res = oo.step(t, x, r)
-        runs = [("compiled", ck.step)] + ([("python", ck.step.py_func)] if k < PY_SAMPLES
-                                           else [])
-        for name, fn in runs:
+        for name, fn in (("uncompiled", ck.step.py_func),):
             u_prev[:] = before
             u_cmd, u_raw, v, stats = out[name]
             assert fn(pk.ts_memberships, t, x, r, pk.params, ck.data, u_cmd, u_raw, v,

@@ -4,6 +4,10 @@ The plants' ``sdc_error`` kernels are checked bit for bit against the methods; t
 controller kernel (compiled, and ``.py_func`` on a stretch) is stepped beside a fresh
 :class:`~bench.controllers.sdre.Sdre` on the states of a Python-engine run of each paper
 plant, bounded and unbounded.
+
+The steps are called uncompiled (``step.py_func``; the kernels they call are compiled and
+cached): compiled from Python, a step that takes plant kernels is compiled anew in every
+process. The compiled loop's agreement with the Python engine is ``tests/test_engines.py``.
 """
 
 from __future__ import annotations
@@ -82,7 +86,7 @@ def test_kernel_gives_the_python_steps_inputs_along_a_run(name, level):
     assert saturated == bounds.active  # every bound here is met in the transient
     for compiled in (True, False):
         ck = experiments.build_controller(cc).kernel(plant, pk, cfg.dt, bounds, cfg.reference)
-        step, fn = (ck.step, pk.sdc_error) if compiled else (ck.step.py_func,
+        step, fn = (ck.step.py_func, pk.sdc_error) if compiled else (ck.step.py_func,
                                                               pk.sdc_error.py_func)
         assert ck.plant_functions == ("sdc_error",) and not ck.holds_v and ck.check is None
         u_cmd, u_raw, v, stats = _buffers(plant.n_u)
@@ -109,7 +113,7 @@ def test_first_sample_elsewhere_and_the_fallback_call_scipy_as_the_python_step_d
             oo.P = -np.eye(4)
             P[:, :] = -np.eye(4)
         res = oo.step(k * cfg.dt, x, r)
-        assert ck.step(pk.sdc_error, k * cfg.dt, x, r, pk.params, ck.data, u_cmd, u_raw, v,
+        assert ck.step.py_func(pk.sdc_error, k * cfg.dt, x, r, pk.params, ck.data, u_cmd, u_raw, v,
                        stats) == 0
         assert stats[3] == int(res.fallback) == k
         np.testing.assert_allclose(u_cmd, res.u, rtol=1e-12)
@@ -120,7 +124,7 @@ def test_a_reference_other_than_the_set_up_one_fails_with_a_reason():
     plant = FlexJoint()
     ctl = Sdre()
     ck = ctl.kernel(plant, plant.kernel(), 0.01, InputBounds.none(1), (0.6,))
-    code = ck.step(plant.kernel().sdc_error, 0.0, np.zeros(4), np.array([0.5]),
+    code = ck.step.py_func(plant.kernel().sdc_error, 0.0, np.zeros(4), np.array([0.5]),
                    plant.kernel().params, ck.data, *_buffers(1))
     assert code == 1 and "reference" in ck.failures[code - 1]
 
