@@ -55,6 +55,9 @@ METRIC_COLUMNS: dict[str, str] = {
     "compute_p90_us": "float64",
 }
 
+#: The columns that differ between two runs of the same config (times, not results).
+RUN_DEPENDENT = ("compile_s", "compute_time_s", "compute_per_step_us", "compute_p90_us")
+
 PACKAGES = ("bench", "numpy", "scipy", "control", "qpsolvers", "osqp", "proxsuite", "pandas",
             "matplotlib", "typer", "pydantic", "numba")
 

@@ -173,7 +173,7 @@ def test_inner_loop_tells_a_kink_from_a_bound_held_throughout():
             return (0.0,) * len(x)
 
     # input 0 within [-1, 1]; input 1 bounded above only, by 0.5
-    inner = _InnerLoop(Direct(), InputBounds((-1.0, -math.inf), (1.0, 0.5)))
+    inner = _InnerLoop(Direct(), InputBounds((-1.0, -math.inf), (1.0, 0.5)), Direct().fl_input)
 
     def stages(v, xs):
         inner.v = v

@@ -22,9 +22,11 @@ def test_speed_and_hold_study_measure_what_they_say():
     cfg = cfg_mod.load(CONFIGS / "flexjoint_caseB.toml")
     cfg = dataclasses.replace(cfg, t_final=0.5, levels=cfg.levels[:1])
     s = studies.speed(cfg, cfg.levels[0], repeats=1)
-    assert s["samples"] == 50
-    assert s["step_qp_us"] > 0 and s["step_closed_form_us"] > 0 and s["matvec_us"] > 0
-    assert 0 <= s["active_share"] <= 1 and s["fl_law_us"] > 0
+    assert s["samples"] == 50 and 0 <= s["active_share"] <= 1 and s["timer_floor_us"] > 0
+    for e in ("compiled", "python"):
+        d = s[e]
+        assert d["step_qp_us"] > 0 and d["step_closed_form_us"] > 0 and d["run_wall_s"] > 0
+        assert d["compile_s"] >= 0
     rows = studies.hold_study(cfg, dts=(0.01,))
     assert [(r["dt"], r["fl_hold"]) for r in rows] == [(0.01, "u"), (0.01, "v")]
     assert rows[1]["chain_drift"] < rows[0]["chain_drift"]

@@ -20,12 +20,12 @@ from bench import config as cfg_mod
 from bench import qp as qp_mod
 from bench.cli import app
 from bench.experiments import plan_runs, run_sweep
-from bench.results import METRIC_COLUMNS
+from bench.results import METRIC_COLUMNS, RUN_DEPENDENT
 from tests.conftest import ROOT
 
 runner = CliRunner()
 #: The only columns allowed to differ between two runs of the same config.
-COMPUTE = ["compute_time_s", "compute_per_step_us", "compute_p90_us"]
+COMPUTE = list(RUN_DEPENDENT)
 
 
 def sweep_config(tmp_path: Path, out: str = "o", t_final: float = 1.0, extra: str = "",

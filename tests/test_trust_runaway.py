@@ -4,6 +4,7 @@ not a wait forever (issue 12, items 16 and 18)."""
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from pathlib import Path
@@ -141,8 +142,8 @@ def test_the_estimate_is_the_sub_steps_a_run_takes(tmp_path, monkeypatch):
                         rk4(f, t0, x0, dt, n))
     path = write_config(tmp_path, "max_step = 0.003\nclip_step = 0.002\nswitch_step = 0.001",
                         levels="[0.003]", controllers=("lqt_fl",))
-    cfg = cfg_mod.load(path)
-    w = workload.estimate(cfg)
+    cfg = dataclasses.replace(cfg_mod.load(path), engine="python")  # rk4 counted in Python:
+    w = workload.estimate(cfg)  # the compiled engine takes the same sub-steps (test_engines)
     (spec,) = experiments.plan(cfg)
     assert not experiments.run_one(cfg, spec).status.startswith(("failed", "diverged"))
     assert len(counted) >= w.samples_per_run == 20 and w.substeps_per_sample == 4  # ceil(10/3)
