@@ -37,6 +37,20 @@ def pack(mpc, bounds) -> tuple:
 
 
 @kernel
+def linear_terms(Psi, K_eta, chi, q, x_unc):
+    """Write the QP's ``q = Psi chi`` and its unconstrained optimum ``x_unc = -K_eta chi``."""
+    for k in range(q.shape[0]):
+        s = 0.0
+        for j in range(chi.shape[0]):
+            s += Psi[k, j] * chi[j]
+        q[k] = s
+        s = 0.0
+        for j in range(chi.shape[0]):
+            s += K_eta[k, j] * chi[j]
+        x_unc[k] = -s
+
+
+@kernel
 def input_step(lag, chi, u_prev, u_cmd, u_raw, stats):
     """``u(t_i)`` from ``chi`` and ``u(t_i - dt)``: the QP's rate (or Eq. 40's), saturated.
 
@@ -47,15 +61,7 @@ def input_step(lag, chi, u_prev, u_cmd, u_raw, stats):
     dt = consts[0]
     n_u, n_eta, n_chi, m = L0T.shape[0], K_eta.shape[0], chi.shape[0], G.shape[0]
     if m:
-        for k in range(n_eta):  # q = Psi chi, x_unc = -K_eta chi
-            s = 0.0
-            for j in range(n_chi):
-                s += Psi[k, j] * chi[j]
-            q[k] = s
-            s = 0.0
-            for j in range(n_chi):
-                s += K_eta[k, j] * chi[j]
-            x_unc[k] = -s
+        linear_terms(Psi, K_eta, chi, q, x_unc)
         for i in range(m):  # gamma_bar of Eq. (31)
             a = row_input[i]
             h[i] = hi[a] - u_prev[a] if row_sign[i] > 0 else u_prev[a] - lo[a]

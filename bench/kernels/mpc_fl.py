@@ -18,6 +18,7 @@ import numpy as np
 
 from bench.kernels import qp
 from bench.kernels.base import ControllerKernel, kernel, template
+from bench.kernels.laguerre_mpc import linear_terms
 
 #: Why a step failed, by its return code - 1.
 FAILURES = ("beta has a zero on its diagonal: the linearizing law is singular",)
@@ -108,15 +109,7 @@ def step(fl_state, linearizing_law, fl_input, t, x, r, p, data, u_cmd, u_raw, v_
                 for a in range(rows):
                     if row_input[a] == k:
                         h[a] = hi - v[k] if row_sign[a] > 0 else v[k] - lo
-        for k in range(n_eta):  # q = Psi chi, x_unc = -K_eta chi
-            s = 0.0
-            for j in range(n_chi):
-                s += Psi[k, j] * chi[j]
-            q[k] = s
-            s = 0.0
-            for j in range(n_chi):
-                s += K_eta[k, j] * chi[j]
-            x_unc[k] = -s
+        linear_terms(Psi, K_eta, chi, q, x_unc)
         if coupled != 0 and not _feasible(G, h, x_unc):
             # the rows changed with the state, and the sweeps need their dual matrices
             Y = Rinv.T @ G.T
