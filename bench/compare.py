@@ -756,15 +756,16 @@ def energy_audit(cfg: ExperimentConfig, seconds: float = 10.0) -> pd.DataFrame:
 # --- everything ---------------------------------------------------------------------------
 def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
             progress: Callable[[int, int], None] | None = None, variant: bool = True,
-            studies: tuple[Study, ...] = STUDIES, beyond: bool = True, engine: str = "auto"
-            ) -> tuple[dict[str, Path], dict[str, CaseResult]]:
+            studies: tuple[Study, ...] = STUDIES, beyond: bool = True, engine: str = "auto",
+            python_timing: bool = True) -> tuple[dict[str, Path], dict[str, CaseResult]]:
     """Run the paper's studies and write every table, claim, audit and figure.
 
     With ``variant=False`` only the paper's stated parameters are run, and the tables have
     no variant columns. With ``beyond`` (and CasADi installed) the controllers beyond the
     paper run too and ``beyond.md`` is written. ``engine`` runs every config on that engine
-    (:mod:`bench.engine`). Returns the files written, by name, and the results of every
-    config.
+    (:mod:`bench.engine`); with ``python_timing`` (and another engine) the unconstrained
+    cases run once more on the Python engine, for ``timing.md``. Returns the files written,
+    by name, and the results of every config.
     """
     from bench.errors import ConfigError
     from bench.experiments import check
@@ -792,7 +793,7 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
             load(config_dir / f"{BEYOND[st.title]}.toml"), timeseries=False, engine=engine)
             for st in studies}
     # the unconstrained cases once more on the Python engine, for timing.md
-    python = {} if engine == "python" else {
+    python = {} if engine == "python" or not python_timing else {
         f"{n}_python_engine": dataclasses.replace(cfgs[n], name=f"{n}_python_engine",
                                                   engine="python")
         for st in studies for (c, lv) in st.figures if lv == "none"

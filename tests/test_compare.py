@@ -17,7 +17,8 @@ COMMITTED = ROOT / "results" / "paper"
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")
-    written, results = cmp.compare(CONFIGS, out, jobs=2, reuse=False, beyond=False)
+    written, results = cmp.compare(CONFIGS, out, jobs=2, reuse=False, beyond=False,
+                                   python_timing=False)  # timing.md is not compared
     return out, written, results
 
 
