@@ -194,6 +194,11 @@ def run(config: ConfigArg,
                 bar.update(task, advance=1, description=f"{cfg.name}: "
                            f"{spec.controller.label} {spec.bounds.label}")
 
+            if scheduler is None:  # the compiled loops first, said (cold: seconds a kind)
+                bar.update(task, description=f"{cfg.name}: compiling or loading the compiled "
+                           "loops (compiled once after an install, then cached)")
+                experiments.warm(pairs, record_qp)
+                bar.update(task, description=f"{cfg.name}")
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("default")  # each distinct one once, as a line below
                 results, written = experiments.run_sweep(cfg, out_dir, jobs or _cores(),
