@@ -146,6 +146,10 @@ def run(config: ConfigArg,
     from bench import config as cfg_mod
     from bench import experiments, workload
 
+    if engine not in (None, "auto", "compiled", "python"):
+        print(f"--engine: expected auto, compiled or python, got {engine!r}", file=sys.stderr)
+        raise typer.Exit(code=2)
+
     def budget(c):  # before any sweep point is resolved
         work = workload.estimate(c)
         if not yes:
@@ -239,7 +243,8 @@ def run(config: ConfigArg,
                 "overshoot": "overshoot", "u_min": "u min", "u_max": "u max", "rmse": "RMSE",
                 "y_final": "y end", "compute_per_step_us": "µs/step", "status": "status"}
         for c, head in cols.items():
-            table.add_column(head, overflow="fold", max_width=60 if c == "status" else None)
+            table.add_column(escape(head), overflow="fold",
+                             max_width=60 if c == "status" else None)
         for r in results:
             for row in r.rows:
                 table.add_row(*[_fmt(row.get(c, math.nan), 1 if c.endswith("_us") else 4)
@@ -348,7 +353,7 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
                         f"and the closed form")
     for c in ("family", "method", "median [µs]", "p90 [µs]", "sgm [µs]", "success",
               "max error", "cap hits"):
-        table.add_column(c)
+        table.add_column(escape(c))
     d = summary[summary.group.isin(["-", "1e-6"])].sort_values(["family", "sgm_us"])
     for r in d.itertuples():
         table.add_row(r.family, escape(r.method), f"{r.median_us:.1f}", f"{r.p90_us:.1f}",
@@ -377,7 +382,7 @@ def speed(config: ConfigArg,
                         "interleaved")
     for c in ("bound", "engine", "samples", "QP active", "run wall [ms]", "step [µs]",
               "closed form (Eq. 40) [µs]", "ratio", "compile or load [s]"):
-        table.add_column(c)
+        table.add_column(escape(c))
     floor = None
     for b in cfg.levels:
         s = studies.speed(cfg, b, repeats, engines)
@@ -388,7 +393,7 @@ def speed(config: ConfigArg,
                           f"{d['run_wall_s'] * 1e3:.1f}", f"{d['step_qp_us']:.2f}",
                           f"{d['step_closed_form_us']:.2f}",
                           f"{d['step_qp_us'] / d['step_closed_form_us']:.2f}",
-                          f"{d['compile_s']:.2f}")
+                          "-" if d["compile_s"] != d["compile_s"] else f"{d['compile_s']:.2f}")
         c, p = s["compiled"], s["python"]
         table.add_row(b.label, "python / compiled", "", "",
                       f"{p['run_wall_s'] / c['run_wall_s']:.0f}x",
@@ -424,7 +429,7 @@ def hold_study(config: ConfigArg,
     table = Table(title=f"FL hold study, {cfg.name}")
     cols = list(rows[0])
     for c in cols:
-        table.add_column(c)
+        table.add_column(escape(c))
     for row in rows:
         table.add_row(*[_fmt(row[c], 6 if c == "chain_drift" else 4) for c in cols])
     out.print(table)

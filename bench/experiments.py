@@ -766,10 +766,17 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
         "engine": cfg.engine, "compiler": _compiler(),
         "runs": [{"run": r.spec.slug, "key": r.spec.key, "status": r.status,
                   "wall_s": r.wall_s, "resumed": r.trajectory is None and r.resumed,
-                  "engine": getattr(r.trajectory, "engine", None),
-                  "compile_s": getattr(r.trajectory, "compile_s", None)}
+                  "engine": _engine_of(r), "compile_s": getattr(r.trajectory, "compile_s", None)}
                  for r in results], "figures": figures})
     return written
+
+
+def _engine_of(r: RunResult) -> str | None:
+    """Return the engine that ran ``r``: its trajectory's, or a resumed run's saved rows'."""
+    if r.trajectory is not None:
+        return r.trajectory.engine
+    engines = {row.get("engine") for row in (r.rows or []) if isinstance(row.get("engine"), str)}
+    return engines.pop() if len(engines) == 1 else None
 
 
 def _compiler() -> str:

@@ -72,7 +72,8 @@ class Trajectory:
     status : ``"ok"``, ``"diverged"``, or why the run ended early
     diverged_at : when the state left the envelope [s] (NaN if it did not)
     engine : ``"python"`` or ``"compiled"``, which engine ran it (:mod:`bench.engine`)
-    compile_s : seconds spent compiling the loop, or loading it from the disk cache
+    compile_s : seconds spent compiling the loop, or loading it from the disk cache (NaN on
+        the Python engine, which compiles nothing)
     compiler : the compiler and its version (empty for the Python engine)
     loop_s : wall time of the sampled loop, integration included [s]: the Python engine's
         whole :func:`simulate`, the compiled engine's call of its loop (without the
@@ -102,7 +103,7 @@ class Trajectory:
     diverged_at: float = math.nan
     qp_inaccurate: np.ndarray | None = None
     engine: str = "python"
-    compile_s: float = 0.0
+    compile_s: float = math.nan
     compiler: str = ""
     loop_s: float = math.nan
 

@@ -137,6 +137,25 @@ def test_engine_is_recorded(tmp_path):
                   "--overwrite")
     assert res.exit_code == 0, res.output
     assert set(pd.read_csv(tmp_path / "out" / "metrics.csv").engine) == {"python"}
+    # resumed under another engine, the saved runs keep theirs, and the metadata agrees
+    res = _invoke("run", _write(tmp_path), "-q", "--jobs", "1", "--resume")
+    assert res.exit_code == 0, res.output
+    assert set(pd.read_csv(tmp_path / "out" / "metrics.csv").engine) == {"python"}
+    meta = json.loads((tmp_path / "out" / "metrics.meta.json").read_text())
+    assert {r["engine"] for r in meta["runs"]} == {"python"}
+    res = _invoke("run", _write(tmp_path), "--engine", "numba")
+    assert res.exit_code == 2 and res.output.strip() == \
+        "--engine: expected auto, compiled or python, got 'numba'"
+
+
+def test_compiled_data_is_writable():
+    """A read-only array (the bounds' own) compiles as another type than its pickled copy
+    in a pool's worker: the engine hands the loop writable arrays, one signature a kind."""
+    cfg = config.load(CONFIGS / "flexjoint_caseB.toml")
+    for spec in experiments.plan(cfg)[:4]:
+        _, ck = engine.compiled_form(cfg.make_plant(), experiments.build_controller(
+            spec.controller), spec.bounds, cfg.reference, cfg.dt)
+        assert all(a.flags.writeable for a in ck.data if isinstance(a, np.ndarray))
 
 
 def test_auto_takes_python_where_no_compiled_form(tmp_path):

@@ -26,7 +26,7 @@ def test_speed_and_hold_study_measure_what_they_say():
     for e in ("compiled", "python"):
         d = s[e]
         assert d["step_qp_us"] > 0 and d["step_closed_form_us"] > 0 and d["run_wall_s"] > 0
-        assert d["compile_s"] >= 0
+        assert d["compile_s"] >= 0 if e == "compiled" else np.isnan(d["compile_s"])
     rows = studies.hold_study(cfg, dts=(0.01,))
     assert [(r["dt"], r["fl_hold"]) for r in rows] == [(0.01, "u"), (0.01, "v")]
     assert rows[1]["chain_drift"] < rows[0]["chain_drift"]

@@ -21,6 +21,7 @@ the compiled loop from the disk cache) are recorded on the trajectory.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -45,7 +46,11 @@ def compiled_form(plant, controller, bounds, reference, dt):
     ck = controller.kernel(plant, pk, dt, bounds, np.asarray(reference, float))
     for name in ck.plant_functions:
         pk.function(name)
-    return pk, ck
+    # numba compiles a read-only array as another type, and pickling (to a pool's workers)
+    # drops the flag: writable copies keep one compiled loop per kind in every process
+    data = tuple(a.copy() if isinstance(a, np.ndarray) and not a.flags.writeable else a
+                 for a in ck.data)
+    return pk, dataclasses.replace(ck, data=data)
 
 
 def run(plant, controller, bounds, reference, dt: float, t_final: float, max_step: float,
