@@ -170,6 +170,18 @@ def run(config: ConfigArg,
             experiments.check(cfg, out_dir, step("checking sweep points"))
     except BenchError as exc:
         _fail(exc)
+    if record_qp and cfg.engine == "compiled":
+        print(f"{config}: --record-qp: QPs are recorded on the Python engine only, and "
+              "experiment.engine is 'compiled' (use --engine auto or python)", file=sys.stderr)
+        raise typer.Exit(code=2)
+    if cfg.engine != "python" and not record_qp:
+        from bench.kernels.base import cache_problem
+
+        why = cache_problem()
+        if why:
+            print(f"compile cache: expected a folder bench can write ({why}); set "
+                  "BENCH_CACHE_DIR to one, or run with --engine python", file=sys.stderr)
+            raise typer.Exit(code=2)
     pairs = experiments.plan_runs(cfg)
     n_runs, where = len(pairs), Path(out_dir or cfg.output)
     try:  # refused input first (a scheduler that is not there too), then the warnings
@@ -201,8 +213,12 @@ def run(config: ConfigArg,
             if scheduler is None:  # the compiled loops first, said (cold: seconds a kind)
                 bar.update(task, description=f"{cfg.name}: compiling or loading the compiled "
                            "loops (compiled once after an install, then cached)")
-                experiments.warm(pairs, record_qp)
+                warm_s = experiments.warm(pairs, record_qp)
                 bar.update(task, description=f"{cfg.name}")
+                if warm_s > 1.0:  # a compile, not a load: the rows' compile_s show the load
+                    print(f"{cfg.name}: compiled loops ready in {warm_s:.1f} s (compiled once "
+                          "after an install or a change of bench, then loaded from the "
+                          "cache)", file=sys.stderr)
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("default")  # each distinct one once, as a line below
                 results, written = experiments.run_sweep(cfg, out_dir, jobs or _cores(),

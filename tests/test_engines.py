@@ -203,3 +203,40 @@ def test_timer_floor_is_small():
     from bench.engine.loop import timer_floor_ns
 
     assert 0 < timer_floor_ns(1001) < 1000
+
+
+def test_a_subclass_runs_its_own_methods_on_the_python_engine():
+    """A user's subclass of a shipped plant inherits kernel(), but its own dynamics are not
+    compiled: auto must run it on the Python engine, where its methods are called."""
+    from bench.controllers import InputBounds
+    from bench.plants.flexjoint import FlexJoint
+
+    class Damped(FlexJoint):
+        def dynamics(self, t, x, u):
+            d = list(super().dynamics(t, x, u))
+            d[3] -= 5.0 * x[3]
+            return tuple(d)
+
+    cfg = config.load(CONFIGS / "flexjoint_caseB.toml")
+    spec = next(s for s in experiments.plan(cfg) if s.controller.name == "lqt_fl")
+    with pytest.raises(NoCompiledForm, match="subclass"):
+        engine.compiled_form(Damped(), experiments.build_controller(spec.controller),
+                             InputBounds.none(1), cfg.reference, cfg.dt)
+    runs = {e: engine.run(p, experiments.build_controller(spec.controller), spec.bounds,
+                          cfg.reference, cfg.dt, 1.0, cfg.max_step, cfg.fl_hold, engine=e)
+            for e, p in (("auto", Damped()), ("python", Damped()), ("compiled", FlexJoint()))}
+    assert runs["auto"].engine == "python"
+    assert np.array_equal(runs["auto"].x, runs["python"].x)
+    assert not np.allclose(runs["auto"].x, runs["compiled"].x)  # the damping is there
+
+
+def test_record_qp_with_the_compiled_engine_and_a_bad_cache_are_one_line(tmp_path, monkeypatch):
+    res = _invoke("run", _write(tmp_path, engine='engine = "compiled"'), "--record-qp", "-q")
+    assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1
+    assert "--record-qp" in res.output
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    monkeypatch.setenv("BENCH_CACHE_DIR", str(afile))
+    res = _invoke("run", _write(tmp_path), "-q")
+    assert res.exit_code == 2 and res.output.startswith("compile cache: expected a folder")
+    assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "out").exists()

@@ -37,11 +37,13 @@ def compiled_form(plant, controller, bounds, reference, dt):
     """
     from bench.kernels.base import NoCompiledForm
 
-    if not callable(getattr(plant, "kernel", None)):
-        raise NoCompiledForm(f"plant {getattr(plant, 'name', plant)!r} has no compiled form")
-    if not callable(getattr(controller, "kernel", None)):
-        raise NoCompiledForm(f"controller {getattr(controller, 'name', controller)!r} has "
-                             f"no compiled form")
+    for what, obj in (("plant", plant), ("controller", controller)):
+        name = getattr(obj, "name", obj)
+        if not callable(getattr(obj, "kernel", None)):
+            raise NoCompiledForm(f"{what} {name!r} has no compiled form")
+        if "kernel" not in type(obj).__dict__:  # a subclass: its own methods are not compiled
+            raise NoCompiledForm(f"{what} {name!r} is a {type(obj).__name__}, a subclass of a "
+                                 f"class with a compiled form; its own methods have none")
     pk = plant.kernel()
     ck = controller.kernel(plant, pk, dt, bounds, np.asarray(reference, float))
     for name in ck.plant_functions:

@@ -50,28 +50,41 @@ import numpy as np
 from numba import njit
 
 _PACKAGE = Path(__file__).resolve().parent.parent
-#: The sources whose machine code the compiled loops contain.
-_SOURCES = ("engine", "kernels", "qp/hildreth_compiled.py")
 
 
 @functools.cache
 def code_key() -> str:
-    """Return a hash of bench's compiled sources and numba's version."""
+    """Return a hash of bench's sources and numba's version.
+
+    All of bench's sources, not only the kernels': a kernel freezes the constants it imports
+    (tolerances, iteration caps) into its machine code, and numba checks only a function's
+    own file.
+    """
     h = hashlib.sha256(numba.__version__.encode())
-    for part in _SOURCES:
-        root = _PACKAGE / part
-        for path in sorted(root.rglob("*.py") if root.is_dir() else [root]):
-            h.update(path.name.encode())
-            h.update(path.read_bytes())
+    for path in sorted(_PACKAGE.rglob("*.py")):
+        h.update(str(path.relative_to(_PACKAGE)).encode())
+        h.update(path.read_bytes())
     return h.hexdigest()[:16]
+
+
+def cache_problem() -> str | None:
+    """Return why the compile cache cannot be written (``None``: it can)."""
+    folder = cache_dir()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return f"{folder}: {exc.strerror or exc}"
+    if not os.access(folder, os.W_OK):
+        return f"{folder}: not writable"
+    return None
 
 
 def cache_dir() -> Path:
     """Return where compiled kernels and the generated loops live.
 
     ``BENCH_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/bench`` (``~/.cache/bench``); in it
-    one folder per :func:`code_key`, so that an edit of any kernel cannot replay stale
-    machine code of a kernel it calls (numba checks only a function's own file). numba's
+    one folder per :func:`code_key`, so that an edit of any source cannot replay stale
+    machine code (numba checks only a function's own file). numba's
     cache is pointed there (unless ``NUMBA_CACHE_DIR`` is set), before any kernel is
     decorated.
     """
