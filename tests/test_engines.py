@@ -176,7 +176,7 @@ def test_compiled_without_a_compiled_form_is_one_line(tmp_path):
     assert len(lines) == 1 and "experiment.engine" in lines[0] and "daqp" in lines[0]
     assert not (tmp_path / "out").exists()
     res = _invoke("run", _write(tmp_path), "--engine", "fast")
-    assert res.exit_code == 2 and "experiment.engine" in res.output
+    assert res.exit_code == 2 and res.output.startswith("--engine: expected auto")
     assert len(res.output.strip().splitlines()) == 1
 
 
