@@ -40,9 +40,9 @@ import numpy as np
 import scipy.linalg as sla
 from numba import objmode
 
+from bench.kernels import qp
 from bench.kernels.base import kernel, template
 from bench.qp.hildreth_compiled import solve as hildreth_solve
-from bench.qp.problem import GAP_TOL, KKT_TOL
 
 #: The entries of ``data``, in order.
 DATA = ("fpar", "ipar", "W", "h", "flat", "M0", "M", "E", "L0T_h", "L0T", "M_bar",
@@ -289,25 +289,6 @@ def step_blended(x, r, data, u_cmd, u_raw, v, stats):
 
 
 @kernel
-def _pymax(a, b):
-    """Python's ``max(a, b)``: ``b`` only where it is greater (a NaN ``b`` is passed over)."""
-    return b if b > a else a
-
-
-@kernel
-def _inf(a):
-    """``np.max(np.abs(a))`` (0 for no entries; a NaN propagates)."""
-    best = 0.0
-    for k in range(a.shape[0]):
-        v = abs(a[k])
-        if v > best or math.isnan(v):
-            best = v
-            if math.isnan(v):
-                return v
-    return best
-
-
-@kernel
 def check(data):
     """Whether the last QP missed its own test (``kkt_residuals(stationarity=False)``).
 
@@ -317,25 +298,4 @@ def check(data):
     q, hq, x, lam, last = data[16], data[17], data[18], data[19], data[20]
     if last[0] == 0:
         return False
-    Gx = np.dot(M_bar, x)
-    s = hq - Gx
-    smin = np.inf
-    for k in range(s.shape[0]):
-        if s[k] < smin or math.isnan(s[k]):
-            smin = s[k]
-            if math.isnan(smin):
-                break
-    lmin = np.inf
-    for k in range(lam.shape[0]):
-        if lam[k] < lmin or math.isnan(lam[k]):
-            lmin = lam[k]
-            if math.isnan(lmin):
-                break
-    primal = _pymax(0.0, -smin) / _pymax(_pymax(1.0, _inf(Gx)), _inf(hq))
-    dual = _pymax(0.0, -lmin) / _pymax(1.0, _inf(lam))
-    qx = np.dot(q, x)
-    xPx = abs(qx + np.dot(lam, Gx))
-    gap = np.dot(np.abs(lam), np.abs(s)) / _pymax(_pymax(_pymax(1.0, xPx), abs(qx)),
-                                                   abs(np.dot(hq, lam)))
-    worst = _pymax(_pymax(0.0, primal), dual)
-    return not (worst <= KKT_TOL and gap <= GAP_TOL)
+    return qp.kkt_inaccurate(q, M_bar, hq, x, lam)

@@ -147,6 +147,24 @@ def lu_solve(L, b, x):
 
 
 @kernel
+def gain(B, P, Rinv, BtP, K):
+    """Write ``B^T P`` into ``BtP`` and the gain ``K = R^-1 B^T P`` into ``K``."""
+    n, m = B.shape
+    for i in range(m):
+        for j in range(n):
+            s = 0.0
+            for k in range(n):
+                s += B[k, i] * P[k, j]
+            BtP[i, j] = s
+    for i in range(m):
+        for j in range(n):
+            s = 0.0
+            for k in range(m):
+                s += Rinv[i, k] * BtP[k, j]
+            K[i, j] = s
+
+
+@kernel
 def newton_kleinman(A, B, Q, Rinv, P, BtP, K, Ak, a, rhs, L, i1, i2, sol, Pn, W):
     """Solve the Riccati equation of ``(A, B, Q, R)`` by Newton-Kleinman from ``P``, in place.
 
@@ -160,18 +178,7 @@ def newton_kleinman(A, B, Q, Rinv, P, BtP, K, Ak, a, rhs, L, i1, i2, sol, Pn, W)
     n, m = B.shape
     d_prev = -1.0
     for it in range(1, NK_MAX_ITER + 1):
-        for i in range(m):  # B^T P, then K = R^-1 B^T P
-            for j in range(n):
-                s = 0.0
-                for k in range(n):
-                    s += B[k, i] * P[k, j]
-                BtP[i, j] = s
-        for i in range(m):
-            for j in range(n):
-                s = 0.0
-                for k in range(m):
-                    s += Rinv[i, k] * BtP[k, j]
-                K[i, j] = s
+        gain(B, P, Rinv, BtP, K)  # B^T P, then K = R^-1 B^T P
         for i in range(n):  # A_k = A - B K and rhs = -(Q + (B^T P)^T K)
             for j in range(n):
                 s = 0.0
@@ -250,18 +257,7 @@ def sample(x, data, u_cmd, u_raw, v, stats):
             return 2
         fell_back = 1
     done[0] += 1
-    for i in range(m):  # B^T P, K = R^-1 B^T P
-        for j in range(n):
-            s = 0.0
-            for k in range(n):
-                s += B[k, i] * P[k, j]
-            BtP[i, j] = s
-    for i in range(m):
-        for j in range(n):
-            s = 0.0
-            for k in range(m):
-                s += Rinv[i, k] * BtP[k, j]
-            K[i, j] = s
+    gain(B, P, Rinv, BtP, K)
     for i in range(m):
         s = 0.0
         for j in range(n):
