@@ -15,6 +15,7 @@ checked here and their ranges by the dataclasses themselves.
 from __future__ import annotations
 
 import difflib
+import functools
 import math
 import os
 import tomllib
@@ -569,20 +570,29 @@ def _check_options(backend: str, options: dict, path: Path, key: str) -> None:
             raise ConfigError(path, f"{key}.{k}", kind, v)
 
 
+@functools.cache
+def _check_model(cls):
+    """Return the strict pydantic model of a parameter dataclass's fields, once a class.
+
+    Building one takes milliseconds, and a sweep resolves every point's parameters.
+    """
+    hints = typing.get_type_hints(cls)
+    return create_model(f"{cls.__name__}Check", __config__=_STRICT,
+                        **{f.name: (hints[f.name], None) for f in fields(cls)})
+
+
 def _dataclass_from(cls, values: dict, path: Path, key: str, extra_keys=(), what: str = ""):
     """Check ``values`` against the fields of dataclass ``cls`` and build it.
 
     ``what`` names the thing whose parameters they are in messages (``controller 'mpc_fl'``).
     """
-    hints = typing.get_type_hints(cls)
     names = [f.name for f in fields(cls)]
     for k in values:
         if k not in names:
             raise ConfigError(path, f"{key}.{k}", f"{_did_you_mean(k, names + list(extra_keys))}"
                               f"; parameters of {what or cls.__name__}: {', '.join(names)}",
                               unknown=True)
-    model = create_model(f"{cls.__name__}Check", __config__=_STRICT,
-                         **{n: (hints[n], None) for n in names})
+    model = _check_model(cls)
     try:
         checked = model.model_validate(values)
     except ValidationError as exc:

@@ -117,6 +117,8 @@ def check(cfg: ExperimentConfig, out: Path | None = None,
     """
     from bench.results import check_destination
 
+    _pin_blas_threads()  # it builds every controller: a small solve on two BLAS threads
+    # that another process holds took 6 ms instead of 10 us
     key = "experiment.output" if out is None else "--out"
     check_destination(cfg.output if out is None else out, key, source=cfg.source)
     if out is not None:  # the config checked its names against its own folder's file system
@@ -432,8 +434,13 @@ def _pin_blas_threads() -> None:
 
 def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 1,
              progress: Callable[[RunSpec, RunResult], None] | None = None,
-             record_qp: bool = False, scheduler: str | None = None) -> list[RunResult]:
+             record_qp: bool = False, scheduler: str | None = None,
+             trajectories: bool = True) -> list[RunResult]:
     """Run ``(config, spec)`` pairs, in ``jobs`` processes when ``jobs > 1``.
+
+    Without ``trajectories`` the worker processes send back the rows only (a run's
+    trajectory pickles to 150 kB a thousand samples, and passing it cost a sweep of
+    short runs more than running them); a run in this process keeps its own.
 
     With ``scheduler`` (a Dask scheduler address, or a client of one from
     :func:`bench.distributed.connect`) the runs go to that Dask cluster
@@ -455,7 +462,7 @@ def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 
                 progress(spec, res)
         return out
     warm(jobs_list, record_qp)
-    return _run_pool(jobs_list, jobs, progress, record_qp)
+    return _run_pool(jobs_list, jobs, progress, record_qp, trajectories)
 
 
 def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool = False
@@ -493,7 +500,7 @@ START_METHOD = "forkserver" if os.name == "posix" and __import__("sys").platform
 _WORKER_ERROR: list[str] = []
 
 
-def _run_pool(jobs_list, jobs, progress, record_qp) -> list[RunResult]:
+def _run_pool(jobs_list, jobs, progress, record_qp, trajectories=True) -> list[RunResult]:
     """:func:`run_many` in a pool of ``jobs`` worker processes.
 
     A run that cannot go to a worker (its config does not pickle), that a worker cannot
@@ -523,7 +530,10 @@ def _run_pool(jobs_list, jobs, progress, record_qp) -> list[RunResult]:
     ctx = multiprocessing.get_context(START_METHOD)
     if START_METHOD == "forkserver":
         ctx.set_forkserver_preload(["__main__", "bench.experiments"])
-    init = (os.getpid(), _registry_blob())
+    from bench import memo
+
+    # the workers start with what the parent computed (the check built every controller)
+    init = (os.getpid(), _registry_blob(), memo.snapshot())
 
     def one_pool(indices, workers):
         """Run ``indices`` in one pool; return those whose pool broke under them."""
@@ -531,7 +541,8 @@ def _run_pool(jobs_list, jobs, progress, record_qp) -> list[RunResult]:
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                    initializer=_start_worker, initargs=init)
         try:
-            futures = {pool.submit(_run_in_worker, blobs[i], record_qp): i for i in indices}
+            futures = {pool.submit(_run_in_worker, blobs[i], record_qp, trajectories): i
+                       for i in indices}
             pending = set(futures)
             while pending:
                 # bounded waits: a pool whose worker died is found broken within a second
@@ -593,8 +604,10 @@ def _registry_blob() -> bytes:
     return pickle.dumps(out)
 
 
-def _start_worker(parent: int, registry: bytes) -> None:
+def _start_worker(parent: int, registry: bytes, memos: bytes = b"") -> None:
     """Set up a worker process: one BLAS thread, the parent's registrations, its death.
+
+    It starts with the parent's memo tables (:mod:`bench.memo`).
 
     It ignores SIGINT, which the terminal sends to the parent and the workers alike: the
     parent stops the workers itself (:func:`_run_pool`).
@@ -651,10 +664,20 @@ def _start_worker(parent: int, registry: bytes) -> None:
             registries[name][key] = pickle.loads(blob)
         except Exception as exc:  # a module that only the parent can import
             _WORKER_ERROR.append(f"{name[:-1].lower()} {key!r}: {type(exc).__name__}: {exc}")
+    if memos:
+        from bench import memo
+
+        try:
+            memo.seed(memos)
+        except Exception:  # noqa: BLE001 - a cache: without it the runs compute the same
+            pass
 
 
-def _run_in_worker(blob: bytes, record_qp: bool) -> RunResult | str:
-    """Run one pickled ``(config, spec)`` in a worker; a string says why it could not."""
+def _run_in_worker(blob: bytes, record_qp: bool, trajectory: bool = True) -> RunResult | str:
+    """Run one pickled ``(config, spec)`` in a worker; a string says why it could not.
+
+    Without ``trajectory`` the result goes back without it (its rows say all the rest).
+    """
     import pickle
 
     try:
@@ -667,7 +690,10 @@ def _run_in_worker(blob: bytes, record_qp: bool) -> RunResult | str:
             why += f"; on start-up: {'; '.join(_WORKER_ERROR)}"
         return (f"the worker process could not load what the run needs ({why}); make the "
                 "module that defines it importable, or use --jobs 1")
-    return run_one(cfg, spec, record_qp)
+    res = run_one(cfg, spec, record_qp)
+    if not trajectory:
+        res.trajectory = None
+    return res
 
 
 def run_experiment(cfg: ExperimentConfig,
@@ -722,7 +748,6 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
     With ``timeseries=False`` the time series are taken as written already (by
     :func:`run_sweep`, as each run finished). A sweep with points draws no figures.
     """
-    from bench import plots  # plotting is imported only when writing
     from bench import results as res_io
 
     out = Path(out or cfg.output)
@@ -743,6 +768,8 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
     res_io.write_metrics(written["metrics"], rows)
     figures = {}  # level -> "ok" or why its figure is missing
     if cfg.plots and not cfg.points:
+        from bench import plots  # matplotlib is imported only to draw (seconds)
+
         for b in cfg.levels:
             runs = [(r.spec.controller.label, _curves(r, out, plant)) for r in results
                     if r.spec.bounds == b]
@@ -766,7 +793,7 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
         "engine": cfg.engine, "compiler": _compiler(),
         "runs": [{"run": r.spec.slug, "key": r.spec.key, "status": r.status,
                   "wall_s": r.wall_s, "resumed": r.trajectory is None and r.resumed,
-                  "engine": _engine_of(r), "compile_s": getattr(r.trajectory, "compile_s", None)}
+                  "engine": _engine_of(r), "compile_s": _compile_s_of(r)}
                  for r in results], "figures": figures})
     return written
 
@@ -777,6 +804,15 @@ def _engine_of(r: RunResult) -> str | None:
         return r.trajectory.engine
     engines = {row.get("engine") for row in (r.rows or []) if isinstance(row.get("engine"), str)}
     return engines.pop() if len(engines) == 1 else None
+
+
+def _compile_s_of(r: RunResult) -> float | None:
+    """Return the seconds ``r``'s compiled loop took to compile or load (``None``: none)."""
+    if r.trajectory is not None:
+        return r.trajectory.compile_s
+    values = [row.get("compile_s") for row in (r.rows or [])]
+    values = [float(v) for v in values if isinstance(v, (int, float)) and math.isfinite(v)]
+    return values[0] if values and not r.resumed else None
 
 
 def _compiler() -> str:
@@ -1200,7 +1236,8 @@ def _run_sweep_locked(cfg, out, pairs, chash, jobs, scheduler, resume, overwrite
 
     t0 = _time.perf_counter()
     try:
-        ran = run_many(todo, jobs, finished, record_qp, scheduler)
+        ran = run_many(todo, jobs, finished, record_qp, scheduler,
+                       trajectories=bool(cfg.timeseries or figures))
     except BenchError:  # nothing ran (e.g. no scheduler there): leave no stamp behind
         if new_stamp and not any((out / RUNS_DIR).glob("*.json")):
             (out / STAMP).unlink(missing_ok=True)
