@@ -1,10 +1,14 @@
-"""The compiled engine gives the Python engine's numbers (issue 13, item 6).
+"""The engines give the same numbers (issue 13, items 4 and 6).
 
 Every paper case (both plants, every controller with a compiled form, every constraint
-level, Case B's clipped and switching intervals included) is run on both engines for a few
-seconds, and the metrics must agree to 1e-9 (RMSE, overshoot, inputs) and 1e-6 s (rise
-and settling), the trajectories to 1e-9 of their scale. The full-length runs are compared
-by ``nox -s engines``.
+level, Case B's clipped and switching intervals included) is run for a few seconds by the
+compiled loop and by the loop over the objects' methods (:func:`bench.simulate.simulate`,
+which runs whatever has no compiled form: the qpsolvers back ends, recorded QPs, users'
+own): the metrics must agree to 1e-9 (RMSE, overshoot, inputs) and 1e-6 s (rise and
+settling), the trajectories to 1e-9 of their scale. The Python engine runs the compiled
+loop's own source interpreted: on a shorter run of each kind it must agree with the
+compiled one to rounding (1e-12), without calling machine code. The full-length runs are
+compared by ``nox -s engines``.
 """
 
 from __future__ import annotations
@@ -52,31 +56,102 @@ def _close(a, b, tol):
     return float(np.abs(a[ok] - b[ok]).max()) / scale <= tol
 
 
+def _objects_path(monkeypatch):
+    """Make the Python engine take the loop over the objects' methods (no compiled form)."""
+    def none(*args, **kwargs):
+        raise NoCompiledForm("the objects' path, for the test")
+
+    monkeypatch.setattr(engine, "compiled_form", none)
+
+
+def _agree(tc, tp, rows_c, rows_p, tol=1e-9):
+    assert tc.status == tp.status
+    for f in FIELDS:
+        assert _close(getattr(tc, f), getattr(tp, f), tol), f
+    for f in COUNTS:
+        assert np.array_equal(getattr(tc, f), getattr(tp, f)), f
+    for rp, rc in zip(rows_p, rows_c):
+        assert rc["status"] == rp["status"]
+        for k in VALUES:
+            a, b = rc.get(k, math.nan), rp.get(k, math.nan)
+            assert (math.isnan(a) and math.isnan(b)) or abs(a - b) <= tol * max(1, abs(b)), k
+        for k in TIMES:
+            a, b = rc.get(k, math.nan), rp.get(k, math.nan)
+            assert (math.isnan(a) and math.isnan(b)) or abs(a - b) <= 1e-6, k
+
+
 @pytest.mark.parametrize(("cfg", "spec"), _specs())
-def test_engines_agree(cfg, spec):
+def test_the_compiled_loop_gives_the_objects_numbers(cfg, spec, monkeypatch):
     plant = cfg.make_plant()
     try:
         engine.compiled_form(plant, experiments.build_controller(spec.controller),
                              spec.bounds, cfg.reference, cfg.dt)
     except NoCompiledForm as exc:
         pytest.skip(f"no compiled form: {exc}")
+    compiled = experiments.run_one(dataclasses.replace(cfg, engine="compiled"), spec)
+    _objects_path(monkeypatch)
+    objects = experiments.run_one(dataclasses.replace(cfg, engine="python"), spec)
+    tp, tc = objects.trajectory, compiled.trajectory
+    assert (tp.engine, tc.engine) == ("python", "compiled")
+    _agree(tc, tp, compiled.rows, objects.rows)
+
+
+def _kinds():
+    """One run of each plant and controller with a compiled form, the most constrained."""
+    out = []
+    for name in (*CASES, "beyond_flexjoint"):
+        cfg = config.load(CONFIGS / f"{name}.toml")
+        cfg = dataclasses.replace(cfg, t_final=1.0, timeseries=False)
+        level = cfg.levels[-1]
+        for spec in experiments.plan(cfg):
+            if spec.bounds == level and spec.controller.name != "nmpc":
+                out.append(pytest.param(cfg, spec, id=f"{name}-{spec.slug}"))
+    return out
+
+
+@pytest.mark.parametrize(("cfg", "spec"), _kinds())
+def test_the_python_engine_is_the_compiled_loop_interpreted(cfg, spec):
+    """One source: the Python engine interprets the kernels the compiled engine compiles."""
     runs = {e: experiments.run_one(dataclasses.replace(cfg, engine=e), spec)
             for e in ("python", "compiled")}
     tp, tc = runs["python"].trajectory, runs["compiled"].trajectory
     assert (tp.engine, tc.engine) == ("python", "compiled")
-    assert tc.status == tp.status
-    for f in FIELDS:
-        assert _close(getattr(tc, f), getattr(tp, f), 1e-9), f
-    for f in COUNTS:
-        assert np.array_equal(getattr(tc, f), getattr(tp, f)), f
-    for rp, rc in zip(runs["python"].rows, runs["compiled"].rows):
-        assert rc["status"] == rp["status"]
-        for k in VALUES:
-            a, b = rc.get(k, math.nan), rp.get(k, math.nan)
-            assert (math.isnan(a) and math.isnan(b)) or abs(a - b) <= 1e-9 * max(1, abs(b)), k
-        for k in TIMES:
-            a, b = rc.get(k, math.nan), rp.get(k, math.nan)
-            assert (math.isnan(a) and math.isnan(b)) or abs(a - b) <= 1e-6, k
+    # MPC-TSF's matrix products and Cholesky factor go to scipy's BLAS and LAPACK when
+    # compiled and to NumPy's when interpreted: other rounding, which the arm's Van Loan
+    # exponential (Omega's condition number) lifts to 2e-10 of u; elsewhere 1e-16
+    tol = 1e-9 if spec.controller.name == "mpc_tsf" and cfg.plant == "twolink" else 1e-12
+    _agree(tc, tp, runs["compiled"].rows, runs["python"].rows, tol=tol)
+
+
+def test_the_python_engine_calls_no_machine_code():
+    """Interpreted all the way down: no kernel's machine code runs on the Python engine."""
+    import subprocess
+    import sys
+
+    code = (
+        "import dataclasses, sys\n"
+        "from bench import config, experiments\n"
+        "from bench.qp import hildreth\n"
+        "hildreth._compiled()  # the objects' QP workspace warms its solve up: before the guard\n"
+        "from numba.core.registry import CPUDispatcher\n"
+        "def refuse(self, *a, **k):\n"
+        "    raise RuntimeError('machine code: ' + self.py_func.__qualname__)\n"
+        "CPUDispatcher.__call__ = refuse\n"
+        "for name in sys.argv[1:]:\n"
+        "    cfg = config.load(name, engine='python')\n"
+        "    cfg = dataclasses.replace(cfg, t_final=0.05)\n"
+        "    for c, s in experiments.plan_runs(cfg):\n"
+        "        if s.controller.name == 'nmpc':\n"
+        "            continue\n"
+        "        r = experiments.run_one(c, s)\n"
+        "        assert r.rows[0]['engine'] == 'python' and not r.status.startswith('failed'),"
+        " (s.slug, r.status)\n"
+        "print('ok')\n")
+    files = [str(CONFIGS / f"{n}.toml") for n in ("flexjoint_caseB", "twolink_caseD",
+                                                    "beyond_flexjoint")]
+    out = subprocess.run([sys.executable, "-c", code, *files], capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
 
 
 SMALL = """

@@ -142,8 +142,15 @@ def test_the_estimate_is_the_sub_steps_a_run_takes(tmp_path, monkeypatch):
                         rk4(f, t0, x0, dt, n))
     path = write_config(tmp_path, "max_step = 0.003\nclip_step = 0.002\nswitch_step = 0.001",
                         levels="[0.003]", controllers=("lqt_fl",))
-    cfg = dataclasses.replace(cfg_mod.load(path), engine="python")  # rk4 counted in Python:
-    w = workload.estimate(cfg)  # the compiled engine takes the same sub-steps (test_engines)
+    from bench import engine
+    from bench.kernels.base import NoCompiledForm
+
+    def objects_only(*args, **kwargs):  # the loop over the objects' methods, whose rk4
+        raise NoCompiledForm("counted")  # is counted here; the kernels' loop takes the same
+
+    monkeypatch.setattr(engine, "compiled_form", objects_only)  # sub-steps (test_engines)
+    cfg = dataclasses.replace(cfg_mod.load(path), engine="python")
+    w = workload.estimate(cfg)
     (spec,) = experiments.plan(cfg)
     assert not experiments.run_one(cfg, spec).status.startswith(("failed", "diverged"))
     assert len(counted) >= w.samples_per_run == 20 and w.substeps_per_sample == 4  # ceil(10/3)

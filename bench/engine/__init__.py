@@ -9,9 +9,12 @@
     A plant or controller without a compiled form is refused
     (:class:`~bench.kernels.base.NoCompiledForm`).
 ``"python"``
-    :func:`bench.simulate.simulate`, the loop in Python, which runs any plant and
-    controller that follow the protocols of :mod:`bench.plants.base` and
-    :mod:`bench.controllers.base` (users' own, NMPC, the qpsolvers back ends).
+    the same loop and kernels, run by the interpreter
+    (:func:`bench.engine.build.interpreted_loop`): one source for both engines. A run
+    whose plant or controller has no compiled form (users' own, NMPC, the qpsolvers back
+    ends, a run whose QPs are recorded) runs in :func:`bench.simulate.simulate`, the loop
+    over the objects' methods, which runs anything that follows the protocols of
+    :mod:`bench.plants.base` and :mod:`bench.controllers.base`.
 ``"auto"``
     compiled wherever every part of the run has a compiled form, else Python.
 
@@ -68,15 +71,15 @@ def run(plant, controller, bounds, reference, dt: float, t_final: float, max_ste
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     limit = sim.STATE_LIMIT if state_limit is None else state_limit
-    if engine != "python":
-        try:
-            pk, ck = compiled_form(plant, controller, bounds, reference, dt)
-        except NoCompiledForm:
-            if engine == "compiled":
-                raise
-        else:
-            return _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step,
-                                 fl_hold, clip_step, limit, switch_step)
+    try:
+        pk, ck = compiled_form(plant, controller, bounds, reference, dt)
+    except NoCompiledForm:
+        if engine == "compiled":
+            raise
+    else:
+        return _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step,
+                             fl_hold, clip_step, limit, switch_step,
+                             interpreted=engine == "python")
     t0 = time.perf_counter()
     traj = sim.simulate(plant, controller, bounds, reference, dt, t_final, max_step, fl_hold,
                         clip_step, limit, switch_step)
@@ -108,12 +111,15 @@ def _limits(bounds) -> np.ndarray:
 
 
 def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_hold,
-                  clip_step, state_limit, switch_step, samples=None):
-    """Run the loop compiled from the kernels; see :func:`run` (``samples = 0``: none)."""
+                  clip_step, state_limit, switch_step, samples=None, interpreted=False):
+    """Run the loop of the kernels, compiled (or ``interpreted``); see :func:`run`.
+
+    ``samples = 0``: none (compile only).
+    """
     import numba
 
     from bench import simulate as sim
-    from bench.engine.build import compiled_loop
+    from bench.engine.build import compiled_loop, interpreted_loop
     from bench.engine.loop import hold_input, no_check
     from bench.integrate import substeps
 
@@ -130,9 +136,12 @@ def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_ho
     else:  # a held input: the interval's right-hand side is smooth, nothing to redo
         nsub_clip = nsub_switch = nsub
     law = pk.fl_input if use_v else hold_input
-    run_loop, compile_s = compiled_loop(pk.dynamics, pk.output, law, ck.step,
-                                        [pk.function(f) for f in ck.plant_functions],
-                                        ck.check or no_check)
+    kernels = (pk.dynamics, pk.output, law, ck.step,
+               [pk.function(f) for f in ck.plant_functions], ck.check or no_check)
+    if interpreted:
+        run_loop, compile_s = interpreted_loop(*kernels), math.nan
+    else:
+        run_loop, compile_s = compiled_loop(*kernels)
     nx, nu, ny = plant.n_x, plant.n_u, plant.n_y
     r = np.asarray(reference, float).reshape(ny)
     x0 = np.array(plant.initial_state(), float)
@@ -165,7 +174,10 @@ def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_ho
                           U[cut], U_lo[cut], U_hi[cut], L_lo[cut], L_hi[cut], clip[cut],
                           bound[cut], V[cut], comp[cut], qp_it[cut], flags[cut, 0],
                           flags[cut, 1], flags[cut, 2], status, diverged_at, flags[cut, 3])
-    traj.engine, traj.compile_s, traj.compiler = "compiled", compile_s, \
-        f"numba {numba.__version__}"
+    if interpreted:
+        traj.engine, traj.compile_s = "python", math.nan
+    else:
+        traj.engine, traj.compile_s, traj.compiler = "compiled", compile_s, \
+            f"numba {numba.__version__}"
     traj.loop_s = loop_s
     return traj

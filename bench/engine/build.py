@@ -74,3 +74,26 @@ def compiled_loop(dyn, output, law, step, plant_args, check):
     t0 = time.perf_counter()
     run = bound_loop(source(dyn, output, law, step, plant_args, check))
     return run, time.perf_counter() - t0
+
+
+def interpreted_loop(dyn, output, law, step, plant_args, check):
+    """Return the same loop as :func:`compiled_loop`, every kernel run by the interpreter.
+
+    The Python engine's loop for a run whose parts have compiled forms: the kernels'
+    own source (:func:`bench.kernels.interpreted.interpreted`), not a second version.
+    """
+    from bench.engine.loop import closed_loop
+    from bench.kernels.interpreted import interpreted
+
+    loop = interpreted(closed_loop)
+    dyn, output, law, step, check = map(interpreted, (dyn, output, law, step, check))
+    fs = tuple(interpreted(f) for f in plant_args)
+
+    def bound_step(t, x, r, p, data, u_cmd, u_raw, v, stats):
+        return step(*fs, t, x, r, p, data, u_cmd, u_raw, v, stats)
+
+    def run(x0, r, p, data, sampling, steps, lim, rec):
+        return loop(dyn, output, law, bound_step, check, x0, r, p, data, sampling, steps, lim,
+                    rec)
+
+    return run
