@@ -281,7 +281,7 @@ def compare(configs: Annotated[Path, typer.Option(parser=_path,
             = Path("results/paper"),
             jobs: Annotated[int, typer.Option(min=1, help="Processes.")] = 2,
             reuse: Annotated[bool, typer.Option(help="Reuse cached runs whose code and "
-                                                     "config are unchanged.")] = True,
+                                                     "settings are unchanged.")] = True,
             variant: Annotated[bool, typer.Option(help="Also run the variants (the joint with "
                                                        "g = 1, the arm with the textbook "
                                                        "Coriolis vector).")] = True,
@@ -316,9 +316,9 @@ def compare(configs: Annotated[Path, typer.Option(parser=_path,
                  "beyond.md"):
         if name in written:
             out.print(written[name].read_text(), markup=False, highlight=False)
-    n_runs = sum(len(r.runs) for r in res.values() if r.runs is not None)
+    n_runs = sum(not run.resumed for r in res.values() for run in r.runs or ())
     out.print(f"bench compare: {n_runs} runs ({len(res)} configs, "
-              f"{sum(r.runs is None for r in res.values())} reused) in {wall:.1f} s with {jobs} "
+              f"{sum(r.reused for r in res.values())} runs reused) in {wall:.1f} s with {jobs} "
               f"process(es); wrote {len(written)} files under {out_dir}")
     out.print(f"runs by status: {cmp.status_counts(res)} (the tables say which)")
     spent = cmp.time_by_controller(res)

@@ -23,8 +23,6 @@ committed files are what the code produces now.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -37,8 +35,11 @@ from bench import paper
 from bench.config import ExperimentConfig, load
 from bench.experiments import (
     RunResult,
+    _curves,
+    _load_run,
+    _save_run,
     most_serious,
-    plan,
+    plan_runs,
     run_many,
     status_summary,
     status_word,
@@ -80,19 +81,6 @@ BEYOND_CASES = {"beyond_flexjoint": {"none": "A", "other": "B"},
 
 
 # --- running ------------------------------------------------------------------------------
-def code_hash() -> str:
-    """Return a hash of the package's source, so that cached results expire with the code."""
-    h = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.rglob("*")):
-        if path.suffix in (".py", ".csv") and "__pycache__" not in path.parts:
-            h.update(path.read_bytes())
-    return h.hexdigest()[:16]
-
-
-def _config_hash(cfg: ExperimentConfig) -> str:
-    return hashlib.sha256(json.dumps(cfg.raw, sort_keys=True).encode()).hexdigest()[:16]
-
-
 def _lqt_form_configs(cfg: ExperimentConfig) -> ExperimentConfig:
     """Return ``cfg`` with only LQT-FL, once per other tracking form, named ``lqt_fl[form]``.
 
@@ -109,78 +97,72 @@ def _lqt_form_configs(cfg: ExperimentConfig) -> ExperimentConfig:
 
 @dataclass
 class CaseResult:
-    """The metrics of one config, and its runs if they were run now (not reused)."""
+    """The metrics of one config and, if any of them ran now, all its runs.
+
+    ``runs`` is ``None`` when every run was reused from the cache; else every run in plan
+    order, a reused one (``resumed``) without a trajectory: its curves are saved in
+    ``folder``. ``reused`` counts the runs reused.
+    """
 
     cfg: ExperimentConfig
     metrics: pd.DataFrame
     runs: list[RunResult] | None
+    reused: int = 0
+    folder: Path | None = None
 
 
 def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
               reuse: bool = True,
               progress: Callable[[int, int], None] | None = None) -> dict[str, CaseResult]:
-    """Run every config (all in one process pool), or reuse cached metrics that are current.
+    """Run every config (all runs in one process pool), reusing the saved runs that are current.
 
-    Cached metrics live in ``cache/<name>/metrics.csv`` beside a ``key.json`` holding the
-    hashes of the code and of the resolved config.
+    Each run is saved as it finishes, as ``bench run`` saves it: ``cache/<name>/runs/<run
+    key>.json``, with the curves its figure needs. A saved run is reused only if it was
+    made by this code (:func:`bench.kernels.base.code_key`) with the same
+    ``experiment.engine`` setting (:func:`bench.experiments._load_run`); a run without
+    such a record (missing, damaged, older code) is run again, alone.
     """
-    from bench.results import atomic_write, metrics_frame
+    from bench.kernels.base import code_key
+    from bench.results import metrics_frame
 
-    key = {name: {"code": code_hash(), "config": _config_hash(c), "engine": c.engine}
-           for name, c in cfgs.items()}
-    out: dict[str, CaseResult] = {}
+    code = code_key()
+    pairs = {name: plan_runs(cfg) for name, cfg in cfgs.items()}
+    plants = {name: cfg.make_plant() for name, cfg in cfgs.items()}
+    got: dict[tuple[str, str], RunResult] = {}
     todo = []
-    for name, cfg in cfgs.items():
-        df = _cached(cache / name, key[name], cfg) if reuse else None
-        if df is not None:
-            out[name] = CaseResult(cfg, df, None)
-        else:
-            todo += [(name, cfg, spec) for spec in plan(cfg)]
+    for name, runs in pairs.items():
+        for c, spec in runs:
+            r = _load_run(cache / name, c, spec, plants[name], True, code=code) if reuse \
+                else None
+            if r is None:
+                todo.append((name, c, spec))
+            else:
+                got[name, spec.key] = r
+    where = {id(spec): (name, c) for name, c, spec in todo}  # run_many hands back our spec
     done = [0]
 
-    def tick(spec, res):
+    def finished(spec, res):
+        name, c = where[id(spec)]
+        if not res.lost:
+            _save_run(cache / name, c, res, plants[name], figures=True)
         done[0] += 1
         if progress is not None:
             progress(done[0], len(todo))
 
     # the longest runs first, so that two processes finish together
     cost = {"mpc_tsf": 4.0, "sdre": 2.0, "nmpc": 60.0}
-    order = sorted(range(len(todo)), key=lambda i: -cost.get(todo[i][2].controller.name, 1.0)
-                   * todo[i][1].t_final)
-    ran = run_many([(todo[i][1], todo[i][2]) for i in order], jobs, tick)
-    results = [None] * len(todo)
-    for i, r in zip(order, ran):
-        results[i] = r
-    for name in dict.fromkeys(n for n, _, _ in todo):
-        runs = [r for (n, _, _), r in zip(todo, results) if n == name]
+    todo.sort(key=lambda t: -cost.get(t[2].controller.name, 1.0) * t[1].t_final)
+    for (name, _, spec), r in zip(todo, run_many([(c, s) for _, c, s in todo], jobs,
+                                                  finished)):
+        got[name, spec.key] = r
+    out: dict[str, CaseResult] = {}
+    for name, cfg in cfgs.items():
+        runs = [got[name, spec.key] for _, spec in pairs[name]]
+        reused = sum(r.resumed for r in runs)
         df = metrics_frame([row for r in runs for row in r.rows])
-        mpath = cache / name / "metrics.csv"
-        atomic_write(mpath, lambda p, df=df: df.to_csv(p, index=False, float_format="%.10g"))
-        atomic_write(cache / name / "key.json",
-                     lambda p, k=key[name]: p.write_text(json.dumps(k) + "\n"))
-        out[name] = CaseResult(cfgs[name], df, runs)
+        out[name] = CaseResult(cfg, df, None if reused == len(runs) else runs, reused,
+                               cache / name)
     return out
-
-
-def _cached(folder: Path, key: dict, cfg: ExperimentConfig) -> pd.DataFrame | None:
-    """Return the cached metrics of a config in ``folder``, or ``None`` to run it again.
-
-    They are reused only if ``key.json`` is the JSON of ``key`` (the code's and the
-    config's hashes) and ``metrics.csv`` reads with every column of the schema and a row
-    per run and output; anything else (missing, unreadable, empty, garbage) is a miss.
-    """
-    from bench.results import METRIC_COLUMNS, read_metrics
-
-    try:
-        if json.loads((folder / "key.json").read_text()) != key:
-            return None
-        df = read_metrics(folder / "metrics.csv")
-    except (OSError, ValueError, TypeError, KeyError, pd.errors.ParserError):
-        return None  # EmptyDataError and UnicodeDecodeError are ValueErrors
-    rows = len(plan(cfg)) * cfg.make_plant().n_y
-    if not set(METRIC_COLUMNS) <= set(df.columns) or len(df) != rows:
-        return None
-    return df
 
 
 def status_counts(res: dict[str, CaseResult]) -> str:
@@ -200,7 +182,8 @@ def time_by_controller(res: dict[str, CaseResult]) -> list[tuple[str, int, float
     by: dict[str, list[float]] = {}
     for r in res.values():
         for run in r.runs or ():
-            by.setdefault(run.spec.controller.name, []).append(run.wall_s)
+            if not run.resumed:
+                by.setdefault(run.spec.controller.name, []).append(run.wall_s)
     return sorted(((c, len(w), sum(w)) for c, w in by.items()), key=lambda t: -t[2])
 
 
@@ -604,13 +587,15 @@ def _level_task(path: Path, cr: CaseResult, bounds, title: str) -> tuple:
     """Return the :func:`bench.plots.plot_level` arguments for one level of a case.
 
     Only the curves a figure draws (``t``, ``y``, ``u``) are kept, so that the task is
-    cheap to send to another process.
+    cheap to send to another process; a reused run's are read from the case's folder.
     """
     from bench.plots import Curves
 
-    runs = [(r.spec.controller.label, Curves(r.trajectory.t, r.trajectory.y, r.trajectory.u))
-            for r in cr.runs if r.spec.bounds == bounds and r.trajectory is not None]
-    return (path, runs, cr.cfg.make_plant(), bounds, cr.cfg.reference, title)
+    plant = cr.cfg.make_plant()
+    curves = [(r.spec.controller.label, _curves(r, cr.folder, plant))
+              for r in cr.runs if r.spec.bounds == bounds]
+    runs = [(label, Curves(c.t, c.y, c.u)) for label, c in curves if c is not None]
+    return (path, runs, plant, bounds, cr.cfg.reference, title)
 
 
 def _what(label: str) -> str:

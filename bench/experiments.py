@@ -1015,11 +1015,14 @@ def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant,
 
     With ``figures`` (the sweep draws figures) and no time series, the curves a figure
     needs go to ``runs/<key>.curves.npz``, so that a resumed run is drawn too. The rows
-    last, so that a run counts as done only when all its files are in place.
+    last, so that a run counts as done only when all its files are in place. The record
+    names the code that made it (:func:`bench.kernels.base.code_key`) and the config's
+    engine setting, for a reader that reuses only what this code would make now.
     """
     import json
 
     from bench import results as res_io
+    from bench.kernels import base
 
     if cfg.timeseries and res.trajectory is not None:
         res_io.write_timeseries(out / "timeseries" / f"{res.spec.slug}.csv", res.trajectory,
@@ -1035,7 +1038,7 @@ def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant,
     record = {"key": res.spec.key, "run": res.spec.slug, "status": res.status,
               "wall_s": res.wall_s, "rows": res.rows,
               "has_timeseries": bool(cfg.timeseries and res.trajectory is not None),
-              "status_rules": STATUS_RULES}
+              "status_rules": STATUS_RULES, "code": base.code_key(), "engine": cfg.engine}
     res_io.atomic_write(out / RUNS_DIR / f"{res.spec.key}.json",
                         lambda p: p.write_text(json.dumps(record, default=float)))
 
@@ -1045,7 +1048,8 @@ CURVES = ".curves.npz"
 
 
 def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant,
-              figures: bool = False, record_qp: bool = False) -> RunResult | None:
+              figures: bool = False, record_qp: bool = False,
+              code: str | None = None) -> RunResult | None:
     """Return the saved result of a run, or ``None`` if it has none (or a damaged one).
 
     What the run key does not cover (the experiment's name, the file names, the sweep
@@ -1054,7 +1058,10 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant,
     wants (saved while ``timeseries`` was false, or its file gone), or, with ``figures``,
     the curves its figure needs, or with ``record_qp`` its recorded QPs; nor when its rows
     are not one per output (damaged); nor when it was saved under older status rules
-    (:data:`STATUS_RULES`), whose statuses would not say what a fresh run's say.
+    (:data:`STATUS_RULES`), whose statuses would not say what a fresh run's say. With
+    ``code`` (a :func:`bench.kernels.base.code_key`), a run saved by other code or under
+    another ``experiment.engine`` setting is not done either (``bench compare``'s reuse;
+    ``--resume`` trusts the run key alone).
     """
     import json
 
@@ -1069,6 +1076,8 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant,
             not all(isinstance(r, dict) for r in rows):
         return None
     if record.get("status_rules") != STATUS_RULES:  # its status says what it said then
+        return None
+    if code is not None and (record.get("code"), record.get("engine")) != (code, cfg.engine):
         return None
     if record_qp and not (out / "qp" / f"{spec.slug}.npz").exists() and \
             not str(record.get("status", "")).startswith("failed"):

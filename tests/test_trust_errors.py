@@ -270,39 +270,73 @@ def test_compare_study_nope_is_one_line(tmp_path):
 
 @pytest.fixture
 def cache(tmp_path):
-    """A config's cached metrics, made by a first run_cases; returns (cfgs, cache, first)."""
+    """A config's saved runs, made by a first run_cases; returns (cfgs, cache, first)."""
     from bench import compare as cmp
     from bench.config import load
 
     cfgs = {"small": load(_small(tmp_path, levels='["none", 4.5]'))}
     first = cmp.run_cases(cfgs, tmp_path / "runs", jobs=1)
-    assert first["small"].runs is not None
-    again = cmp.run_cases(cfgs, tmp_path / "runs", jobs=1)
-    assert again["small"].runs is None  # intact: reused
+    assert first["small"].runs is not None and first["small"].reused == 0
+    again = cmp.run_cases(cfgs, tmp_path / "runs", jobs=1)["small"]
+    assert again.runs is None and again.reused == 2  # intact: every run reused
+    pd.testing.assert_frame_equal(again.metrics, first["small"].metrics)
     return cfgs, tmp_path / "runs", first["small"].metrics
 
 
-@pytest.mark.parametrize("damage", [
-    ("key.json", "not json {"), ("key.json", "[1, 2]"), ("key.json", '{"code": "x"}'),
-    ("key.json", ""), ("metrics.csv", ""), ("metrics.csv", "\x00\xff garbage\n1,2,3\n4,5\n"),
-    ("metrics.csv", "drop rmse"), ("metrics.csv", "first row only")])
-def test_a_damaged_cache_is_a_miss_and_the_runs_are_redone(cache, damage):
+_COLS = ["controller", "constraint", "output", "y_final", "rmse", "u_max", "run_key", "engine"]
+
+
+@pytest.mark.parametrize("damage", ["not json {", "[1, 2]", '{"key": "x"}', "", "\x00\xff",
+                                    "other key", "no rows", "no curves", "gone"])
+def test_a_damaged_saved_run_is_a_miss_and_only_that_run_is_redone(cache, damage):
     from bench import compare as cmp
 
     cfgs, where, first = cache
-    name, text = damage
-    path = where / "small" / name
-    if text == "drop rmse":
-        pd.read_csv(path).drop(columns="rmse").to_csv(path, index=False)
-    elif text == "first row only":
-        pd.read_csv(path).iloc[:1].to_csv(path, index=False)
+    runs = where / "small" / "runs"
+    key = first.run_key.iloc[-1]  # the run at ±4.5
+    path = runs / f"{key}.json"
+    record = json.loads(path.read_text())
+    if damage == "other key":
+        path.write_text(json.dumps(record | {"key": first.run_key.iloc[0]}))
+    elif damage == "no rows":
+        path.write_text(json.dumps(record | {"rows": []}))
+    elif damage == "no curves":  # a figure could not draw it
+        (runs / f"{key}.curves.npz").unlink()
+    elif damage == "gone":
+        path.unlink()
     else:
-        path.write_bytes(text.encode("latin-1"))
+        path.write_bytes(damage.encode("latin-1"))
     redone = cmp.run_cases(cfgs, where, jobs=1)["small"]
-    assert redone.runs is not None and len(redone.runs) == 2
-    cols = ["controller", "constraint", "output", "y_final", "rmse", "u_max"]
-    pd.testing.assert_frame_equal(redone.metrics[cols], first[cols])
+    assert redone.reused == 1 and [r.spec.key for r in redone.runs if not r.resumed] == [key]
+    pd.testing.assert_frame_equal(redone.metrics[_COLS], first[_COLS])
     assert cmp.run_cases(cfgs, where, jobs=1)["small"].runs is None  # the cache is whole again
+
+
+def test_runs_saved_by_other_code_or_another_engine_are_not_reused(cache, monkeypatch):
+    import dataclasses
+
+    from bench import compare as cmp
+    from bench.kernels import base
+
+    cfgs, where, first = cache
+    monkeypatch.setattr(base, "code_key", lambda: "0123456789abcdef")
+    redone = cmp.run_cases(cfgs, where, jobs=1)["small"]
+    assert redone.reused == 0 and len(redone.runs) == 2
+    pd.testing.assert_frame_equal(redone.metrics[_COLS], first[_COLS])
+    assert cmp.run_cases(cfgs, where, jobs=1)["small"].runs is None  # saved by this "code"
+    python = {"small": dataclasses.replace(cfgs["small"], engine="python")}
+    assert cmp.run_cases(python, where, jobs=1)["small"].reused == 0
+
+
+def test_a_figure_draws_the_reused_runs_beside_the_redone_one(cache):
+    from bench import compare as cmp
+
+    cfgs, where, first = cache
+    (where / "small" / "runs" / f"{first.run_key.iloc[0]}.json").unlink()  # the unbounded run
+    res = cmp.run_cases(cfgs, where, jobs=1)["small"]
+    for b in cfgs["small"].levels:
+        _, runs, *_ = cmp._level_task(where / "f.png", res, b, "")
+        assert [label for label, _ in runs] == ["mpc_fl"] and len(runs[0][1].t) == 21
 
 
 def test_warnings_come_when_the_config_is_read_and_the_hint_keeps_yes(tmp_path, monkeypatch):

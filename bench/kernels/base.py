@@ -54,16 +54,19 @@ _PACKAGE = Path(__file__).resolve().parent.parent
 
 @functools.cache
 def code_key() -> str:
-    """Return a hash of bench's sources and numba's version.
+    """Return a hash of bench's sources, its data (the paper's values) and numba's version.
 
-    All of bench's sources, not only the kernels': a kernel freezes the constants it imports
-    (tolerances, iteration caps) into its machine code, and numba checks only a function's
-    own file.
+    The one code hash: the compile cache's folder (:func:`cache_dir`) and the saved runs
+    ``bench compare`` reuses both expire with it. All of bench's sources, not only the
+    kernels': a kernel freezes the constants it imports (tolerances, iteration caps) into
+    its machine code, and numba checks only a function's own file. The ``.csv`` files are
+    the paper's values that ``bench compare`` sets beside its runs.
     """
     h = hashlib.sha256(numba.__version__.encode())
-    for path in sorted(_PACKAGE.rglob("*.py")):
-        h.update(str(path.relative_to(_PACKAGE)).encode())
-        h.update(path.read_bytes())
+    for path in sorted(_PACKAGE.rglob("*")):
+        if path.suffix in (".py", ".csv") and "__pycache__" not in path.parts:
+            h.update(str(path.relative_to(_PACKAGE)).encode())
+            h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
 
