@@ -169,10 +169,15 @@ def run(config: ConfigArg,
             cfg = cfg_mod.load(config, qp, step("resolving sweep points"), budget, engine)
             experiments.check(cfg, out_dir, step("checking sweep points"))
     except BenchError as exc:
+        if engine is not None and getattr(exc, "key", None) == "experiment.engine":
+            print(f"--engine: expected {exc.expected} (in {config}), got {engine!r}",
+                  file=sys.stderr)
+            raise typer.Exit(code=2) from None  # the value came from the command line
         _fail(exc)
     if record_qp and cfg.engine == "compiled":
+        said = "--engine" if engine is not None else "experiment.engine"
         print(f"{config}: --record-qp: QPs are recorded on the Python engine only, and "
-              "experiment.engine is 'compiled' (use --engine auto or python)", file=sys.stderr)
+              f"{said} is 'compiled' (use --engine auto or python)", file=sys.stderr)
         raise typer.Exit(code=2)
     if cfg.engine != "python" and not record_qp:
         from bench.kernels.base import cache_problem

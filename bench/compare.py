@@ -80,6 +80,11 @@ BEYOND_CASES = {"beyond_flexjoint": {"none": "A", "other": "B"},
                 "beyond_twolink": {"none": "C", "other": "D"}}
 
 
+#: Seconds of each unconstrained case run again on the Python engine for ``timing.md``: its
+#: per-step medians, not whole runs (interpreted, a whole Case A run of SDRE took 77 s).
+PYTHON_TIMING_S = 20.0
+
+
 # --- running ------------------------------------------------------------------------------
 def _lqt_form_configs(cfg: ExperimentConfig) -> ExperimentConfig:
     """Return ``cfg`` with only LQT-FL, once per other tracking form, named ``lqt_fl[form]``.
@@ -777,10 +782,12 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
         extra = {BEYOND[st.title]: dataclasses.replace(
             load(config_dir / f"{BEYOND[st.title]}.toml"), timeseries=False, engine=engine)
             for st in studies}
-    # the unconstrained cases once more on the Python engine, for timing.md
+    # the unconstrained cases once more on the Python engine, for timing.md: the first
+    # PYTHON_TIMING_S of each (interpreted, SDRE's and MPC-TSF's steps take milliseconds)
     python = {} if engine == "python" or not python_timing else {
-        f"{n}_python_engine": dataclasses.replace(cfgs[n], name=f"{n}_python_engine",
-                                                  engine="python")
+        f"{n}_python_engine": dataclasses.replace(
+            cfgs[n], name=f"{n}_python_engine", engine="python",
+            t_final=min(cfgs[n].t_final, PYTHON_TIMING_S))
         for st in studies for (c, lv) in st.figures if lv == "none"
         for n in (st.stated[c],)}
     for cfg in (*cfgs.values(), *extra.values()):
@@ -847,8 +854,9 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
     put("timing.md", "# Compute time, without constraints\n\nMeasured in this run; it varies "
         "from run to run (the machine is shared), the ratios less so. The step is timed "
         "around the controller's step alone, on the engine named (see README, \"Speed\"); "
-        "the Python engine's columns are the same runs on the Python engine, in the same "
-        "session.\n\n" + "\n".join(timing_md))
+        f"the Python engine's columns are the same runs' first {PYTHON_TIMING_S:g} s on the "
+        "Python engine (the kernels interpreted), in the same session.\n\n"
+        + "\n".join(timing_md))
     return written, res
 
 

@@ -809,7 +809,8 @@ def _engine_of(r: RunResult) -> str | None:
 def _compile_s_of(r: RunResult) -> float | None:
     """Return the seconds ``r``'s compiled loop took to compile or load (``None``: none)."""
     if r.trajectory is not None:
-        return r.trajectory.compile_s
+        c = r.trajectory.compile_s
+        return float(c) if c is not None and math.isfinite(c) else None  # JSON has no NaN
     values = [row.get("compile_s") for row in (r.rows or [])]
     values = [float(v) for v in values if isinstance(v, (int, float)) and math.isfinite(v)]
     return values[0] if values and not r.resumed else None

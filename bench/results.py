@@ -48,7 +48,7 @@ METRIC_COLUMNS: dict[str, str] = {
     "run_key": "string",  # hash of the run's resolved settings (bench.sweep.run_key)
     "timeseries": "string",
     # the only columns that differ between two runs of the same config:
-    "engine": "string",  # which engine ran the loop: compiled or python (bench.engine)
+    "engine": "string",  # what ran the loop: compiled, python or python-objects (bench.engine)
     "compile_s": "float64",  # seconds compiling the loop or loading it from the disk cache
     "compute_time_s": "float64",
     "compute_per_step_us": "float64",  # median

@@ -2,7 +2,7 @@
 
 At each sample ``t_k = k dt`` the controller sees the state and returns ``u``
 (and, if it linearizes by feedback, ``v``). Between samples one of two things
-is held, the config's ``simulation.fl_hold``:
+is held, the config's ``experiment.fl_hold``:
 
 ``"u"``
     ``u_k`` computed at the sample and held (a zero-order hold on the torque),
@@ -71,7 +71,8 @@ class Trajectory:
         feasibility test (see :func:`bench.qp.problem.kkt_residuals`)
     status : ``"ok"``, ``"diverged"``, or why the run ended early
     diverged_at : when the state left the envelope [s] (NaN if it did not)
-    engine : ``"python"`` or ``"compiled"``, which engine ran it (:mod:`bench.engine`)
+    engine : ``"compiled"``, ``"python"`` (the kernels interpreted) or ``"python-objects"``
+        (this module's loop over the objects' methods): what ran it (:mod:`bench.engine`)
     compile_s : seconds spent compiling the loop, or loading it from the disk cache (NaN on
         the Python engine, which compiles nothing)
     compiler : the compiler and its version (empty for the Python engine)
@@ -102,7 +103,7 @@ class Trajectory:
     status: str = "ok"
     diverged_at: float = math.nan
     qp_inaccurate: np.ndarray | None = None
-    engine: str = "python"
+    engine: str = "python-objects"
     compile_s: float = math.nan
     compiler: str = ""
     loop_s: float = math.nan

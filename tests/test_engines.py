@@ -92,7 +92,7 @@ def test_the_compiled_loop_gives_the_objects_numbers(cfg, spec, monkeypatch):
     _objects_path(monkeypatch)
     objects = experiments.run_one(dataclasses.replace(cfg, engine="python"), spec)
     tp, tc = objects.trajectory, compiled.trajectory
-    assert (tp.engine, tc.engine) == ("python", "compiled")
+    assert (tp.engine, tc.engine) == ("python-objects", "compiled")
     _agree(tc, tp, compiled.rows, objects.rows)
 
 
@@ -240,7 +240,8 @@ def test_auto_takes_python_where_no_compiled_form(tmp_path):
     res = _invoke("run", _write(tmp_path, qp="daqp"), "-q", "--jobs", "1")
     assert res.exit_code == 0, res.output
     df = pd.read_csv(tmp_path / "out" / "metrics.csv")
-    assert dict(zip(df.controller, df.engine)) == {"mpc_fl": "python", "lqt_fl": "compiled"}
+    assert dict(zip(df.controller, df.engine)) == {"mpc_fl": "python-objects",
+                                                   "lqt_fl": "compiled"}
 
 
 def test_compiled_without_a_compiled_form_is_one_line(tmp_path):
@@ -300,7 +301,7 @@ def test_a_subclass_runs_its_own_methods_on_the_python_engine():
     runs = {e: engine.run(p, experiments.build_controller(spec.controller), spec.bounds,
                           cfg.reference, cfg.dt, 1.0, cfg.max_step, cfg.fl_hold, engine=e)
             for e, p in (("auto", Damped()), ("python", Damped()), ("compiled", FlexJoint()))}
-    assert runs["auto"].engine == "python"
+    assert runs["auto"].engine == runs["python"].engine == "python-objects"
     assert np.array_equal(runs["auto"].x, runs["python"].x)
     assert not np.allclose(runs["auto"].x, runs["compiled"].x)  # the damping is there
 

@@ -80,7 +80,7 @@ class MpcJl:
 
         The reference is known here, so the linearization the first sample would build is
         built now (:meth:`reset`, then the same model); Hildreth runs compiled inside the
-        step, whatever its ``impl`` option. Another QP back end has no compiled form.
+        step. Another QP back end, or Hildreth with ``impl = "python"``, has no compiled form.
         """
         from bench.kernels import mpc_jl
         from bench.kernels.base import ControllerKernel, NoCompiledForm
@@ -88,6 +88,8 @@ class MpcJl:
         if self.qp != "hildreth":
             raise NoCompiledForm(f"mpc_jl has a compiled form with qp = 'hildreth' only, "
                                  f"not {self.qp!r}")
+        if self.qp_options.get("impl", "auto") == "python":
+            raise NoCompiledForm("mpc_jl with qp option impl = 'python'")
         names = ("output",)
         for name in names:
             plant_kernel.function(name)

@@ -116,6 +116,8 @@ class MpcTsf:
                                  f"only, not {self.qp!r}")
         if self.params.gramian != "van-loan":
             raise NoCompiledForm("mpc_tsf has a compiled form with gramian = 'van-loan' only")
+        if self.qp_options.get("impl", "auto") == "python":
+            raise NoCompiledForm("mpc_tsf with qp option impl = 'python'")
         unknown = set(self.qp_options) - {"max_iter", "tol", "impl"}
         if unknown:
             raise NoCompiledForm(f"mpc_tsf's compiled form takes no QP option(s) "

@@ -18,8 +18,9 @@
 ``"auto"``
     compiled wherever every part of the run has a compiled form, else Python.
 
-The engine that ran, the compiler's version and the seconds spent compiling (or loading
-the compiled loop from the disk cache) are recorded on the trajectory.
+The engine that ran (``compiled``, ``python``, or ``python-objects`` for the loop over the
+objects' methods), the compiler's version and the seconds spent compiling (or loading the
+compiled loop from the disk cache) are recorded on the trajectory.
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ import time
 import numpy as np
 
 ENGINES = ("auto", "compiled", "python")
+#: The engine a run records when it went through the loop over the objects' methods (the
+#: Python engine's path for a run without a compiled form).
+OBJECTS = "python-objects"
 
 
 def compiled_form(plant, controller, bounds, reference, dt):
@@ -83,7 +87,7 @@ def run(plant, controller, bounds, reference, dt: float, t_final: float, max_ste
     t0 = time.perf_counter()
     traj = sim.simulate(plant, controller, bounds, reference, dt, t_final, max_step, fl_hold,
                         clip_step, limit, switch_step)
-    traj.engine, traj.loop_s = "python", time.perf_counter() - t0
+    traj.engine, traj.loop_s = OBJECTS, time.perf_counter() - t0
     return traj
 
 
