@@ -321,7 +321,7 @@ def compare(configs: Annotated[Path, typer.Option(parser=_path,
                  "beyond.md"):
         if name in written:
             out.print(written[name].read_text(), markup=False, highlight=False)
-    n_runs = sum(not run.resumed for r in res.values() for run in r.runs or ())
+    n_runs = sum(not run.resumed for r in res.values() for run in r.runs)
     out.print(f"bench compare: {n_runs} runs ({len(res)} configs, "
               f"{sum(r.reused for r in res.values())} runs reused) in {wall:.1f} s with {jobs} "
               f"process(es); wrote {len(written)} files under {out_dir}")

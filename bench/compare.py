@@ -102,11 +102,10 @@ def _lqt_form_configs(cfg: ExperimentConfig) -> ExperimentConfig:
 
 @dataclass
 class CaseResult:
-    """The metrics of one config and, if any of them ran now, all its runs.
+    """The metrics of one config and all its runs, in plan order.
 
-    ``runs`` is ``None`` when every run was reused from the cache; else every run in plan
-    order, a reused one (``resumed``) without a trajectory: its curves are saved in
-    ``folder``. ``reused`` counts the runs reused.
+    A run reused from the cache (``resumed``) has no trajectory: its curves are saved in
+    ``folder``. ``reused`` counts the runs reused; :attr:`ran_now` says whether any ran.
     """
 
     cfg: ExperimentConfig
@@ -114,6 +113,11 @@ class CaseResult:
     runs: list[RunResult] | None
     reused: int = 0
     folder: Path | None = None
+
+    @property
+    def ran_now(self) -> bool:
+        """Whether any of its runs ran in this process (else all were reused)."""
+        return any(not r.resumed for r in self.runs)
 
 
 def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
@@ -156,7 +160,9 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
 
     # the longest runs first, so that two processes finish together
     cost = {"mpc_tsf": 4.0, "sdre": 2.0, "nmpc": 60.0}
-    todo.sort(key=lambda t: -cost.get(t[2].controller.name, 1.0) * t[1].t_final)
+    slower = {"python": 50.0}  # the kernels interpreted (SDRE's step 2 ms against 10 µs)
+    todo.sort(key=lambda t: -cost.get(t[2].controller.name, 1.0) * t[1].t_final
+              * slower.get(t[1].engine, 1.0))
     for (name, _, spec), r in zip(todo, run_many([(c, s) for _, c, s in todo], jobs,
                                                   finished)):
         got[name, spec.key] = r
@@ -165,8 +171,7 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
         runs = [got[name, spec.key] for _, spec in pairs[name]]
         reused = sum(r.resumed for r in runs)
         df = metrics_frame([row for r in runs for row in r.rows])
-        out[name] = CaseResult(cfg, df, None if reused == len(runs) else runs, reused,
-                               cache / name)
+        out[name] = CaseResult(cfg, df, runs, reused, cache / name)
     return out
 
 
@@ -186,7 +191,7 @@ def time_by_controller(res: dict[str, CaseResult]) -> list[tuple[str, int, float
     """
     by: dict[str, list[float]] = {}
     for r in res.values():
-        for run in r.runs or ():
+        for run in r.runs:
             if not run.resumed:
                 by.setdefault(run.spec.controller.name, []).append(run.wall_s)
     return sorted(((c, len(w), sum(w)) for c, w in by.items()), key=lambda t: -t[2])
@@ -615,12 +620,13 @@ def figure_tasks(out: Path, case_results: dict[str, CaseResult], study: Study,
     tasks = []
     for (case, level), num in study.figures.items():
         cr = case_results[names[case]]
-        if cr.runs is None:
+        path = out / f"fig{num}{suffix}.png"
+        if not cr.ran_now and path.exists():  # nothing new to draw
             continue
         bounds = next(r.spec.bounds for r in cr.runs if r.spec.bounds.label == level)
         title = (f"Figure {num}: {study.title}, {_what(level)}"
                  f"{f' (variant: {study.variant_label})' if variant else ''}")
-        tasks.append(_level_task(out / f"fig{num}{suffix}.png", cr, bounds, title))
+        tasks.append(_level_task(path, cr, bounds, title))
     return tasks
 
 
@@ -687,8 +693,8 @@ def beyond_figure_tasks(out: Path, case_results: dict[str, CaseResult]) -> list[
     """Return figure tasks (``beyond_<config>__<level>.png``) for the beyond runs."""
     return [_level_task(out / f"{name}__{b.slug}.png", cr, b,
                         f"Beyond the paper: {cr.cfg.plant}, {_what(b.label)}")
-            for name, cr in case_results.items() if cr.runs is not None
-            for b in cr.cfg.levels]
+            for name, cr in case_results.items() for b in cr.cfg.levels
+            if cr.ran_now or not (out / f"{name}__{b.slug}.png").exists()]
 
 
 # --- the arm's audit ----------------------------------------------------------------------

@@ -1123,9 +1123,9 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant,
     ran = not str(record.get("status", "")).startswith("failed")  # it has a trajectory
     if cfg.timeseries and ran and not (record.get("has_timeseries") and ts.exists()):
         return None
-    if figures and ran and not ts.exists() and not (out / RUNS_DIR /
-                                                     f"{spec.key}{CURVES}").exists():
-        return None
+    if figures and ran and not ts.exists() and not _curves_readable(
+            out / RUNS_DIR / f"{spec.key}{CURVES}"):
+        return None  # its figure's curves are missing or damaged: it runs again
     from bench.results import METRIC_COLUMNS
 
     fresh = _rows(cfg, spec, plant, None, "ok")
@@ -1140,6 +1140,15 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant,
         rows.append(row)
     status = record.get("status", "ok")
     return RunResult(spec, None, rows, status, float(record.get("wall_s", 0.0)), resumed=True)
+
+
+def _curves_readable(path: Path) -> bool:
+    """Whether ``path`` is a whole curves file (``t``, ``y``, ``u``) of :func:`_save_run`."""
+    try:
+        with np.load(path) as z:
+            return all(z[k].size >= 0 for k in ("t", "y", "u"))
+    except Exception:  # noqa: BLE001 - missing, truncated, not a zip, not ours: a miss
+        return False
 
 
 #: Row entries that are results of the run (kept from a saved run on resume); the others

@@ -13,57 +13,84 @@ from __future__ import annotations
 
 import functools
 import pickle
+import threading
 from collections import OrderedDict
 from collections.abc import Callable
 
 import numpy as np
 
-#: Entries kept per function (least recently used dropped first).
+#: Entries kept per function (least recently used dropped first), and their bytes at most.
 MAX_ENTRIES = 4096
+MAX_BYTES = 32 << 20
 
 _TABLES: dict[str, OrderedDict] = {}
+_BYTES: dict[str, int] = {}  # what each table holds, keys and values
+_LOCK = threading.Lock()  # one for all tables: a hit is a dict lookup and a copy
 
 
-def _key(args) -> tuple:
-    return tuple((a.dtype.str, a.shape, a.tobytes()) if isinstance(a, np.ndarray) else
-                 (type(a).__name__, repr(a)) for a in args)
+def _key(args, kwargs) -> tuple:
+    def one(a):
+        if isinstance(a, np.ndarray):
+            return (a.dtype.str, a.shape, a.tobytes())
+        return (type(a).__name__, repr(a))
+
+    return tuple(one(a) for a in args) + tuple((k, one(v)) for k, v in sorted(kwargs.items()))
+
+
+def _nbytes(key: tuple, value: np.ndarray) -> int:
+    return value.nbytes + sum(len(part[-1]) for part in key if isinstance(part[-1], bytes))
 
 
 def memoized(fn: Callable[..., np.ndarray]) -> Callable[..., np.ndarray]:
-    """Keep ``fn``'s results (one array) by its positional arguments' types and bytes."""
+    """Keep ``fn``'s results (one array) by its arguments' types and bytes."""
     name = f"{fn.__module__}.{fn.__qualname__}"
     table = _TABLES.setdefault(name, OrderedDict())
 
     @functools.wraps(fn)
-    def wrapper(*args):
-        key = _key(args)
-        hit = table.get(key)
-        if hit is not None:
-            table.move_to_end(key)
-            return hit.copy()
-        out = fn(*args)
-        table[key] = out.copy()
-        if len(table) > MAX_ENTRIES:
-            table.popitem(last=False)
+    def wrapper(*args, **kwargs):
+        key = _key(args, kwargs)
+        with _LOCK:
+            hit = table.get(key)
+            if hit is not None:
+                table.move_to_end(key)
+                return hit.copy()
+        out = fn(*args, **kwargs)
+        with _LOCK:
+            _put(name, table, key, out.copy())
         return out
 
     return wrapper
 
 
+def _put(name: str, table: OrderedDict, key: tuple, value: np.ndarray) -> None:
+    """Add an entry, then drop the oldest while the table holds too many or too many bytes."""
+    if key in table:
+        _BYTES[name] -= _nbytes(key, table.pop(key))
+    table[key] = value
+    _BYTES[name] = _BYTES.get(name, 0) + _nbytes(key, value)
+    while len(table) > 1 and (len(table) > MAX_ENTRIES or _BYTES[name] > MAX_BYTES):
+        old_key, old = table.popitem(last=False)
+        _BYTES[name] -= _nbytes(old_key, old)
+
+
 def snapshot() -> bytes:
     """Return every table, pickled, for :func:`seed` in another process."""
-    return pickle.dumps({k: list(v.items()) for k, v in _TABLES.items()})
+    with _LOCK:
+        return pickle.dumps({k: list(v.items()) for k, v in _TABLES.items()})
 
 
 def seed(blob: bytes) -> None:
     """Add the entries of a :func:`snapshot` to this process's tables."""
-    for name, items in pickle.loads(blob).items():
-        table = _TABLES.setdefault(name, OrderedDict())
-        for k, v in items[-MAX_ENTRIES:]:
-            table[k] = v
+    with _LOCK:
+        for name, items in pickle.loads(blob).items():
+            table = _TABLES.setdefault(name, OrderedDict())
+            for k, v in items[-MAX_ENTRIES:]:
+                _put(name, table, k, v)
 
 
 def clear() -> None:
     """Forget every entry."""
-    for table in _TABLES.values():
-        table.clear()
+    with _LOCK:
+        for name, table in _TABLES.items():
+            table.clear()
+            _BYTES[name] = 0

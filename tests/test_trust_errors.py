@@ -276,9 +276,9 @@ def cache(tmp_path):
 
     cfgs = {"small": load(_small(tmp_path, levels='["none", 4.5]'))}
     first = cmp.run_cases(cfgs, tmp_path / "runs", jobs=1)
-    assert first["small"].runs is not None and first["small"].reused == 0
+    assert first["small"].ran_now and first["small"].reused == 0
     again = cmp.run_cases(cfgs, tmp_path / "runs", jobs=1)["small"]
-    assert again.runs is None and again.reused == 2  # intact: every run reused
+    assert not again.ran_now and again.reused == 2  # intact: every run reused
     pd.testing.assert_frame_equal(again.metrics, first["small"].metrics)
     return cfgs, tmp_path / "runs", first["small"].metrics
 
@@ -309,7 +309,7 @@ def test_a_damaged_saved_run_is_a_miss_and_only_that_run_is_redone(cache, damage
     redone = cmp.run_cases(cfgs, where, jobs=1)["small"]
     assert redone.reused == 1 and [r.spec.key for r in redone.runs if not r.resumed] == [key]
     pd.testing.assert_frame_equal(redone.metrics[_COLS], first[_COLS])
-    assert cmp.run_cases(cfgs, where, jobs=1)["small"].runs is None  # the cache is whole again
+    assert not cmp.run_cases(cfgs, where, jobs=1)["small"].ran_now  # the cache is whole again
 
 
 def test_runs_saved_by_other_code_or_another_engine_are_not_reused(cache, monkeypatch):
@@ -323,7 +323,7 @@ def test_runs_saved_by_other_code_or_another_engine_are_not_reused(cache, monkey
     redone = cmp.run_cases(cfgs, where, jobs=1)["small"]
     assert redone.reused == 0 and len(redone.runs) == 2
     pd.testing.assert_frame_equal(redone.metrics[_COLS], first[_COLS])
-    assert cmp.run_cases(cfgs, where, jobs=1)["small"].runs is None  # saved by this "code"
+    assert not cmp.run_cases(cfgs, where, jobs=1)["small"].ran_now  # saved by this "code"
     python = {"small": dataclasses.replace(cfgs["small"], engine="python")}
     assert cmp.run_cases(python, where, jobs=1)["small"].reused == 0
 

@@ -196,6 +196,9 @@ def test_a_cluster_that_loses_its_workers_mid_run_is_an_error_not_a_wait(tmp_pat
     monkeypatch.setenv("BENCH_WORKER_WAIT_S", "1")
     cfg = cfg_mod.load(write_config(tmp_path, t_final=20.0))
     jobs = [(cfg, spec) for spec in experiments.plan(cfg)] * 6
+    # compiled here first: a worker compiling a cold loop while the cluster scales to zero
+    # kept the scale-down (and the test) waiting, on a loaded machine, for over 20 minutes
+    experiments.warm(jobs)
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, host="127.0.0.1",
                                   dashboard_address=None) as cluster:
         def finished(spec, res):  # the first run back: every worker goes

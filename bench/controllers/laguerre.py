@@ -152,13 +152,11 @@ def _psd_sqrt(M: np.ndarray) -> np.ndarray:
     return (V * np.sqrt(np.clip(w, 0.0, None))).T
 
 
-@memoized
 def gramian_factor(F: np.ndarray, Qh: np.ndarray, T: float) -> np.ndarray:
     """Return upper-triangular ``S`` with ``S^T S = int_0^T expm(F^T t) Qh^T Qh expm(F t) dt``.
 
     Square-root doubling from a 12-point Gauss-Legendre rule on ``[0, T/2^m]``, see the
-    module docstring. Kept by its arguments' bytes (:mod:`bench.memo`): a sweep's check
-    and its run build the same controller.
+    module docstring.
     """
     n = F.shape[0]
     norm = max(np.linalg.norm(F, 2), 1.0 / T)
@@ -181,6 +179,11 @@ def _gauss_rule() -> tuple[np.ndarray, np.ndarray]:
     xg, wg = np.polynomial.legendre.leggauss(_GAUSS_NODES)
     xg.flags.writeable = wg.flags.writeable = False
     return xg, wg
+
+
+#: :func:`gramian_factor` kept by its arguments' bytes (:mod:`bench.memo`), for the models
+#: fixed over a run: a sweep's check and its run build the same controller.
+kept_gramian_factor = memoized(gramian_factor)
 
 
 def _triangularise(W: np.ndarray, n: int) -> np.ndarray:
@@ -262,15 +265,21 @@ class PredictionBuilder:
         F[self.n_eta:, self.n_eta:] = A_g
         return F
 
-    def __call__(self, A_g: np.ndarray, B_g: np.ndarray) -> Prediction:
-        """Return the prediction matrices for the augmented model ``(A_g, B_g)``."""
+    def __call__(self, A_g: np.ndarray, B_g: np.ndarray, keep: bool = False) -> Prediction:
+        """Return the prediction matrices for the augmented model ``(A_g, B_g)``.
+
+        With ``keep`` (a model fixed over a run) the square-root factor is kept for a later
+        build of the same model (:data:`kept_gramian_factor`); a model that changes at every
+        sample (MPC-TSF) would only fill the table.
+        """
         n_chi, n_in = B_g.shape
         if n_in != self.n_in or n_chi != self.n_chi:
             raise ValueError(f"model has {n_in} input(s) and {n_chi} augmented states; the "
                              f"weights and networks are for {self.n_in} and {self.n_chi}")
         ne = self.n_eta
         if self.method == "square-root":
-            S = gramian_factor(self.F(A_g, B_g), self._Qh, self.Tp)
+            S = (kept_gramian_factor if keep else gramian_factor)(self.F(A_g, B_g), self._Qh,
+                                                                   self.Tp)
             R11, R12 = S[:ne, :ne], S[:ne, ne:]
             Omega = R11.T @ R11
             return Prediction(Omega=(Omega + Omega.T) / 2, Psi=R11.T @ R12, R11=R11, R12=R12,

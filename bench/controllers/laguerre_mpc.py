@@ -126,12 +126,15 @@ class LaguerreMPC:
 
     def set_model(self, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> None:
         """Use the model ``z' = A z + B v``, ``y = C z`` from now on (Eqs. 24-25, 34)."""
-        self.set_augmented(*augmented_model(A, B, C))
+        self.set_augmented(*augmented_model(A, B, C), keep=True)
 
-    def set_augmented(self, A_g: np.ndarray, B_g: np.ndarray) -> None:
-        """Use the augmented model ``chi' = A_g chi + B_g v'`` (Eq. 25) from now on."""
+    def set_augmented(self, A_g: np.ndarray, B_g: np.ndarray, keep: bool = False) -> None:
+        """Use the augmented model ``chi' = A_g chi + B_g v'`` (Eq. 25) from now on.
+
+        ``keep``: the model is fixed over the run (see :class:`PredictionBuilder`).
+        """
         self.A_g, self.B_g = A_g, B_g
-        self.pred = self.build(A_g, B_g)
+        self.pred = self.build(A_g, B_g, keep)
         self.workspace = self._new_workspace(self.M_bar)
 
     def _new_workspace(self, G: np.ndarray):
