@@ -110,7 +110,7 @@ class CaseResult:
 
     cfg: ExperimentConfig
     metrics: pd.DataFrame
-    runs: list[RunResult] | None
+    runs: list[RunResult]
     reused: int = 0
     folder: Path | None = None
 

@@ -36,11 +36,10 @@ solve, with an error near ``cond(R11) eps = sqrt(cond(Omega)) eps`` instead of
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cache, cached_property
 
 import numpy as np
 import scipy.linalg as sla
@@ -173,7 +172,7 @@ def gramian_factor(F: np.ndarray, Qh: np.ndarray, T: float) -> np.ndarray:
     return S
 
 
-@functools.cache
+@cache
 def _gauss_rule() -> tuple[np.ndarray, np.ndarray]:
     """Return the Gauss-Legendre nodes and weights on ``[-1, 1]`` (computing them: 0.7 ms)."""
     xg, wg = np.polynomial.legendre.leggauss(_GAUSS_NODES)

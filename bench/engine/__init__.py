@@ -178,10 +178,8 @@ def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_ho
                           U[cut], U_lo[cut], U_hi[cut], L_lo[cut], L_hi[cut], clip[cut],
                           bound[cut], V[cut], comp[cut], qp_it[cut], flags[cut, 0],
                           flags[cut, 1], flags[cut, 2], status, diverged_at, flags[cut, 3])
-    if interpreted:
-        traj.engine, traj.compile_s = "python", math.nan
-    else:
-        traj.engine, traj.compile_s, traj.compiler = "compiled", compile_s, \
-            f"numba {numba.__version__}"
-    traj.loop_s = loop_s
+    traj.engine, traj.compile_s, traj.loop_s = \
+        "python" if interpreted else "compiled", compile_s, loop_s
+    if not interpreted:
+        traj.compiler = f"numba {numba.__version__}"
     return traj
