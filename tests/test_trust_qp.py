@@ -302,7 +302,12 @@ def test_case_b_warns_that_no_level_can_hold_the_reference():
 
 
 def test_bench_run_prints_warnings_and_the_status_counts(tmp_path):
+    from bench import config, experiments
+
     path = _joint(tmp_path, 'backend = "hildreth"', level="0.56", t_final=0.2)
+    # its loop compiled first: run alone on a cold compile cache, bench run says how long
+    # the compile took, on stderr too
+    experiments.warm(experiments.plan_runs(config.load(path)))
     res = CliRunner().invoke(app, ["run", str(path), "-q", "--jobs", "1"])
     assert res.exit_code == 0
     assert res.stderr.splitlines() == [f"warning: {path}: constraints.levels[0]: ±0.56 cannot "
@@ -325,7 +330,10 @@ def test_the_comparison_tables_mark_runs_that_are_not_ok():
     assert set(t[t.controller != "sdre"].status) == {""}
     assert notes == ("Runs whose status is not `ok`:\n\n- sdre ±0.56: `degraded: 3 fallbacks "
                      "of 10 samples; not tracking: x`\n")
-    res = {"x": cmp.CaseResult(None, ours, None)}
+    res = {"x": cmp.CaseResult(None, ours, [])}
+    assert cmp.status_counts(res) == "1 degraded, 3 ok"
+    cut = ours.assign(status="not tracking: cut short")  # the Python engine's timing runs
+    res[f"x{cmp.PYTHON_TIMING}"] = cmp.CaseResult(None, cut, [])
     assert cmp.status_counts(res) == "1 degraded, 3 ok"
 
 
