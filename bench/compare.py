@@ -83,6 +83,8 @@ BEYOND_CASES = {"beyond_flexjoint": {"none": "A", "other": "B"},
 #: Seconds of each unconstrained case run again on the Python engine for ``timing.md``: its
 #: per-step medians, not whole runs (interpreted, a whole Case A run of SDRE took 77 s).
 PYTHON_TIMING_S = 20.0
+#: The name those timing configs get after their case's (``flexjoint_caseA_python_engine``).
+PYTHON_TIMING = "_python_engine"
 
 
 # --- running ------------------------------------------------------------------------------
@@ -176,8 +178,13 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
 
 
 def status_counts(res: dict[str, CaseResult]) -> str:
-    """Return how many runs of every config have each status word: ``3 not tracking, 9 ok``."""
-    return status_summary(st for r in res.values() for st in _run_statuses(r.metrics).values())
+    """Return how many runs of every config have each status word: ``3 not tracking, 9 ok``.
+
+    The Python engine's timing runs are left out: they are the first seconds of runs
+    counted already, and a status of a run cut short says nothing.
+    """
+    return status_summary(st for name, r in res.items() if not name.endswith(PYTHON_TIMING)
+                          for st in _run_statuses(r.metrics).values())
 
 
 def time_by_controller(res: dict[str, CaseResult]) -> list[tuple[str, int, float]]:
@@ -791,8 +798,8 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
     # the unconstrained cases once more on the Python engine, for timing.md: the first
     # PYTHON_TIMING_S of each (interpreted, SDRE's and MPC-TSF's steps take milliseconds)
     python = {} if engine == "python" or not python_timing else {
-        f"{n}_python_engine": dataclasses.replace(
-            cfgs[n], name=f"{n}_python_engine", engine="python",
+        f"{n}{PYTHON_TIMING}": dataclasses.replace(
+            cfgs[n], name=f"{n}{PYTHON_TIMING}", engine="python",
             t_final=min(cfgs[n].t_final, PYTHON_TIMING_S))
         for st in studies for (c, lv) in st.figures if lv == "none"
         for n in (st.stated[c],)}
@@ -824,7 +831,7 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
         claims_md.append(f"## {st.title}\n\n" + markdown(claims_table(stated, var,
                                                                          st.variant_label)))
         unconstrained = next(c for c, lv in st.figures if lv == "none")
-        py = res.get(f"{st.stated[unconstrained]}_python_engine")
+        py = res.get(f"{st.stated[unconstrained]}{PYTHON_TIMING}")
         timing_md.append(f"## {st.title} (Table {st.tables[unconstrained]})\n\n"
                          + markdown(timing_table(stated[unconstrained],
                                                  st.tables[unconstrained],
