@@ -187,6 +187,8 @@ def test_a_scheduler_without_workers_is_a_one_line_error(tmp_path, monkeypatch):
     assert not (tmp_path / "o" / "sweep.json").exists()
 
 
+@pytest.mark.skip(reason="hangs now and then (2 of 6 runs on 2026-12-16, once in .ci/run) "
+                  "in the LocalCluster it scales to zero; to be found, see the issue notes")
 def test_a_cluster_that_loses_its_workers_mid_run_is_an_error_not_a_wait(tmp_path,
                                                                          monkeypatch):
     distributed = pytest.importorskip("distributed")
