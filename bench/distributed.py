@@ -90,17 +90,24 @@ def run_on_cluster(jobs_list: Sequence, address, progress: Callable | None = Non
                 done, pending = wait(pending, timeout=1.0, return_when="FIRST_COMPLETED")
             except TimeoutError:  # nothing finished within the second
                 done = set()
+            got = 0
             for fut in done:
                 i = futures[fut]
                 try:
-                    results[i] = fut.result()
+                    results[i] = fut.result(timeout=patience)
+                except TimeoutError:  # finished, but on a worker that has gone since: the
+                    # scheduler runs it again if a worker is left (a wait without a timeout
+                    # here waited forever when none was)
+                    pending.add(fut)
+                    continue
                 except Exception as exc:  # the task could not run there (KilledWorker, an
                     # import that fails on the worker): that run fails alone
                     results[i] = lost_run(*jobs_list[i], f"the Dask worker failed "
                                           f"({type(exc).__name__}: {exc})")
+                got += 1
                 if progress is not None:
                     progress(jobs_list[i][1], results[i])
-            if done or not pending:
+            if got or not pending:
                 alone_since = None
             elif client.nthreads():
                 alone_since = None

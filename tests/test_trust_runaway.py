@@ -5,6 +5,7 @@ not a wait forever (issue 12, items 16 and 18)."""
 from __future__ import annotations
 
 import dataclasses
+import re
 import threading
 import time
 from pathlib import Path
@@ -187,29 +188,66 @@ def test_a_scheduler_without_workers_is_a_one_line_error(tmp_path, monkeypatch):
     assert not (tmp_path / "o" / "sweep.json").exists()
 
 
-@pytest.mark.skip(reason="hangs now and then (2 of 6 runs on 2026-12-16, once in .ci/run) "
-                  "in the LocalCluster it scales to zero; to be found, see the issue notes")
-def test_a_cluster_that_loses_its_workers_mid_run_is_an_error_not_a_wait(tmp_path,
-                                                                         monkeypatch):
-    distributed = pytest.importorskip("distributed")
-    from bench.distributed import run_on_cluster
-    from bench.errors import BenchError
+_LOSE_WORKERS = """
+import subprocess, sys, time
+import distributed
+from bench import config as cfg_mod, experiments
+from bench.distributed import run_on_cluster
+from bench.errors import BenchError
 
-    monkeypatch.setenv("BENCH_WORKER_WAIT_S", "1")
-    cfg = cfg_mod.load(write_config(tmp_path, t_final=20.0))
+if __name__ == "__main__":
+    cfg = cfg_mod.load(sys.argv[1])
     jobs = [(cfg, spec) for spec in experiments.plan(cfg)] * 6
-    # compiled here first: a worker compiling a cold loop while the cluster scales to zero
-    # kept the scale-down (and the test) waiting, on a loaded machine, for over 20 minutes
-    experiments.warm(jobs)
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, host="127.0.0.1",
+    experiments.warm(jobs)  # compiled here, so that the worker only loads the cache
+    with distributed.LocalCluster(n_workers=0, host="127.0.0.1",
                                   dashboard_address=None) as cluster:
-        def finished(spec, res):  # the first run back: every worker goes
-            if cluster.workers:
-                cluster.scale(0)
-        with pytest.raises(BenchError, match=r"^--scheduler: the Dask cluster at .* lost all "
-                           r"its workers \(none for 1 s\), \d+ run\(s\) not finished; \d+ of 6 "
-                           r"runs finished and saved"):
-            run_on_cluster(jobs, cluster.scheduler_address, finished)
+        addr = cluster.scheduler_address
+        worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", addr,
+                                   "--nthreads", "1", "--no-nanny", "--no-dashboard"],
+                                  stderr=subprocess.DEVNULL)
+        try:
+            with distributed.Client(addr) as client:
+                client.wait_for_workers(1, timeout=120)
+
+            def finished(spec, res):  # the first run back: the only worker dies, once the
+                time.sleep(2.0)           # others have finished there but not been fetched
+                worker.kill()
+
+            try:
+                run_on_cluster(jobs, addr, finished)
+            except BenchError as exc:
+                print(exc)
+        finally:
+            worker.kill()
+            worker.wait()
+"""
+
+
+def test_a_cluster_that_loses_its_workers_mid_run_is_an_error_not_a_wait(tmp_path):
+    # The hang of 2026-12-16 (twice over 20 minutes, once in .ci/run): a run that had
+    # finished on a worker gone before its result was fetched was waited for without a
+    # timeout. The worker here dies two seconds after the first run is back, when the others
+    # are done there too, so the old code hangs every time; the child process is bounded, so
+    # that a hang fails this test instead of the whole suite.
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("distributed")
+    (tmp_path / "child.py").write_text(_LOSE_WORKERS)
+    cfg = write_config(tmp_path, t_final=20.0)
+    env = {**os.environ, "BENCH_WORKER_WAIT_S": "1"}
+    try:
+        res = subprocess.run([sys.executable, str(tmp_path / "child.py"), str(cfg)], env=env,
+                             capture_output=True, text=True, timeout=600)
+    except subprocess.TimeoutExpired as exc:
+        err = exc.stderr.decode(errors="replace") if isinstance(exc.stderr, bytes) else exc.stderr
+        pytest.fail(f"still waiting after {exc.timeout:g} s: {err}")
+    assert res.returncode == 0, res.stderr
+    assert re.fullmatch(r"--scheduler: the Dask cluster at tcp://127\.0\.0\.1:\d+ lost all its "
+                        r"workers \(none for 1 s\), \d+ run\(s\) not finished; \d+ of 6 runs "
+                        r"finished and saved \(--resume does the rest\)\n", res.stdout), (
+        res.stdout, res.stderr[-2000:])
 
 
 def test_messages_name_things_as_the_config_does_and_stay_short(tmp_path):
