@@ -34,6 +34,8 @@ class Plant(Protocol):
     state_names: tuple[str, ...]
     input_names: tuple[str, ...]
     output_names: tuple[str, ...]
+    # optional: each signal's unit ("rad", "N m"; "" for none), see :func:`units`
+    # state_units, input_units, output_units: tuple[str, ...]
 
     def initial_state(self) -> tuple[float, ...]:
         """Return the initial state ``x(0)``."""
@@ -79,6 +81,25 @@ RUN_NEEDS = ("name", "n_x", "n_u", "n_y", "state_names", "input_names", "output_
              "initial_state()", "dynamics()", "output()")
 #: What a feedback-linearizing controller asks besides (:class:`FeedbackLinearizable`).
 FL_NEEDS = ("relative_degrees", "fl_state()", "linearizing_law()", "fl_input()")
+
+
+def units(plant, kind: str) -> tuple[str, ...]:
+    """Return the units of a plant's ``kind`` signals (``"state"``, ``"input"``, ``"output"``).
+
+    From the plant's own ``<kind>_units`` attribute, one string per signal (``"rad"``,
+    ``"N m"``); a plant without it (a user's own) gets ``""``, no unit, for each.
+    """
+    names = getattr(plant, f"{kind}_names")
+    got = tuple(str(u) for u in getattr(plant, f"{kind}_units", ("",) * len(names)))
+    if len(got) != len(names):
+        raise ValueError(f"plant {plant.name!r}: {kind}_units has {len(got)} entries for "
+                         f"{len(names)} {kind} names")
+    return got
+
+
+def label(name: str, unit: str) -> str:
+    """Return an axis or column label: ``"q1 [rad]"``, or ``"q1"`` without a unit."""
+    return f"{name} [{unit}]" if unit else name
 
 
 def lacking(plant, needs) -> list[str]:

@@ -81,6 +81,9 @@ class FlexJoint:
     state_names = ("q1", "q1_dot", "q2", "q2_dot")
     input_names = ("u",)
     output_names = ("q1",)
+    state_units = ("rad", "rad/s", "rad", "rad/s")
+    input_units = ("N m",)
+    output_units = ("rad",)
     relative_degrees = (4,)
     Params = FlexJointParams
 

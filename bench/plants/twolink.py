@@ -73,6 +73,9 @@ class TwoLink:
     state_names = ("theta1", "theta2", "theta1_dot", "theta2_dot")
     input_names = ("u1", "u2")
     output_names = ("theta1", "theta2")
+    state_units = ("rad", "rad", "rad/s", "rad/s")
+    input_units = ("N m", "N m")
+    output_units = ("rad", "rad")
     relative_degrees = (2, 2)
     Params = TwoLinkParams
 
