@@ -390,10 +390,14 @@ def _rows(cfg, spec, plant, traj, status, why: list | None = None) -> list[dict]
     rows = []
     unheld = _unheld_band(plant, spec.bounds, cfg.reference, traj.y[0] if traj is not None
                           and len(traj.t) > 1 else None, cfg.settling_band)
+    qp = spec.controller.qp if solves_qp(spec.controller) else ""
     for i, out in enumerate(plant.output_names):
+        j = min(i, plant.n_u - 1)  # the input paired with this output
         row = {"experiment": cfg.name, "plant": cfg.plant, "controller": spec.controller.label,
-               "qp": spec.controller.qp, "constraint": spec.bounds.label, "output": out,
-               "fl_hold": cfg.fl_hold, "dt": cfg.dt, "qp_failures": 0, "qp_max_iter_hits": 0,
+               "qp": qp, "constraint": spec.bounds.label, "output": out,
+               "input": plant.input_names[j], "u_lower": float(spec.bounds.u_min[j]),
+               "u_upper": float(spec.bounds.u_max[j]), "fl_hold": cfg.fl_hold, "dt": cfg.dt,
+               "qp_failures": 0, "qp_max_iter_hits": 0,
                "qp_inaccurate": 0, "fallbacks": 0, "status": status, "run_key": spec.key,
                "timeseries": f"timeseries/{spec.slug}.csv" if cfg.timeseries and traj else ""}
         row.update(dict(spec.point))
@@ -402,7 +406,6 @@ def _rows(cfg, spec, plant, traj, status, why: list | None = None) -> list[dict]
             row["diverged_at_s"] = traj.diverged_at
             row["status"] = run_status(traj)
         if traj is not None and len(traj.t) > 1:
-            j = min(i, plant.n_u - 1)  # the input paired with this output
             m = output_metrics(traj.t, traj.y[:, i], cfg.reference[i], traj.u_lo[:, j],
                                traj.u_hi[:, j], traj.bound_share[:, j], traj.compute_s,
                                cfg.settling_band, cfg.rise_limits, traj.clip_share[:, j])
@@ -416,6 +419,16 @@ def _rows(cfg, spec, plant, traj, status, why: list | None = None) -> list[dict]
                 why += [f"{out}: {r}" if plant.n_y > 1 else r for r in reasons]
         rows.append(row)
     return rows
+
+
+def solves_qp(cc: ControllerConfig) -> bool:
+    """Whether a controller solves a QP with its back end (``qp``): its class's ``solves_qp``.
+
+    MPC-FL, MPC-TSF and MPC-JL do; LQT-FL, SDRE and NMPC (whose NLP solver is its own
+    setting) do not, and their rows' ``qp`` is empty. A user's controller class without the
+    attribute is taken to solve one (its rows name the back end, as before).
+    """
+    return bool(getattr(CONTROLLERS.get(cc.name), "solves_qp", True))
 
 
 def _pin_blas_threads() -> None:
@@ -757,7 +770,7 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
         for r in results:
             if r.trajectory is not None:
                 res_io.write_timeseries(out / "timeseries" / f"{r.spec.slug}.csv",
-                                        r.trajectory, plant)
+                                        r.trajectory, plant, r.spec.bounds)
     for r in results:
         if r.qps:
             p = out / "qp" / f"{r.spec.slug}.npz"
@@ -765,7 +778,14 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
                 written[f"qps {r.spec.slug}"] = p
     rows = [row for r in results for row in r.rows]
     written["metrics"] = out / "metrics.csv"
-    res_io.write_metrics(written["metrics"], rows)
+    frame = res_io.write_metrics(written["metrics"], rows)
+    from bench import schema
+
+    written["metrics schema"] = out / SCHEMA
+    schema.write_metrics_schema(written["metrics schema"], cfg, frame=frame, plant=plant)
+    if cfg.timeseries:
+        written["timeseries schema"] = out / TIMESERIES_SCHEMA
+        schema.write_timeseries_schema(written["timeseries schema"], cfg, plant)
     figures = {}  # level -> "ok" or why its figure is missing
     if cfg.plots and not cfg.points:
         from bench import plots  # matplotlib is imported only to draw (seconds)
@@ -848,6 +868,8 @@ def _curves(r: RunResult, out: Path, plant):
 RUNS_DIR = "runs"
 #: The file that says which config the folder's results come from.
 STAMP = "sweep.json"
+#: The data dictionaries beside ``metrics.csv`` and of the time series (:mod:`bench.schema`).
+SCHEMA, TIMESERIES_SCHEMA = "metrics.schema.json", "timeseries.schema.json"
 
 
 def config_hash(cfg: ExperimentConfig, pairs: Sequence) -> str:
@@ -989,7 +1011,9 @@ def _clean_partials(out: Path) -> None:
 
 def _planned_files(cfg: ExperimentConfig, pairs: Sequence, record_qp: bool) -> list[str]:
     """Return the files (relative to the output folder) that a sweep of ``pairs`` writes."""
-    files = ["metrics.csv", "metrics.meta.json"]
+    files = ["metrics.csv", "metrics.meta.json", SCHEMA]
+    if cfg.timeseries:
+        files.append(TIMESERIES_SCHEMA)
     for c, spec in pairs:
         files.append(f"{RUNS_DIR}/{spec.key}.json")
         if cfg.plots and not cfg.points and not c.timeseries:
@@ -1013,7 +1037,7 @@ def _recorded_files(out: Path, old: dict) -> list[str]:
 
     if isinstance(old.get("files"), list):
         return [str(f) for f in old["files"]]
-    files = ["metrics.csv", "metrics.meta.json"]
+    files = ["metrics.csv", "metrics.meta.json", SCHEMA, TIMESERIES_SCHEMA]
     for p in (out / RUNS_DIR).glob("*.json"):
         try:
             rec = json.loads(p.read_text())
@@ -1034,7 +1058,8 @@ def _remove_recorded(out: Path, files: Sequence[str]) -> None:
     shape is not bench's, whatever the folder's record says (a record edited by hand, or
     another tool's), and stays.
     """
-    shapes = re.compile(r"(metrics\.csv|metrics\.meta\.json|[^/]+__[^/]+\.png|"
+    shapes = re.compile(r"(metrics\.csv|metrics\.meta\.json|(metrics|timeseries)\.schema\.json|"
+                        r"[^/]+__[^/]+\.png|"
                         rf"{RUNS_DIR}/[0-9a-f]+(\.json|{re.escape(CURVES)})|"
                         r"timeseries/[^/]+__[^/]+\.csv|qp/[^/]+__[^/]+\.npz)")
     root = out.resolve()
@@ -1063,7 +1088,7 @@ def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant,
 
     if cfg.timeseries and res.trajectory is not None:
         res_io.write_timeseries(out / "timeseries" / f"{res.spec.slug}.csv", res.trajectory,
-                                plant)
+                                plant, res.spec.bounds)
     elif figures and res.trajectory is not None:
         tr = res.trajectory
 
@@ -1232,9 +1257,10 @@ def _run_sweep_locked(cfg, out, pairs, chash, jobs, scheduler, resume, overwrite
     _clean_partials(out)
     new_stamp = not (out / STAMP).exists()
     files = list(dict.fromkeys(recorded + _planned_files(cfg, pairs, record_qp)))
-    res_io.atomic_write(out / STAMP, lambda p: p.write_text(json.dumps(
-        {"config": chash, "source": str(cfg.source), "name": cfg.name,
-         "files": files}) + "\n"))
+    stamp = {"config": chash, "source": str(cfg.source), "name": cfg.name, "files": files}
+    if cfg.points:  # each point's values as the config gave them (an integer stays one)
+        stamp["sweep"] = [dict(point) for point, _ in cfg.points]
+    res_io.atomic_write(out / STAMP, lambda p: p.write_text(json.dumps(stamp) + "\n"))
     # names and sizes only: every sweep point has the same kind of plant
     plant = cfg.make_plant()
     figures = bool(cfg.plots and not cfg.points)

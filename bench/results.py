@@ -25,9 +25,14 @@ METRIC_COLUMNS: dict[str, str] = {
     "experiment": "string",
     "plant": "string",
     "controller": "string",
-    "qp": "string",
+    "qp": "string",  # the QP back end; empty for a controller that solves no QP
     "constraint": "string",
     "output": "string",
+    # the input paired with the output (the i-th; the last for outputs beyond the inputs),
+    # whose observed range (u_min, u_max, shares) and bounds (u_lower, u_upper) the row gives
+    "input": "string",
+    "u_lower": "float64",  # its lower bound (-inf: none), in the input's unit
+    "u_upper": "float64",  # its upper bound (inf: none)
     "fl_hold": "string",
     "dt": "float64",
     "rise_time_s": "float64",
@@ -170,11 +175,35 @@ def temporary_name(name: str) -> str:
 def metrics_frame(rows: list[dict]) -> pd.DataFrame:
     """Return ``rows`` as a frame with the schema's columns and dtypes.
 
-    A sweep's parameters (keys such as ``mpc_fl.p``) follow as further columns.
+    A sweep's parameters (keys such as ``mpc_fl.p``) follow as further columns, each typed
+    by the values the config gave it (:func:`sweep_dtype`): ``mpc_fl.N = [3, 4]`` stays an
+    integer column (``Int64``, empty where the key does not apply to the row's run), not
+    ``3.0``. A list value (one per input) is written as JSON text.
     """
     extra = list(dict.fromkeys(k for r in rows for k in r if k not in METRIC_COLUMNS))
-    df = pd.DataFrame(rows, columns=list(METRIC_COLUMNS) + extra)
-    return df.astype(METRIC_COLUMNS)
+    rows = [r | {k: json.dumps(r[k]) for k in extra if isinstance(r.get(k), (list, tuple))}
+            for r in rows] if extra else rows
+    types = {k: sweep_dtype([r.get(k) for r in rows]) for k in extra}  # before pandas
+    df = pd.DataFrame(rows, columns=list(METRIC_COLUMNS) + extra)  # makes 3 and NaN floats
+    return df.astype(METRIC_COLUMNS | types)
+
+
+def sweep_dtype(values) -> str:
+    """Return the dtype of a sweep column from its values (missing ones ignored).
+
+    ``boolean`` if all are booleans, ``Int64`` (nullable) if all are integers, ``float64``
+    if all are numbers, else ``string``.
+    """
+    vals = [v for v in values if v is not None and not (isinstance(v, float) and v != v)
+            and v is not pd.NA]
+    if vals and all(isinstance(v, (bool, np.bool_)) for v in vals):
+        return "boolean"
+    if all(isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+           for v in vals):
+        return "Int64"
+    if all(isinstance(v, (int, float, np.integer, np.floating)) for v in vals):
+        return "float64"
+    return "string"
 
 
 def write_metrics(path: Path, rows: list[dict]) -> pd.DataFrame:
@@ -184,30 +213,71 @@ def write_metrics(path: Path, rows: list[dict]) -> pd.DataFrame:
     return df
 
 
+#: The dtype of each type of a table schema (``metrics.schema.json``, :mod:`bench.schema`).
+SCHEMA_DTYPES = {"string": "string", "number": "float64", "integer": "Int64",
+                 "boolean": "boolean"}
+
+
 def read_metrics(path: Path) -> pd.DataFrame:
-    """Read a ``metrics.csv`` with the schema's dtypes."""
+    """Read a ``metrics.csv`` with the schema's dtypes.
+
+    A sweep column gets the type its ``metrics.schema.json`` beside it gives (an integer
+    key stays an integer); without that file, what pandas infers.
+    """
     df = pd.read_csv(path, dtype={k: v for k, v in METRIC_COLUMNS.items() if v == "string"})
-    return df.astype({k: v for k, v in METRIC_COLUMNS.items() if k in df.columns})
+    types = {k: v for k, v in METRIC_COLUMNS.items() if k in df.columns}
+    schema = Path(path).with_name("metrics.schema.json")
+    try:
+        fields = json.loads(schema.read_text())["fields"]
+        types |= {f["name"]: SCHEMA_DTYPES[f["type"]] for f in fields
+                  if f["name"] in df.columns and f["name"] not in METRIC_COLUMNS}
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return df.astype(types)
 
 
-def write_timeseries(path: Path, traj, plant) -> None:
-    """Write one run's trajectory as CSV: a row per sample, inputs NaN on the last row."""
+def write_timeseries(path: Path, traj, plant, bounds=None) -> None:
+    """Write one run's trajectory as CSV: a row per sample time, the end ``t_n`` included.
+
+    Row ``k < n`` is the sample at ``t_k`` and the control interval ``[t_k, t_{k+1}]``
+    after it; the last row (``t_n``) is the end of the run, with no controller step
+    (``controller_step`` 0, ``compute_us`` and ``qp_iterations`` 0). Its input columns
+    repeat the last interval's, the values held up to ``t_n`` (zero-order hold), so that no
+    row has a gap. Each output's reference (``r_<output>``) and each input's bounds
+    (``<input>_lower``, ``<input>_upper``; infinite where there is none) are columns too.
+    Every column is described in ``timeseries.schema.json`` (:mod:`bench.schema`).
+    """
     n = len(traj.t)
+    k = len(traj.u)
+
+    def held(a):  # the per-interval values, the last one held to t_n
+        a = np.asarray(a)
+        return np.concatenate([a, np.repeat(a[-1:], n - k, axis=0)]) if k else \
+            np.full(n, np.nan)
+
+    ref = np.broadcast_to(np.asarray(traj.r, float), (len(plant.output_names),))
+    lo, hi = ((-np.inf,) * plant.n_u, (np.inf,) * plant.n_u) if bounds is None else \
+        (bounds.u_min, bounds.u_max)
     cols = {"t": traj.t}
     for i, s in enumerate(plant.state_names):
         cols[s] = traj.x[:, i]
     for i, s in enumerate(plant.output_names):
         cols[f"y_{s}"] = traj.y[:, i]
-    pad = np.full(n - len(traj.u), np.nan)
+        cols[f"r_{s}"] = np.full(n, ref[i])
     for i, s in enumerate(plant.input_names):
-        cols[f"{s}_cmd"] = np.concatenate([traj.u_cmd[:, i], pad])
-        cols[s] = np.concatenate([traj.u[:, i], pad])
-        cols[f"v_{s}"] = np.concatenate([traj.v[:, i], pad])
-        cols[f"{s}_law_min"] = np.concatenate([traj.u_law_lo[:, i], pad])
-        cols[f"{s}_law_max"] = np.concatenate([traj.u_law_hi[:, i], pad])
-        cols[f"{s}_clip_share"] = np.concatenate([traj.clip_share[:, i], pad])
-    cols["compute_us"] = np.concatenate([traj.compute_s * 1e6, pad])
-    cols["qp_iterations"] = np.concatenate([traj.qp_iterations.astype(float), pad])
+        cols[f"{s}_cmd"] = held(traj.u_cmd[:, i])
+        cols[s] = held(traj.u[:, i])
+        cols[f"v_{s}"] = held(traj.v[:, i])
+        cols[f"{s}_law_min"] = held(traj.u_law_lo[:, i])
+        cols[f"{s}_law_max"] = held(traj.u_law_hi[:, i])
+        cols[f"{s}_clip_share"] = held(traj.clip_share[:, i])
+        cols[f"{s}_lower"] = np.full(n, float(lo[i]))
+        cols[f"{s}_upper"] = np.full(n, float(hi[i]))
+    last = np.zeros(n - k)
+    cols["controller_step"] = np.concatenate([np.ones(k, int), last.astype(int)])
+    cols["compute_us"] = np.concatenate([traj.compute_s * 1e6, last])
+    cols["qp_iterations"] = np.concatenate([np.asarray(traj.qp_iterations, int),
+                                            last.astype(int)])
     df = pd.DataFrame(cols)
     atomic_write(path, lambda p: df.to_csv(p, index=False, float_format="%.10g"))
 

@@ -78,6 +78,8 @@ class LqtFl:
     qp: str = "hildreth"  # unused: LQT-FL solves no QP
     qp_options: dict = field(default_factory=dict)
     name = "lqt_fl"
+    #: Whether it solves a QP with its back end ``qp`` (else its rows' ``qp`` is empty).
+    solves_qp = False
     #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.
     plant_needs = FL_NEEDS
 

@@ -103,6 +103,8 @@ class Nmpc:
     qp: str = "hildreth"  # unused: the NLP solver is params.solver
     qp_options: dict = field(default_factory=dict)
     name = "nmpc"
+    #: Whether it solves a QP with its back end ``qp`` (else its rows' ``qp`` is empty).
+    solves_qp = False
     #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.
     plant_needs = ("symbolic_dynamics()",)
 
