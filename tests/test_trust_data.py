@@ -138,7 +138,10 @@ def test_overwrite_and_start_up_remove_only_what_bench_wrote(tmp_path, old_stamp
         assert (out / f).read_text() == "the user's", f
     assert not leftover.exists()
     now = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()}
-    assert not set(ours) & now - {"metrics.csv", "metrics.meta.json"}  # the old runs went
+    rewritten = {"metrics.csv", "metrics.meta.json", "metrics.schema.json",
+                 "timeseries.schema.json"}  # the new run's own
+    assert not set(ours) & now - rewritten  # the old runs went
+    assert "'other'" in json.loads((out / "metrics.schema.json").read_text())["description"]
     df = pd.read_csv(out / "metrics.csv")
     assert set(df.experiment) == {"other"} and set(df.constraint) == {"±2"}
 
