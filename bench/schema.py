@@ -42,7 +42,9 @@ METRIC_FIELDS: dict[str, tuple[str, str]] = {
     "output": ("", "the output this row measures (a row per run and output)"),
     "input": ("", "the input paired with this output (the i-th output's is the i-th input, "
                   "the last input for outputs beyond the inputs): the input of u_min, u_max, "
-                  "u_bound_share, u_clip_share, u_lower and u_upper"),
+                  "u_bound_share, u_clip_share, u_lower and u_upper. An input beyond the "
+                  "outputs has no row: its bounds are in the time series and in "
+                  "metrics.meta.json (resolved.levels)"),
     "u_lower": ("input", "lower bound of the row's input at this constraint level (-inf: "
                          "none)"),
     "u_upper": ("input", "upper bound of the row's input at this constraint level (inf: "
@@ -64,7 +66,8 @@ METRIC_FIELDS: dict[str, tuple[str, str]] = {
                          "(by more than 1e-9)"),
     "rmse": ("output", "root-mean-square tracking error over all samples, t = 0 included"),
     "y_final": ("output", "the output at the end of the run"),
-    "qp_failures": ("", "samples where the QP back end failed (the previous input kept)"),
+    "qp_failures": ("", "samples where the QP back end failed (the previous input kept; "
+                        "for nmpc, its NLP solver)"),
     "qp_max_iter_hits": ("", "samples where the QP back end stopped at its iteration cap"),
     "qp_inaccurate": ("", "samples where the QP solution missed the QP's KKT test (not "
                           "capped)"),
@@ -183,8 +186,8 @@ def timeseries_fields(plant) -> list[dict]:
                "at t, 0 on the last row (t_n: the run ends, no step)"),
         _field("compute_us", "number", "µs", "controller wall time of the step at t (0 on "
                "the last row)"),
-        _field("qp_iterations", "integer", "", "QP iterations of the step at t (0 for a "
-               "controller that solves no QP, and on the last row)"),
+        _field("qp_iterations", "integer", "", "QP iterations of the step at t (for nmpc "
+               "its NLP solver's; 0 for lqt_fl and sdre, and on the last row)"),
     ]
     if any(not u for u in s_units + y_units + u_units):
         for f in out:
