@@ -97,6 +97,15 @@ def _fmt(v, digits=4) -> str:
     return escape(str(v))  # labels such as lqt_fl[integral] are not Rich markup
 
 
+def _fmt_swept(v) -> str:
+    """Format a sweep key's value as the config wrote it (``3``, ``0.5``; ``—``: not set)."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "—"
+    if isinstance(v, float):
+        return f"{v:g}"
+    return escape(str(v))
+
+
 def _path(value: str | Path) -> Path:
     """Parse a path option; an empty one (``--out ""``, an unset variable) is refused."""
     value = str(value)  # the defaults come as paths
@@ -263,12 +272,18 @@ def run(config: ConfigArg,
                 "rise_time_s": "rise [s]", "settling_time_s": "settle [s]",
                 "overshoot": "overshoot", "u_min": "u min", "u_max": "u max", "rmse": "RMSE",
                 "y_final": "y end", "compute_per_step_us": "µs/step", "status": "status"}
+        # a sweep's points told apart: a column per sweep key, after the output
+        swept = list(dict.fromkeys(k for r in results for k, _ in r.spec.point))
+        at = list(cols).index("output") + 1
+        cols = dict([*list(cols.items())[:at], *((k, k) for k in swept),
+                     *list(cols.items())[at:]])
         for c, head in cols.items():
             table.add_column(escape(head), overflow="fold",
                              max_width=60 if c == "status" else None)
         for r in results:
             for row in r.rows:
-                table.add_row(*[_fmt(row.get(c, math.nan), 1 if c.endswith("_us") else 4)
+                table.add_row(*[_fmt_swept(row.get(c)) if c in swept else
+                                _fmt(row.get(c, math.nan), 1 if c.endswith("_us") else 4)
                                 for c in cols])
         out.print(table)
     else:

@@ -350,3 +350,25 @@ def test_a_failing_qp_back_end_is_counted_and_the_previous_input_kept(tmp_path, 
     k = np.nonzero(tr.qp_failed)[0]
     k = k[k > 0]
     np.testing.assert_array_equal(tr.v[k], tr.v[k - 1])  # the previous v, kept
+
+
+def test_the_console_table_shows_each_points_sweep_values(tmp_path):
+    # a sweep printed rows that looked alike ("mpc_fl none q1" each time): which point is
+    # which must be on the row, with the value as the config wrote it (3, not 3.0)
+    path = sweep_config(tmp_path, t_final=0.2,
+                        grid='{ "mpc_fl.N" = [3, 4], "plant.K" = [50.0, 100.0] }')
+    res = runner.invoke(app, ["run", str(path)], env={"COLUMNS": "300"})
+    assert res.exit_code == 0, res.output
+    lines = res.stdout.splitlines()
+    head = next(ln for ln in lines if "controller" in ln and "bound" in ln)
+    cells = [c.strip() for c in head.split("┃")[1:-1]]
+    assert cells[:5] == ["controller", "bound", "output", "mpc_fl.N", "plant.K"]
+    seen = set()
+    for ln in lines:
+        row = [c.strip() for c in ln.split("│")[1:-1]]
+        if len(row) == len(cells) and row[0] in ("mpc_fl", "lqt_fl"):
+            seen.add((row[0], row[1], row[3], row[4]))
+    # MPC-FL at every point; LQT-FL has no N, at each K
+    assert seen == {("mpc_fl", b, n, k) for b in ("none", "±1") for n in ("3", "4")
+                    for k in ("50", "100")} | {("lqt_fl", b, "—", k) for b in ("none", "±1")
+                                               for k in ("50", "100")}
