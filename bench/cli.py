@@ -370,17 +370,26 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
         except BenchError as exc:
             _fail(exc)
     summary = __import__("pandas").read_csv(written["summary"])
-    table = Table(title=f"bench solvers ({time.perf_counter() - t0:.0f} s): eps 1e-6 group "
-                        f"and the closed form")
-    for c in ("family", "method", "median [µs]", "p90 [µs]", "sgm [µs]", "success",
-              "max error", "cap hits"):
+    chosen = slv.conclusions(summary)
+    group = chosen[0].group if chosen else slv.CONCLUDE
+    table = Table(title=f"bench solvers ({time.perf_counter() - t0:.0f} s): eps {group} group "
+                        f"and the closed form (n/a: does not apply; see report.md)")
+    for c in ("family", "method", "median [µs]", "p90 [µs]", "sgm [µs]", "failed",
+              "success", "max error", "cap hits"):
         table.add_column(escape(c))
-    d = summary[summary.group.isin(["-", "1e-6"])].sort_values(["family", "sgm_us"])
+    d = summary[summary.group.isin(["-", group])].sort_values(["family", "sgm_us"])
+    f = slv.FORMATS
+
+    def cell(col, v):
+        return slv.NA if v != v else f[col](v)
     for r in d.itertuples():
-        table.add_row(r.family, escape(r.method), f"{r.median_us:.1f}", f"{r.p90_us:.1f}",
-                      f"{r.sgm_us:.1f}", f"{r.success_rate:.2f}", f"{r.max_error:.1e}",
-                      "" if r.cap_hits != r.cap_hits else f"{r.cap_hits:.2f}")
+        table.add_row(r.family, escape(r.method), cell("median_us", r.median_us),
+                      cell("p90_us", r.p90_us), cell("sgm_us", r.sgm_us),
+                      f"{r.failed}/{r.instances}", cell("success_rate", r.success_rate),
+                      cell("max_error", r.max_error), cell("cap_hits", r.cap_hits))
     out.print(table)
+    for c in chosen:
+        out.print(escape(c.text().replace("**", "").replace("`", "")))
     out.print(f"wrote {', '.join(str(p) for p in written.values())}")
 
 

@@ -115,19 +115,68 @@ def _interesting_span(runs, reference, t_end: float, band: float = 0.02) -> floa
     return min(t_end, max(10.0, 1.5 * latest))
 
 
-def plot_solvers(path: Path, summary) -> None:
-    """Write a bar chart of the shifted geometric mean per method, one panel per family."""
+def solvers_figure(summary, group: str = "1e-6", chosen: dict | None = None):
+    """Return the figure of ``bench solvers``: solve times apart from failures, per family.
+
+    One row per family, the closed form and the methods of accuracy ``group``, fastest
+    first. Left, on a log axis, the times of the *successful* solves only: their shifted
+    geometric mean (bar, ``sgm_ok_us``, the conclusions' ranking), median (dot,
+    ``median_ok_us``) and 90th percentile (whisker to ``p90_ok_us``); a method with no
+    successful solve has no bar, and says so. Right: the failed solves (``failed``,
+    skipped ones included) out of the instances. ``chosen`` maps a family to the method
+    its conclusion chooses, whose label is drawn in bold.
+    """
     fams = sorted(summary.family.unique())
-    fig, axes = plt.subplots(1, len(fams), figsize=(6 * len(fams), 7), squeeze=False)
-    for ax, fam in zip(axes[0], fams):
-        d = summary[(summary.family == fam) & (summary.group.isin(["-", "1e-6"]))]
-        d = d.sort_values("sgm_us")
-        ax.barh([f"{m} [{g}]" for m, g in zip(d.method, d.group)], d.sgm_us, color="C0")
-        ax.set_xscale("log")
-        ax.set_xlabel("shifted geometric mean of solve time [µs] (eps 1e-6)")
-        ax.set_title(fam)
-        ax.grid(alpha=0.3, axis="x")
+    rows = [summary[(summary.family == f) & summary.group.isin(["-", group])] for f in fams]
+    n_max = max((len(d) for d in rows), default=1)
+    fig, axes = plt.subplots(len(fams), 2, figsize=(12, 0.32 * n_max * len(fams) + 1.6),
+                             squeeze=False, gridspec_kw={"width_ratios": [3, 1]})
+    for (at, af), fam, d in zip(axes, fams, rows):
+        d = d.assign(_t=d.sgm_ok_us.fillna(np.inf)).sort_values(["_t", "method"])
+        labels = [f"{m} [{g}]" for m, g in zip(d.method, d.group)]
+        y = np.arange(len(d))
+        sgm = d.sgm_ok_us.to_numpy(float)
+        ok = np.isfinite(sgm)
+        med = d.median_ok_us.to_numpy(float)
+        p90 = d.p90_ok_us.to_numpy(float)
+        at.barh(y[ok], sgm[ok], color="C0", label="shifted geometric mean")
+        at.errorbar(med[ok], y[ok], xerr=[np.zeros(ok.sum()), p90[ok] - med[ok]], fmt="o",
+                    color="k", ms=3, elinewidth=0.8, capsize=2,
+                    label="median, whisker to the 90th percentile")
+        at.set_xscale("log")
+        if ok.any():
+            left = float(np.nanmin(np.r_[sgm[ok], med[ok]])) / 2
+            at.set_xlim(left=left)
+            for yi in y[~ok]:
+                at.text(left * 1.1, yi, "no successful solve", va="center", fontsize=8,
+                        color="C3")
+        at.set_yticks(y, labels)
+        af.barh(y, d.failed.to_numpy(int), color="C3")
+        n = int(d.instances.max()) if len(d) else 0
+        for yi, (f, k) in enumerate(zip(d.failed, d.skipped)):
+            note = f"{int(f)}/{n}" + (f" ({int(k)} skipped)" if k else "")
+            af.text(f + n * 0.02, yi, note, va="center", fontsize=7)
+        af.set_xlim(0, max(n, 1) * 1.35)
+        af.set_yticks(y, [""] * len(y))
+        for a in (at, af):
+            a.set_ylim(len(d) - 0.5, -0.5)  # the fastest at the top
+            a.grid(alpha=0.3, axis="x")
+        if chosen and chosen.get(fam):
+            for tick, (m, g) in zip(at.get_yticklabels(), zip(d.method, d.group)):
+                if m == chosen[fam] and g == group:
+                    tick.set_fontweight("bold")
+        at.set_title(f"{fam}: solve time of the successful solves (eps {group})")
+        af.set_title(f"{fam}: failed solves")
+        at.set_xlabel("solve time [µs]")
+        af.set_xlabel(f"failed of {n} instances")
+        at.legend(loc="upper right", fontsize=7)
     fig.tight_layout()
+    return fig
+
+
+def plot_solvers(path: Path, summary, group: str = "1e-6", chosen: dict | None = None) -> None:
+    """Write :func:`solvers_figure` as a PNG."""
+    fig = solvers_figure(summary, group, chosen)
     try:
         atomic_write(path, lambda p: fig.savefig(p, dpi=100, format="png"))
     finally:

@@ -22,14 +22,20 @@
    when the method says so *and* its primal residual, dual residual and complementarity
    gap, computed here in ``zeta`` coordinates relative to the data's size, are at most the
    group's ``eps`` (1e-6 for ``default``).
-5. **Statistics** per method, group and family: median and p90 solve time, the shifted
-   geometric mean of solve time (shift 10 µs, failures charged :data:`TIME_LIMIT`, as
-   qpbenchmark does), median setup time, success rate, the largest error of ``zeta``
-   against the reference, and Hildreth's share of solves that hit the iteration cap.
+5. **Statistics** per method, group and family: median and p90 solve time (of the solves
+   that ran, and of the successful ones only), the shifted geometric mean of solve time
+   (shift 10 µs, failures charged :data:`TIME_LIMIT`, as qpbenchmark does), median setup
+   time, failed solves and success rate, the largest error of ``zeta`` against the
+   reference, and Hildreth's share of solves that hit the iteration cap.
+6. **Conclusions** (:func:`conclusions`): per family, the fastest back end among those
+   that solved every instance with ``max_error`` within the group's eps, and its ratio
+   to the next. The report (:data:`LEGEND`) says what every column and ``n/a`` mean; the
+   figure draws the successful solves' times apart from the failure counts.
 """
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import math
 import time
@@ -45,7 +51,7 @@ from bench.experiments import RunSpec, run_many
 from bench.qp import installed
 from bench.qp.hildreth import HildrethWorkspace
 from bench.qp.problem import QPResult
-from bench.qp.qpsolvers_backend import QpsolversWorkspace
+from bench.qp.qpsolvers_backend import QpsolversWorkspace, osqp_settings
 
 SHIFT = 10e-6  # [s], the shifted geometric mean's shift
 #: Wall time a method may spend on one family [s]; the instances left after that are not
@@ -215,12 +221,16 @@ class NativeOSQP:
         self.m = m
         self.solver.setup(P=sp.csc_matrix(np.eye(n)), q=np.zeros(n),
                           A=sp.csc_matrix(G @ self.Rinv), l=np.full(m, -np.inf),
-                          u=np.zeros(m), verbose=False, warm_starting=warm, **settings)
+                          u=np.zeros(m), **osqp_settings({"verbose": False,
+                                                          "warm_starting": warm, **settings}))
+        # OSQP 1.x warns at every solve that raise_error's default will change; say it
+        self._solve_kw = ({"raise_error": False} if "raise_error" in
+                          inspect.signature(self.solver.solve).parameters else {})
 
     def solve(self, q, h):
         """Update ``q`` and ``h`` and solve."""
         self.solver.update(q=self.Rinv.T @ q, u=h)
-        r = self.solver.solve()
+        r = self.solver.solve(**self._solve_kw)
         ok = r.info.status_val == 1
         x = self.Rinv @ r.x if r.x is not None else np.full(self.Rinv.shape[0], np.nan)
         return QPResult(x, np.asarray(r.y), ok, int(r.info.iter), r.info.status)
@@ -418,22 +428,196 @@ def shifted_geometric_mean(times: np.ndarray, success: np.ndarray, shift: float 
 
 
 def summarize(df: pd.DataFrame) -> pd.DataFrame:
-    """Return the statistics per method, accuracy group and family."""
+    """Return the statistics per method, accuracy group and family.
+
+    Counts (``instances``, ``failed``, ``skipped``) are integers. Statistics that do not
+    apply are NaN: ``median_ok_us``, ``p90_ok_us`` and ``sgm_ok_us`` (the successful
+    solves' times) without a successful solve,
+    ``p90_iterations`` for a method that reports no iteration count, ``cap_hits`` but for
+    Hildreth, ``max_error`` without a finite solution.
+    """
     rows = []
     for (m, g, fam), d in df.groupby(["method", "group", "family"], sort=False):
         ran = d[d.status != "skipped"]
+        ok = d[d.success.astype(bool)]
+        its = d.iterations[d.iterations >= 0]  # -1: not reported
         rows.append({"method": m, "group": g, "api": d.api.iloc[0], "family": fam,
-                     "instances": len(d), "skipped": len(d) - len(ran),
+                     "instances": len(d), "failed": int((~d.success.astype(bool)).sum()),
+                     "skipped": len(d) - len(ran),
                      "median_us": ran.solve_s.median() * 1e6,
                      "p90_us": ran.solve_s.quantile(0.9) * 1e6,
+                     "median_ok_us": ok.solve_s.median() * 1e6,
+                     "p90_ok_us": ok.solve_s.quantile(0.9) * 1e6,
+                     "sgm_ok_us": shifted_geometric_mean(ok.solve_s.to_numpy(),
+                                                         np.ones(len(ok), bool)) * 1e6
+                     if len(ok) else math.nan,
                      "sgm_us": shifted_geometric_mean(d.solve_s.fillna(0.0).to_numpy(),
                                                       d.success.to_numpy()) * 1e6,
                      "setup_median_us": d.setup_s.median() * 1e6,
                      "success_rate": d.success.mean(),
                      "max_error": float(d.error.replace(np.inf, np.nan).max()),
-                     "p90_iterations": float(d.iterations.quantile(0.9)),
+                     "p90_iterations": float(its.quantile(0.9)) if len(its) else math.nan,
                      "cap_hits": d.cap_hit.mean() if m.startswith("hildreth") else math.nan})
     return pd.DataFrame(rows)
+
+
+# --- conclusions --------------------------------------------------------------------------
+#: The accuracy group the conclusions are drawn in (and the figure and console show).
+CONCLUDE = "1e-6"
+
+
+@dataclass(frozen=True)
+class Choice:
+    """The back end to choose for a family, from the measured summary.
+
+    ``method`` is the one with the lowest shifted geometric mean among the back ends (the
+    closed form excluded) that solved every instance of the family in the group
+    (``failed == 0``) with ``max_error <= eps``; ``None`` when none did. ``next_method``
+    is the runner-up by the same rule.
+    """
+
+    family: str
+    group: str
+    eps: float
+    method: str | None
+    sgm_us: float
+    median_us: float
+    next_method: str | None
+    next_sgm_us: float
+    qualified: int  # back ends that qualify
+    compared: int  # back ends compared (the closed form excluded)
+    floor_median_us: float  # the closed form's median, the floor
+    best_rate: str | None = None  # without a choice: the highest success rate
+    best_rate_value: float = math.nan
+
+    @property
+    def ratio(self) -> float:
+        """How many times faster (shifted geometric mean) than the runner-up."""
+        return self.next_sgm_us / self.sgm_us if self.next_method else math.nan
+
+    def text(self) -> str:
+        """Return the conclusion as one Markdown sentence."""
+        rule = (f"solved all instances with max_error <= {_sci(self.eps)} "
+                f"(group `{self.group}`)")
+        if self.method is None:
+            return (f"**{self.family}**: no back end {rule}; the highest success rate is "
+                    f"`{self.best_rate}`'s, {self.best_rate_value:.3f}.")
+        out = (f"**{self.family}**: choose `{self.method}`, sgm {_us(self.sgm_us)} µs "
+               f"(median {_us(self.median_us)} µs), ")
+        if self.next_method:
+            out += (f"{self.ratio:.2f}x faster than the next, `{self.next_method}` "
+                    f"({_us(self.next_sgm_us)} µs); ")
+        else:
+            out += "the only one that qualifies; "
+        out += f"{self.qualified} of {self.compared} back ends {rule}"
+        if math.isfinite(self.floor_median_us):
+            out += (f"; its median is {self.median_us / self.floor_median_us:.2f}x the "
+                    f"closed-form floor's ({_us(self.floor_median_us)} µs)")
+        return out + "."
+
+
+def conclusions(summary: pd.DataFrame, group: str = CONCLUDE) -> list[Choice]:
+    """Return, per family, the back end to choose in ``group`` (see :class:`Choice`).
+
+    When ``group`` is not in the summary, the tightest group that is.
+    """
+    present = [g for g in GROUPS if g in set(summary.group)]
+    if not present:
+        return []
+    if group not in present:
+        group = present[-1]
+    eps = GROUPS[group] or DEFAULT_CHECK
+    out = []
+    for fam in sorted(summary.family.unique()):
+        d = summary[(summary.family == fam) & (summary.group == group)
+                    & (summary.api != "floor")]
+        good = d[(d.failed == 0) & (d.max_error <= eps)].sort_values(["sgm_us", "method"])
+        floor = summary[(summary.family == fam) & (summary.api == "floor")].median_us
+        floor_us = float(floor.iloc[0]) if len(floor) else math.nan
+        best = d.sort_values(["success_rate", "sgm_us"], ascending=[False, True])
+        first = good.iloc[0] if len(good) else None
+        second = good.iloc[1] if len(good) > 1 else None
+        out.append(Choice(
+            fam, group, eps, first.method if first is not None else None,
+            float(first.sgm_us) if first is not None else math.nan,
+            float(first.median_us) if first is not None else math.nan,
+            second.method if second is not None else None,
+            float(second.sgm_us) if second is not None else math.nan,
+            len(good), len(d), floor_us,
+            best.method.iloc[0] if len(best) and first is None else None,
+            float(best.success_rate.iloc[0]) if len(best) and first is None else math.nan))
+    return out
+
+
+# --- the report's formats -----------------------------------------------------------------
+def _sci(v: float) -> str:
+    """Return ``v`` in scientific notation to one digit, as the groups are named (1e-6)."""
+    m, e = f"{v:.0e}".split("e")
+    return f"{m}e{int(e)}"
+
+
+def _us(v: float) -> str:
+    """Return a time in µs: three significant digits, whole µs from 1000 on."""
+    if not math.isfinite(v):
+        return NA
+    return f"{v:.0f}" if abs(v) >= 1000 else f"{v:.3g}"
+
+
+NA = "n/a"
+#: How each column of the report's tables is printed: counts as integers, times in µs to
+#: three digits, errors in scientific notation; NaN as :data:`NA`.
+FORMATS = {
+    "instances": lambda v: f"{int(v)}", "failed": lambda v: f"{int(v)}",
+    "skipped": lambda v: f"{int(v)}", "median_us": _us, "p90_us": _us, "median_ok_us": _us,
+    "p90_ok_us": _us, "sgm_ok_us": _us, "sgm_us": _us, "setup_median_us": _us,
+    "success_rate": lambda v: f"{v:.3f}", "max_error": lambda v: f"{v:.1e}",
+    "p90_iterations": lambda v: f"{v:.0f}", "cap_hits": lambda v: f"{v:.3f}",
+}
+#: What each column of the report's tables means, and what its ``n/a`` says.
+LEGEND = {
+    "method": "the back end and its API; `closed form` is `-Omega^-1 q` (Eq. 40), which "
+              "ignores the constraints: the floor, right only where no row is active",
+    "group": "accuracy group (settings above); `-`: none (the closed form)",
+    "api": "`ours` (Hildreth), `qpsolvers` (through qpsolvers), `native` (the solver's own "
+           "API), `floor` (the closed form)",
+    "instances": "QPs replayed",
+    "failed": "solves that did not succeed (the solver said so, or a residual above the "
+              "group's eps, or an exception, or skipped)",
+    "skipped": "instances not run, the method having spent its budget on the family",
+    "median_us": "median solve time over the solves that ran, failed ones included [µs]",
+    "p90_us": "90th percentile of the same [µs]",
+    "median_ok_us": "median solve time over the successful solves only [µs]; n/a: none "
+                    "succeeded",
+    "p90_ok_us": "90th percentile of the same [µs]; n/a: none succeeded",
+    "sgm_ok_us": "shifted geometric mean of the same [µs]; n/a: none succeeded",
+    "sgm_us": "shifted geometric mean of solve time, each failure charged the time limit "
+              "[µs]",
+    "setup_median_us": "median time to set up for a new `(P, G)` [µs]",
+    "success_rate": "share of the instances solved: 1 - failed / instances",
+    "max_error": "largest `max|zeta - zeta_ref| / (1 + max(|q'|, |h|))` against the exact "
+                 "reference; n/a: no finite solution",
+    "p90_iterations": "90th percentile of the iterations the solver reports; n/a: it "
+                      "reports none (qpsolvers' DAQP, quadprog and Clarabel adapters)",
+    "cap_hits": "share of Hildreth's solves that stopped at its iteration cap; n/a: not "
+                "Hildreth",
+}
+COLUMNS = list(LEGEND)
+
+
+def table(d: pd.DataFrame) -> str:
+    """Return the summary rows ``d`` as a Markdown table in the report's formats."""
+    def cell(col, v):
+        if isinstance(v, str):
+            return v
+        if v is None or (isinstance(v, float) and not math.isfinite(v)):
+            return NA
+        return FORMATS.get(col, str)(v)
+
+    cols = [c for c in COLUMNS if c in d.columns]
+    lines = ["| " + " | ".join(cols) + " |", "| " + " | ".join("---" for _ in cols) + " |"]
+    for row in d[cols].itertuples(index=False):
+        lines.append("| " + " | ".join(cell(c, v) for c, v in zip(cols, row)) + " |")
+    return "\n".join(lines) + "\n"
 
 
 # --- the whole benchmark ------------------------------------------------------------------
@@ -499,15 +683,15 @@ def _version(name: str) -> str | None:
 
 
 def _report(summary: pd.DataFrame, meta: dict) -> str:
-    from bench.compare import markdown
-
     lines = ["# bench solvers: QP back ends on the recorded MPC instances", "",
              f"Machine: {meta['machine']['platform']}, Python {meta['machine']['python']}.",
              "Versions: " + ", ".join(f"{k} {v}" for k, v in meta["versions"].items() if v)
              + ".", "",
-             f"Instances per family: {meta['instances']} (at most {meta['per_run']} per run, "
-             f"evenly spaced, plus as many at which the controller's Hildreth hit its cap); "
-             f"share with an active row at the solution: "
+             "Instances per family: "
+             + ", ".join(f"{k} {v}" for k, v in meta["instances"].items())
+             + f" (at most {meta['per_run']} per run, evenly spaced, plus as many at which "
+             f"the controller's Hildreth hit its cap); share with an active row at the "
+             f"solution: "
              + ", ".join(f"{k} {v:.2f}" for k, v in meta["share_with_active_rows"].items())
              + ".", "",
              f"Recording took {meta['collect_s']:.1f} s and the replay {meta['replay_s']:.1f} s. "
@@ -518,17 +702,30 @@ def _report(summary: pd.DataFrame, meta: dict) -> str:
              "Settings per accuracy group (each solver's own names):", ""]
     for g, st in meta["settings"].items():
         lines.append(f"* `{g}`: " + "; ".join(f"{k} {v}" for k, v in st.items()))
+    chosen = conclusions(summary)
+    if chosen:
+        lines += ["", "## What to choose", "",
+                  "Per family, the fastest back end (lowest shifted geometric mean) among "
+                  "those that solved every instance with `max_error` within the group's eps, "
+                  "from the tables below:", ""]
+        lines += [f"* {c.text()}" for c in chosen]
+    lines += ["", "## Columns", "",
+              f"Counts are integers, times in µs to three digits, errors in scientific "
+              f"notation. `{NA}` marks a statistic that does not apply to the row, as said "
+              f"per column:", ""]
+    lines += [f"* `{k}`: {v}." for k, v in LEGEND.items()]
     lines.append("")
     for fam, d in summary.groupby("family"):
-        cols = ["method", "group", "api", "instances", "skipped", "median_us", "p90_us",
-                "sgm_us",
-                "setup_median_us", "success_rate", "max_error", "p90_iterations", "cap_hits"]
-        lines += [f"## {fam}", "", markdown(d[cols].sort_values(["group", "sgm_us"]), 3), ""]
+        order = {g: k for k, g in enumerate(["-", *GROUPS])}
+        d = d.assign(_g=d.group.map(order)).sort_values(["_g", "sgm_us", "method"])
+        lines += [f"## {fam}", "", table(d), ""]
     return "\n".join(lines)
 
 
 def _plot(summary: pd.DataFrame, path: Path) -> Path:
     from bench import plots
 
-    plots.plot_solvers(path, summary)
+    chosen = conclusions(summary)
+    group = chosen[0].group if chosen else CONCLUDE
+    plots.plot_solvers(path, summary, group, {c.family: c.method for c in chosen})
     return path

@@ -60,7 +60,7 @@ def test_closed_loop_agrees_with_hildreth(hildreth_run, backend):
     ref = hildreth_run
     opts = SETTINGS.get(backend, lambda e: {})(1e-9)
     if backend == "osqp":
-        opts["polish"] = True  # OSQP reaches 1e-9 by polishing on the active set
+        opts["polishing"] = True  # OSQP reaches 1e-9 by polishing on the active set
     tr = _arm_run(backend, opts)
     assert tr.status == "ok"
     assert tr.qp_converged.mean() > 0.95

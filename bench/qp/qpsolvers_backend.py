@@ -18,10 +18,16 @@ joint). Every back end, Hildreth included, then works on equally conditioned dat
 Whatever the solver says, its answer is checked against the QP as the caller posed it
 (:func:`~bench.qp.problem.kkt_residuals`, in ``x``): one whose residuals exceed the
 stated tolerances is ``inaccurate`` (OSQP at its default tolerances is, on the joint).
+
+OSQP 1.0 renamed two settings, ``polish`` to ``polishing`` and ``warm_start`` to
+``warm_starting``, and warns (``DeprecationWarning``) at every setup given the old ones.
+:func:`osqp_settings` passes either spelling under the name the installed OSQP wants, so
+that a config written for either version works on both: renamed, never dropped.
 """
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import numpy as np
@@ -30,6 +36,57 @@ import scipy.sparse as sp
 from scipy.linalg.lapack import dtrtri
 
 from bench.qp.problem import QPResult, kkt_residuals
+
+#: OSQP's settings renamed in OSQP 1.0: old name -> new name.
+OSQP_RENAMED = {"polish": "polishing", "warm_start": "warm_starting"}
+
+
+@functools.cache
+def osqp_wants_new_names() -> bool:
+    """Whether the installed OSQP takes 1.0's setting names (``polishing``, ``warm_starting``).
+
+    Read from the settings the installed OSQP's extension knows (1.x lists them in
+    ``OSQPSettings``), else from its version; without OSQP, the new names.
+    """
+    try:
+        import osqp
+    except ImportError:
+        return True
+    try:
+        known = dir(osqp.OSQP().ext.OSQPSettings)
+        return "polishing" in known
+    except AttributeError:  # OSQP 0.6 has no settings class to read
+        pass
+    from importlib import metadata
+
+    try:
+        return int(metadata.version("osqp").split(".")[0]) >= 1
+    except (metadata.PackageNotFoundError, ValueError):
+        return True
+
+
+def osqp_settings(options: dict) -> dict:
+    """Return OSQP ``options`` with each renamed setting under the installed OSQP's name.
+
+    ``polish``/``polishing`` and ``warm_start``/``warm_starting`` are each one setting,
+    spelt by OSQP 0.6 and 1.x; the other settings pass unchanged (OSQP itself refuses
+    the ones it does not know).
+
+    Raises
+    ------
+    ValueError
+        When both spellings of one setting are given with different values.
+    """
+    pairs = OSQP_RENAMED if osqp_wants_new_names() else {v: k for k, v in OSQP_RENAMED.items()}
+    out = dict(options)
+    for given, wanted in pairs.items():
+        if given in out:
+            value = out.pop(given)
+            if wanted in out and out[wanted] != value:
+                raise ValueError(f"OSQP settings {given!r} and {wanted!r} are one setting "
+                                 f"(renamed in OSQP 1.0), given {value!r} and {out[wanted]!r}")
+            out[wanted] = value
+    return out
 
 
 def installed() -> list[str]:
@@ -76,6 +133,8 @@ class QpsolversWorkspace:
         if solver not in qpsolvers.available_solvers:
             raise ValueError(f"QP solver {solver!r} is not installed; installed: "
                              f"{', '.join(installed())}")
+        if solver == "osqp":
+            options = osqp_settings(options)
         self.solver, self.options = solver, options
         self._sparse = solver not in qpsolvers.dense_solvers
         n = np.shape(P)[0]
@@ -111,9 +170,12 @@ class QpsolversWorkspace:
         try:
             # a solver's warnings ("OSQP exited with status 'solved inaccurate'") say what
             # its result says: the status, the found flag and the KKT check record it per
-            # sample, where a warning would go to stderr thousands of times per run
+            # sample, where a warning would go to stderr thousands of times per run. A
+            # deprecation is not about the result, and is let through.
             with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
+                warnings.simplefilter("ignore", UserWarning)
+                warnings.filterwarnings("ignore", "The default value of raise_error",
+                                        PendingDeprecationWarning)
                 sol = qpsolvers.solve_problem(problem, solver=self.solver, **self.options)
         except Exception as exc:  # a solver's own failure is a result, not a crash
             return QPResult(np.full(self._n, np.nan), np.full(self._m, np.nan), False, -1,
