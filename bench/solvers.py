@@ -464,6 +464,9 @@ def summarize(df: pd.DataFrame) -> pd.DataFrame:
 # --- conclusions --------------------------------------------------------------------------
 #: The accuracy group the conclusions are drawn in (and the figure and console show).
 CONCLUDE = "1e-6"
+#: A choice less than this many times faster than the next is called a tie: timings on a
+#: shared machine move by some percent from one run to the next.
+TIE = 1.1
 
 
 @dataclass(frozen=True)
@@ -506,7 +509,9 @@ class Choice:
                f"(median {_us(self.median_us)} µs), ")
         if self.next_method:
             out += (f"{self.ratio:.2f}x faster than the next, `{self.next_method}` "
-                    f"({_us(self.next_sgm_us)} µs); ")
+                    f"({_us(self.next_sgm_us)} µs")
+            out += (f", less than {TIE - 1:.0%} apart: a tie on this measurement); "
+                    if self.ratio < TIE else "); ")
         else:
             out += "the only one that qualifies; "
         out += f"{self.qualified} of {self.compared} back ends {rule}"

@@ -179,7 +179,9 @@ def test_conclusion_skips_fast_methods_that_fail_or_are_inaccurate():
     assert (c.method, c.next_method, c.qualified, c.compared) == ("exact", "slower", 2, 4)
     assert c.ratio == pytest.approx(2.5)
     assert "choose `exact`" in c.text() and "2.50x faster" in c.text()
-    assert "8.00x the closed-form floor" in c.text()
+    assert "8.00x the closed-form floor" in c.text() and "tie" not in c.text()
+    (tie,) = solvers.conclusions(pd.concat([s, pd.DataFrame([_summary_row("close", 8.4)])]))
+    assert (tie.method, tie.next_method) == ("exact", "close") and "a tie" in tie.text()
     (none,) = solvers.conclusions(s[s.method.isin(["floor", "fails once", "inaccurate"])])
     assert none.method is None and "no back end" in none.text()
     assert "`inaccurate`" in none.text()  # the highest success rate, 1.000
