@@ -47,3 +47,85 @@ def test_every_config_key_is_documented():
     for name, cls in CONTROLLER_PARAMS.items():
         for f in fields(cls):
             assert f"`controller.{f.name}`" in readme, f"{name}: {f.name}"
+
+
+def _prose(text: str) -> str:
+    """Return markdown without its fenced code blocks, HTML comments and inline code."""
+    text = re.sub(r"^```.*?^```[^\n]*$", "", text, flags=re.S | re.M)
+    text = re.sub(r"<!--.*?-->", "", text, flags=re.S)
+    return re.sub(r"`[^`\n]*`", "code", text)
+
+
+def _anchors(path) -> set[str]:
+    """Return the anchors GitHub makes for a markdown file's headings (not those in code)."""
+    seen: dict[str, int] = {}
+    out, inside = set(), False
+    for line in path.read_text().splitlines():
+        if line.startswith("```"):
+            inside = not inside
+        m = None if inside else re.match(r"#{1,6} (.+)", line)
+        if m:
+            title = m.group(1).replace("`", "").strip().lower()
+            slug = re.sub(r"[^\w\- ]", "", title).replace(" ", "-")
+            n = seen.get(slug, 0)
+            seen[slug] = n + 1
+            out.add(slug if n == 0 else f"{slug}-{n}")
+    return out
+
+
+def _doc_pages():
+    return sorted((ROOT / "docs").glob("*.md"))
+
+
+def _links(path):
+    """Return the relative link targets of a markdown file (not those in code)."""
+    targets = re.findall(r"\]\(([^)\s]+)\)", _prose(path.read_text()))
+    return [t for t in targets if not re.match(r"[a-z]+:", t)]
+
+
+def test_every_relative_link_resolves():
+    files = [ROOT / "README.md", *_doc_pages()]
+    checked = 0
+    for src in files:
+        for target in _links(src):
+            where, _, anchor = target.partition("#")
+            dest = (src.parent / where).resolve() if where else src
+            assert dest.is_relative_to(ROOT), f"{src.name}: {target} leaves the repository"
+            assert dest.exists(), f"{src.relative_to(ROOT)}: {target} does not exist"
+            if anchor:
+                assert dest.suffix == ".md", f"{src.name}: {target}: an anchor in a non-page"
+                assert anchor in _anchors(dest), \
+                    f"{src.relative_to(ROOT)}: {target}: no such heading in {dest.name}"
+            checked += 1
+    assert checked > 20  # the README and the pages do link to each other
+
+
+def test_every_docs_page_is_linked_from_the_readme():
+    pages = _doc_pages()
+    assert pages, "docs/ has no pages"
+    linked = {(ROOT / t.partition("#")[0]).resolve() for t in _links(ROOT / "README.md")}
+    for page in pages:
+        assert page.resolve() in linked, f"{page.name} is not linked from the README"
+        assert any(t.partition("#")[0] == "../README.md" for t in _links(page)), \
+            f"{page.name} does not link back to the README"
+
+
+def test_the_readme_controller_example_is_the_tested_one():
+    readme = (ROOT / "README.md").read_text()
+    block = readme.split("### Add a controller", 1)[1].split("```python\n", 1)[1]
+    block = block.split("```", 1)[0]
+    start = "@dataclass(frozen=True)\nclass StateFeedbackParams"
+    shown = block[block.index(start):block.index("\n# bench/controllers/__init__.py")]
+    test_file = (ROOT / "tests" / "test_adding_a_controller.py").read_text()
+    tested = test_file[test_file.index(start):test_file.index("\nCONFIG = ")]
+
+    def lines(s):
+        return [ln for ln in s.splitlines() if ln.strip()]
+
+    assert lines(shown) == lines(tested)
+    for entry in ('CONTROLLERS["state_feedback"] = StateFeedback',
+                  'CONTROLLER_PARAMS["state_feedback"] = StateFeedbackParams'):
+        assert entry in block
+    toml = readme.split("### Add a controller", 1)[1].split("```toml\n", 1)[1].split("```")[0]
+    gains = re.search(r"^K = (\[.*?\])", toml, re.M).group(1)
+    assert f"K = {gains}" in test_file  # the gains the test runs
