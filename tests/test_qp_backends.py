@@ -50,7 +50,7 @@ def hildreth_run():
 
 #: Active-set solutions (exact once the active set is found) agree to 1e-6; the interior-point
 #: back ends stop a hair inside an active bound: with |q| up to 1e5 in the factor's
-#: coordinates their absolute tolerance is a loose relative one (README "bench solvers").
+#: coordinates their absolute tolerance is a loose relative one (docs/solvers.md).
 AGREEMENT = {"daqp": 1e-6, "quadprog": 1e-6, "osqp": 1e-6, "proxqp": 1e-3, "clarabel": 1e-3,
              "piqp": 1e-3}
 

@@ -294,7 +294,7 @@ def test_another_configs_folder_is_not_overwritten(tmp_path):
 
 def test_an_unstable_setting_is_recorded_as_diverged_and_the_sweep_goes_on(tmp_path):
     # with u held between samples MPC-FL destabilises the joint at dt = 0.01 and the link
-    # spins (README, FL hold study); the envelope |x_i| <= 5 ends that run
+    # spins (docs/controllers.md, the FL hold study); the envelope |x_i| <= 5 ends that run
     path = sweep_config(tmp_path, t_final=100.0, grid='{ "mpc_fl.p" = [0.5] }',
                         extra='fl_hold = "u"\nstate_limit = 5.0')
     cfg = cfg_mod.load(path)
