@@ -141,7 +141,10 @@ def run(config: ConfigArg,
         overwrite: Annotated[bool, typer.Option("--overwrite", help="Write over results of "
                              "another config in the output folder.")] = False,
         yes: Annotated[bool, typer.Option("--yes", help="Run a config past the ceiling on "
-                       "work (100,000 runs, 2e8 samples or 2e9 RK4 sub-steps).")] = False):
+                       "work (100,000 runs, 2e8 samples or 2e9 RK4 sub-steps).")] = False,
+        plots: Annotated[bool | None, typer.Option("--plots/--no-plots", help="Draw the "
+                         "figures, or not, overriding experiment.plots (a sweep's: each "
+                         "metric against each swept key, under <output>/figures).")] = None):
     """Run every controller at every constraint level (and sweep point) of CONFIG."""
     from bench import config as cfg_mod
     from bench import experiments, workload
@@ -168,6 +171,10 @@ def run(config: ConfigArg,
                                                completed=i, total=n)
             cfg = cfg_mod.load(config, qp, step("resolving sweep points"), budget, engine)
             experiments.check(cfg, out_dir, step("checking sweep points"))
+            if plots is not None:
+                import dataclasses
+
+                cfg = dataclasses.replace(cfg, plots=plots)
     except BenchError as exc:
         if engine is not None and getattr(exc, "key", None) == "experiment.engine":
             print(f"--engine: expected {exc.expected} (in {config}), got {engine!r}",
@@ -241,6 +248,7 @@ def run(config: ConfigArg,
             if value is not None:
                 again += [flag, str(value)]
         again += ["--record-qp"] * record_qp + ["-q"] * quiet + ["--yes"] * yes + ["--resume"]
+        again += [] if plots is None else ["--plots" if plots else "--no-plots"]
         print(f"interrupted: {saved()} of {n_runs} runs saved under {where}; "
               f"`{shlex.join(again)}` does the rest", file=sys.stderr)
         raise typer.Exit(code=130) from None

@@ -612,11 +612,17 @@ def _level_task(path: Path, cr: CaseResult, bounds, title: str) -> tuple:
     curves = [(r.spec.controller.label, _curves(r, cr.folder, plant))
               for r in cr.runs if r.spec.bounds == bounds]
     runs = [(label, Curves(c.t, c.y, c.u)) for label, c in curves if c is not None]
-    return (path, runs, plant, bounds, cr.cfg.reference, title)
+    names = {c.label: c.name for c in cr.cfg.controllers}  # each controller's colour
+    return (path, runs, plant, bounds, cr.cfg.reference, title, names)
 
 
-def _what(label: str) -> str:
-    return "no input constraints" if label == "none" else f"input constraints {label} N m"
+def _what(label: str, plant) -> str:
+    """Return a figure title's words for a constraint level, in the plant's input unit."""
+    from bench.plants.base import units
+
+    unit = set(units(plant, "input"))
+    unit = f" {unit.pop()}" if len(unit) == 1 and "" not in unit else ""
+    return "no input constraints" if label == "none" else f"input constraints {label}{unit}"
 
 
 def figure_tasks(out: Path, case_results: dict[str, CaseResult], study: Study,
@@ -631,7 +637,7 @@ def figure_tasks(out: Path, case_results: dict[str, CaseResult], study: Study,
         if not cr.ran_now and path.exists():  # nothing new to draw
             continue
         bounds = next(r.spec.bounds for r in cr.runs if r.spec.bounds.label == level)
-        title = (f"Figure {num}: {study.title}, {_what(level)}"
+        title = (f"Figure {num}: {study.title}, {_what(level, cr.cfg.make_plant())}"
                  f"{f' (variant: {study.variant_label})' if variant else ''}")
         tasks.append(_level_task(path, cr, bounds, title))
     return tasks
@@ -699,7 +705,7 @@ def beyond_table(metrics: dict[str, pd.DataFrame]) -> pd.DataFrame:
 def beyond_figure_tasks(out: Path, case_results: dict[str, CaseResult]) -> list[tuple]:
     """Return figure tasks (``beyond_<config>__<level>.png``) for the beyond runs."""
     return [_level_task(out / f"{name}__{b.slug}.png", cr, b,
-                        f"Beyond the paper: {cr.cfg.plant}, {_what(b.label)}")
+                        f"Beyond the paper: {cr.cfg.plant}, {_what(b.label, cr.cfg.make_plant())}")
             for name, cr in case_results.items() for b in cr.cfg.levels
             if cr.ran_now or not (out / f"{name}__{b.slug}.png").exists()]
 

@@ -746,7 +746,8 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
     """Write ``metrics.csv``, time series, figures and metadata under the output folder.
 
     With ``timeseries=False`` the time series are taken as written already (by
-    :func:`run_sweep`, as each run finished). A sweep with points draws no figures.
+    :func:`run_sweep`, as each run finished). A sweep with points draws its sweep
+    figures (:func:`bench.plots.sweep_figures`) instead of one per level.
     """
     from bench import results as res_io
 
@@ -766,7 +767,8 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
     rows = [row for r in results for row in r.rows]
     written["metrics"] = out / "metrics.csv"
     res_io.write_metrics(written["metrics"], rows)
-    figures = {}  # level -> "ok" or why its figure is missing
+    figures = {}  # level (or sweep figure) -> "ok" or why its figure is missing
+    names = {c.label: c.name for c in cfg.controllers}  # each controller's colour
     if cfg.plots and not cfg.points:
         from bench import plots  # matplotlib is imported only to draw (seconds)
 
@@ -778,7 +780,7 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
                 p = out / f"{cfg.name}__{b.slug}.png"
                 title = f"{cfg.name}: {plant.name}, input constraint {b.label}"
                 try:
-                    plots.plot_level(p, runs, plant, b, cfg.reference, title)
+                    plots.plot_level(p, runs, plant, b, cfg.reference, title, names)
                 except Exception as exc:  # a figure is not worth the metrics: say so, go on
                     figures[b.label] = f"failed: {type(exc).__name__}: {exc}".splitlines()[0]
                     warnings.warn(f"{p}: figure not written ({figures[b.label]})",
@@ -786,6 +788,8 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
                     continue
                 figures[b.label] = "ok"
                 written[f"figure {b.label}"] = p
+    if cfg.plots and cfg.points and rows:
+        figures.update(_sweep_figures(cfg, rows, out, plant, written))
     written["metadata"] = out / "metrics.meta.json"
     res_io.write_metadata(written["metadata"], cfg.raw, {
         "resolved": cfg.resolved() | {"output": str(out)},  # --out, if it was given
@@ -796,6 +800,46 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
                   "engine": _engine_of(r), "compile_s": _compile_s_of(r)}
                  for r in results], "figures": figures})
     return written
+
+
+def sweep_keys(cfg: ExperimentConfig) -> list[str]:
+    """Return the swept keys of a config, in the order of its ``[sweep]`` section."""
+    return list(dict.fromkeys(k for point, _ in cfg.points for k, _ in point))
+
+
+def _sweep_figures(cfg: ExperimentConfig, rows: list[dict], out: Path, plant,
+                   written: dict) -> dict[str, str]:
+    """Write the sweep's figures (:func:`bench.plots.sweep_figures`) under ``out/figures``.
+
+    Returns each figure's status (``"ok"`` or why it is missing), by its file name; a
+    figure that fails is said in a warning, and the others are still written.
+    """
+    from bench import plots  # matplotlib is imported only to draw (seconds)
+
+    names = {c.label: c.name for c in cfg.controllers}
+    done = {}
+    title = f"{cfg.name}: {plant.name}"
+    figs = plots.sweep_figures(rows, sweep_keys(cfg), plant, names, title)
+    while True:
+        try:
+            name, fig = next(figs)
+        except StopIteration:
+            break
+        except Exception as exc:  # a figure is not worth the metrics: say so, go on
+            why = f"failed: {type(exc).__name__}: {exc}".splitlines()[0]
+            done["figures/sweep"] = why
+            warnings.warn(f"{out / 'figures'}: sweep figures not written ({why})",
+                          stacklevel=3)
+            break
+        try:
+            plots.save(fig, out / name, dpi=100)
+        except Exception as exc:  # noqa: BLE001
+            done[name] = f"failed: {type(exc).__name__}: {exc}".splitlines()[0]
+            warnings.warn(f"{out / name}: figure not written ({done[name]})", stacklevel=3)
+            continue
+        done[name] = "ok"
+        written[f"figure {name}"] = out / name
+    return done
 
 
 def _engine_of(r: RunResult) -> str | None:
@@ -898,7 +942,7 @@ def guard_output(cfg: ExperimentConfig, out: Path, resume: bool, overwrite: bool
 #: The lock file that keeps a second writer out of an output folder while one writes there.
 LOCK = ".bench.lock"
 #: The sub-folders that bench writes files into (besides the output folder itself).
-WRITTEN_DIRS = (RUNS_DIR, "timeseries", "qp")
+WRITTEN_DIRS = (RUNS_DIR, "timeseries", "qp", "figures")
 
 
 def lock_output(out: Path, cfg: ExperimentConfig):
@@ -1000,6 +1044,13 @@ def _planned_files(cfg: ExperimentConfig, pairs: Sequence, record_qp: bool) -> l
             files.append(f"qp/{spec.slug}.npz")
     if cfg.plots and not cfg.points:
         files += [f"{cfg.name}__{b.slug}.png" for b in cfg.levels]
+    if cfg.plots and cfg.points:
+        from bench.plots import SWEEP_METRICS  # drawn next, in this process
+
+        for metric, *_ in SWEEP_METRICS:
+            files.append(f"figures/sweep_{metric}.png")
+            if len(sweep_keys(cfg)) == 2:
+                files.append(f"figures/sweep_{metric}_heatmap.png")
     return files
 
 
@@ -1036,7 +1087,8 @@ def _remove_recorded(out: Path, files: Sequence[str]) -> None:
     """
     shapes = re.compile(r"(metrics\.csv|metrics\.meta\.json|[^/]+__[^/]+\.png|"
                         rf"{RUNS_DIR}/[0-9a-f]+(\.json|{re.escape(CURVES)})|"
-                        r"timeseries/[^/]+__[^/]+\.csv|qp/[^/]+__[^/]+\.npz)")
+                        r"timeseries/[^/]+__[^/]+\.csv|qp/[^/]+__[^/]+\.npz|"
+                        r"figures/sweep_[a-z0-9_]+\.png)")
     root = out.resolve()
     for f in files:
         p = (out / f).resolve()
