@@ -230,6 +230,11 @@ def _hashable(v):
     return json.dumps(v, sort_keys=True, default=str)
 
 
+def _tick(v) -> str:
+    """Return a swept value as a tick label (``3``, ``0.5``, ``1e+03``; a float as ``g``)."""
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
 def _numeric(values) -> bool:
     return all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                for v in values)
@@ -385,7 +390,7 @@ def _sweep_lines(sw: _Sweep, metric, what, unit, per_output, plant, names, title
                 if others:
                     ax.fill_between(pos, lo, hi, color=colour, alpha=0.12, lw=0)
             if not _numeric(xs) or len(xs) <= 12:  # each value a tick (N = 3, 4, not 3.2)
-                ax.set_xticks(pos, [str(x) for x in xs])
+                ax.set_xticks(pos, [_tick(x) for x in xs])
             ax.set_xlabel(key)
             ax.set_ylabel(axis_label(what, _unit(unit, plant, out)))
             ax.set_title(str(out) if per_output else "per run")
@@ -460,8 +465,8 @@ def _sweep_heatmap(sw: _Sweep, metric, what, unit, per_output, plant, names, tit
                                            < 1.5)
                         ax.text(j, i, text, ha="center", va="center", fontsize=7,
                                 color="w" if dark else "k")
-            ax.set_xticks(range(len(xs)), [str(x) for x in xs])
-            ax.set_yticks(range(len(ys)), [str(y) for y in ys])
+            ax.set_xticks(range(len(xs)), [_tick(x) for x in xs])
+            ax.set_yticks(range(len(ys)), [_tick(y) for y in ys])
             ax.set_xlabel(kx)
             ax.set_ylabel(ky)
             fixed = [k for k in sw.keys if k in sw.free[s]]
