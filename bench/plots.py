@@ -44,7 +44,7 @@ EXTRA: tuple[str, ...] = ("#e377c2", "#bcbd22", "#17becf", "#393b79", "#e6550d",
                           "#7b4173", "#3182bd")
 #: The reference line (black dashed) and the input bounds (dark grey dashed).
 REFERENCE_STYLE = {"color": "k", "ls": "--", "lw": 0.8}
-BOUND_STYLE = {"color": "0.35", "ls": (0, (5, 2)), "lw": 1.1}
+BOUND_STYLE = {"color": "0.3", "ls": (0, (6, 2)), "lw": 1.3, "zorder": 3}  # over the inputs
 #: The legend entry of the input bounds.
 BOUND_LABEL = "input bounds"
 
