@@ -412,6 +412,7 @@ def _sweep_lines(sw: _Sweep, metric, what, unit, per_output, plant, names, title
 
 def _sweep_heatmap(sw: _Sweep, metric, what, unit, per_output, plant, names, title):
     from matplotlib.patches import Patch, Rectangle
+    from matplotlib.ticker import ScalarFormatter
 
     ky, kx = sw.keys
     ys, xs = sw.values[ky], sw.values[kx]
@@ -474,6 +475,8 @@ def _sweep_heatmap(sw: _Sweep, metric, what, unit, per_output, plant, names, tit
                 f"\n(does not depend on {', '.join(fixed)})" if fixed else ""), color=colour,
                 fontsize=10)
             bar = fig.colorbar(im, ax=ax)
+            bar.formatter = ScalarFormatter(useOffset=False)  # 0.6000, not 1e-7 + 5.99e-1
+            bar.update_ticks()
             bar.set_label(axis_label(what, _unit(unit, plant, out)))
     legend = [(1, Patch(facecolor="0.6", hatch="xx", edgecolor="0.3"), "failed or diverged"),
               (2, Patch(facecolor="0.88"), f"no {what} (not tracking, no step)"),
