@@ -97,6 +97,15 @@ def _fmt(v, digits=4) -> str:
     return escape(str(v))  # labels such as lqt_fl[integral] are not Rich markup
 
 
+def _fmt_swept(v) -> str:
+    """Format a sweep key's value as the config wrote it (``3``, ``0.5``; ``—``: not set)."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "—"
+    if isinstance(v, float):
+        return f"{v:g}"
+    return escape(str(v))
+
+
 def _path(value: str | Path) -> Path:
     """Parse a path option; an empty one (``--out ""``, an unset variable) is refused."""
     value = str(value)  # the defaults come as paths
@@ -141,7 +150,10 @@ def run(config: ConfigArg,
         overwrite: Annotated[bool, typer.Option("--overwrite", help="Write over results of "
                              "another config in the output folder.")] = False,
         yes: Annotated[bool, typer.Option("--yes", help="Run a config past the ceiling on "
-                       "work (100,000 runs, 2e8 samples or 2e9 RK4 sub-steps).")] = False):
+                       "work (100,000 runs, 2e8 samples or 2e9 RK4 sub-steps).")] = False,
+        plots: Annotated[bool | None, typer.Option("--plots/--no-plots", help="Draw the "
+                         "figures, or not, overriding experiment.plots (a sweep's: each "
+                         "metric against each swept key, under <output>/figures).")] = None):
     """Run every controller at every constraint level (and sweep point) of CONFIG."""
     from bench import config as cfg_mod
     from bench import experiments, workload
@@ -168,6 +180,10 @@ def run(config: ConfigArg,
                                                completed=i, total=n)
             cfg = cfg_mod.load(config, qp, step("resolving sweep points"), budget, engine)
             experiments.check(cfg, out_dir, step("checking sweep points"))
+            if plots is not None:
+                import dataclasses
+
+                cfg = dataclasses.replace(cfg, plots=plots)
     except BenchError as exc:
         if engine is not None and getattr(exc, "key", None) == "experiment.engine":
             print(f"--engine: expected {exc.expected} (in {config}), got {engine!r}",
@@ -241,6 +257,7 @@ def run(config: ConfigArg,
             if value is not None:
                 again += [flag, str(value)]
         again += ["--record-qp"] * record_qp + ["-q"] * quiet + ["--yes"] * yes + ["--resume"]
+        again += [] if plots is None else ["--plots" if plots else "--no-plots"]
         print(f"interrupted: {saved()} of {n_runs} runs saved under {where}; "
               f"`{shlex.join(again)}` does the rest", file=sys.stderr)
         raise typer.Exit(code=130) from None
@@ -263,12 +280,18 @@ def run(config: ConfigArg,
                 "rise_time_s": "rise [s]", "settling_time_s": "settle [s]",
                 "overshoot": "overshoot", "u_min": "u min", "u_max": "u max", "rmse": "RMSE",
                 "y_final": "y end", "compute_per_step_us": "µs/step", "status": "status"}
+        # a sweep's points told apart: a column per sweep key, after the output
+        swept = list(dict.fromkeys(k for r in results for k, _ in r.spec.point))
+        at = list(cols).index("output") + 1
+        cols = dict([*list(cols.items())[:at], *((k, k) for k in swept),
+                     *list(cols.items())[at:]])
         for c, head in cols.items():
             table.add_column(escape(head), overflow="fold",
                              max_width=60 if c == "status" else None)
         for r in results:
             for row in r.rows:
-                table.add_row(*[_fmt(row.get(c, math.nan), 1 if c.endswith("_us") else 4)
+                table.add_row(*[_fmt_swept(row.get(c)) if c in swept else
+                                _fmt(row.get(c, math.nan), 1 if c.endswith("_us") else 4)
                                 for c in cols])
         out.print(table)
     else:
@@ -370,17 +393,26 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
         except BenchError as exc:
             _fail(exc)
     summary = __import__("pandas").read_csv(written["summary"])
-    table = Table(title=f"bench solvers ({time.perf_counter() - t0:.0f} s): eps 1e-6 group "
-                        f"and the closed form")
-    for c in ("family", "method", "median [µs]", "p90 [µs]", "sgm [µs]", "success",
-              "max error", "cap hits"):
+    chosen = slv.conclusions(summary)
+    group = chosen[0].group if chosen else slv.CONCLUDE
+    table = Table(title=f"bench solvers ({time.perf_counter() - t0:.0f} s): eps {group} group "
+                        f"and the closed form (n/a: does not apply; see report.md)")
+    for c in ("family", "method", "median [µs]", "p90 [µs]", "sgm [µs]", "failed",
+              "success", "max error", "cap hits"):
         table.add_column(escape(c))
-    d = summary[summary.group.isin(["-", "1e-6"])].sort_values(["family", "sgm_us"])
+    d = summary[summary.group.isin(["-", group])].sort_values(["family", "sgm_us"])
+    f = slv.FORMATS
+
+    def cell(col, v):
+        return slv.NA if v != v else f[col](v)
     for r in d.itertuples():
-        table.add_row(r.family, escape(r.method), f"{r.median_us:.1f}", f"{r.p90_us:.1f}",
-                      f"{r.sgm_us:.1f}", f"{r.success_rate:.2f}", f"{r.max_error:.1e}",
-                      "" if r.cap_hits != r.cap_hits else f"{r.cap_hits:.2f}")
+        table.add_row(r.family, escape(r.method), cell("median_us", r.median_us),
+                      cell("p90_us", r.p90_us), cell("sgm_us", r.sgm_us),
+                      f"{r.failed}/{r.instances}", cell("success_rate", r.success_rate),
+                      cell("max_error", r.max_error), cell("cap_hits", r.cap_hits))
     out.print(table)
+    for c in chosen:
+        out.print(escape(c.text().replace("**", "").replace("`", "")))
     out.print(f"wrote {', '.join(str(p) for p in written.values())}")
 
 

@@ -50,7 +50,7 @@ def hildreth_run():
 
 #: Active-set solutions (exact once the active set is found) agree to 1e-6; the interior-point
 #: back ends stop a hair inside an active bound: with |q| up to 1e5 in the factor's
-#: coordinates their absolute tolerance is a loose relative one (README "bench solvers").
+#: coordinates their absolute tolerance is a loose relative one (docs/solvers.md).
 AGREEMENT = {"daqp": 1e-6, "quadprog": 1e-6, "osqp": 1e-6, "proxqp": 1e-3, "clarabel": 1e-3,
              "piqp": 1e-3}
 
@@ -60,7 +60,7 @@ def test_closed_loop_agrees_with_hildreth(hildreth_run, backend):
     ref = hildreth_run
     opts = SETTINGS.get(backend, lambda e: {})(1e-9)
     if backend == "osqp":
-        opts["polish"] = True  # OSQP reaches 1e-9 by polishing on the active set
+        opts["polishing"] = True  # OSQP reaches 1e-9 by polishing on the active set
     tr = _arm_run(backend, opts)
     assert tr.status == "ok"
     assert tr.qp_converged.mean() > 0.95
