@@ -37,10 +37,11 @@ def smoke(session):
 
 @nox.session(python=PY)
 def speed(session):
-    """The README's speed figures: both engines side by side, cold and warm compile caches."""
+    """The README's speed figures: both engines side by side, cold and warm compile caches,
+    and the committed results/paper/timing.md (see :func:`committed_timing`)."""
     import time
 
-    session.install("-e", ".")
+    session.install("-e", ".[nmpc]")  # NMPC: the timing of the runs beyond the paper
     tmp = session.create_tmp()
     cold = f"{tmp}/cache"
     for label, env in (("cold cache, compile included", {"BENCH_CACHE_DIR": cold}),
@@ -56,6 +57,31 @@ def speed(session):
                         f"{time.perf_counter() - t0:.2f} s wall, start-up and files included")
     session.run("bench", "speed", "configs/flexjoint_caseB.toml")
     session.run("bench", "speed", "configs/flexjoint_caseA.toml")
+    committed_timing(session, tmp)
+
+
+def committed_timing(session, tmp):
+    """Write the committed results/paper/timing.md from a fresh bench compare of its own.
+
+    bench compare writes its run's times to timing.local.md, which is not committed, so
+    that a clone stays clean; this is the one writer of timing.md. The variants are left
+    out: the timing tables hold the stated cases and the runs beyond the paper.
+    """
+    import datetime
+    import os
+    from pathlib import Path
+
+    session.run("bench", "compare", "--no-reuse", "--no-variant", "--out", f"{tmp}/compare",
+                silent=True)
+    title, source, rest = Path(tmp, "compare", "timing.local.md").read_text().split("\n\n", 2)
+    if "this run of `bench compare`" not in source:
+        session.error(f"timing.local.md: its second paragraph changed: {source!r}")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    stamp = (f"Written by `nox -s speed` on {datetime.date.today():%Y-%m-%d} ({cores} cores), "
+             "from a `bench compare --no-reuse --no-variant` of its own; `bench compare` "
+             "writes its own run's times to `timing.local.md`, which is not committed.")
+    Path("results/paper/timing.md").write_text(f"{title}\n\n{stamp}\n\n{rest}")
+    session.log("wrote results/paper/timing.md")
 
 
 @nox.session(python=PY)

@@ -71,9 +71,52 @@ class OneLineUsageErrors(typer.core.TyperGroup):
             _usage(exc, ctx.invoked_subcommand)
 
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, cls=OneLineUsageErrors,
+def _bare_flags(params: list) -> list:
+    """Give the flags (``--quiet``, ``--reuse/--no-reuse``, ``--help``) no value in the help.
+
+    Typer's Rich help shows ``<bool>`` beside a flag, as if it took a value; an empty
+    metavar shows nothing there, and a flag still refuses a value (``--quiet=yes``).
+    """
+    for p in params:
+        if getattr(p, "is_flag", False) and p.metavar is None:
+            p.metavar = ""
+    return params
+
+
+class Verb(typer.core.TyperCommand):
+    """A ``bench`` verb, whose help shows no value on a flag (:func:`_bare_flags`)."""
+
+    def get_params(self, ctx):
+        """Return the verb's parameters, its flags without a metavar."""
+        return _bare_flags(super().get_params(ctx))
+
+
+class Bench(OneLineUsageErrors):
+    """The ``bench`` group: one-line usage errors, and no value shown on a flag."""
+
+    def get_params(self, ctx):
+        """Return the group's parameters (``--version``, ``--help``) without a metavar."""
+        return _bare_flags(super().get_params(ctx))
+
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, cls=Bench,
                   help="Benchmark harness for nonlinear MPC tracking control with input "
                        "constraints (Kuo & Pongpanyaporn 2022, reproduced).")
+
+
+def _version(value: bool) -> None:
+    if value:
+        from bench import __version__
+
+        print(f"bench {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                               help="Print bench's version and exit.")]
+         = False):
+    """Benchmark harness for nonlinear MPC tracking control with input constraints."""
 # Rich falls back to 80 columns when not on a terminal (CI logs, pipes): too narrow for tables.
 out = Console(width=None if sys.stdout.isatty() else 150)
 err = Console(stderr=True)
@@ -107,7 +150,15 @@ def _path(value: str | Path) -> Path:
     return Path(value)
 
 
-ConfigArg = Annotated[Path, typer.Argument(help="Experiment config (TOML).")]
+def _config(value: str | Path) -> Path:
+    """Parse a config argument: a path, or the name of a shipped config (``flexjoint_caseB``)."""
+    from bench import shipped
+
+    return shipped.resolve(str(value))
+
+
+ConfigArg = Annotated[Path, typer.Argument(parser=_config, help="Experiment config (TOML), or "
+                                           "the name of one of the paper's (flexjoint_caseB).")]
 EngineOpt = Annotated[str | None, typer.Option(
     "--engine", help="auto, compiled or python: which engine runs the closed loop, overriding "
     "the config's experiment.engine (auto: compiled where every part has a compiled form).")]
@@ -120,7 +171,7 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
-@app.command()
+@app.command(cls=Verb)
 def run(config: ConfigArg,
         out_dir: Annotated[Path | None, typer.Option("--out", parser=_path, help="Output folder "
                            "(default: the config's experiment.output).")] = None,
@@ -278,10 +329,10 @@ def run(config: ConfigArg,
               f"{written['metrics'].parent}")
 
 
-@app.command()
-def compare(configs: Annotated[Path, typer.Option(parser=_path,
-                                                  help="Folder with the paper's configs.")]
-            = Path("configs"),
+@app.command(cls=Verb)
+def compare(configs: Annotated[Path | None, typer.Option(
+                parser=_path, show_default="the paper's, shipped with bench",
+                help="Folder with the paper's configs.")] = None,
             out_dir: Annotated[Path, typer.Option("--out", parser=_path, help="Output folder.")]
             = Path("results/paper"),
             jobs: Annotated[int, typer.Option(min=1, help="Processes.")] = 2,
@@ -307,6 +358,10 @@ def compare(configs: Annotated[Path, typer.Option(parser=_path,
         raise typer.Exit(code=2)
     t0 = time.perf_counter()
     try:
+        if configs is None:
+            from bench import shipped
+
+            configs = shipped.configs_dir()
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), console=err, disable=not err.is_terminal,
                       transient=True) as bar:
@@ -317,7 +372,7 @@ def compare(configs: Annotated[Path, typer.Option(parser=_path,
     except BenchError as exc:
         _fail(exc)
     wall = time.perf_counter() - t0
-    for name in ("table3.md", "table4.md", "table6.md", "table7.md", "claims.md", "timing.md",
+    for name in ("table3.md", "table4.md", "table6.md", "table7.md", "claims.md", cmp.TIMING,
                  "beyond.md"):
         if name in written:
             out.print(written[name].read_text(), markup=False, highlight=False)
@@ -333,11 +388,13 @@ def compare(configs: Annotated[Path, typer.Option(parser=_path,
                   + f"; total {sum(s for _, _, s in spent):.1f} s")
 
 
-@app.command()
+@app.command(cls=Verb)
 def solvers(configs: Annotated[list[Path] | None, typer.Argument(
-                help="Configs whose MPC controllers give the QPs (default: the paper's "
-                     "constrained cases, Case B and Case D, and twolink_binding, where the "
-                     "arm's rows bind).")] = None,
+                parser=_config, show_default=False,
+                help="Configs (or names of the paper's) whose MPC controllers give the QPs "
+                     "(default: the paper's constrained cases, Case B and Case D, and "
+                     "twolink_binding, where the arm's rows bind; shipped with bench).")]
+            = None,
             out_dir: Annotated[Path, typer.Option("--out", parser=_path, help="Output folder.")]
             = Path("results/solvers"),
             per_run: Annotated[int, typer.Option(min=1, help="Instances kept per run, evenly "
@@ -351,9 +408,14 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
     from bench import results as res_io
     from bench import solvers as slv
 
-    paths = configs or [Path("configs") / f"{n}.toml" for n in
-                        ("flexjoint_caseB", "twolink_caseD", "twolink_binding")]
     try:
+        if configs:
+            paths = configs
+        else:
+            from bench import shipped
+
+            paths = [shipped.configs_dir() / f"{n}.toml" for n in
+                     ("flexjoint_caseB", "twolink_caseD", "twolink_binding")]
         res_io.check_destination(out_dir, "--out")
         cfgs = [cfg_mod.load(p) for p in paths]
         slv.check(cfgs)
@@ -384,7 +446,7 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
     out.print(f"wrote {', '.join(str(p) for p in written.values())}")
 
 
-@app.command()
+@app.command(cls=Verb)
 def speed(config: ConfigArg,
           repeats: Annotated[int, typer.Option(min=1, help="Whole-run repeats (median).")] = 3):
     """Time the MPC-FL step against the closed-form floor (Eq. 40), and whole runs."""
@@ -425,7 +487,7 @@ def speed(config: ConfigArg,
               "step times include it")
 
 
-@app.command("hold-study")
+@app.command("hold-study", cls=Verb)
 def hold_study(config: ConfigArg,
                dt: Annotated[list[float] | None, typer.Option(help="Control intervals [s].")]
                = None,

@@ -11,13 +11,17 @@ arm with the textbook Coriolis vector; see the audit), and writes under
   is not;
 * ``claims.md``: each claim of the paper's text, reproduced or not, with the numbers;
 * ``audit.md``: the physical consistency audit;
-* ``timing.md``: compute time per controller, and the ratios beside the paper's;
+* ``timing.local.md``: this run's compute time per controller, and the ratios beside the
+  paper's (and the time per sample of the runs beyond the paper). Times change from run to
+  run, so this file is not committed (``.gitignore``): the committed ``timing.md`` is
+  written by ``nox -s speed``, from the same tables of a run of its own;
 * ``lqt_forms.md``: the three LQT-FL tracking forms against the paper's LQT-FL;
 * ``fig3.png`` ... ``fig8.png``, ``fig10.png`` ... ``fig13.png``: the counterparts of
   the paper's figures.
 
-Everything but ``timing.md`` is deterministic, so that a test can check that the
-committed files are what the code produces now.
+Everything but ``timing.local.md`` is deterministic, so that a test can check that the
+committed files are what the code produces now, and a fresh clone stays clean after its
+first ``bench compare``.
 """
 
 from __future__ import annotations
@@ -80,7 +84,13 @@ BEYOND_CASES = {"beyond_flexjoint": {"none": "A", "other": "B"},
                 "beyond_twolink": {"none": "C", "other": "D"}}
 
 
-#: Seconds of each unconstrained case run again on the Python engine for ``timing.md``: its
+#: The file of this run's compute times: not committed (see the module's docstring).
+TIMING = "timing.local.md"
+#: Its second paragraph, which ``nox -s speed`` replaces when it writes the committed
+#: ``timing.md`` from it.
+TIMING_SOURCE = ("Measured by this run of `bench compare`; not committed (the committed "
+                 "`timing.md` is written by `nox -s speed`).")
+#: Seconds of each unconstrained case run again on the Python engine for the timing: its
 #: per-step medians, not whole runs (interpreted, a whole Case A run of SDRE took 77 s).
 PYTHON_TIMING_S = 20.0
 #: The name those timing configs get after their case's (``flexjoint_caseA_python_engine``).
@@ -661,10 +671,9 @@ IPOPT, and SQP with the qrqp QP solver as `nmpc[sqp-qrqp]`); `mpc_jl` is the pap
 Laguerre MPC on the Jacobian linearization at the reference (Section 2.1). Both have the
 weights of the paper's MPC-TSF (Eqs. 45 and 51): `Q` on `chi = [x'; e]`, `R` on `u'`.
 Runs are shorter than the paper's (`configs/beyond_flexjoint.toml`: 20 s,
-`configs/beyond_twolink.toml`: 10 s), so their RMSE is not that of Tables 3-7. Time per
-sample is measured around each controller's step, as for every controller;
-`x MPC-FL` is the ratio of medians at the same case and level. It varies from run to run
-(the machine is shared), the ratios less so. See README "Beyond the paper"."""
+`configs/beyond_twolink.toml`: 10 s), so their RMSE is not that of Tables 3-7. Their time
+per sample is in `timing.md` (written by `nox -s speed`; each `bench compare` writes its
+own to `timing.local.md`). See README "Beyond the paper"."""
 
 
 def _have_casadi() -> bool:
@@ -676,7 +685,12 @@ def _have_casadi() -> bool:
 
 
 def beyond_table(metrics: dict[str, pd.DataFrame]) -> pd.DataFrame:
-    """Return, per case, level, controller and output, tracking metrics and time per sample."""
+    """Return, per case, level, controller and output, tracking metrics and time per sample.
+
+    The time columns (``median [µs]``, ``p90 [µs]``, ``x MPC-FL``: the ratio of medians at
+    the same case and level) are :data:`BEYOND_TIMES`; ``beyond.md`` leaves them to the
+    timing file.
+    """
     rows = []
     for name, df in metrics.items():
         cases = BEYOND_CASES.get(name, {})
@@ -694,6 +708,23 @@ def beyond_table(metrics: dict[str, pd.DataFrame]) -> pd.DataFrame:
                     "x MPC-FL": r.compute_per_step_us / ref,
                     "failures": str(int(r.qp_failures)), "status": r.status})
     return pd.DataFrame(rows)
+
+
+#: The columns of :func:`beyond_table` that are times, which vary from run to run.
+BEYOND_TIMES = ("median [µs]", "p90 [µs]", "x MPC-FL")
+
+
+def beyond_timing(bt: pd.DataFrame) -> pd.DataFrame:
+    """Return the time per sample of the runs beyond the paper, per case, level, controller.
+
+    ``bt`` is :func:`beyond_table`; a controller's step is timed once per run, so the
+    first output's row of each run is kept.
+    """
+    first = bt.groupby(["case", "constraint", "controller"], sort=False).head(1)
+    t = first[["case", "constraint", "controller", *BEYOND_TIMES]].copy()
+    for c in BEYOND_TIMES:
+        t[c] = [f"{v:.1f}" for v in t[c]]
+    return t.reset_index(drop=True)
 
 
 def beyond_figure_tasks(out: Path, case_results: dict[str, CaseResult]) -> list[tuple]:
@@ -767,7 +798,7 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
     no variant columns. With ``beyond`` (and CasADi installed) the controllers beyond the
     paper run too and ``beyond.md`` is written. ``engine`` runs every config on that engine
     (:mod:`bench.engine`); with ``python_timing`` (and another engine) the unconstrained
-    cases run once more on the Python engine, for ``timing.md``. Returns the files written,
+    cases run once more on the Python engine, for :data:`TIMING`. Returns the files written,
     by name, and the results of every config.
     """
     from bench.errors import ConfigError
@@ -795,7 +826,7 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
         extra = {BEYOND[st.title]: dataclasses.replace(
             load(config_dir / f"{BEYOND[st.title]}.toml"), timeseries=False, engine=engine)
             for st in studies}
-    # the unconstrained cases once more on the Python engine, for timing.md: the first
+    # the unconstrained cases once more on the Python engine, for the timing: the first
     # PYTHON_TIMING_S of each (interpreted, SDRE's and MPC-TSF's steps take milliseconds)
     python = {} if engine == "python" or not python_timing else {
         f"{n}{PYTHON_TIMING}": dataclasses.replace(
@@ -832,7 +863,8 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
                                                                          st.variant_label)))
         unconstrained = next(c for c, lv in st.figures if lv == "none")
         py = res.get(f"{st.stated[unconstrained]}{PYTHON_TIMING}")
-        timing_md.append(f"## {st.title} (Table {st.tables[unconstrained]})\n\n"
+        timing_md.append(f"## {st.title}, without constraints (Table "
+                         f"{st.tables[unconstrained]})\n\n"
                          + markdown(timing_table(stated[unconstrained],
                                                  st.tables[unconstrained],
                                                  python=py.metrics if py else None), 2))
@@ -842,9 +874,11 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
     if extra:
         fig_tasks += beyond_figure_tasks(out, {n: res[n] for n in extra})
         bt = beyond_table({n: res[n].metrics for n in extra})
-        for c in ("median [µs]", "p90 [µs]", "x MPC-FL"):
-            bt[c] = [f"{v:.1f}" for v in bt[c]]
-        put("beyond.md", _BEYOND_NOTE + "\n\n" + markdown(bt, 4) + "\n")
+        timing_md.append("## Beyond the paper (beyond.md's runs)\n\nMedian and 90th "
+                         "percentile time per sample; `x MPC-FL` is the ratio of medians at "
+                         "the same case and level.\n\n" + markdown(beyond_timing(bt)))
+        put("beyond.md", _BEYOND_NOTE + "\n\n"
+            + markdown(bt.drop(columns=list(BEYOND_TIMES)), 4) + "\n")
     for p in write_figures(fig_tasks, jobs):
         written[p.name] = p
     if JOINT in studies:
@@ -864,7 +898,7 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
     put("claims.md", "# The paper's claims, checked\n\n" + _CLAIMS_NOTE + "\n\n"
         + "\n".join(claims_md))
     put("audit.md", "# Physical consistency audit\n\n" + "\n".join(audit_md))
-    put("timing.md", "# Compute time, without constraints\n\nMeasured in this run; it varies "
+    put(TIMING, "# Compute time\n\n" + TIMING_SOURCE + "\n\nIt varies "
         "from run to run (the machine is shared), the ratios less so. The step is timed "
         "around the controller's step alone, on the engine named (see README, \"Speed\"); "
         f"the Python engine's columns are the same runs' first {PYTHON_TIMING_S:g} s on the "

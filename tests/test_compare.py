@@ -18,7 +18,7 @@ COMMITTED = ROOT / "results" / "paper"
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")
     written, results = cmp.compare(CONFIGS, out, jobs=2, reuse=False, beyond=False,
-                                   python_timing=False)  # timing.md is not compared
+                                   python_timing=False)  # the timing is not compared
     return out, written, results
 
 

@@ -265,11 +265,7 @@ def _option_makers(verb, where, cfg, f):
                    _set("--configs", nul)]
         makers += [_set("--study", s, "--study: ") for s in ("nope", "", "JOINT", "joint,arm")]
         makers += [_tail("extra")]
-    if verb == "solvers":
-        def defaults(c):  # the paper's configs, which the case's folder does not have
-            c.positional = []
-            return c.refused("configs/")
-        makers += [defaults]
+    # solvers without configs: the shipped ones (tests/test_anywhere.py)
     if verb == "speed":
         makers += [_valid(), _valid(**{"--repeats": ["2"]})]
         makers += [_set("--repeats", "1000000000", "--repeats: ")]  # past the ceiling
