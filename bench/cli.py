@@ -154,6 +154,8 @@ def _config(value: str | Path) -> Path:
     """Parse a config argument: a path, or the name of a shipped config (``flexjoint_caseB``)."""
     from bench import shipped
 
+    if "\0" in str(value):
+        raise typer.BadParameter("expected a path without a NUL byte")
     return shipped.resolve(str(value))
 
 
