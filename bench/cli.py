@@ -141,11 +141,11 @@ def _fmt(v, digits=4) -> str:
 
 
 def _fmt_swept(v) -> str:
-    """Format a sweep key's value as the config wrote it (``3``, ``0.5``; ``—``: not set)."""
+    """Format a sweep key's value as the config wrote it (``3``, ``50.0``; ``—``: not set)."""
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "—"
     if isinstance(v, float):
-        return f"{v:g}"
+        return repr(v)  # the shortest form that reads back as the same float: 50.0, 0.0001
     return escape(str(v))
 
 
@@ -165,6 +165,9 @@ def _config(value: str | Path) -> Path:
 
     if "\0" in str(value):
         raise typer.BadParameter("expected a path without a NUL byte")
+    if not str(value).strip():
+        raise typer.BadParameter("expected a config file or a shipped config's name, got an "
+                                 "empty one")
     return shipped.resolve(str(value))
 
 
@@ -523,7 +526,8 @@ def speed(config: ConfigArg,
 
 @app.command("hold-study", cls=Verb)
 def hold_study(config: ConfigArg,
-               dt: Annotated[list[float] | None, typer.Option(help="Control intervals [s].")]
+               dt: Annotated[list[float] | None, typer.Option(
+                   help="Control intervals in s, repeated (default 0.01, 0.005 and 0.001).")]
                = None,
                csv: Annotated[Path | None, typer.Option(parser=_path,
                                                         help="Also write the table here.")]

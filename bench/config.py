@@ -507,6 +507,14 @@ def require_members(path: Path, name: str, plant, needs) -> None:
     if missing:
         raise ConfigError(path, "plant.name", f"a plant with {', '.join(missing)}, which every "
                           f"run needs (plant {name!r} lacks it)", show_got=False)
+    from bench.plants.base import SIGNAL_KINDS, units
+
+    for kind in SIGNAL_KINDS:  # the files and figures label every signal with its unit
+        try:
+            units(plant, kind)
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(path, "plant.name", f"a plant whose {exc} (plant {name!r})",
+                              show_got=False) from None
 
 
 def _unholdable(plant_cls, params, x0, levels, y_ref, path: Path) -> tuple[str, ...]:

@@ -87,16 +87,23 @@ def plan_runs(cfg: ExperimentConfig) -> list[tuple[ExperimentConfig, RunSpec]]:
     from bench import sweep
 
     out, seen = [], set()
+    swept = list(dict.fromkeys(k for point, _ in (cfg.points or ()) for k, _ in point))
     for point, c in (cfg.points or (((), cfg),)):
         resolved = c.resolved()
+        given = dict(point)
         for spec in plan(c):
             key = sweep.run_key(resolved, spec.controller.label, spec.bounds.label)
             if key in seen:
                 continue
             seen.add(key)
-            own = tuple((k, v) for k, v in point
-                        if str(k).split(".", 1)[0] in ("plant", spec.controller.label))
-            out.append((c, RunSpec(spec.controller, spec.bounds, own, key)))
+            own = []
+            for k in swept:  # a key that a `cases` point leaves out: the value the run used
+                if str(k).rpartition(".")[0] not in ("plant", spec.controller.label):
+                    continue
+                v = given[k] if k in given else sweep.value_of(resolved, k)
+                if v is not sweep.UNSET:
+                    own.append((k, v))
+            out.append((c, RunSpec(spec.controller, spec.bounds, tuple(own), key)))
     return out
 
 
@@ -787,6 +794,8 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
     if cfg.timeseries:
         written["timeseries schema"] = out / TIMESERIES_SCHEMA
         schema.write_timeseries_schema(written["timeseries schema"], cfg, plant)
+        _warn_old_timeseries(out, results, [f["name"] for f in
+                                            schema.timeseries_fields(plant)])
     figures = {}  # level (or sweep figure) -> "ok" or why its figure is missing
     names = {c.label: c.name for c in cfg.controllers}  # each controller's colour
     if cfg.plots and not cfg.points:
@@ -860,6 +869,27 @@ def _sweep_figures(cfg: ExperimentConfig, rows: list[dict], out: Path, plant,
         done[name] = "ok"
         written[f"figure {name}"] = out / name
     return done
+
+
+def _warn_old_timeseries(out: Path, results: list[RunResult], columns: list[str]) -> None:
+    """Warn when resumed runs' time series lack columns the schema lists (an older bench)."""
+    import csv
+    import warnings
+
+    old = 0
+    for r in results:
+        if not (r.resumed and r.rows and r.rows[0].get("timeseries")):
+            continue
+        try:
+            with open(out / r.rows[0]["timeseries"], newline="", encoding="utf-8") as fh:
+                head = next(csv.reader(fh), [])
+        except OSError:
+            continue
+        old += head != columns
+    if old:
+        warnings.warn(f"{old} resumed run(s) have time series from an older bench, without "
+                      f"columns that timeseries.schema.json lists; --overwrite runs them "
+                      f"again", stacklevel=2)
 
 
 def _engine_of(r: RunResult) -> str | None:

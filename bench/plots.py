@@ -252,6 +252,14 @@ class _Sweep:
     rows: dict  # (series, output) -> rows, each with every key (broadcast where it has none)
 
 
+def _log_spaced(values) -> bool:
+    """Whether numeric ``values`` are all positive and span two decades or more."""
+    if not _numeric(values) or len(values) < 3:
+        return False
+    v = [float(x) for x in values]
+    return min(v) > 0 and max(v) / min(v) >= 100
+
+
 def _sweep(rows: list[dict], keys: list) -> _Sweep:
     """Group a sweep's metric rows; a run without a key is the same run at each of its values."""
     values = {k: {} for k in keys}
@@ -389,6 +397,9 @@ def _sweep_lines(sw: _Sweep, metric, what, unit, per_output, plant, names, title
                 ax.plot(pos, med, marker="o", ms=4, lw=1.3, ls=ls, color=colour, label=lb)
                 if others:
                     ax.fill_between(pos, lo, hi, color=colour, alpha=0.12, lw=0)
+            if _log_spaced(xs):  # R = 1, 0.01, 1e-4: evenly apart, not crowded at 0
+                ax.set_xscale("log")
+                ax.minorticks_off()
             if not _numeric(xs) or len(xs) <= 12:  # each value a tick (N = 3, 4, not 3.2)
                 ax.set_xticks(pos, [_tick(x) for x in xs])
             ax.set_xlabel(key)
@@ -461,7 +472,8 @@ def _sweep_heatmap(sw: _Sweep, metric, what, unit, per_output, plant, names, tit
                                                lw=0))
                     if st in (1, 2) or (st == 0 and len(xs) * len(ys) <= 144):
                         got = cells.get((_hashable(ys[i]), _hashable(xs[j])))
-                        text = {1: _broken_word(got), 2: "none"}.get(st, f"{z[i, j]:.3g}")
+                        text = {1: _broken_word(got), 2: "no value"}.get(st,
+                                                                          f"{z[i, j]:.3g}")
                         dark = st == 1 or (st == 0 and sum(cmap((z[i, j] - lo) / (hi - lo))[:3])
                                            < 1.5)
                         ax.text(j, i, text, ha="center", va="center", fontsize=7,

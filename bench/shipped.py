@@ -40,9 +40,10 @@ def configs_dir(package: Path = PACKAGE) -> Path:
 def resolve(value: str) -> Path:
     """Return the config file a command line names: a path, or a shipped config's name.
 
-    A bare name such as ``flexjoint_caseB`` (no folder, no ``.toml``, no such file here)
-    is the shipped config of that name, if there is one; anything else is the path as
-    given, for :func:`bench.config.load` to read or refuse.
+    A bare name such as ``flexjoint_caseB`` (no folder, no ``.toml``) is, in this order,
+    the file of that name here, ``<name>.toml`` here (a user's own copy of a shipped
+    config wins over it), then the shipped config of that name; anything else is the path
+    as given, for :func:`bench.config.load` to read or refuse.
     """
     path = Path(value)
     if ("\0" in value or not value.strip() or path.suffix or len(path.parts) != 1
@@ -51,6 +52,9 @@ def resolve(value: str) -> Path:
     try:
         if path.exists():
             return path
+        local = Path(f"{value}.toml")
+        if local.is_file():
+            return local
         shipped = configs_dir() / f"{value}.toml"
         return shipped if shipped.is_file() else path
     except (ConfigError, OSError):  # no shipped configs, a name too long for the file system

@@ -115,15 +115,15 @@ def check(cfgs: list[ExperimentConfig]) -> None:
     """
     from bench.errors import ConfigError
 
-    for cfg in cfgs:
-        if not any(b.active for b in cfg.levels):
-            raise ConfigError(cfg.source, "constraints.levels", "at least one bounded level "
-                              "(a number or [lo, hi]) whose QPs have rows to replay",
-                              [b.label for b in cfg.levels])
+    for cfg in cfgs:  # the controller first: without one, no level would help
         if not any(cc.name in QP_CONTROLLERS for cc in cfg.controllers):
             raise ConfigError(cfg.source, "controller", f"a controller that solves QPs "
                               f"({' or '.join(QP_CONTROLLERS)})",
                               [cc.name for cc in cfg.controllers])
+        if not any(b.active for b in cfg.levels):
+            raise ConfigError(cfg.source, "constraints.levels", "at least one bounded level "
+                              "(a number or [lo, hi]) whose QPs have rows to replay",
+                              [b.label for b in cfg.levels])
 
 
 def collect(cfgs: list[ExperimentConfig], jobs: int = 2, per_run: int = 20,

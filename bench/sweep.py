@@ -77,6 +77,12 @@ def checked(sweep: dict, path: Path) -> tuple[str, dict | list]:
         for k, vals in grid.items():
             if not isinstance(vals, list) or not vals:
                 raise ConfigError(path, f"sweep.grid.{k}", "a non-empty list of values", vals)
+            seen = []
+            for v in vals:  # [3, 3] ran the point once and said nothing
+                if any(v == w and isinstance(v, bool) == isinstance(w, bool) for w in seen):
+                    raise ConfigError(path, f"sweep.grid.{k}", "a list of distinct values "
+                                      f"({v!r} is there twice)", vals)
+                seen.append(v)
         return "grid", grid
     cases = sweep["cases"]
     if not isinstance(cases, list) or not cases or not all(
@@ -126,6 +132,25 @@ def apply(data: dict, point: dict, path: Path, where: str) -> tuple[dict, dict]:
             raise ConfigError(path, f"{where}.{key}", "a key starting with `plant.` or a "
                               f"controller label ({', '.join(map(str, labels))})", head)
     return out, keys
+
+
+#: What :func:`value_of` returns for a key the resolved config does not have.
+UNSET = object()
+
+
+def value_of(resolved: dict, key: str):
+    """Return the value a resolved config (``ExperimentConfig.resolved``) has at a sweep key.
+
+    ``plant.<parameter>`` or ``<controller label>.<parameter>`` (its ``qp`` and
+    ``qp_options`` too); :data:`UNSET` when there is none.
+    """
+    head, _, param = str(key).rpartition(".")
+    if head == "plant":
+        return resolved["plant"]["params"].get(param, UNSET)
+    for c in resolved["controllers"]:
+        if c["label"] == head:
+            return c[param] if param in ("qp", "qp_options") else c["params"].get(param, UNSET)
+    return UNSET
 
 
 def run_key(resolved: dict, controller_label: str, bounds_label: str) -> str:

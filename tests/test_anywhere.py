@@ -63,7 +63,9 @@ def test_the_wheel_ships_every_package_and_the_configs():
 def test_a_bare_name_is_the_shipped_config_unless_a_file_has_it(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert shipped.resolve("flexjoint_caseB") == CONFIGS.resolve() / "flexjoint_caseB.toml"
-    (tmp_path / "flexjoint_caseB").write_text("")  # a file here wins
+    (tmp_path / "flexjoint_caseB.toml").write_text("")  # a user's copy here wins
+    assert shipped.resolve("flexjoint_caseB") == Path("flexjoint_caseB.toml")
+    (tmp_path / "flexjoint_caseB").write_text("")  # and a file of that very name first
     assert shipped.resolve("flexjoint_caseB") == Path("flexjoint_caseB")
     for value in ("nope", "flexjoint_caseA.toml", "configs/flexjoint_caseA", "", "a\0b",
                   "x" * 300):

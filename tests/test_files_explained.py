@@ -233,3 +233,42 @@ def test_qp_is_empty_for_controllers_that_solve_none(joint, arm):
         assert qp["mpc_fl"] == "hildreth" and qp["lqt_fl"] == ""
         if "sdre" in qp:
             assert qp["sdre"] == ""
+
+
+def test_a_plant_whose_units_do_not_fit_its_signals_is_refused_before_any_run(tmp_path,
+                                                                              monkeypatch):
+    # units of the wrong length failed after every run, in the middle of writing the files
+    from bench.plants import PLANTS
+    from bench.plants.flexjoint import FlexJoint
+
+    for bad, said in ((("rad",), "state_units: one unit per state name (4), got 1"),
+                      ("rad", "state_units: a tuple of strings"),
+                      ((1, None, "rad", "rad/s"), "state_units: a tuple of strings")):
+        monkeypatch.setitem(PLANTS, "flexjoint", type("Odd", (FlexJoint,),
+                                                      {"state_units": bad}))
+        out = tmp_path / "o"
+        path = tmp_path / "c.toml"
+        path.write_text(JOINT.format(out=out.as_posix()))
+        res = runner.invoke(app, ["run", str(path), "-q"])
+        assert res.exit_code == 2, res.output
+        assert said in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert not out.exists()
+
+
+def test_resumed_time_series_of_an_older_layout_are_said(tmp_path):
+    out = tmp_path / "o"
+    path = tmp_path / "c.toml"
+    path.write_text(JOINT.format(out=out.as_posix()).replace('"sdre"', '"lqt_fl"\nlabel = "b"'))
+    assert runner.invoke(app, ["run", str(path), "-q"]).exit_code == 0
+    res = runner.invoke(app, ["run", str(path), "-q", "--resume"])
+    assert res.exit_code == 0 and "older bench" not in res.stderr, res.stderr
+    first = sorted((out / "timeseries").glob("*.csv"))[0]
+    lines = first.read_text().splitlines()  # as an older bench wrote it: no reference
+    cols = lines[0].split(",")
+    drop = cols.index("r_q1")
+    first.write_text("\n".join(",".join(c for k, c in enumerate(ln.split(",")) if k != drop)
+                               for ln in lines) + "\n")
+    res = runner.invoke(app, ["run", str(path), "-q", "--resume"])
+    assert res.exit_code == 0, res.output
+    assert ("warning: 1 resumed run(s) have time series from an older bench, without columns "
+            "that timeseries.schema.json lists; --overwrite runs them again") in res.stderr

@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 from bench import config as cfg_mod
 from bench import qp as qp_mod
 from bench.cli import app
+from bench.controllers import MpcFlParams
 from bench.experiments import plan_runs, run_sweep
 from bench.results import METRIC_COLUMNS, RUN_DEPENDENT
 from tests.conftest import ROOT
@@ -370,5 +371,37 @@ def test_the_console_table_shows_each_points_sweep_values(tmp_path):
             seen.add((row[0], row[1], row[3], row[4]))
     # MPC-FL at every point; LQT-FL has no N, at each K
     assert seen == {("mpc_fl", b, n, k) for b in ("none", "±1") for n in ("3", "4")
-                    for k in ("50", "100")} | {("lqt_fl", b, "—", k) for b in ("none", "±1")
-                                               for k in ("50", "100")}
+                    for k in ("50.0", "100.0")} | {("lqt_fl", b, "—", k) for b in ("none", "±1")
+                                                   for k in ("50.0", "100.0")}
+
+
+
+def test_a_cases_point_records_the_values_its_runs_used_for_the_keys_it_leaves_out(tmp_path):
+    # cases = [{N = 3}, {p = 0.3}]: the N = 3 runs used p = 0.5 (the config's), the p = 0.3
+    # ones N = 5; they were written empty, and the figures took the points for one
+    path = sweep_config(tmp_path, t_final=0.2)
+    text = path.read_text()
+    text = text[:text.index("grid = ")] + \
+        'cases = [{ "mpc_fl.N" = 3 }, { "mpc_fl.p" = 0.3, "plant.K" = 50.0 }]\n'
+    path.write_text(text)
+    cfg = cfg_mod.load(path)
+    got = {(spec.controller.label, spec.bounds.label, spec.point) for _, spec in plan_runs(cfg)}
+    base = MpcFlParams()
+    want = set()
+    for b in ("none", "±1"):
+        want |= {("mpc_fl", b, (("mpc_fl.N", 3), ("mpc_fl.p", base.p), ("plant.K", 100.0))),
+                 ("mpc_fl", b, (("mpc_fl.N", base.N), ("mpc_fl.p", 0.3), ("plant.K", 50.0))),
+                 ("lqt_fl", b, (("plant.K", 100.0),)), ("lqt_fl", b, (("plant.K", 50.0),))}
+    assert got == want
+
+
+def test_a_grid_value_given_twice_is_refused(tmp_path):
+    path = sweep_config(tmp_path, grid='{ "mpc_fl.N" = [3, 4, 3] }')
+    res = runner.invoke(app, ["run", str(path)])
+    assert res.exit_code == 2
+    assert "sweep.grid.mpc_fl.N: expected a list of distinct values (3 is there twice)" in \
+        res.stderr
+    path = sweep_config(tmp_path, grid='{ "mpc_fl.Tp" = [5, 5.0] }')  # the same run
+    assert "(5.0 is there twice)" in runner.invoke(app, ["run", str(path)]).stderr
+    path = sweep_config(tmp_path, grid='{ "lqt_fl.R" = [1, true] }')  # not the same
+    assert "is there twice" not in runner.invoke(app, ["run", str(path)]).stderr

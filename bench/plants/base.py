@@ -90,11 +90,19 @@ def units(plant, kind: str) -> tuple[str, ...]:
     ``"N m"``); a plant without it (a user's own) gets ``""``, no unit, for each.
     """
     names = getattr(plant, f"{kind}_names")
-    got = tuple(str(u) for u in getattr(plant, f"{kind}_units", ("",) * len(names)))
+    got = getattr(plant, f"{kind}_units", ("",) * len(names))
+    if (isinstance(got, str) or not isinstance(got, (tuple, list))
+            or not all(isinstance(u, str) for u in got)):
+        raise ValueError(f"{kind}_units: a tuple of strings, one per {kind} name "
+                         f"({len(names)}), got {got!r}"[:200])
     if len(got) != len(names):
-        raise ValueError(f"plant {plant.name!r}: {kind}_units has {len(got)} entries for "
-                         f"{len(names)} {kind} names")
-    return got
+        raise ValueError(f"{kind}_units: one unit per {kind} name ({len(names)}), got "
+                         f"{len(got)}")
+    return tuple(got)
+
+
+#: The signal kinds that have names and (optional) units.
+SIGNAL_KINDS = ("state", "input", "output")
 
 
 def label(name: str, unit: str) -> str:
