@@ -78,7 +78,7 @@ ARM = Study("two-link arm", {"C": "twolink_caseC", "D": "twolink_caseD"},
             "textbook Coriolis", "_variant_textbook", {"C": 6, "D": 7},
             {("C", "none"): 10, ("D", "±6.1"): 11, ("D", "±6"): 12, ("D", "±1.5/±0.3"): 13})
 STUDIES = (JOINT, ARM)
-#: Beyond the paper: NMPC and MPC-JL beside MPC-FL, per study (README "Beyond the paper").
+#: Beyond the paper: NMPC and MPC-JL beside MPC-FL, per study (docs/beyond.md).
 BEYOND = {JOINT.title: "beyond_flexjoint", ARM.title: "beyond_twolink"}
 BEYOND_CASES = {"beyond_flexjoint": {"none": "A", "other": "B"},
                 "beyond_twolink": {"none": "C", "other": "D"}}
@@ -679,7 +679,7 @@ weights of the paper's MPC-TSF (Eqs. 45 and 51): `Q` on `chi = [x'; e]`, `R` on 
 Runs are shorter than the paper's (`configs/beyond_flexjoint.toml`: 20 s,
 `configs/beyond_twolink.toml`: 10 s), so their RMSE is not that of Tables 3-7. Their time
 per sample is in `timing.md` (written by `nox -s speed`; each `bench compare` writes its
-own to `timing.local.md`). See README "Beyond the paper"."""
+own to `timing.local.md`). See docs/beyond.md."""
 
 
 def _have_casadi() -> bool:
@@ -906,7 +906,7 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
     put("audit.md", "# Physical consistency audit\n\n" + "\n".join(audit_md))
     put(TIMING, "# Compute time\n\n" + TIMING_SOURCE + "\n\nIt varies "
         "from run to run (the machine is shared), the ratios less so. The step is timed "
-        "around the controller's step alone, on the engine named (see README, \"Speed\"); "
+        "around the controller's step alone, on the engine named (see docs/engines.md, \"Speed\"); "
         f"the Python engine's columns are the same runs' first {PYTHON_TIMING_S:g} s on the "
         "Python engine (the kernels interpreted), in the same session.\n\n"
         + "\n".join(timing_md))
