@@ -510,6 +510,8 @@ def require_members(path: Path, name: str, plant, needs) -> None:
     from bench.plants.base import SIGNAL_KINDS, units
 
     for kind in SIGNAL_KINDS:  # the files and figures label every signal with its unit
+        if not hasattr(plant, f"{kind}_names"):  # a member missing: said where it is needed
+            continue
         try:
             units(plant, kind)
         except (ValueError, TypeError) as exc:

@@ -87,7 +87,8 @@ def test_run_with_qp_override_and_recording(tmp_path):
     res = runner.invoke(app, ["run", str(path), "-q", "--qp", backend, "--record-qp"])
     assert res.exit_code == 0, res.output
     df = pd.read_csv(tmp_path / "o" / "metrics.csv")
-    assert (df.qp == backend).all()
+    mpc = df.controller.isin(["mpc_fl", "mpc_tsf"])
+    assert (df.qp[mpc] == backend).all() and df.qp[~mpc].isna().all()  # LQT-FL, SDRE: no QP
     files = sorted((tmp_path / "o" / "qp").glob("*.npz"))
     assert {f.stem.split("__")[0] for f in files} == {"mpc_fl", "mpc_tsf"}
     data = np.load(files[0])
