@@ -583,8 +583,21 @@ def _run_pool(jobs_list, jobs, progress, record_qp, trajectories=True) -> list[R
                     if progress is not None:
                         progress(jobs_list[i][1], results[i])
         except BaseException:  # Ctrl-C, or a crash here: the runs under way stop now
-            for proc in list(getattr(pool, "_processes", {}).values()):
+            procs = list(getattr(pool, "_processes", {}).values())
+            for proc in procs:
                 proc.terminate()  # a shutdown that waits would wait for their runs
+            for proc in procs:
+                proc.join(5.0)
+            # A worker killed while it sent a result leaves half a message in the result
+            # pipe, and the pool's thread waited for the rest forever (1 Ctrl-C in 3 here).
+            # This process holds the pipe's last write end: closed, the read ends (EOF), the
+            # pool finds itself broken, and its thread ends.
+            writer = getattr(getattr(pool, "_result_queue", None), "_writer", None)
+            if writer is not None:
+                try:
+                    writer.close()
+                except OSError:
+                    pass
             raise
         finally:
             # after terminate, the wait is short, and lets the pool's thread end before the
