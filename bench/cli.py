@@ -337,7 +337,7 @@ def run(config: ConfigArg,
                 "overshoot": "overshoot", "u_min": "u min", "u_max": "u max", "rmse": "RMSE",
                 "y_final": "y end", "compute_per_step_us": "µs/step", "status": "status"}
         # a sweep's points told apart: a column per sweep key, after the output
-        swept = list(dict.fromkeys(k for r in results for k, _ in r.spec.point))
+        swept = experiments.sweep_keys(cfg)
         at = list(cols).index("output") + 1
         cols = dict([*list(cols.items())[:at], *((k, k) for k in swept),
                      *list(cols.items())[at:]])

@@ -87,7 +87,7 @@ def plan_runs(cfg: ExperimentConfig) -> list[tuple[ExperimentConfig, RunSpec]]:
     from bench import sweep
 
     out, seen = [], set()
-    swept = list(dict.fromkeys(k for point, _ in (cfg.points or ()) for k, _ in point))
+    swept = sweep_keys(cfg)
     for point, c in (cfg.points or (((), cfg),)):
         resolved = c.resolved()
         given = dict(point)
@@ -831,7 +831,7 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
                 figures[b.label] = "ok"
                 written[f"figure {b.label}"] = p
     if cfg.plots and cfg.points and rows:
-        figures.update(_sweep_figures(cfg, rows, out, plant, written))
+        figures.update(_sweep_figures(cfg, rows, out, plant, written, names))
     written["metadata"] = out / "metrics.meta.json"
     res_io.write_metadata(written["metadata"], cfg.raw, {
         "resolved": cfg.resolved() | {"output": str(out)},  # --out, if it was given
@@ -846,11 +846,11 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
 
 def sweep_keys(cfg: ExperimentConfig) -> list[str]:
     """Return the swept keys of a config, in the order of its ``[sweep]`` section."""
-    return list(dict.fromkeys(k for point, _ in cfg.points for k, _ in point))
+    return list(dict.fromkeys(k for point, _ in (cfg.points or ()) for k, _ in point))
 
 
 def _sweep_figures(cfg: ExperimentConfig, rows: list[dict], out: Path, plant,
-                   written: dict) -> dict[str, str]:
+                   written: dict, names: dict) -> dict[str, str]:
     """Write the sweep's figures (:func:`bench.plots.sweep_figures`) under ``out/figures``.
 
     Returns each figure's status (``"ok"`` or why it is missing), by its file name; a
@@ -858,7 +858,6 @@ def _sweep_figures(cfg: ExperimentConfig, rows: list[dict], out: Path, plant,
     """
     from bench import plots  # matplotlib is imported only to draw (seconds)
 
-    names = {c.label: c.name for c in cfg.controllers}
     done = {}
     title = f"{cfg.name}: {plant.name}"
     figs = plots.sweep_figures(rows, sweep_keys(cfg), plant, names, title)

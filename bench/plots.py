@@ -507,16 +507,6 @@ def _broken_word(rows) -> str:
     return "/".join(w for w in BROKEN if w in words) or "failed"
 
 
-def write_sweep_figures(out: Path, rows: list[dict], keys: list, plant,
-                        names: dict | None = None, title: str = "") -> list[Path]:
-    """Write :func:`sweep_figures` under ``out``, one at a time; return their paths."""
-    written = []
-    for name, fig in sweep_figures(rows, keys, plant, names, title):
-        save(fig, out / name, dpi=100)
-        written.append(out / name)
-    return written
-
-
 def solvers_figure(summary, group: str = "1e-6", chosen: dict | None = None):
     """Return the figure of ``bench solvers``: solve times apart from failures, per family.
 
