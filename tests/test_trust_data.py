@@ -54,23 +54,30 @@ def wait_for_saved(proc: subprocess.Popen, out: Path, n: int, limit: float = 120
 
 # --- item 5: two writers, one folder -------------------------------------------------------
 def test_a_second_writer_is_refused_and_the_first_loses_no_run(tmp_path):
-    # 26 runs of 30 s (about 10 s in all): the second writer, a new process that imports
-    # and checks before it meets the lock, must find the first still writing on a busy machine
-    path = sweep_config(tmp_path, t_final=30.0, timeseries=True,
+    # The first writer is stopped (SIGSTOP) mid-sweep while the second, a new process that
+    # imports and checks before it meets the lock, tries: a stopped process still holds its
+    # lock, and the race against a fast sweep on a quiet machine is gone (it finished first
+    # once in CI when the runs were timed instead)
+    path = sweep_config(tmp_path, t_final=10.0, timeseries=True,
                         grid='{ "mpc_fl.p" = [0.3, 0.4, 0.5, 0.6], "mpc_fl.N" = [3, 4, 5] }')
     n_runs = len(plan_runs(cfg_mod.load(path)))
     out = tmp_path / "o"
     first = start(["run", str(path), "-q", "--jobs", "1"])
     try:
         wait_for_saved(first, out, 2)
-        second = subprocess.run([*BENCH, "run", str(path), "-q", "--jobs", "1", "--resume"],
-                                cwd=ROOT, capture_output=True, text=True, timeout=120)
+        os.killpg(first.pid, signal.SIGSTOP)
+        try:
+            second = subprocess.run([*BENCH, "run", str(path), "-q", "--jobs", "1",
+                                     "--resume"],
+                                    cwd=ROOT, capture_output=True, text=True, timeout=120)
+            assert first.poll() is None  # refused while the first was writing
+        finally:
+            os.killpg(first.pid, signal.SIGCONT)
         assert second.returncode == 2, second.stderr
         line = second.stderr.strip()
         assert "\n" not in line
         assert line.startswith(f"{out}: another bench process (pid {first.pid}, started ")
         assert line.endswith("is writing here; wait for it, or use another --out")
-        assert first.poll() is None  # refused while the first was writing
         assert first.wait(timeout=300) == 0, first.stderr.read()
     finally:
         if first.poll() is None:
