@@ -99,6 +99,7 @@ def test_a_killed_writers_lock_does_not_block_the_next(tmp_path):
     out = tmp_path / "o"
     proc = start(["run", str(path), "-q", "--jobs", "1"])
     wait_for_saved(proc, out, 1)
+    os.killpg(proc.pid, signal.SIGSTOP)  # held mid-sweep: a fast sweep cannot end first
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(timeout=60)
     assert (out / ".bench.lock").exists()
@@ -463,7 +464,9 @@ def test_the_interrupt_hint_resumes_into_the_same_folder(tmp_path):
     mine = tmp_path / "my work"  # a space: the hint must quote it
     proc = start(["run", str(path), "--out", str(mine), "--qp", "hildreth", "--jobs", "2"])
     wait_for_saved(proc, mine, 3)
-    os.killpg(proc.pid, signal.SIGINT)
+    os.killpg(proc.pid, signal.SIGSTOP)  # held mid-sweep: a fast sweep cannot end first
+    os.killpg(proc.pid, signal.SIGINT)  # delivered when the group goes on
+    os.killpg(proc.pid, signal.SIGCONT)
     assert proc.wait(timeout=60) == 130
     hint = proc.stderr.read().strip().splitlines()[-1]
     command = hint.split("`")[1]
