@@ -290,7 +290,7 @@ def run(config: ConfigArg,
             if scheduler is None:  # the compiled loops first, said (cold: seconds a kind)
                 bar.update(task, description=f"{cfg.name}: compiling or loading the compiled "
                            "loops (compiled once after an install, then cached)")
-                warm_s = experiments.warm(pairs, record_qp)
+                warm_s = experiments.warm(pairs, record_qp, min(jobs or _cores(), n_runs))
                 bar.update(task, description=f"{cfg.name}")
                 if warm_s > 1.0:  # a compile, not a load: the rows' compile_s show the load
                     print(f"{cfg.name}: compiled loops ready in {warm_s:.1f} s (compiled once "

@@ -481,34 +481,135 @@ def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 
             if progress is not None:
                 progress(spec, res)
         return out
-    warm(jobs_list, record_qp)
+    warm(jobs_list, record_qp, jobs)
     return _run_pool(jobs_list, jobs, progress, record_qp, trajectories)
 
 
-def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool = False
-         ) -> float:
-    """Compile the loop of each distinct kind of compiled run once, here, before a pool starts.
+def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool = False,
+         jobs: int = 1) -> float:
+    """Compile the loop of each distinct kind of compiled run once, before a pool starts.
 
     A kind is a plant, a controller and its hold; the workers then load the loops from the
     disk cache (:mod:`bench.engine.build`) instead of each compiling them again. A kind
     that fails to compile is left to its runs, which record the failure as their status.
-    Returns the seconds spent.
+    With ``jobs > 1`` the kinds not in the cache yet are compiled in up to ``jobs``
+    processes at once, a controller's in one (:func:`_compile_in_pool`; a cold ``bench
+    compare`` has 16 kinds of 6-25 s each), and the parent loads none (its workers do);
+    with one job they are compiled, or loaded, here, for this process's runs. Returns the
+    seconds spent.
     """
     t0 = time.perf_counter()
     if record_qp:  # recorded runs take the Python engine
         return 0.0
-    seen = set()
+    kinds = {}
     for cfg, spec in jobs_list:
         kind = (cfg.plant, spec.controller.name, cfg.fl_hold, cfg.engine, spec.bounds.active)
-        if kind in seen or cfg.engine == "python":
-            continue
-        seen.add(kind)
+        if kind not in kinds and cfg.engine != "python":
+            kinds[kind] = (cfg, spec)
+    todo = list(kinds.values())
+    if jobs > 1:  # the workers load the cached loops; the others are compiled
+        todo = [pair for pair in todo if not _cached(*pair)]
+        names = {spec.controller.name for _, spec in todo}
+        if len(names) > 1:  # else this process compiles them as well as several would
+            _compile_in_pool(todo, min(jobs, len(names)))
+            return time.perf_counter() - t0
+    for cfg, spec in todo:
         try:
             engine.compile_only(cfg.make_plant(), build_controller(spec.controller),
                                 spec.bounds, cfg.reference, cfg.dt, cfg.fl_hold)
         except Exception:  # noqa: BLE001 - the run itself says what went wrong
             continue
     return time.perf_counter() - t0
+
+
+def _cached(cfg: ExperimentConfig, spec: RunSpec) -> bool:
+    """Whether the compiled loop of this run is in the disk cache.
+
+    No compiled form: yes, there is nothing to compile; a build that fails: yes, the run
+    says why.
+    """
+    try:
+        return engine.is_cached(cfg.make_plant(), build_controller(spec.controller),
+                                spec.bounds, cfg.reference, cfg.dt, cfg.fl_hold)
+    except Exception:  # noqa: BLE001 - NoCompiledForm, or a bad setting: the run says it
+        return True
+
+
+def _compile_some(blobs: list[bytes]) -> None:
+    """Compile the loops of pickled ``(config, spec)`` pairs in a worker, in turn.
+
+    See :func:`warm`.
+    """
+    import pickle
+
+    for blob in blobs:
+        try:
+            cfg, spec = pickle.loads(blob)
+            engine.compile_only(cfg.make_plant(), build_controller(spec.controller),
+                                spec.bounds, cfg.reference, cfg.dt, cfg.fl_hold)
+        except Exception:  # noqa: BLE001 - the run compiles again and records the failure
+            continue
+
+
+#: Rough compile cost of a controller's loop, against MPC-FL's (measured cold: MPC-TSF's
+#: 20-25 s on the joint, SDRE's 9, MPC-FL's 6-10), to hand out the longest first.
+_COMPILE_COST = {"mpc_tsf": 3.0, "sdre": 1.3}
+
+
+def _compile_in_pool(pairs, workers: int) -> None:
+    """Compile the loops of ``pairs`` in a pool of ``workers`` processes, into the disk cache.
+
+    One task per controller, its loops one after the other in one worker: the loops of a
+    controller share its kernels, which a worker compiles once (two workers on the two
+    MPC-TSF loops of the arm each took 50 s, against 22 s for one of them alone). The
+    costliest first. A pair that does not pickle, or whose worker dies, is left to its run
+    (which compiles it then, or records a failure).
+    """
+    import multiprocessing
+    import pickle
+    from concurrent.futures import wait
+
+    groups: dict[str, list[bytes]] = {}
+    for cfg, spec in pairs:
+        try:
+            groups.setdefault(spec.controller.name, []).append(pickle.dumps((cfg, spec)))
+        except Exception:  # noqa: BLE001 - its run goes to a worker no better: said there
+            continue
+    tasks = sorted(groups.items(), key=lambda kv: -_COMPILE_COST.get(kv[0], 1.0) * len(kv[1]))
+    ctx = multiprocessing.get_context(START_METHOD)
+    if START_METHOD == "forkserver":
+        ctx.set_forkserver_preload(["__main__", "bench.experiments"])
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_start_worker,
+                               initargs=(os.getpid(), _registry_blob()))
+    try:
+        futures = [pool.submit(_compile_some, blobs) for _, blobs in tasks]
+        pending = set(futures)
+        while pending:  # bounded waits: Ctrl-C is taken at once
+            _, pending = wait(pending, timeout=1.0)
+    except BaseException:
+        _stop_pool(pool)
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _stop_pool(pool) -> None:
+    """Stop a pool's workers now (Ctrl-C, or a crash in this process), runs under way too."""
+    procs = list(getattr(pool, "_processes", {}).values())
+    for proc in procs:
+        proc.terminate()  # a shutdown that waits would wait for their runs
+    for proc in procs:
+        proc.join(5.0)
+    # A worker killed while it sent a result leaves half a message in the result pipe, and
+    # the pool's thread waited for the rest forever (1 Ctrl-C in 3 here). This process
+    # holds the pipe's last write end: closed, the read ends (EOF), the pool finds itself
+    # broken, and its thread ends.
+    writer = getattr(getattr(pool, "_result_queue", None), "_writer", None)
+    if writer is not None:
+        try:
+            writer.close()
+        except OSError:
+            pass
 
 
 #: The start method of the worker processes: ``forkserver`` where there is one (Linux; the
@@ -583,21 +684,7 @@ def _run_pool(jobs_list, jobs, progress, record_qp, trajectories=True) -> list[R
                     if progress is not None:
                         progress(jobs_list[i][1], results[i])
         except BaseException:  # Ctrl-C, or a crash here: the runs under way stop now
-            procs = list(getattr(pool, "_processes", {}).values())
-            for proc in procs:
-                proc.terminate()  # a shutdown that waits would wait for their runs
-            for proc in procs:
-                proc.join(5.0)
-            # A worker killed while it sent a result leaves half a message in the result
-            # pipe, and the pool's thread waited for the rest forever (1 Ctrl-C in 3 here).
-            # This process holds the pipe's last write end: closed, the read ends (EOF), the
-            # pool finds itself broken, and its thread ends.
-            writer = getattr(getattr(pool, "_result_queue", None), "_writer", None)
-            if writer is not None:
-                try:
-                    writer.close()
-                except OSError:
-                    pass
+            _stop_pool(pool)
             raise
         finally:
             # after terminate, the wait is short, and lets the pool's thread end before the

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -316,3 +318,41 @@ def test_record_qp_with_the_compiled_engine_and_a_bad_cache_are_one_line(tmp_pat
     res = _invoke("run", _write(tmp_path), "-q")
     assert res.exit_code == 2 and res.output.startswith("compile cache: expected a folder")
     assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
+
+
+def test_a_pool_compiles_the_loops_missing_from_the_cache_in_its_workers(tmp_path):
+    """``warm(..., jobs=2)`` on an empty cache: the loops of two controllers are compiled by
+    the workers (one controller each) into the disk cache, not by the parent, and
+    ``is_cached`` tells an empty cache from a filled one."""
+    import subprocess
+    import sys
+
+    code = textwrap.dedent(f"""
+        import dataclasses
+        from bench import config, engine, experiments
+        from bench.engine.build import bound_loop, source
+
+        if __name__ == "__main__":
+            cfg = config.load({str(CONFIGS / "flexjoint_caseA.toml")!r})
+            cfg = dataclasses.replace(cfg, controllers=[c for c in cfg.controllers
+                                                        if c.name in ("lqt_fl", "mpc_fl")])
+            pairs = experiments.plan_runs(cfg)
+            assert len(pairs) == 2
+            before = [experiments._cached(c, s) for c, s in pairs]
+            experiments.warm(pairs, jobs=2)
+            after = [experiments._cached(c, s) for c, s in pairs]
+            loops = []
+            for c, s in pairs:
+                pk, ck = engine.compiled_form(c.make_plant(), experiments.build_controller(
+                    s.controller), s.bounds, c.reference, c.dt)
+                loops.append(bound_loop(source(*engine._kernels(pk, ck, c.fl_hold))))
+            print(before, after, [len(run.signatures) for run in loops])
+        """)
+    script = tmp_path / "warm_pool.py"
+    script.write_text(code)
+    env = {**os.environ, "BENCH_CACHE_DIR": str(tmp_path / "cache")}
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         env=env, timeout=600, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["[False,", "False]", "[True,", "True]", "[0,", "0]"], \
+        out.stdout

@@ -91,6 +91,20 @@ def run(plant, controller, bounds, reference, dt: float, t_final: float, max_ste
     return traj
 
 
+def is_cached(plant, controller, bounds, reference, dt: float, fl_hold: str) -> bool:
+    """Whether the loop that :func:`run` would use is in the disk cache.
+
+    A look: nothing is compiled, though the loop's module is written and imported.
+
+    Raises ``NoCompiledForm`` if the run has no compiled form.
+    """
+    from bench.engine.build import bound_loop, source
+    from bench.engine.build import is_cached as cached
+
+    pk, ck = compiled_form(plant, controller, bounds, reference, dt)
+    return cached(bound_loop(source(*_kernels(pk, ck, fl_hold))))
+
+
 def compile_only(plant, controller, bounds, reference, dt: float, fl_hold: str) -> float:
     """Compile (or load) the loop that :func:`run` would use, run nothing; return seconds.
 
@@ -114,6 +128,19 @@ def _limits(bounds) -> np.ndarray:
     return np.array(rows, float).reshape(-1, 6)
 
 
+def _kernels(pk, ck, fl_hold: str) -> tuple:
+    """Return the kernels bound into the loop.
+
+    Dynamics, output, FL law (or the held input), step, the plant functions the step
+    calls, and the check.
+    """
+    from bench.engine.loop import hold_input, no_check
+
+    law = pk.fl_input if ck.holds_v and fl_hold == "v" else hold_input
+    return (pk.dynamics, pk.output, law, ck.step,
+            [pk.function(f) for f in ck.plant_functions], ck.check or no_check)
+
+
 def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_hold,
                   clip_step, state_limit, switch_step, samples=None, interpreted=False):
     """Run the loop of the kernels, compiled (or ``interpreted``); see :func:`run`.
@@ -124,7 +151,6 @@ def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_ho
 
     from bench import simulate as sim
     from bench.engine.build import compiled_loop, interpreted_loop
-    from bench.engine.loop import hold_input, no_check
     from bench.integrate import substeps
 
     if fl_hold not in ("u", "v"):
@@ -139,9 +165,7 @@ def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_ho
                                else min(switch_step, clip_step))
     else:  # a held input: the interval's right-hand side is smooth, nothing to redo
         nsub_clip = nsub_switch = nsub
-    law = pk.fl_input if use_v else hold_input
-    kernels = (pk.dynamics, pk.output, law, ck.step,
-               [pk.function(f) for f in ck.plant_functions], ck.check or no_check)
+    kernels = _kernels(pk, ck, fl_hold)
     if interpreted:
         run_loop, compile_s = interpreted_loop(*kernels), math.nan
     else:

@@ -69,6 +69,18 @@ def bound_loop(text: str):
     return module.run
 
 
+def is_cached(run) -> bool:
+    """Whether numba's disk cache holds a compiled ``run`` (a dispatcher).
+
+    For this numba and this source: a look at the cache's index, nothing compiled. A
+    cache that cannot be read counts as empty.
+    """
+    try:
+        return bool(run._cache._cache_file._load_index())  # numba's own, private: guarded
+    except Exception:  # noqa: BLE001 - another numba: the caller compiles, as it would
+        return False
+
+
 def compiled_loop(dyn, output, law, step, plant_args, check):
     """Return the compiled loop for these kernels and the seconds it took to get it."""
     t0 = time.perf_counter()
