@@ -74,6 +74,16 @@ class PlantSection(_Section):
     x0: list[float] | None = None
 
 
+class ModelSection(_Section):
+    """``[model]``: the plant the controllers are built on, where it is not the truth.
+
+    ``params`` overrides parameters of ``[plant].params`` (the same names); the plant
+    integrated is still the one of ``[plant]``.
+    """
+
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
 class ReferenceSection(_Section):
     """``[reference]``: the constant output set point."""
 
@@ -118,6 +128,7 @@ class RawConfig(_Section):
 
     experiment: ExperimentSection
     plant: PlantSection
+    model: ModelSection | None = None
     reference: ReferenceSection
     controller: list[ControllerSection] = Field(min_length=1)
     constraints: ConstraintsSection = Field(default_factory=ConstraintsSection)
@@ -173,12 +184,17 @@ class ExperimentConfig:
     points: tuple = ()
     #: Per point, where it is in the file and which resolved keys it set (for messages).
     point_keys: tuple = ()
+    #: The parameters of the model the controllers are built on: the plant's, with the
+    #: overrides of ``[model].params`` (the plant's own without a ``[model]`` table).
+    model_params: Any = None
     #: What the check found that is allowed but worth saying, one line each (``bench``
     #: prints them on stderr): options that ``--qp`` dropped, a bound that cannot hold the
     #: reference at rest.
     warnings: tuple[str, ...] = ()
 
     def __post_init__(self):
+        if self.model_params is None:
+            object.__setattr__(self, "model_params", self.plant_params)
         if self.clip_step is None:
             object.__setattr__(self, "clip_step", self.max_step)
         if self.switch_step is None:
@@ -187,6 +203,15 @@ class ExperimentConfig:
     def make_plant(self):
         """Return a fresh plant object."""
         return PLANTS[self.plant](self.plant_params, self.x0)
+
+    @property
+    def has_model(self) -> bool:
+        """Whether the controllers' model differs from the plant integrated (the truth)."""
+        return self.model_params != self.plant_params
+
+    def make_model(self):
+        """Return a fresh plant object with the model's parameters, what controllers see."""
+        return PLANTS[self.plant](self.model_params, self.x0)
 
     def resolved(self) -> dict:
         """Return every setting as used, defaults filled in, for the metadata file."""
@@ -199,6 +224,7 @@ class ExperimentConfig:
             "engine": self.engine, "state_limit": self.state_limit, "output": str(self.output),
             "plant": {"name": self.plant, "params": asdict(self.plant_params),
                       "x0": list(self.make_plant().initial_state())},
+            "model": {"params": asdict(self.model_params)},
             "reference": list(self.reference),
             "controllers": [{"name": c.name, "label": c.label, "qp": c.qp,
                              "qp_options": c.qp_options, "params": asdict(c.params)}
@@ -412,6 +438,11 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
                     ("Params", "n_x", "n_u", "n_y", "state_names", "output_names"))
     plant_params = _dataclass_from(plant_cls.Params, raw.plant.params, path, "plant.params",
                                    what=f"plant {raw.plant.name!r}")
+    model_params = plant_params
+    if raw.model is not None:  # the plant's parameters, some of them overridden
+        model_params = _dataclass_from(plant_cls.Params, {**raw.plant.params,
+                                                          **raw.model.params}, path,
+                                       "model.params", what=f"plant {raw.plant.name!r}")
     x0 = None
     if raw.plant.x0 is not None:
         if len(raw.plant.x0) != plant_cls.n_x:
@@ -492,7 +523,8 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
         clip_step=clip_step, switch_step=switch_step, state_limit=e.state_limit,
         fl_hold=e.fl_hold, engine=e.engine, output=output, timeseries=e.timeseries,
         plots=e.plots,
-        plant=raw.plant.name, plant_params=plant_params, x0=x0, reference=tuple(ref),
+        plant=raw.plant.name, plant_params=plant_params, model_params=model_params, x0=x0,
+        reference=tuple(ref),
         controllers=tuple(controllers), levels=levels,
         settling_band=raw.metrics.settling_band, rise_limits=(lo, hi),
         raw=raw.model_dump(mode="json"), warnings=notes)

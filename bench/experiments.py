@@ -80,7 +80,7 @@ def plan_runs(cfg: ExperimentConfig) -> list[tuple[ExperimentConfig, RunSpec]]:
 
     Without a ``[sweep]`` the runs are those of :func:`plan`; with one, every controller at
     every level at every point, point by point. A run's point keeps only the sweep keys
-    that apply to it (its own controller's and the plant's), and a run met again at a
+    that apply to it (its own controller's, the plant's and the model's), and a run met again at a
     later point (a controller the sweep does not vary) is the same run, with the same
     key, and is run once.
     """
@@ -98,7 +98,7 @@ def plan_runs(cfg: ExperimentConfig) -> list[tuple[ExperimentConfig, RunSpec]]:
             seen.add(key)
             own = []
             for k in swept:  # a key that a `cases` point leaves out: the value the run used
-                if str(k).rpartition(".")[0] not in ("plant", spec.controller.label):
+                if str(k).rpartition(".")[0] not in ("plant", "model", spec.controller.label):
                     continue
                 v = given[k] if k in given else sweep.value_of(resolved, k)
                 if v is not sweep.UNSET:
@@ -142,20 +142,21 @@ def check(cfg: ExperimentConfig, out: Path | None = None,
 
 def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
                  seen: set[str]) -> None:
-    """Build each controller of one point on its plant, skipping those built before."""
+    """Build each controller of one point on its model, skipping those built before."""
     from bench import sweep
 
     plant = cfg.make_plant()
     require_members(cfg.source, cfg.plant, plant, RUN_NEEDS)
+    model = cfg.make_model()  # what the controllers are built on (the plant, without one)
     for i, cc in enumerate(cfg.controllers):
-        sig = repr((cfg.plant_params, cc))
+        sig = repr((cfg.model_params, cc))
         if sig in seen:
             continue
         seen.add(sig)
-        missing = lacking(plant, getattr(CONTROLLERS[cc.name], "plant_needs", ()))
+        missing = lacking(model, getattr(CONTROLLERS[cc.name], "plant_needs", ()))
         for b in {b.label: b for b in cfg.levels}.values():
             try:
-                build_controller(cc).reset(plant, cfg.dt, b)
+                build_controller(cc).reset(model, cfg.dt, b)
             except AttributeError:
                 if not missing:
                     raise
@@ -169,7 +170,7 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
                 if keys:
                     skey = sweep.sweep_key_of(key, keys) or next(
                         (v for p, v in keys.items() if p.startswith(f"controller[{i}].")
-                         or p.startswith("plant.")), None)
+                         or p.startswith(("plant.", "model."))), None)
                     if skey is not None:
                         key = f"{where}.{skey}"
                 raise ConfigError(cfg.source, key, expected, got, show_got=show) from None
@@ -187,7 +188,8 @@ def _check_compiled(cfg: ExperimentConfig, plant, cc: ControllerConfig, i: int) 
 
     for b in {b.label: b for b in cfg.levels}.values():
         try:
-            engine.compiled_form(plant, build_controller(cc), b, cfg.reference, cfg.dt)
+            engine.compiled_form(plant, build_controller(cc), b, cfg.reference, cfg.dt,
+                                 model_of(cfg))
         except NoCompiledForm as exc:
             raise ConfigError(cfg.source, "experiment.engine", f"a run with a compiled form "
                               f"for engine = 'compiled' (controller[{i}]: {exc}); 'auto' runs "
@@ -219,11 +221,20 @@ class _Recording:
 def simulate_config(cfg: ExperimentConfig, plant, controller, bounds) -> Trajectory:
     """Run one closed loop with the config's reference, sampling, integration and engine.
 
-    The one way into the closed loop for every study (:func:`bench.engine.run`).
+    The one way into the closed loop for every study (:func:`bench.engine.run`): the
+    controller is built on the config's model (:func:`model_of`), ``plant`` integrated.
     """
     return engine.run(plant, controller, bounds, cfg.reference, cfg.dt, cfg.t_final,
                       cfg.max_step, cfg.fl_hold, cfg.clip_step, cfg.state_limit,
-                      cfg.switch_step, cfg.engine)
+                      cfg.switch_step, cfg.engine, model=model_of(cfg))
+
+
+def model_of(cfg: ExperimentConfig):
+    """Return the plant object controllers are built on: the ``[model]``'s, or ``None``.
+
+    ``None`` (no ``[model]``, or one equal to the plant): the plant integrated is the model.
+    """
+    return cfg.make_model() if cfg.has_model else None
 
 
 def run_one(cfg: ExperimentConfig, spec: RunSpec, record_qp: bool = False) -> RunResult:
@@ -516,7 +527,8 @@ def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool 
     for cfg, spec in todo:
         try:
             engine.compile_only(cfg.make_plant(), build_controller(spec.controller),
-                                spec.bounds, cfg.reference, cfg.dt, cfg.fl_hold)
+                                spec.bounds, cfg.reference, cfg.dt, cfg.fl_hold,
+                                model_of(cfg))
         except Exception:  # noqa: BLE001 - the run itself says what went wrong
             continue
     return time.perf_counter() - t0
@@ -530,7 +542,8 @@ def _cached(cfg: ExperimentConfig, spec: RunSpec) -> bool:
     """
     try:
         return engine.is_cached(cfg.make_plant(), build_controller(spec.controller),
-                                spec.bounds, cfg.reference, cfg.dt, cfg.fl_hold)
+                                spec.bounds, cfg.reference, cfg.dt, cfg.fl_hold,
+                                model_of(cfg))
     except Exception:  # noqa: BLE001 - NoCompiledForm, or a bad setting: the run says it
         return True
 
@@ -546,7 +559,8 @@ def _compile_some(blobs: list[bytes]) -> None:
         try:
             cfg, spec = pickle.loads(blob)
             engine.compile_only(cfg.make_plant(), build_controller(spec.controller),
-                                spec.bounds, cfg.reference, cfg.dt, cfg.fl_hold)
+                                spec.bounds, cfg.reference, cfg.dt, cfg.fl_hold,
+                                model_of(cfg))
         except Exception:  # noqa: BLE001 - the run compiles again and records the failure
             continue
 

@@ -252,13 +252,17 @@ class _InnerLoop:
 def simulate(plant: Plant, controller: Controller, bounds: InputBounds, reference,
              dt: float, t_final: float, max_step: float, fl_hold: str = "u",
              clip_step: float | None = None, state_limit: float = STATE_LIMIT,
-             switch_step: float | None = None) -> Trajectory:
+             switch_step: float | None = None, model: Plant | None = None) -> Trajectory:
     """Run ``controller`` on ``plant`` in closed loop from ``t = 0`` to ``t_final``.
 
     Parameters
     ----------
     plant, controller
         The plant and a controller not yet reset for this run.
+    model
+        The plant object the controller is built on (its ``reset``, and through it the
+        hold law); default ``plant``. The dynamics integrated, the output and the state
+        envelope are always ``plant``'s: the truth.
     bounds
         Input bounds, applied by the controller and by the actuator (clipping).
     reference
@@ -312,7 +316,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     comp, qp_it, qp_ok, qp_bad, fell_back, qp_off = [], [], [], [], [], []
     diverged_at = math.nan
     nan_v = (math.nan,) * nu
-    controller.reset(plant, dt, bounds)
+    controller.reset(plant if model is None else model, dt, bounds)
     # the law that realises a held v between samples is the controller's to hand over
     law = controller.hold_law() if callable(getattr(controller, "hold_law", None)) else None
     inner = _InnerLoop(plant, bounds, law) if fl_hold == "v" and law is not None else None

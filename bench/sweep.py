@@ -12,15 +12,17 @@ controller), and::
     [sweep]
     cases = [{ "mpc_fl.p" = 0.3, "mpc_fl.N" = 3 }, { "mpc_fl.p" = 0.5, "mpc_fl.N" = 5 }]
 
-runs exactly the cases listed. A key is ``<controller label>.<parameter>`` or
-``plant.<parameter>``. Each point is the config's own data with those values put in,
-resolved and checked like any config; a value that a parameter rejects is reported
-with the sweep key that produced it.
+runs exactly the cases listed. A key is ``<controller label>.<parameter>``,
+``plant.<parameter>`` or ``model.<parameter>`` (a parameter of the model the controllers
+are built on, ``[model].params``; the plant integrated keeps its own). Each point is the
+config's own data with those values put in, resolved and checked like any config; a
+value that a parameter rejects is reported with the sweep key that produced it.
 
 Each run gets a *run key*: a hash of everything that determines its result (the
-resolved plant, reference, sampling, integrator, its controller's settings and its
-bounds), so that the same run has the same key in any sweep, in any order, on any
-machine. The key names the run's files and is a column of ``metrics.csv``.
+resolved plant, the controllers' model where it differs from the plant, reference,
+sampling, integrator, its controller's settings and its bounds), so that the same run
+has the same key in any sweep, in any order, on any machine. The key names the run's
+files and is a column of ``metrics.csv``.
 """
 
 from __future__ import annotations
@@ -107,21 +109,21 @@ def apply(data: dict, point: dict, path: Path, where: str) -> tuple[dict, dict]:
     for key, value in point.items():
         head, _, param = str(key).rpartition(".")  # labels may hold dots, parameters not
         if not head or not param:
-            raise ConfigError(path, f"{where}.{key}", "a key `<controller label>.<parameter>` "
-                              "or `plant.<parameter>`", key, show_got=False)
-        if head == "plant" and "plant" in labels:
-            raise ConfigError(path, f"{where}.{key}", "a controller label other than `plant` "
-                              "(it would be taken for the plant's parameters)", key,
+            raise ConfigError(path, f"{where}.{key}", "a key `<controller label>.<parameter>`, "
+                              "`plant.<parameter>` or `model.<parameter>`", key, show_got=False)
+        if head in ("plant", "model") and head in labels:
+            raise ConfigError(path, f"{where}.{key}", f"a controller label other than `{head}` "
+                              f"(it would be taken for the {head}'s parameters)", key,
                               show_got=False)
-        if head == "plant":
-            plant = out.setdefault("plant", {})
-            if not isinstance(plant, dict):
-                raise ConfigError(path, "plant", "a table", plant)
-            params = plant.setdefault("params", {})
+        if head in ("plant", "model"):
+            table = out.setdefault(head, {})
+            if not isinstance(table, dict):
+                raise ConfigError(path, head, "a table", table)
+            params = table.setdefault("params", {})
             if not isinstance(params, dict):
-                raise ConfigError(path, "plant.params", "a table", params)
+                raise ConfigError(path, f"{head}.params", "a table", params)
             params[param] = value
-            keys[f"plant.params.{param}"] = key
+            keys[f"{head}.params.{param}"] = key
         elif head in labels:
             if param in ("name", "label"):
                 raise ConfigError(path, f"{where}.{key}", "a controller parameter, not its "
@@ -129,8 +131,8 @@ def apply(data: dict, point: dict, path: Path, where: str) -> tuple[dict, dict]:
             out["controller"][labels[head]][param] = value
             keys[f"controller[{labels[head]}].{param}"] = key
         else:
-            raise ConfigError(path, f"{where}.{key}", "a key starting with `plant.` or a "
-                              f"controller label ({', '.join(map(str, labels))})", head)
+            raise ConfigError(path, f"{where}.{key}", "a key starting with `plant.`, `model.` "
+                              f"or a controller label ({', '.join(map(str, labels))})", head)
     return out, keys
 
 
@@ -141,12 +143,12 @@ UNSET = object()
 def value_of(resolved: dict, key: str):
     """Return the value a resolved config (``ExperimentConfig.resolved``) has at a sweep key.
 
-    ``plant.<parameter>`` or ``<controller label>.<parameter>`` (its ``qp`` and
-    ``qp_options`` too); :data:`UNSET` when there is none.
+    ``plant.<parameter>``, ``model.<parameter>`` or ``<controller label>.<parameter>`` (its
+    ``qp`` and ``qp_options`` too); :data:`UNSET` when there is none.
     """
     head, _, param = str(key).rpartition(".")
-    if head == "plant":
-        return resolved["plant"]["params"].get(param, UNSET)
+    if head in ("plant", "model"):
+        return resolved[head]["params"].get(param, UNSET)
     for c in resolved["controllers"]:
         if c["label"] == head:
             return c[param] if param in ("qp", "qp_options") else c["params"].get(param, UNSET)
@@ -162,6 +164,8 @@ def run_key(resolved: dict, controller_label: str, bounds_label: str) -> str:
                                      "rise_limits")}
     if resolved["switch_step"] != resolved["clip_step"]:  # set apart: it shapes the run
         what["switch_step"] = resolved["switch_step"]  # (keys without it stay as they were)
+    if resolved["model"]["params"] != resolved["plant"]["params"]:  # a model apart from
+        what["model"] = resolved["model"]  # the truth (keys without one stay as they were)
     what.update(controller=ctrl, level=level)
     text = json.dumps(what, sort_keys=True, default=str, allow_nan=True)
     return hashlib.sha256(text.encode()).hexdigest()[:KEY_LENGTH]

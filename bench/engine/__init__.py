@@ -18,6 +18,12 @@
 ``"auto"``
     compiled wherever every part of the run has a compiled form, else Python.
 
+Either way the controller may be built on a *model* of the plant (``model``, a plant
+object of the same class with other parameters, the config's ``[model]``): the
+controller's set-up, its step's use of plant functions and the hold law take the model;
+the dynamics integrated, the output and the state envelope are the plant's, the truth.
+Without one the model is the plant itself.
+
 The engine that ran (``compiled``, ``python``, or ``python-objects`` for the loop over the
 objects' methods), the compiler's version and the seconds spent compiling (or loading the
 compiled loop from the disk cache) are recorded on the trajectory.
@@ -37,13 +43,18 @@ ENGINES = ("auto", "compiled", "python")
 OBJECTS = "python-objects"
 
 
-def compiled_form(plant, controller, bounds, reference, dt):
+def compiled_form(plant, controller, bounds, reference, dt, model=None):
     """Return ``(plant_kernel, controller_kernel)``, or raise ``NoCompiledForm``.
 
-    The controller is set up for the run on the way (its ``kernel`` calls its ``reset``).
+    The controller is set up for the run on the way (its ``kernel`` calls its ``reset``), on
+    ``model`` (default: the plant); the controller kernel's ``model_params`` are the model's.
     """
     from bench.kernels.base import NoCompiledForm
 
+    model = plant if model is None else model
+    if type(model) is not type(plant):
+        raise ValueError(f"a model is a {type(plant).__name__} with other parameters, "
+                         f"got a {type(model).__name__}")
     for what, obj in (("plant", plant), ("controller", controller)):
         name = getattr(obj, "name", obj)
         if not callable(getattr(obj, "kernel", None)):
@@ -52,20 +63,23 @@ def compiled_form(plant, controller, bounds, reference, dt):
             raise NoCompiledForm(f"{what} {name!r} is a {type(obj).__name__}, a subclass of a "
                                  f"class with a compiled form; its own methods have none")
     pk = plant.kernel()
-    ck = controller.kernel(plant, pk, dt, bounds, np.asarray(reference, float))
+    mk = pk if model is plant else model.kernel()
+    ck = controller.kernel(model, mk, dt, bounds, np.asarray(reference, float))
     for name in ck.plant_functions:
-        pk.function(name)
+        mk.function(name)
     # numba compiles a read-only array as another type, and pickling (to a pool's workers)
     # drops the flag: writable copies keep one compiled loop per kind in every process
     data = tuple(a.copy() if isinstance(a, np.ndarray) and not a.flags.writeable else a
                  for a in ck.data)
-    return pk, dataclasses.replace(ck, data=data)
+    return pk, dataclasses.replace(ck, data=data, model_params=mk.params)
 
 
 def run(plant, controller, bounds, reference, dt: float, t_final: float, max_step: float,
         fl_hold: str = "u", clip_step: float | None = None, state_limit: float | None = None,
-        switch_step: float | None = None, engine: str = "auto"):
+        switch_step: float | None = None, engine: str = "auto", model=None):
     """Run ``controller`` on ``plant`` in closed loop; see :func:`bench.simulate.simulate`.
+
+    ``model``: the plant object the controller is built on (default: ``plant``).
 
     Returns the :class:`~bench.simulate.Trajectory` with ``engine`` and ``compile_s`` set.
     """
@@ -76,7 +90,7 @@ def run(plant, controller, bounds, reference, dt: float, t_final: float, max_ste
         raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     limit = sim.STATE_LIMIT if state_limit is None else state_limit
     try:
-        pk, ck = compiled_form(plant, controller, bounds, reference, dt)
+        pk, ck = compiled_form(plant, controller, bounds, reference, dt, model)
     except NoCompiledForm:
         if engine == "compiled":
             raise
@@ -86,12 +100,13 @@ def run(plant, controller, bounds, reference, dt: float, t_final: float, max_ste
                              interpreted=engine == "python")
     t0 = time.perf_counter()
     traj = sim.simulate(plant, controller, bounds, reference, dt, t_final, max_step, fl_hold,
-                        clip_step, limit, switch_step)
+                        clip_step, limit, switch_step, model)
     traj.engine, traj.loop_s = OBJECTS, time.perf_counter() - t0
     return traj
 
 
-def is_cached(plant, controller, bounds, reference, dt: float, fl_hold: str) -> bool:
+def is_cached(plant, controller, bounds, reference, dt: float, fl_hold: str,
+              model=None) -> bool:
     """Whether the loop that :func:`run` would use is in the disk cache.
 
     A look: nothing is compiled, though the loop's module is written and imported.
@@ -101,16 +116,17 @@ def is_cached(plant, controller, bounds, reference, dt: float, fl_hold: str) -> 
     from bench.engine.build import bound_loop, source
     from bench.engine.build import is_cached as cached
 
-    pk, ck = compiled_form(plant, controller, bounds, reference, dt)
+    pk, ck = compiled_form(plant, controller, bounds, reference, dt, model)
     return cached(bound_loop(source(*_kernels(pk, ck, fl_hold))))
 
 
-def compile_only(plant, controller, bounds, reference, dt: float, fl_hold: str) -> float:
+def compile_only(plant, controller, bounds, reference, dt: float, fl_hold: str,
+                 model=None) -> float:
     """Compile (or load) the loop that :func:`run` would use, run nothing; return seconds.
 
     Raises ``NoCompiledForm`` if the run has no compiled form.
     """
-    pk, ck = compiled_form(plant, controller, bounds, reference, dt)
+    pk, ck = compiled_form(plant, controller, bounds, reference, dt, model)
     traj = _run_compiled(plant, pk, ck, bounds, reference, dt, dt, dt, fl_hold, None, 1e6,
                          None, samples=0)
     return traj.compile_s
@@ -180,7 +196,8 @@ def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_ho
         return (f((k + 1, nx)), f((k + 1, ny)), *(f((k, nu)) for _ in range(10)), f(k),
                 np.zeros(k, dtype=np.int64), np.zeros((k, 4), dtype=bool))
 
-    args = (x0, r, pk.params, ck.data, np.array([dt, state_limit], float),
+    pm = pk.params if ck.model_params is None else ck.model_params
+    args = (x0, r, pk.params, pm, ck.data, np.array([dt, state_limit], float),
             np.array([nsub, nsub_clip, nsub_switch, int(use_v)], dtype=np.int64), lim)
     t0 = time.perf_counter()
     run_loop(*args, records(0))  # compiles, or loads from the cache: timed apart

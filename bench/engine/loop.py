@@ -53,8 +53,11 @@ def _reset(cnt, ext):
 
 
 @template
-def _rk4(dyn, law, t0, x0, dt, n, w, p, lim, cnt, ext, u, x, s):
+def _rk4(dyn, law, t0, x0, dt, n, w, p, pm, lim, cnt, ext, u, x, s):
     """Integrate over ``dt`` from ``x0`` with ``n`` RK4 steps into ``x``.
+
+    ``p`` are the parameters of the dynamics (the truth), ``pm`` those of the hold law
+    (the controller's model).
 
     ``s`` (5 x n_x, scratch) holds the stages' derivatives and a stage's state.
 
@@ -89,7 +92,7 @@ def _rk4(dyn, law, t0, x0, dt, n, w, p, lim, cnt, ext, u, x, s):
                 tt = t + h
                 for j in range(nx):
                     xs[j] = x[j] + h * s[2, j]
-            law(xs, w, p, u)
+            law(xs, w, pm, u)
             cnt[0] += 1
             for i in range(u.shape[0]):
                 ui = u[i]
@@ -145,8 +148,12 @@ def _switched(cnt, m):
 
 
 @template
-def closed_loop(dyn, output, law, step, check, x0, r, p, data, sampling, steps, lim, rec):
+def closed_loop(dyn, output, law, step, check, x0, r, p, pm, data, sampling, steps, lim,
+                rec):
     """Run the loop over ``len(comp)`` samples, writing the records ``rec`` in place.
+
+    ``p`` are the plant's parameters, for ``dyn`` and ``output`` (the truth integrated);
+    ``pm`` the model's, for ``law`` and ``step`` (what the controller was built on).
 
     ``sampling = [dt, state_limit]``, ``steps = [nsub, nsub_clip, nsub_switch, use_v]``,
     ``lim`` as for :func:`_rhs`. ``rec`` holds ``X, Y, U_cmd, U_raw, U, U_lo, U_hi, L_lo,
@@ -180,7 +187,7 @@ def closed_loop(dyn, output, law, step, check, x0, r, p, data, sampling, steps, 
     for k in range(n):
         tk = k * dt
         t0 = clock_ns()
-        err = step(tk, x, r, p, data, u_cmd, u_raw, v, stats)
+        err = step(tk, x, r, pm, data, u_cmd, u_raw, v, stats)
         t1 = clock_ns()
         if err != 0:
             m, code = k, err
@@ -196,7 +203,7 @@ def closed_loop(dyn, output, law, step, check, x0, r, p, data, sampling, steps, 
             V[k, i] = v[i]
         w = v if use_v else u_cmd
         # the input applied at the sample: the law there, clipped
-        law(x, w, p, u)
+        law(x, w, pm, u)
         for i in range(nu):
             U[k, i] = min(max(u[i], lim[i, 0]), lim[i, 3])
         for j in range(nx):
@@ -206,7 +213,7 @@ def closed_loop(dyn, output, law, step, check, x0, r, p, data, sampling, steps, 
         n_pass, n_done = nsub, 0
         while n_pass > 0:
             _reset(cnt, ext)
-            _rk4(dyn, law, tk, x_start, dt, n_pass, w, p, lim, cnt, ext, u, x, s)
+            _rk4(dyn, law, tk, x_start, dt, n_pass, w, p, pm, lim, cnt, ext, u, x, s)
             n_next = 0
             if n_done == 0:
                 if nsub_switch > nsub and _touched(cnt, nu):

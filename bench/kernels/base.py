@@ -169,6 +169,8 @@ class ControllerKernel:
         samples (``fl_hold = "v"``); otherwise ``u_cmd`` is held
     check : ``check(data) -> bool`` or ``None`` (no QP to check)
     failures : the reasons of the step's nonzero return codes, in order
+    model_params : the parameters of the plant the controller was built on (its model),
+        with which the loop calls ``step`` and the hold law; ``None``: the plant's own
     """
 
     step: object
@@ -177,3 +179,4 @@ class ControllerKernel:
     holds_v: bool = False
     check: object = None
     failures: tuple[str, ...] = ()
+    model_params: np.ndarray | None = None
