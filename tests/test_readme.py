@@ -21,6 +21,7 @@ def test_every_config_key_is_documented():
         ControllerSection,
         ExperimentSection,
         MetricsSection,
+        ModelSection,
         PlantSection,
         QPSection,
         ReferenceSection,
@@ -29,7 +30,7 @@ def test_every_config_key_is_documented():
     from bench.plants import PLANTS
 
     readme = (ROOT / "README.md").read_text()
-    sections = {"experiment": ExperimentSection, "plant": PlantSection,
+    sections = {"experiment": ExperimentSection, "plant": PlantSection, "model": ModelSection,
                 "reference": ReferenceSection, "qp": QPSection, "controller": ControllerSection,
                 "constraints": ConstraintsSection, "metrics": MetricsSection}
     for sec, model in sections.items():
