@@ -22,13 +22,14 @@ import tomllib
 import types
 import typing
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
+from bench import sampling
 from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS, InputBounds
 from bench.errors import ConfigError, quiet_checks
 from bench.plants import PLANTS
@@ -135,6 +136,7 @@ class RawConfig(_Section):
     qp: QPSection = Field(default_factory=QPSection)
     metrics: MetricsSection = Field(default_factory=MetricsSection)
     sweep: dict[str, Any] | None = None
+    robustness: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -187,6 +189,12 @@ class ExperimentConfig:
     #: The parameters of the model the controllers are built on: the plant's, with the
     #: overrides of ``[model].params`` (the plant's own without a ``[model]`` table).
     model_params: Any = None
+    #: A robustness draw (:mod:`bench.sampling`): ``{"seed": seed, "index": d}``; empty
+    #: for any other config.
+    draw: dict = field(default_factory=dict)
+    #: Why every run of this config fails without running: a drawn plant parameter that is
+    #: not physical (a normal draw of a spring constant <= 0); empty for any other config.
+    refused: str = ""
     #: What the check found that is allowed but worth saying, one line each (``bench``
     #: prints them on stderr): options that ``--qp`` dropped, a bound that cannot hold the
     #: reference at rest.
@@ -232,6 +240,8 @@ class ExperimentConfig:
             "levels": [{"label": b.label, "u_min": list(b.u_min), "u_max": list(b.u_max)}
                        for b in self.levels],
             "settling_band": self.settling_band, "rise_limits": list(self.rise_limits),
+            **({"draw": dict(self.draw)} if self.draw else {}),
+            **({"refused": self.refused} if self.refused else {}),
         }
 
 
@@ -283,7 +293,7 @@ def load(path: str | Path, qp_override: str | None = None,
     if engine is not None:
         if isinstance(data.get("experiment"), dict):
             data = dict(data, experiment=dict(data["experiment"], engine=engine))
-    if "sweep" not in data:
+    if "sweep" not in data and "robustness" not in data:
         cfg = resolve(data, path)
         if budget is not None:
             budget(cfg)
@@ -395,24 +405,36 @@ def _resolve_sweep(data: dict, path: Path, progress=None, budget=None) -> Experi
 
     from bench import sweep as sw
 
-    base_data = {k: v for k, v in data.items() if k != "sweep"}
-    n = sw.count(data["sweep"], path)  # checks the section; the points come after the budget
+    base_data = {k: v for k, v in data.items() if k not in ("sweep", "robustness")}
+    section = data.get("sweep")
+    n = sw.count(section, path)  # checks the section; the points come after the budget
     base = resolve(base_data, path)
+    plan = None
+    if "robustness" in data:
+        plan = sampling.checked(data["robustness"], path, base.plant_params, base.plant)
+        _check_drawn_not_swept(plan, section, path)
+        n *= plan.draws
     if budget is not None:
         budget(replace(base, raw=data))
-    pts = sw.points(data["sweep"], path)
+    pts = sw.points(section, path)
     resolved = []
-    for j, pt in enumerate(pts):
-        where = "sweep.grid" if "grid" in data["sweep"] else f"sweep.cases[{j}]"
+    for j, (pt, (i, draw)) in enumerate(_with_draws(pts, plan, base)):
+        where = ("sweep.grid" if "grid" in section else f"sweep.cases[{i}]") if section \
+            else "robustness"
         d, keys = sw.apply(base_data, pt, path, where)
         try:
             c = resolve(d, path)
         except ConfigError as exc:
             skey = sw.sweep_key_of(exc.key, keys)
-            if skey is not None:  # the value came from the sweep: name the sweep key
+            if skey is not None and skey in draw:  # a normal draw the plant refuses
+                c = _refused(base_data, pt, draw, skey, exc, path, where)
+            elif skey is not None:  # the value came from the sweep: name the sweep key
                 raise ConfigError(path, f"{where}.{skey}", exc.expected, exc.got,
                                   show_got=exc.show_got, unknown=exc.unknown) from None
-            raise
+            else:
+                raise
+        if plan is not None:
+            c = replace(c, draw={"seed": plan.seed, "index": pt["draw"]})
         resolved.append((tuple(pt.items()), c, where, keys))
         if progress is not None:
             progress(j + 1, n)
@@ -423,6 +445,49 @@ def _resolve_sweep(data: dict, path: Path, progress=None, budget=None) -> Experi
     return replace(base, points=tuple((pt, c) for pt, c, _, _ in resolved), raw=data,
                    point_keys=tuple((where, keys) for _, _, where, keys in resolved),
                    warnings=tuple(dict.fromkeys(notes)))
+
+
+def _check_drawn_not_swept(plan, section: dict | None, path: Path) -> None:
+    """Refuse a ``[sweep]`` key that sets a parameter the ``[robustness]`` section draws."""
+    from bench import sweep as sw
+
+    if section is None:
+        return
+    kind, value = sw.checked(section, path)
+    keys = list(value) if kind == "grid" else [k for c in value for k in c]
+    drawn = {f"{head}.{name}" for name, _ in plan.params for head in ("plant", "model")}
+    for k in keys:
+        if k in drawn or k in sampling.META_KEYS:
+            raise ConfigError(path, f"sweep.{kind}.{k}", "a key that [robustness] does not "
+                              "set (it draws plant parameters and fixes the model's)", k,
+                              show_got=False)
+
+
+def _with_draws(pts: list[dict], plan, base: ExperimentConfig):
+    """Yield ``(point, (sweep index, drawn keys))``: every sweep point at every draw."""
+    for i, pt in enumerate(pts):
+        if plan is None:
+            yield pt, (i, {})
+            continue
+        for d in range(plan.draws):
+            draw = sampling.point(plan, base.plant_params, base.model_params, d)
+            yield {**pt, **draw}, (i, {k for k in draw if k.startswith("plant.")})
+
+
+def _refused(base_data: dict, pt: dict, drawn: set, skey: str, exc: ConfigError,
+             path: Path, where: str) -> ExperimentConfig:
+    """Return a draw's config whose drawn plant is not physical: its runs fail, saying why.
+
+    The point is resolved without its drawn plant values (the runs do not run); the reason
+    names the value drawn, and goes into the run key.
+    """
+    from dataclasses import replace
+
+    from bench import sweep as sw
+
+    d, _ = sw.apply(base_data, {k: v for k, v in pt.items() if k not in drawn}, path, where)
+    why = f"drawn {skey} = {pt[skey]!r} is not physical (expected {exc.expected})"
+    return replace(resolve(d, path), refused=why)
 
 
 def resolve(data: dict, path: Path) -> ExperimentConfig:

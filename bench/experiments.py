@@ -98,7 +98,8 @@ def plan_runs(cfg: ExperimentConfig) -> list[tuple[ExperimentConfig, RunSpec]]:
             seen.add(key)
             own = []
             for k in swept:  # a key that a `cases` point leaves out: the value the run used
-                if str(k).rpartition(".")[0] not in ("plant", "model", spec.controller.label):
+                if str(k).rpartition(".")[0] not in ("", "plant", "model",
+                                                     spec.controller.label):
                     continue
                 v = given[k] if k in given else sweep.value_of(resolved, k)
                 if v is not sweep.UNSET:
@@ -244,6 +245,10 @@ def run_one(cfg: ExperimentConfig, spec: RunSpec, record_qp: bool = False) -> Ru
     """
     t0 = time.perf_counter()
     plant = cfg.make_plant()
+    if cfg.refused:  # a drawn plant that is not physical (bench.sampling): nothing to run
+        res = RunResult(spec, None, status=f"failed: {cfg.refused}")
+        res.rows = _rows(cfg, spec, plant, None, res.status)
+        return res
     ctrl = build_controller(spec.controller)
     rec = _Recording(ctrl) if record_qp else None
     try:
@@ -515,7 +520,7 @@ def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool 
     kinds = {}
     for cfg, spec in jobs_list:
         kind = (cfg.plant, spec.controller.name, cfg.fl_hold, cfg.engine, spec.bounds.active)
-        if kind not in kinds and cfg.engine != "python":
+        if kind not in kinds and cfg.engine != "python" and not cfg.refused:
             kinds[kind] = (cfg, spec)
     todo = list(kinds.values())
     if jobs > 1:  # the workers load the cached loops; the others are compiled
@@ -950,6 +955,20 @@ def sweep_keys(cfg: ExperimentConfig) -> list[str]:
     return list(dict.fromkeys(k for point, _ in (cfg.points or ()) for k, _ in point))
 
 
+def figure_keys(cfg: ExperimentConfig) -> list[str]:
+    """Return the sweep keys the sweep figures are drawn against.
+
+    Those of :func:`sweep_keys` but a robustness draw's index, seed and the model's
+    parameters it holds at their nominal values (:mod:`bench.sampling`).
+    """
+    from bench.sampling import META_KEYS
+
+    drawn = (cfg.raw or {}).get("robustness")
+    held = {f"model.{n}" for n in (drawn.get("params") or {})} if isinstance(drawn, dict) \
+        else set()
+    return [k for k in sweep_keys(cfg) if k not in META_KEYS and k not in held]
+
+
 def _sweep_figures(cfg: ExperimentConfig, rows: list[dict], out: Path, plant,
                    written: dict, names: dict) -> dict[str, str]:
     """Write the sweep's figures (:func:`bench.plots.sweep_figures`) under ``out/figures``.
@@ -961,7 +980,7 @@ def _sweep_figures(cfg: ExperimentConfig, rows: list[dict], out: Path, plant,
 
     done = {}
     title = f"{cfg.name}: {plant.name}"
-    figs = plots.sweep_figures(rows, sweep_keys(cfg), plant, names, title)
+    figs = plots.sweep_figures(rows, figure_keys(cfg), plant, names, title)
     while True:
         try:
             name, fig = next(figs)
@@ -1216,7 +1235,7 @@ def _planned_files(cfg: ExperimentConfig, pairs: Sequence, record_qp: bool) -> l
 
         for metric, *_ in SWEEP_METRICS:
             files.append(f"figures/sweep_{metric}.png")
-            if len(sweep_keys(cfg)) == 2:
+            if len(figure_keys(cfg)) == 2:
                 files.append(f"figures/sweep_{metric}_heatmap.png")
     return files
 

@@ -234,9 +234,14 @@ def sweep_key_doc(cfg, key: str) -> tuple[str, str]:
     from bench.controllers import CONTROLLER_PARAMS
     from bench.plants import PLANTS
 
+    if key == "draw":
+        return "", "index of the robustness draw (bench.sampling): with the seed, all it depends on"
+    if key == "seed":
+        return "", "seed of the robustness draws (robustness.seed)"
     head, _, param = key.rpartition(".")
-    if head == "plant":
-        cls, what = getattr(PLANTS.get(cfg.plant), "Params", None), f"plant parameter {param}"
+    if head in ("plant", "model"):
+        what = "plant parameter" if head == "plant" else "parameter of the controllers' model"
+        cls, what = getattr(PLANTS.get(cfg.plant), "Params", None), f"{what} {param}"
     else:
         name = next((c.name for c in cfg.controllers if c.label == head), None)
         cls, what = CONTROLLER_PARAMS.get(name), f"parameter {param} of controller {head}"

@@ -20,7 +20,8 @@ value that a parameter rejects is reported with the sweep key that produced it.
 
 Each run gets a *run key*: a hash of everything that determines its result (the
 resolved plant, the controllers' model where it differs from the plant, reference,
-sampling, integrator, its controller's settings and its bounds), so that the same run
+sampling, integrator, its controller's settings and its bounds; a robustness draw's seed
+and index, see :mod:`bench.sampling`), so that the same run
 has the same key in any sweep, in any order, on any machine. The key names the run's
 files and is a column of ``metrics.csv``.
 """
@@ -35,6 +36,7 @@ import math
 from pathlib import Path
 
 from bench.errors import ConfigError
+from bench.sampling import META_KEYS
 
 #: Hex digits of the run key.
 KEY_LENGTH = 12
@@ -107,6 +109,8 @@ def apply(data: dict, point: dict, path: Path, where: str) -> tuple[dict, dict]:
         if isinstance(c, dict):
             labels.setdefault(c.get("label") or c.get("name"), i)
     for key, value in point.items():
+        if key in META_KEYS:  # a draw's index and seed (bench.sampling): recorded, not set
+            continue
         head, _, param = str(key).rpartition(".")  # labels may hold dots, parameters not
         if not head or not param:
             raise ConfigError(path, f"{where}.{key}", "a key `<controller label>.<parameter>`, "
@@ -166,6 +170,9 @@ def run_key(resolved: dict, controller_label: str, bounds_label: str) -> str:
         what["switch_step"] = resolved["switch_step"]  # (keys without it stay as they were)
     if resolved["model"]["params"] != resolved["plant"]["params"]:  # a model apart from
         what["model"] = resolved["model"]  # the truth (keys without one stay as they were)
+    for k in ("draw", "refused"):  # a robustness draw (bench.sampling), and a drawn plant
+        if resolved.get(k):  # that is not physical
+            what[k] = resolved[k]
     what.update(controller=ctrl, level=level)
     text = json.dumps(what, sort_keys=True, default=str, allow_nan=True)
     return hashlib.sha256(text.encode()).hexdigest()[:KEY_LENGTH]

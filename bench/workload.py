@@ -107,13 +107,17 @@ def estimate(cfg) -> Workload:
     ConfigError
         If the ``[sweep]`` section is malformed.
     """
+    from bench import sampling
     from bench import sweep as sw
 
     section = (cfg.raw or {}).get("sweep")
     n_levels = len(cfg.levels)
     per_ctrl = [_runs_of(section, c.label, cfg.source) for c in cfg.controllers]
-    runs = n_levels * sum(per_ctrl)
-    if section is not None:
+    draws = sampling.count((cfg.raw or {}).get("robustness"))  # each draw: every run again
+    runs = n_levels * sum(per_ctrl) * draws
+    if draws > 1:
+        runs_key = "robustness.draws"
+    elif section is not None:
         runs_key = "sweep.grid" if "grid" in section else "sweep.cases"
     else:
         runs_key = "constraints.levels" if n_levels >= len(cfg.controllers) else "controller"
@@ -129,7 +133,7 @@ def estimate(cfg) -> Workload:
         if switch > nsub:  # as simulate: the refinement happens only then
             nsub_max = nsub + (clip if clip > nsub else 0) + switch
             finest_key = "experiment.switch_step" if switch > clip else "experiment.clip_step"
-    return Workload(sw.count(section, cfg.source), runs, samples, nsub, nsub_max,
+    return Workload(sw.count(section, cfg.source) * draws, runs, samples, nsub, nsub_max,
                     (runs_key, samples_key, "experiment.max_step", finest_key))
 
 
