@@ -40,6 +40,10 @@ def test_every_config_key_is_documented():
 
     for key in SWEEP_KEYS:
         assert f"`sweep.{key}`" in readme, f"sweep.{key} is not in the README"
+    from bench.sampling import ROBUSTNESS_KEYS
+
+    for key in ROBUSTNESS_KEYS:
+        assert f"`robustness.{key}`" in readme, f"robustness.{key} is not in the README"
     from dataclasses import fields
 
     for name, cls in PLANTS.items():
