@@ -211,3 +211,14 @@ def test_a_sweep_runs_at_every_draw(tmp_path):
     pairs = experiments.plan_runs(cfg)
     assert len(pairs) == 6  # sdre's runs at lqt_fl.R = 2.0 are those at 1.0
     assert dataclasses.asdict(cfg.points[3][1].model_params) == dataclasses.asdict(NOMINAL)
+
+
+def test_the_estimate_counts_the_draws_and_refuses_too_many_before_drawing(tmp_path):
+    from bench import workload
+
+    cfg = config.load(_path(tmp_path, ROBUST.format(draws=3)))
+    assert workload.estimate(cfg).runs == len(experiments.plan_runs(cfg)) == 6
+    path = _path(tmp_path, ROBUST.format(draws=10**7), name="many.toml")
+    res = runner.invoke(app, ["run", str(path), "-q"])
+    assert res.exit_code == 2 and "robustness.draws" in res.stderr, res.output
+    assert not (tmp_path / "out").exists()
