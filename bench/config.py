@@ -192,6 +192,9 @@ class ExperimentConfig:
     #: A robustness draw (:mod:`bench.sampling`): ``{"seed": seed, "index": d}``; empty
     #: for any other config.
     draw: dict = field(default_factory=dict)
+    #: A robustness draw's measurement noise, input delay and disturbance as checked
+    #: (:mod:`bench.perturb`, :func:`bench.sampling.checked`); empty for none.
+    perturb: dict = field(default_factory=dict)
     #: Why every run of this config fails without running: a drawn plant parameter that is
     #: not physical (a normal draw of a spring constant <= 0); empty for any other config.
     refused: str = ""
@@ -241,6 +244,7 @@ class ExperimentConfig:
                        for b in self.levels],
             "settling_band": self.settling_band, "rise_limits": list(self.rise_limits),
             **({"draw": dict(self.draw)} if self.draw else {}),
+            **({"perturb": dict(self.perturb)} if self.perturb else {}),
             **({"refused": self.refused} if self.refused else {}),
         }
 
@@ -411,7 +415,9 @@ def _resolve_sweep(data: dict, path: Path, progress=None, budget=None) -> Experi
     base = resolve(base_data, path)
     plan = None
     if "robustness" in data:
-        plan = sampling.checked(data["robustness"], path, base.plant_params, base.plant)
+        cls = PLANTS[base.plant]
+        plan = sampling.checked(data["robustness"], path, base.plant_params, base.plant,
+                                cls.state_names, cls.n_u)
         _check_drawn_not_swept(plan, section, path)
         n *= plan.draws
     if budget is not None:
@@ -434,7 +440,8 @@ def _resolve_sweep(data: dict, path: Path, progress=None, budget=None) -> Experi
             else:
                 raise
         if plan is not None:
-            c = replace(c, draw={"seed": plan.seed, "index": pt["draw"]})
+            c = replace(c, draw={"seed": plan.seed, "index": pt["draw"]},
+                        perturb=dict(plan.perturb))
         resolved.append((tuple(pt.items()), c, where, keys))
         if progress is not None:
             progress(j + 1, n)
@@ -523,9 +530,10 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     if e.t_final < e.dt:
         raise ConfigError(path, "experiment.t_final", f"at least dt = {e.dt}", e.t_final)
     try:
-        intervals(e.t_final, e.dt)
+        n_samples = intervals(e.t_final, e.dt)
     except ValueError as exc:
         raise ConfigError(path, "experiment.t_final", exc.args[1], e.t_final) from None
+    _check_records(n_samples, plant_cls, path, e.t_final)
     max_step = min(DEFAULT_MAX_STEP, e.dt) if e.max_step is None else e.max_step
     if max_step > e.dt:
         raise ConfigError(path, "experiment.max_step", f"at most dt = {e.dt}", e.max_step)
@@ -593,6 +601,42 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
         controllers=tuple(controllers), levels=levels,
         settling_band=raw.metrics.settling_band, rise_limits=(lo, hi),
         raw=raw.model_dump(mode="json"), warnings=notes)
+
+
+#: The most bytes a run's records may take (:func:`record_bytes`): 4 GiB.
+MAX_RECORD_BYTES = 4 << 30
+
+
+def record_bytes(n_samples: int, n_x: int, n_u: int, n_y: int) -> int:
+    """Return the bytes of a run's records (``records()`` of :mod:`bench.engine`).
+
+    Per sample: the state and the output, ten input rows, the compute time and the QP
+    iterations (8 bytes each), four flags (1 byte each); and a row of noise the length of
+    the state (counted whether or not the run has noise). The loop over the objects'
+    methods holds the same rows as Python floats, several times more: a floor for it.
+    """
+    return n_samples * (8 * (2 * n_x + n_y + 10 * n_u + 2) + 4)
+
+
+def _check_records(n: int, plant_cls, path: Path, t_final) -> None:
+    """Refuse a run whose records would not fit :data:`MAX_RECORD_BYTES`."""
+    nx, nu, ny = plant_cls.n_x, plant_cls.n_u, plant_cls.n_y
+    size = record_bytes(n, nx, nu, ny)
+    if size <= MAX_RECORD_BYTES:
+        return
+    most = MAX_RECORD_BYTES // record_bytes(1, nx, nu, ny)
+    raise ConfigError(path, "experiment.t_final", f"a run of at most {most} samples "
+                      f"({MAX_RECORD_BYTES >> 30} GiB of records; t_final / dt is {n:.3g} "
+                      f"samples, about {_bytes(size)} of records)", t_final)
+
+
+def _bytes(n: float) -> str:
+    """Return a byte count in words: ``72 TiB``."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n < 1024 or unit == "PiB":
+            return f"{n:.3g} {unit}"
+        n /= 1024
+    return f"{n:.3g} EiB"
 
 
 def require_members(path: Path, name: str, plant, needs) -> None:

@@ -223,11 +223,22 @@ def simulate_config(cfg: ExperimentConfig, plant, controller, bounds) -> Traject
     """Run one closed loop with the config's reference, sampling, integration and engine.
 
     The one way into the closed loop for every study (:func:`bench.engine.run`): the
-    controller is built on the config's model (:func:`model_of`), ``plant`` integrated.
+    controller is built on the config's model (:func:`model_of`), ``plant`` integrated,
+    under the config's noise, delay and disturbance (:func:`perturbation_of`).
     """
     return engine.run(plant, controller, bounds, cfg.reference, cfg.dt, cfg.t_final,
                       cfg.max_step, cfg.fl_hold, cfg.clip_step, cfg.state_limit,
-                      cfg.switch_step, cfg.engine, model=model_of(cfg))
+                      cfg.switch_step, cfg.engine, model=model_of(cfg),
+                      perturb=perturbation_of(cfg, plant))
+
+
+def perturbation_of(cfg: ExperimentConfig, plant):
+    """Return the run's :class:`bench.perturb.Perturbation` (its draw's noise stream)."""
+    from bench import perturb
+
+    draw = cfg.draw or {}
+    return perturb.of(cfg.perturb, plant.state_names, draw.get("seed", 0),
+                      draw.get("index", 0))
 
 
 def model_of(cfg: ExperimentConfig):

@@ -32,7 +32,7 @@ drawn and why it is not physical; the other draws run.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +40,9 @@ import numpy as np
 from bench.errors import ConfigError
 
 #: The keys of a ``[robustness]`` section.
-ROBUSTNESS_KEYS = ("draws", "seed", "distribution", "params")
+ROBUSTNESS_KEYS = ("draws", "seed", "distribution", "params", "noise", "delay", "disturbance")
+#: The keys of ``robustness.disturbance``.
+DISTURBANCE_KEYS = ("input", "from")
 #: The distributions of ``robustness.distribution``.
 DISTRIBUTIONS = ("uniform", "normal")
 #: The keys of a draw's point that record it and set nothing (see :func:`bench.sweep.apply`).
@@ -49,20 +51,29 @@ META_KEYS = ("draw", "seed")
 
 @dataclass(frozen=True)
 class Plan:
-    """A checked ``[robustness]`` section: ``params`` is ``((name, spread), ...)``, sorted."""
+    """A checked ``[robustness]`` section: ``params`` is ``((name, spread), ...)``, sorted.
+
+    ``perturb`` holds the noise, delay and disturbance as given (:mod:`bench.perturb`),
+    only the keys set: it goes into each draw's resolved config and so into its run key.
+    """
 
     draws: int
     seed: int
     distribution: str
     params: tuple
+    perturb: dict = field(default_factory=dict)
 
 
 def _is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def checked(section, path: Path, plant_params, plant: str = "") -> Plan:
+def checked(section, path: Path, plant_params, plant: str = "", states=(),
+            n_u: int | None = None) -> Plan:
     """Check a ``[robustness]`` section against the nominal plant parameters (a dataclass).
+
+    ``states`` (the plant's state names) and ``n_u`` (its number of inputs) check
+    ``noise`` and ``disturbance``.
 
     Raises
     ------
@@ -75,7 +86,7 @@ def checked(section, path: Path, plant_params, plant: str = "") -> Plan:
     if unknown:
         raise ConfigError(path, f"robustness.{unknown[0]}", f" (known keys here: "
                           f"{', '.join(ROBUSTNESS_KEYS)})", unknown=True)
-    for key in ("draws", "seed", "params"):
+    for key in ("draws", "seed"):
         if key not in section:
             raise ConfigError(path, f"robustness.{key}", "a value (the section has none)",
                               show_got=False)
@@ -88,8 +99,12 @@ def checked(section, path: Path, plant_params, plant: str = "") -> Plan:
     if dist not in DISTRIBUTIONS:
         raise ConfigError(path, "robustness.distribution", "one of "
                           f"{', '.join(map(repr, DISTRIBUTIONS))}", dist)
-    params = section["params"]
-    if not isinstance(params, dict) or not params:
+    perturb = _perturb(section, path, tuple(states), n_u)
+    if "params" not in section and not perturb:
+        raise ConfigError(path, "robustness.params", "a value, or one of noise, delay and "
+                          "disturbance (the section has none)", show_got=False)
+    params = section.get("params", {})
+    if not isinstance(params, dict) or (not params and "params" in section):
         raise ConfigError(path, "robustness.params", "a non-empty table of parameter = "
                           "relative spread", params)
     names = [f.name for f in fields(plant_params)]
@@ -108,7 +123,64 @@ def checked(section, path: Path, plant_params, plant: str = "") -> Plan:
             raise ConfigError(path, key, "a non-negative relative spread", s)
         if dist == "uniform" and s >= 1:
             raise ConfigError(path, key, f"a relative spread below 1 ({name} would reach 0)", s)
-    return Plan(draws, seed, dist, tuple((n, float(params[n])) for n in sorted(params)))
+    return Plan(draws, seed, dist, tuple((n, float(params[n])) for n in sorted(params)),
+                perturb)
+
+
+def _perturb(section: dict, path: Path, states: tuple, n_u: int | None) -> dict:
+    """Check ``noise``, ``delay`` and ``disturbance``; return those set, as floats and ints."""
+    from bench.perturb import finite
+
+    out: dict = {}
+    if "noise" in section:
+        noise = section["noise"]
+        if not isinstance(noise, dict) or not noise:
+            raise ConfigError(path, "robustness.noise", "a non-empty table of state = "
+                              "standard deviation", noise)
+        for name in sorted(noise):
+            key, s = f"robustness.noise.{name}", noise[name]
+            if states and name not in states:
+                raise ConfigError(path, key, f"; states of the plant: {', '.join(states)}",
+                                  unknown=True)
+            if not finite(s) or s < 0:
+                raise ConfigError(path, key, "a finite, non-negative standard deviation", s)
+        out["noise"] = {n: float(noise[n]) for n in sorted(noise)}
+    if "delay" in section:
+        d = section["delay"]
+        if not _is_int(d) or d < 0:
+            raise ConfigError(path, "robustness.delay", "a non-negative whole number of "
+                              "samples", d)
+        out["delay"] = d
+    if "disturbance" in section:
+        out["disturbance"] = _disturbance(section["disturbance"], path, n_u)
+    return out
+
+
+def _disturbance(dist, path: Path, n_u: int | None) -> dict:
+    """Check ``robustness.disturbance``: ``{ input = [one per input], from = t >= 0 }``."""
+    from bench.perturb import finite
+
+    key = "robustness.disturbance"
+    if not isinstance(dist, dict):
+        raise ConfigError(path, key, "a table { input = [...], from = t }", dist)
+    unknown = sorted(set(dist) - set(DISTURBANCE_KEYS))
+    if unknown:
+        raise ConfigError(path, f"{key}.{unknown[0]}", " (known keys here: input, from)",
+                          unknown=True)
+    if "input" not in dist:
+        raise ConfigError(path, f"{key}.input", "a value (the table has none)", show_got=False)
+    u = dist["input"]
+    if isinstance(u, (int, float)) and not isinstance(u, bool):
+        u = [u]  # one input: a number will do
+    if not isinstance(u, list) or (n_u is not None and len(u) != n_u) or not u:
+        raise ConfigError(path, f"{key}.input", f"a list of {n_u or 'the'} torque(s), one per "
+                          "input", dist["input"])
+    if not all(finite(v) for v in u):
+        raise ConfigError(path, f"{key}.input", "finite numbers", dist["input"])
+    start = dist.get("from", 0.0)
+    if not finite(start) or start < 0:
+        raise ConfigError(path, f"{key}.from", "a finite, non-negative time [s]", start)
+    return {"input": [float(v) for v in u], "from": float(start)}
 
 
 def count(section) -> int:

@@ -155,6 +155,32 @@ def _tolerances(bounds: InputBounds) -> list[tuple[float, float, float, float]]:
     return [(lo, hi, _tol(lo), _tol(hi)) for lo, hi in zip(bounds.u_min, bounds.u_max)]
 
 
+def _disturbed(world, t, u):
+    """Return the input the plant gets at ``t``: ``u``, plus the disturbance where it acts."""
+    if world is None or t < world.start:
+        return u
+    return [a + d for a, d in zip(u, world.disturbance)]
+
+
+class _Delay:
+    """The commands on their way to the plant: what comes out was put in ``delay`` earlier.
+
+    Before the first command arrives, what comes out is the input of rest (zeros).
+    """
+
+    def __init__(self, delay: int, n_u: int):
+        from collections import deque
+
+        self.queue = deque([(0.0,) * n_u] * delay)
+
+    def __call__(self, w):
+        """Put in this sample's command ``w``; return the one that reaches the plant now."""
+        if not self.queue:
+            return w
+        self.queue.append(w)
+        return self.queue.popleft()
+
+
 class _InnerLoop:
     """Right-hand side with ``u = clip(alpha(x) + beta(x) v)`` evaluated at every stage.
 
@@ -163,9 +189,10 @@ class _InnerLoop:
     input over the interval.
     """
 
-    def __init__(self, plant, bounds: InputBounds, law):
+    def __init__(self, plant, bounds: InputBounds, law, world=None):
         self.plant, self.bounds = plant, bounds
         self.v = None
+        self._world = world if world is not None and world.disturbed else None
         m = plant.n_u
         self._fl, self._dyn = law, plant.dynamics
         # per input: (bound, at or below it within the tolerance, clipped below it) for the
@@ -194,7 +221,7 @@ class _InnerLoop:
                 lo[i] = ui
             if ui > hi[i]:
                 hi[i] = ui
-        return self._dyn(t, x, u)
+        return self._dyn(t, x, _disturbed(self._world, t, u))
 
     def _bounded(self, t, x):
         u = list(self._fl(x, self.v))
@@ -226,7 +253,7 @@ class _InnerLoop:
                 lo[i] = ui
             if ui > hi[i]:
                 hi[i] = ui
-        return self._dyn(t, x, u)
+        return self._dyn(t, x, _disturbed(self._world, t, u))
 
     def touched(self) -> bool:
         """Whether the applied input sat on a bound at some evaluation since the reset."""
@@ -252,7 +279,8 @@ class _InnerLoop:
 def simulate(plant: Plant, controller: Controller, bounds: InputBounds, reference,
              dt: float, t_final: float, max_step: float, fl_hold: str = "u",
              clip_step: float | None = None, state_limit: float = STATE_LIMIT,
-             switch_step: float | None = None, model: Plant | None = None) -> Trajectory:
+             switch_step: float | None = None, model: Plant | None = None,
+             perturb=None) -> Trajectory:
     """Run ``controller`` on ``plant`` in closed loop from ``t = 0`` to ``t_final``.
 
     Parameters
@@ -291,6 +319,9 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
         at that sample with status ``"diverged"``.
     fl_hold
         ``"u"`` or ``"v"``, see the module docstring.
+    perturb
+        The run's measurement noise, input delay and disturbance
+        (:class:`bench.perturb.Perturbation`, :mod:`bench.perturb`); default none.
 
     Returns
     -------
@@ -319,7 +350,14 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     controller.reset(plant if model is None else model, dt, bounds)
     # the law that realises a held v between samples is the controller's to hand over
     law = controller.hold_law() if callable(getattr(controller, "hold_law", None)) else None
-    inner = _InnerLoop(plant, bounds, law) if fl_hold == "v" and law is not None else None
+    from bench.perturb import NONE
+
+    world = NONE if perturb is None else perturb
+    noise = world.noise_samples(n, plant.n_x).tolist() if world.noisy else None
+    delayed = _Delay(world.delay, nu)
+    dist = world if world.disturbed else None
+    inner = _InnerLoop(plant, bounds, law, world) if fl_hold == "v" and law is not None \
+        else None
     x = list(plant.initial_state())
     X.append(x)
     status = "ok"
@@ -330,7 +368,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     zeros = [0.0] * nu
     for k in range(n):
         tk = tl[k]
-        xa = np.array(x)
+        xa = np.array(x) if noise is None else np.array(x) + np.array(noise[k])
         try:
             t0 = perf()
             res = controller.step(tk, xa, r)
@@ -348,7 +386,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
         qp_off.append(res.inaccurate())  # after the step's time was taken: a measurement
         V.append(nan_v if res.v is None else _floats(res.v))
         if inner is not None and res.v is not None:
-            inner.v = V[-1]
+            inner.v = delayed(V[-1])
             inner.reset_stats()
             U.append(bounds.clip(law(x, inner.v)))
             x0 = x
@@ -373,6 +411,7 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
             clip_share.append([c / ne for c in inner.n_clip])
             bound_share.append([b / ne for b in inner.n_bound])
         else:
+            u_cmd = delayed(u_cmd)  # from here on: the command that reaches the plant now
             ua = bounds.clip(u_cmd) if active else u_cmd
             U.append(ua)
             U_lo.append(ua)
@@ -387,7 +426,8 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
             else:  # nothing to clip, no bound to sit on
                 clip_share.append(zeros)
                 bound_share.append(zeros)
-            x = rk4(lambda tt, xx, ua=ua: dyn(tt, xx, ua), tk, x, dt, nsub)
+            x = rk4(lambda tt, xx, ua=ua: dyn(tt, xx, _disturbed(dist, tt, ua)), tk, x, dt,
+                    nsub)
         X.append(x)
         # every entry below the limit, and none NaN (a NaN passes max, not the sum)
         if not (max(map(abs, x)) < state_limit and math.isfinite(sum(x))):

@@ -21,7 +21,7 @@ value that a parameter rejects is reported with the sweep key that produced it.
 Each run gets a *run key*: a hash of everything that determines its result (the
 resolved plant, the controllers' model where it differs from the plant, reference,
 sampling, integrator, its controller's settings and its bounds; a robustness draw's seed
-and index, see :mod:`bench.sampling`), so that the same run
+and index and its noise, delay and disturbance, see :mod:`bench.sampling`), so that the same run
 has the same key in any sweep, in any order, on any machine. The key names the run's
 files and is a column of ``metrics.csv``.
 """
@@ -170,8 +170,8 @@ def run_key(resolved: dict, controller_label: str, bounds_label: str) -> str:
         what["switch_step"] = resolved["switch_step"]  # (keys without it stay as they were)
     if resolved["model"]["params"] != resolved["plant"]["params"]:  # a model apart from
         what["model"] = resolved["model"]  # the truth (keys without one stay as they were)
-    for k in ("draw", "refused"):  # a robustness draw (bench.sampling), and a drawn plant
-        if resolved.get(k):  # that is not physical
+    for k in ("draw", "refused", "perturb"):  # a robustness draw (bench.sampling), a drawn
+        if resolved.get(k):  # plant that is not physical, noise, delay or disturbance
             what[k] = resolved[k]
     what.update(controller=ctrl, level=level)
     text = json.dumps(what, sort_keys=True, default=str, allow_nan=True)

@@ -76,10 +76,12 @@ def compiled_form(plant, controller, bounds, reference, dt, model=None):
 
 def run(plant, controller, bounds, reference, dt: float, t_final: float, max_step: float,
         fl_hold: str = "u", clip_step: float | None = None, state_limit: float | None = None,
-        switch_step: float | None = None, engine: str = "auto", model=None):
+        switch_step: float | None = None, engine: str = "auto", model=None, perturb=None):
     """Run ``controller`` on ``plant`` in closed loop; see :func:`bench.simulate.simulate`.
 
     ``model``: the plant object the controller is built on (default: ``plant``).
+    ``perturb``: the run's noise, delay and disturbance (a
+    :class:`bench.perturb.Perturbation`; default none).
 
     Returns the :class:`~bench.simulate.Trajectory` with ``engine`` and ``compile_s`` set.
     """
@@ -97,10 +99,10 @@ def run(plant, controller, bounds, reference, dt: float, t_final: float, max_ste
     else:
         return _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step,
                              fl_hold, clip_step, limit, switch_step,
-                             interpreted=engine == "python")
+                             interpreted=engine == "python", perturb=perturb)
     t0 = time.perf_counter()
     traj = sim.simulate(plant, controller, bounds, reference, dt, t_final, max_step, fl_hold,
-                        clip_step, limit, switch_step, model)
+                        clip_step, limit, switch_step, model, perturb)
     traj.engine, traj.loop_s = OBJECTS, time.perf_counter() - t0
     return traj
 
@@ -158,7 +160,8 @@ def _kernels(pk, ck, fl_hold: str) -> tuple:
 
 
 def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_hold,
-                  clip_step, state_limit, switch_step, samples=None, interpreted=False):
+                  clip_step, state_limit, switch_step, samples=None, interpreted=False,
+                  perturb=None):
     """Run the loop of the kernels, compiled (or ``interpreted``); see :func:`run`.
 
     ``samples = 0``: none (compile only).
@@ -168,6 +171,7 @@ def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_ho
     from bench import simulate as sim
     from bench.engine.build import compiled_loop, interpreted_loop
     from bench.integrate import substeps
+    from bench.perturb import NONE
 
     if fl_hold not in ("u", "v"):
         raise ValueError(f"fl_hold must be 'u' or 'v', got {fl_hold!r}")
@@ -197,14 +201,17 @@ def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_ho
                 np.zeros(k, dtype=np.int64), np.zeros((k, 4), dtype=bool))
 
     pm = pk.params if ck.model_params is None else ck.model_params
+    world = NONE if perturb is None else perturb
     args = (x0, r, pk.params, pm, ck.data, np.array([dt, state_limit], float),
             np.array([nsub, nsub_clip, nsub_switch, int(use_v)], dtype=np.int64), lim)
+    pert = world.loop_array(nu)
     t0 = time.perf_counter()
-    run_loop(*args, records(0))  # compiles, or loads from the cache: timed apart
+    run_loop(*args, np.zeros((0, nx)), pert, records(0))  # compiles, or loads: timed apart
     compile_s += time.perf_counter() - t0
     rec = records(n)
+    noise = world.noise_samples(n, nx)
     t0 = time.perf_counter()
-    m, code = run_loop(*args, rec)
+    m, code = run_loop(*args, noise, pert, rec)
     loop_s = time.perf_counter() - t0
     X, Y, U_cmd, U_raw, U, U_lo, U_hi, L_lo, L_hi, clip, bound, V, comp, qp_it, flags = rec
     status, diverged_at = "ok", math.nan

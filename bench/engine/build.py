@@ -44,9 +44,9 @@ def source(dyn, output, law, step, plant_args, check) -> str:
         f"    return _step({args}t, x, r, p, data, u_cmd, u_raw, v, stats)",
         "", "",
         "@njit(cache=True)",
-        "def run(x0, r, p, pm, data, sampling, steps, lim, rec):",
+        "def run(x0, r, p, pm, data, sampling, steps, lim, noise, pert, rec):",
         "    return closed_loop(_dyn, _output, _law, bound_step, _check, x0, r, p, pm, data, "
-        "sampling, steps, lim, rec)",
+        "sampling, steps, lim, noise, pert, rec)",
         ""]
     return "\n".join(lines)
 
@@ -104,8 +104,8 @@ def interpreted_loop(dyn, output, law, step, plant_args, check):
     def bound_step(t, x, r, p, data, u_cmd, u_raw, v, stats):
         return step(*fs, t, x, r, p, data, u_cmd, u_raw, v, stats)
 
-    def run(x0, r, p, pm, data, sampling, steps, lim, rec):
+    def run(x0, r, p, pm, data, sampling, steps, lim, noise, pert, rec):
         return loop(dyn, output, law, bound_step, check, x0, r, p, pm, data, sampling, steps,
-                    lim, rec)
+                    lim, noise, pert, rec)
 
     return run

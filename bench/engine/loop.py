@@ -53,11 +53,12 @@ def _reset(cnt, ext):
 
 
 @template
-def _rk4(dyn, law, t0, x0, dt, n, w, p, pm, lim, cnt, ext, u, x, s):
+def _rk4(dyn, law, t0, x0, dt, n, w, p, pm, lim, cnt, ext, u, x, s, pert):
     """Integrate over ``dt`` from ``x0`` with ``n`` RK4 steps into ``x``.
 
     ``p`` are the parameters of the dynamics (the truth), ``pm`` those of the hold law
-    (the controller's model).
+    (the controller's model). ``pert`` as for :func:`closed_loop`: where its disturbance
+    is on, it is added to the clipped input at every stage at or after its start.
 
     ``s`` (5 x n_x, scratch) holds the stages' derivatives and a stage's state.
 
@@ -123,6 +124,9 @@ def _rk4(dyn, law, t0, x0, dt, n, w, p, pm, lim, cnt, ext, u, x, s):
                     ext[0, i] = ui
                 if ui > ext[1, i]:
                     ext[1, i] = ui
+            if pert[2] != 0.0 and tt >= pert[1]:  # the world's torque, after the actuator
+                for i in range(u.shape[0]):
+                    u[i] += pert[3 + i]
             dyn(tt, xs, u, p, s[st])
         for j in range(nx):
             x[j] = x[j] + h6 * (s[0, j] + 2.0 * (s[1, j] + s[2, j]) + s[3, j])
@@ -149,14 +153,18 @@ def _switched(cnt, m):
 
 @template
 def closed_loop(dyn, output, law, step, check, x0, r, p, pm, data, sampling, steps, lim,
-                rec):
+                noise, pert, rec):
     """Run the loop over ``len(comp)`` samples, writing the records ``rec`` in place.
 
     ``p`` are the plant's parameters, for ``dyn`` and ``output`` (the truth integrated);
     ``pm`` the model's, for ``law`` and ``step`` (what the controller was built on).
 
     ``sampling = [dt, state_limit]``, ``steps = [nsub, nsub_clip, nsub_switch, use_v]``,
-    ``lim`` as for :func:`_rhs`. ``rec`` holds ``X, Y, U_cmd, U_raw, U, U_lo, U_hi, L_lo,
+    ``lim`` as for :func:`_rk4`. ``noise`` (samples x n_x, or no rows: none) is added to
+    the state the controller sees at each sample; ``pert = [delay, start, on, d_0 ..]``:
+    the command (``u``, or ``v`` held) reaches the plant ``delay`` samples later (zeros
+    before), and with ``on`` the disturbance ``d`` is added to the clipped input from
+    ``start`` on (:mod:`bench.perturb`). ``rec`` holds ``X, Y, U_cmd, U_raw, U, U_lo, U_hi, L_lo,
     L_hi, clip_share, bound_share, V, comp, qp_it, flags`` (the fields of
     :class:`bench.simulate.Trajectory`; ``flags[k] = [converged, failed, fallback,
     inaccurate]``). The arguments are few on purpose: numba passes a call of more than
@@ -182,12 +190,23 @@ def closed_loop(dyn, output, law, step, check, x0, r, p, pm, data, sampling, ste
     u = np.empty(nu)
     u_cmd, u_raw, v = np.empty(nu), np.empty(nu), np.empty(nu)
     stats = np.zeros(4, dtype=np.int64)
+    noisy = noise.shape[0] > 0
+    xm = np.empty(nx)  # the state the controller sees, with noise
+    delay = int(pert[0])
+    nq = delay + 1
+    fifo = np.zeros((nq, nu))  # the commands on their way, a ring
+    wd = np.empty(nu)
     code = 0
     m = n
     for k in range(n):
         tk = k * dt
+        xc = x
+        if noisy:
+            for j in range(nx):
+                xm[j] = x[j] + noise[k, j]
+            xc = xm
         t0 = clock_ns()
-        err = step(tk, x, r, pm, data, u_cmd, u_raw, v, stats)
+        err = step(tk, xc, r, pm, data, u_cmd, u_raw, v, stats)
         t1 = clock_ns()
         if err != 0:
             m, code = k, err
@@ -202,6 +221,13 @@ def closed_loop(dyn, output, law, step, check, x0, r, p, pm, data, sampling, ste
             U_raw[k, i] = u_raw[i]
             V[k, i] = v[i]
         w = v if use_v else u_cmd
+        if delay > 0:  # what reaches the plant now was commanded delay samples ago
+            for i in range(nu):
+                fifo[k % nq, i] = w[i]
+            kk = k - delay
+            for i in range(nu):
+                wd[i] = fifo[kk % nq, i] if kk >= 0 else 0.0
+            w = wd
         # the input applied at the sample: the law there, clipped
         law(x, w, pm, u)
         for i in range(nu):
@@ -213,7 +239,7 @@ def closed_loop(dyn, output, law, step, check, x0, r, p, pm, data, sampling, ste
         n_pass, n_done = nsub, 0
         while n_pass > 0:
             _reset(cnt, ext)
-            _rk4(dyn, law, tk, x_start, dt, n_pass, w, p, pm, lim, cnt, ext, u, x, s)
+            _rk4(dyn, law, tk, x_start, dt, n_pass, w, p, pm, lim, cnt, ext, u, x, s, pert)
             n_next = 0
             if n_done == 0:
                 if nsub_switch > nsub and _touched(cnt, nu):
