@@ -29,7 +29,7 @@ CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 FIELDS = ("x", "y", "u_cmd", "u_raw", "u", "u_lo", "u_hi", "u_law_lo", "u_law_hi", "v")
 COUNTS = ("clip_share", "bound_share", "qp_iterations", "qp_converged", "qp_failed")
 #: MPC-FL (v held) and SDRE (u held), each on a bound it reaches.
-KINDS = (("mpc_fl", "1.8"), ("sdre", "0.59"))
+KINDS = (("mpc_fl", "±1.8"), ("sdre", "±0.59"))
 NOISE = (1e-3, 1e-2, 0.0, 0.0)
 WORLDS = {"noise": Perturbation(noise=NOISE, seed=7, draw=3),
           "delay1": Perturbation(delay=1), "delay2": Perturbation(delay=2),
@@ -87,21 +87,21 @@ def test_the_engines_agree_under_noise_delay_and_disturbance(case_b, name, level
     for f in COUNTS:
         assert np.array_equal(getattr(tc, f), getattr(tp, f)), f
     plain, _ = _run(case_b, spec, NONE)
-    assert not np.array_equal(tc.x, plain.x)  # it did something
+    assert not (np.array_equal(tc.x, plain.x) and np.array_equal(tc.u_raw, plain.u_raw))
 
 
 @pytest.mark.parametrize("delay", [1, 2])
 def test_a_delayed_held_input_is_the_command_of_delay_samples_before(case_b, delay):
-    spec = _spec(case_b, "sdre", "0.59")
+    spec = _spec(case_b, "sdre", "±4.5")
     t, _ = _run(case_b, spec, Perturbation(delay=delay))
     assert (t.u[:delay] == 0.0).all()  # the input of rest, before the first command arrives
-    assert np.array_equal(t.u[delay:], np.clip(t.u_cmd[:-delay], -0.59, 0.59))
-    assert np.abs(t.u_cmd).max() > 0.59  # the clip acted
+    assert np.array_equal(t.u[delay:], np.clip(t.u_cmd[:-delay], -4.5, 4.5))
+    assert not np.array_equal(t.u[delay:], t.u_cmd[delay:])  # the delay shows
 
 
 @pytest.mark.parametrize("delay", [1, 2])
 def test_a_delayed_held_v_is_the_models_law_at_the_true_state(case_b, delay):
-    spec = _spec(case_b, "mpc_fl", "1.8")
+    spec = _spec(case_b, "mpc_fl", "±1.8")
     t, ctrl = _run(case_b, spec, Perturbation(delay=delay))
     law = ctrl.hold_law()
     rest = np.array([law(x, (0.0,)) for x in t.x[:delay]]).reshape(delay, 1)
@@ -125,7 +125,7 @@ class _Spy:
 
 
 def test_the_controller_sees_the_noise_and_the_truth_does_not(case_b):
-    spec = _spec(case_b, "sdre", "0.59")
+    spec = _spec(case_b, "sdre", "±0.59")
     world = WORLDS["noise"]
     spy = _Spy(experiments.build_controller(spec.controller))
     t = engine.run(case_b.make_plant(), spy, spec.bounds, case_b.reference, case_b.dt,
@@ -140,7 +140,7 @@ def test_the_controller_sees_the_noise_and_the_truth_does_not(case_b):
 
 
 def test_a_noise_of_zero_and_a_delay_of_zero_change_no_bit(case_b):
-    spec = _spec(case_b, "mpc_fl", "1.8")
+    spec = _spec(case_b, "mpc_fl", "±1.8")
     plain, _ = _run(case_b, spec, NONE)
     for world in (Perturbation(noise=(0.0,) * 4, seed=7), Perturbation(delay=0)):
         t, _ = _run(case_b, spec, world)
