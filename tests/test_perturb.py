@@ -267,3 +267,14 @@ def test_a_run_too_long_for_memory_is_refused_when_read(tmp_path):
 def test_the_parameter_stream_is_unchanged():
     plan = sampling.Plan(3, 7, "uniform", (("K", 0.2),))
     assert np.array_equal(sampling.xi(plan, 1), np.random.default_rng([7, 1]).uniform(-1, 1, 1))
+
+
+@pytest.mark.parametrize(("name", "level"), KINDS)
+def test_the_python_engine_runs_the_compiled_loops_source_under_all_three(case_b, name,
+                                                                          level):
+    spec = _spec(case_b, name, level)
+    tc, _ = _run(case_b, spec, WORLDS["all"], t_final=0.6)
+    ti, _ = _run(case_b, spec, WORLDS["all"], "python", t_final=0.6)
+    assert ti.engine == "python"
+    for f in FIELDS:
+        assert _close(getattr(ti, f), getattr(tc, f), 1e-12), f
