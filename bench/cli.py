@@ -358,6 +358,97 @@ def run(config: ConfigArg,
 
 
 @app.command(cls=Verb)
+def robust(configs: Annotated[list[Path], typer.Argument(
+               parser=_config, show_default=False,
+               help="Configs with a [robustness] table, one perturbation each (its "
+                    "experiment.name names it).")],
+           draws: Annotated[int | None, typer.Option(min=1, help="Draws per config, "
+                            "overriding robustness.draws (the first N of its plan).")] = None,
+           out_dir: Annotated[Path | None, typer.Option("--out", parser=_path, help="Output "
+                              "folder (default: results/robust/<first config's name>).")]
+           = None,
+           jobs: Annotated[int | None, typer.Option(min=1, help="Processes (default: the "
+                           "number of cores).")] = None,
+           scheduler: Annotated[str | None, typer.Option(help="Address of a Dask scheduler "
+                                "to run on instead of local processes.")] = None,
+           resume: Annotated[bool, typer.Option(help="Reuse the runs already saved under "
+                                                "the output folder.")] = False,
+           overwrite: Annotated[bool, typer.Option(help="Replace the results of another "
+                                                   "study in the output folder.")] = False,
+           quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
+           = False):
+    """Run each config's draws and nominal run; write robustness.csv, a summary, figures."""
+    from bench import experiments
+    from bench import robust as rb
+
+    try:
+        studies = [rb.prepare(c, draws) for c in configs]
+        out_path = Path(out_dir or Path("results") / "robust" / studies[0].name)
+        rb.check(studies, out_path, resume, overwrite)
+        if scheduler is not None:  # there before anything is written
+            from bench.distributed import connect
+
+            connect(scheduler).close()
+    except BenchError as exc:
+        _fail(exc)
+    _warn(*(s.cfg for s in studies))
+    pairs = rb.pairs(studies)
+    t0 = time.perf_counter()
+    try:
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                      TimeElapsedColumn(), console=err, disable=quiet or not err.is_terminal,
+                      transient=True) as bar:
+            task = bar.add_task("bench robust", total=len(pairs),
+                                completed=rb.saved(studies, out_path) if resume else 0)
+
+            def tick(spec, res):
+                bar.update(task, advance=1, description=f"bench robust: "
+                           f"{spec.controller.label} {spec.bounds.label}")
+
+            if scheduler is None:
+                bar.update(task, description="bench robust: compiling or loading the "
+                           "compiled loops")
+                experiments.warm(pairs, False, min(jobs or _cores(), len(pairs)))
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("default")
+                done = rb.run(studies, out_path, jobs or _cores(), scheduler, resume,
+                              overwrite, tick)
+    except BenchError as exc:
+        _fail(exc)
+    except KeyboardInterrupt:
+        print(f"interrupted: runs saved under {out_path}; the same command with --resume "
+              "does the rest", file=sys.stderr)
+        raise typer.Exit(code=130) from None
+    except OSError as exc:
+        print(f"--out: could not write under {out_path} ({exc})", file=sys.stderr)
+        raise typer.Exit(code=2) from None
+    wall = time.perf_counter() - t0
+    for w in list(dict.fromkeys(str(w.message).splitlines()[0] for w in caught))[:10]:
+        print(f"warning: {w}", file=sys.stderr)
+    summ = done.summary
+    for s in studies:
+        d = summ[summ.perturbation == s.name]
+        table = Table(title=f"{s.name}: {len(s.cfg.points)} draws")
+        many = d.constraint.nunique() > 1 or d.output.nunique() > 1
+        heads = ["controller"] + (["level", "output"] if many else []) + \
+            ["success", "median RMSE", "p90 RMSE", "worst overshoot", "nominal RMSE"]
+        for h in heads:
+            table.add_column(escape(h))
+        for r in d.itertuples():
+            table.add_row(*([escape(r.controller)] +
+                            ([escape(r.constraint), escape(r.output)] if many else []) +
+                            [f"{r.success_rate:.0%} ({r.n_ok}/{r.draws})", _fmt(r.rmse_median),
+                             _fmt(r.rmse_p90), _fmt(r.overshoot_worst), _fmt(r.nominal_rmse)]))
+        out.print(table)
+    n = sum(len(a) + len(b) for a, b in done.results.values())
+    reused = sum(r.resumed for a, b in done.results.values() for r in (*a, *b))
+    out.print(f"bench robust: {n} runs" + (f" ({reused} resumed)" if reused else "") +
+              f" in {wall:.1f} s")
+    for p in done.written.values():
+        out.print(f"wrote {escape(str(p))}")
+
+
+@app.command(cls=Verb)
 def compare(configs: Annotated[Path | None, typer.Option(
                 parser=_path, show_default="the paper's, shipped with bench",
                 help="Folder with the paper's configs.")] = None,

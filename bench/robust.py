@@ -1,0 +1,558 @@
+"""Robustness studies: ``bench robust CONFIG [CONFIG ...]`` (issue 15, item 3).
+
+Each config is one perturbation, named by its ``experiment.name``: its ``[robustness]``
+table draws the truth's plant parameters (:mod:`bench.sampling`), the controllers keep the
+nominal model. Its draws run through the sweep runner (:func:`bench.experiments.run_sweep`)
+into ``<out>/<name>/``, and its nominal run (the config without the table: the truth is the
+model) into ``<out>/<name>/nominal/``, so run keys, ``--resume``, ``--jobs``, a Dask
+scheduler and the per-run atomic files are those of ``bench run``. The robust runs write
+their time series (``experiment.timeseries`` is set), for the envelope figures.
+
+Under ``<out>`` the study writes, each atomically (:func:`bench.results.atomic_write`):
+
+``robustness.csv``
+    a row per draw x controller x level x output: the perturbation, the draw and its seed,
+    the drawn (``plant.<p>``) and nominal (``model.<p>``) values, the metrics and status;
+``summary.csv`` and ``robustness.md``
+    per perturbation x controller x level x output: the draws, the success rate (status
+    ``ok``), median, p90 and worst RMSE and settling time, worst overshoot, the count of
+    each status, and the nominal run's RMSE, settling time and status;
+``rmse_box.png`` and ``envelope_<perturbation>_<level>.png``
+    the figures (:func:`rmse_box_figure`, :func:`envelope_figure`);
+``robustness.schema.json``, ``summary.schema.json``
+    the data dictionaries of the two CSV files (:mod:`bench.schema`'s format);
+``robust.json``
+    the stamp: which configs' studies the folder holds (another set is refused without
+    ``--resume`` or ``--overwrite``).
+
+Statistics (median, p90, worst) are over the finite values of the draws that neither
+diverged nor failed; those are counted apart (``n_diverged``, ``n_failed``), as are the
+draws whose output never settles (their settling time does not exist).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from bench import experiments
+from bench.config import ExperimentConfig
+from bench.errors import ConfigError
+
+#: The folder, under a perturbation's, of its nominal run.
+NOMINAL_DIR = "nominal"
+#: The stamp of a study's output folder.
+STAMP = "robust.json"
+#: The metric columns of ``robustness.csv`` (from ``metrics.csv``), in order.
+METRICS = ("rise_time_s", "settling_time_s", "overshoot", "u_min", "u_max", "rmse", "y_final",
+           "diverged_at_s", "qp_failures", "qp_max_iter_hits", "qp_inaccurate", "fallbacks")
+#: The status words counted in ``summary.csv`` (``n_<word>``, spaces as ``_``).
+WORDS = ("ok", "not tracking", "degraded", "diverged", "failed")
+#: Status words of a run whose metrics are not counted in the statistics.
+BROKEN = ("diverged", "failed")
+
+#: The columns of ``summary.csv`` and what each is.
+SUMMARY_FIELDS: dict[str, tuple[str, str, str]] = {  # name: (type, unit, description)
+    "perturbation": ("string", "", "the perturbation: experiment.name of its config"),
+    "controller": ("string", "", "the controller's label"),
+    "constraint": ("string", "input", "the constraint level"),
+    "output": ("string", "", "the output measured"),
+    "draws": ("integer", "", "draws of the perturbation (runs of this controller and level)"),
+    "success_rate": ("number", "", "share (0 to 1) of the draws whose status is ok: the "
+                     "output settles within the settling band and stays there to the end, "
+                     "every metric exists, no sample had a QP failure, a cap hit, an "
+                     "inaccurate solve or a fallback, the state never left the envelope, "
+                     "nothing failed"),
+    "rmse_median": ("number", "output", "median RMSE over the draws neither diverged nor "
+                    "failed"),
+    "rmse_p90": ("number", "output", "90th percentile (linear) of the same RMSEs"),
+    "rmse_worst": ("number", "output", "largest of the same RMSEs"),
+    "settling_median": ("number", "s", "median settling time over the draws neither diverged "
+                        "nor failed whose output settles"),
+    "settling_p90": ("number", "s", "90th percentile (linear) of the same settling times"),
+    "settling_worst": ("number", "s", "largest of the same settling times"),
+    "overshoot_worst": ("number", "output", "largest overshoot over the draws neither "
+                        "diverged nor failed"),
+    **{f"n_{w.replace(' ', '_')}": ("integer", "", f"draws whose status is {w}")
+       for w in WORDS},
+    "nominal_rmse": ("number", "output", "RMSE of the nominal run (no draw: the truth is "
+                     "the model)"),
+    "nominal_settling_time_s": ("number", "s", "settling time of the nominal run"),
+    "nominal_status": ("string", "", "status of the nominal run"),
+}
+#: The columns of ``robustness.csv`` that are not those of ``metrics.csv``.
+OWN_FIELDS: dict[str, tuple[str, str, str]] = {
+    "perturbation": SUMMARY_FIELDS["perturbation"],
+    "outcome": ("string", "", "the status's first word: ok, not tracking, degraded, "
+                "diverged or failed"),
+}
+
+
+@dataclass(frozen=True)
+class Study:
+    """One perturbation: its draws' config (time series on) and its nominal config."""
+
+    name: str
+    cfg: ExperimentConfig
+    nominal: ExperimentConfig
+    drawn: tuple[str, ...]
+
+    def folder(self, out: Path) -> Path:
+        """Return the folder of the draws' runs under a study's output folder."""
+        return Path(out) / self.name
+
+    def nominal_folder(self, out: Path) -> Path:
+        """Return the folder of the nominal run."""
+        return Path(out) / self.name / NOMINAL_DIR
+
+
+def _with_timeseries(cfg: ExperimentConfig) -> ExperimentConfig:
+    return replace(cfg, timeseries=True,
+                   points=tuple((pt, replace(c, timeseries=True)) for pt, c in cfg.points))
+
+
+def prepare(path: Path, draws: int | None = None) -> Study:
+    """Read a config for a robustness study; ``draws`` overrides ``robustness.draws``.
+
+    Raises
+    ------
+    ConfigError
+        On a config that does not load, has no ``[robustness]`` table or has a ``[sweep]``.
+    """
+    from bench import config as cfg_mod
+
+    cfg = cfg_mod.load(path)
+    section = (cfg.raw or {}).get("robustness")
+    if not section:
+        raise ConfigError(path, "robustness", "a [robustness] table (bench robust runs its "
+                          "draws; see bench/sampling.py)", show_got=False)
+    if (cfg.raw or {}).get("sweep"):
+        raise ConfigError(path, "sweep", "no [sweep] beside [robustness] in bench robust "
+                          "(run such a config with bench run)", show_got=False)
+    if draws is not None and draws != section.get("draws"):
+        # a draw depends on (seed, d) alone: the first draws are those of the full plan
+        cfg = cfg_mod._resolve_sweep(dict(cfg.raw, robustness=dict(section, draws=draws)),
+                                     cfg.source)
+    cfg = _with_timeseries(cfg)
+    nominal = replace(cfg, points=(), point_keys=(),
+                      raw={k: v for k, v in cfg.raw.items() if k != "robustness"})
+    return Study(cfg.name, cfg, nominal, tuple(sorted(section["params"])))
+
+
+def check(studies: Sequence[Study], out: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse, before any run, what the runs would refuse: bad settings, a taken folder.
+
+    Raises
+    ------
+    ConfigError
+        Two perturbations of one name, a controller the plant rejects, or a folder with
+        another study's results (without ``resume`` or ``overwrite``).
+    """
+    seen: dict[str, Path] = {}
+    for s in studies:
+        if s.name in seen:
+            raise ConfigError(s.cfg.source, "experiment.name", f"a perturbation name apart "
+                              f"from {seen[s.name]}'s", s.name)
+        seen[s.name] = s.cfg.source
+    from bench.results import check_destination
+
+    check_destination(out, "--out")
+    stamp = _stamp(studies)
+    if not (resume or overwrite) and Path(out).is_dir():
+        try:
+            old = json.loads((Path(out) / STAMP).read_text())
+        except (OSError, ValueError):
+            old = None
+        if (old is not None and old != stamp) or (old is None and
+                                                  (Path(out) / "robustness.csv").exists()):
+            raise ConfigError(studies[0].cfg.source, "--out", f"a folder without another "
+                              f"study's results ({out} holds them; pass --resume to reuse "
+                              "the runs that match, --overwrite to replace them, or another "
+                              "--out)", show_got=False)
+    for s in studies:
+        for c, where in ((s.cfg, s.folder(out)), (s.nominal, s.nominal_folder(out))):
+            experiments.check(c, where)
+            experiments.guard_output(c, where, resume, overwrite,
+                                     experiments.config_hash(c, experiments.plan_runs(c)))
+            experiments.check_unlocked(where)
+
+
+def _stamp(studies: Sequence[Study]) -> dict:
+    return {"perturbations": [
+        {"name": s.name, "source": str(s.cfg.source),
+         "config": experiments.config_hash(s.cfg, experiments.plan_runs(s.cfg)),
+         "nominal": experiments.config_hash(s.nominal, experiments.plan_runs(s.nominal))}
+        for s in studies]}
+
+
+def pairs(studies: Sequence[Study]) -> list:
+    """Return every run of the studies (draws and nominal), as :func:`plan_runs` pairs."""
+    return [p for s in studies for c in (s.cfg, s.nominal) for p in experiments.plan_runs(c)]
+
+
+def saved(studies: Sequence[Study], out: Path) -> int:
+    """Return how many of the studies' runs have a saved result under ``out``."""
+    n = 0
+    for s in studies:
+        for c, where in ((s.cfg, s.folder(out)), (s.nominal, s.nominal_folder(out))):
+            n += sum((where / experiments.RUNS_DIR / f"{spec.key}.json").exists()
+                     for _, spec in experiments.plan_runs(c))
+    return n
+
+
+@dataclass
+class Outcome:
+    """What a study ran and wrote."""
+
+    results: dict  # perturbation -> (draw results, nominal results)
+    robustness: pd.DataFrame
+    summary: pd.DataFrame
+    written: dict[str, Path]
+
+
+def run(studies: Sequence[Study], out: Path, jobs: int = 1, scheduler: str | None = None,
+        resume: bool = False, overwrite: bool = False,
+        progress: Callable | None = None) -> Outcome:
+    """Run every perturbation's draws and nominal run, then write the study's files."""
+    out = Path(out)
+    results = {}
+    for s in studies:
+        draws, _ = experiments.run_sweep(s.cfg, s.folder(out), jobs, scheduler, resume,
+                                         overwrite, progress)
+        nominal, _ = experiments.run_sweep(s.nominal, s.nominal_folder(out), jobs, scheduler,
+                                           resume, overwrite, progress)
+        results[s.name] = (draws, nominal)
+    return write(studies, results, out)
+
+
+def robustness_frame(studies: Sequence[Study], results: dict) -> pd.DataFrame:
+    """Return ``robustness.csv``: a row per draw x controller x level x output."""
+    rows = []
+    drawn = list(dict.fromkeys(p for s in studies for p in s.drawn))
+    for s in studies:
+        for r in results[s.name][0]:
+            for row in r.rows:
+                st = str(row.get("status", ""))
+                rows.append({"perturbation": s.name, "draw": row.get("draw"),
+                             "seed": row.get("seed"),
+                             **{f"plant.{p}": row.get(f"plant.{p}", math.nan) for p in drawn},
+                             **{f"model.{p}": row.get(f"model.{p}", math.nan) for p in drawn},
+                             "controller": row["controller"], "constraint": row["constraint"],
+                             "output": row["output"],
+                             **{m: row.get(m, math.nan) for m in METRICS},
+                             "status": st, "outcome": experiments.status_word(st),
+                             "run_key": row.get("run_key", ""),
+                             "timeseries": f"{s.name}/{row['timeseries']}"
+                             if row.get("timeseries") else ""})
+    df = pd.DataFrame(rows)
+    if df.empty:
+        return df
+    ints = ["draw", "seed", "qp_failures", "qp_max_iter_hits", "qp_inaccurate", "fallbacks"]
+    return df.astype({c: "Int64" for c in ints} | {m: "float64" for m in METRICS if m not in ints})
+
+
+def _stats(values) -> tuple[float, float, float]:
+    v = np.asarray([x for x in values if isinstance(x, (int, float)) and math.isfinite(x)],
+                   float)
+    if not len(v):
+        return math.nan, math.nan, math.nan
+    return float(np.median(v)), float(np.percentile(v, 90)), float(np.max(v))
+
+
+KEYS = ["perturbation", "controller", "constraint", "output"]
+
+
+def summary_frame(rob: pd.DataFrame, nominal: dict) -> pd.DataFrame:
+    """Return ``summary.csv`` from ``robustness.csv``; ``nominal`` maps a key to its row."""
+    out = []
+    for key, g in rob.groupby(KEYS, sort=False):
+        kept = g[~g.outcome.isin(BROKEN)]
+        rm, rp, rw = _stats(kept.rmse)
+        sm, sp, sw = _stats(kept.settling_time_s)
+        over = kept.overshoot[np.isfinite(kept.overshoot)]
+        nom = nominal.get(key, {})
+        out.append({**dict(zip(KEYS, key)), "draws": len(g),
+                    "success_rate": float((g.outcome == "ok").mean()),
+                    "rmse_median": rm, "rmse_p90": rp, "rmse_worst": rw,
+                    "settling_median": sm, "settling_p90": sp, "settling_worst": sw,
+                    "overshoot_worst": float(over.max()) if len(over) else math.nan,
+                    **{f"n_{w.replace(' ', '_')}": int((g.outcome == w).sum()) for w in WORDS},
+                    "nominal_rmse": float(nom.get("rmse", math.nan)),
+                    "nominal_settling_time_s": float(nom.get("settling_time_s", math.nan)),
+                    "nominal_status": str(nom.get("status", ""))})
+    return pd.DataFrame(out, columns=list(SUMMARY_FIELDS))
+
+
+def write(studies: Sequence[Study], results: dict, out: Path) -> Outcome:
+    """Write the study's files from the runs' results (see the module docstring)."""
+    from bench import results as res_io
+    from bench import schema
+
+    out = Path(out)
+    rob = robustness_frame(studies, results)
+    nominal = {(s.name, row["controller"], row["constraint"], row["output"]): row
+               for s in studies for r in results[s.name][1] for row in r.rows}
+    summ = summary_frame(rob, nominal)
+    written = {}
+    for name, df in (("robustness.csv", rob), ("summary.csv", summ)):
+        written[name] = out / name
+        res_io.atomic_write(out / name, lambda p, df=df: df.to_csv(p, index=False,
+                                                                    float_format="%.10g"))
+    first = studies[0]
+    plant = first.cfg.make_plant()
+    fields = []
+    for col, dtype in rob.dtypes.items():
+        if col in OWN_FIELDS:
+            t, u, text = OWN_FIELDS[col]
+            fields.append(schema._field(col, t, u, text))
+        else:
+            fields += schema.metrics_fields(first.cfg, plant, {col: str(dtype)})
+    unit_of = {"input": "", "output": ""}
+    for f in schema.metrics_fields(first.cfg, plant, {"overshoot": "float64",
+                                                      "u_lower": "float64"}):
+        unit_of["output" if f["name"] == "overshoot" else "input"] = f["unit"]
+    sfields = [schema._field(n, t, unit_of.get(u, u), text)
+               for n, (t, u, text) in SUMMARY_FIELDS.items()]
+    for name, flds, what, key in (
+            ("robustness", fields, "One row per draw x controller x level x output of a "
+             "robustness study (bench robust): the drawn plant parameters, the nominal model's, "
+             "the metrics and status of the run (those of the perturbation's metrics.csv).",
+             ["perturbation", "run_key", "output"]),
+            ("summary", sfields, "One row per perturbation x controller x level x output of "
+             "a robustness study: success rate and statistics over the draws, and the "
+             "nominal run's.", KEYS)):
+        text = json.dumps(schema.table_schema(flds, f"{name}.csv", what, key), indent=2,
+                          ensure_ascii=False) + "\n"
+        written[f"{name} schema"] = out / f"{name}.schema.json"
+        res_io.atomic_write(out / f"{name}.schema.json",
+                            lambda p, text=text: p.write_text(text, encoding="utf-8"))
+    written["robustness.md"] = out / "robustness.md"
+    md = markdown(studies, summ)
+    res_io.atomic_write(out / "robustness.md", lambda p: p.write_text(md, encoding="utf-8"))
+    written.update(figures(studies, results, rob, summ, out))
+    written[STAMP] = out / STAMP
+    stamp = json.dumps(_stamp(studies)) + "\n"
+    res_io.atomic_write(out / STAMP, lambda p: p.write_text(stamp))
+    return Outcome(results, rob, summ, written)
+
+
+def _g(v, digits=4) -> str:
+    return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}g}"
+
+
+def markdown(studies: Sequence[Study], summ: pd.DataFrame) -> str:
+    """Return ``robustness.md``: the summary per perturbation, and what its columns mean."""
+    lines = ["# Robustness", "",
+             "Each perturbation's controllers, built on the nominal model, run against "
+             "seeded draws of the plant's parameters ([robustness], bench/sampling.py); the "
+             "nominal run is the same config with the truth equal to the model.", "",
+             "A draw succeeds when its status is `ok` (bench.experiments.run_status): the "
+             "output is within the settling band at the end and every metric exists, no "
+             "sample had a QP failure, an iteration-cap hit, an inaccurate solve or a "
+             "fallback, the state never left the envelope (experiment.state_limit), and "
+             "nothing failed. Median, p90 and worst are over the draws that neither diverged "
+             "nor failed (settling: those that settle); diverged and failed draws are "
+             "counted apart.", ""]
+    for s in studies:
+        d = summ[summ.perturbation == s.name]
+        spreads = ", ".join(f"{n} ±{sp:g}" for n, sp in _spreads(s))
+        dist = (s.cfg.raw["robustness"].get("distribution") or "uniform")
+        lines += [f"## {s.name}", "",
+                  f"{len(s.cfg.points)} draws ({dist}, relative spread {spreads}, seed "
+                  f"{s.cfg.raw['robustness']['seed']}), from `{s.cfg.source}`.", "",
+                  "| controller | level | output | success | median RMSE | p90 RMSE | worst "
+                  "RMSE | nominal RMSE | median settling [s] | p90 settling [s] | worst "
+                  "settling [s] | worst overshoot | ok / not tracking / degraded / diverged / "
+                  "failed |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in d.itertuples():
+            counts = " / ".join(str(getattr(r, f"n_{w.replace(' ', '_')}")) for w in WORDS)
+            lines.append(f"| {r.controller} | {r.constraint} | {r.output} | "
+                         f"{r.success_rate:.0%} | {_g(r.rmse_median)} | {_g(r.rmse_p90)} | "
+                         f"{_g(r.rmse_worst)} | {_g(r.nominal_rmse)} | "
+                         f"{_g(r.settling_median)} | {_g(r.settling_p90)} | "
+                         f"{_g(r.settling_worst)} | {_g(r.overshoot_worst)} | {counts} |")
+        lines.append("")
+    lines += ["## Files and columns", "",
+              "`robustness.csv` (described in `robustness.schema.json`): one row per draw x "
+              "controller x level x output; `perturbation`, `outcome` (the status's first "
+              "word) and the columns of the perturbation's `metrics.csv` (`draw`, `seed`, "
+              "`plant.<p>` drawn, `model.<p>` nominal, the metrics, `status`, `run_key`, "
+              "`timeseries` relative to this folder).", "",
+              "`summary.csv` (described in `summary.schema.json`), one row per perturbation x "
+              "controller x level x output:", ""]
+    lines += [f"- `{n}`: {text}" for n, (_, _, text) in SUMMARY_FIELDS.items()]
+    lines += ["", "Figures: `rmse_box.png` (RMSE over the draws per controller and "
+              "perturbation; diverged or failed draws counted in the tick label, not drawn; "
+              "x: the nominal run), `envelope_<perturbation>_<level>.png` (per controller, "
+              "the min-max band and the median of y(t) over the draws, the nominal run and "
+              "the reference).", "",
+              "Each perturbation's runs are under `<perturbation>/` (as `bench run` writes "
+              "them) and its nominal run under `<perturbation>/nominal/`.", ""]
+    return "\n".join(lines)
+
+
+def _spreads(s: Study):
+    return sorted((n, float(v)) for n, v in s.cfg.raw["robustness"]["params"].items())
+
+
+# --- figures --------------------------------------------------------------------------------
+def figures(studies, results, rob: pd.DataFrame, summ: pd.DataFrame, out: Path) -> dict:
+    """Write the box plot and the envelope figures; return them by name."""
+    from bench import plots
+
+    written = {}
+    plant = studies[0].cfg.make_plant()
+    names = {c.label: c.name for s in studies for c in s.cfg.controllers}
+    fig = rmse_box_figure(rob, summ, plant, names)
+    plots.save(fig, out / "rmse_box.png", dpi=100)
+    written["rmse_box.png"] = out / "rmse_box.png"
+    for s in studies:
+        for b in s.cfg.levels:
+            fig = envelope_figure(s, results[s.name], b, out)
+            name = f"envelope_{s.name}_{b.slug}.png"
+            plots.save(fig, out / name, dpi=100)
+            written[name] = out / name
+    return written
+
+
+def rmse_box_figure(rob: pd.DataFrame, summ: pd.DataFrame, plant, names: dict | None = None):
+    """Return the RMSE box plots: per output, a box per perturbation x level x controller.
+
+    Diverged and failed draws are not drawn (their RMSE says nothing): their count is in the
+    box's tick label. The nominal run's RMSE is a black x. Log scale when the RMSEs span
+    more than two decades.
+    """
+    from bench import plots
+    from bench.plants.base import label as axis_label
+    from bench.plants.base import units
+
+    outputs = list(dict.fromkeys(rob.output))
+    y_units = dict(zip(plant.output_names, units(plant, "output")))
+    groups = list(dict.fromkeys(zip(rob.perturbation, rob.constraint)))
+    labels = list(dict.fromkeys(rob.controller))
+    colour = dict(zip(labels, plots.colours([plots._kind(lb, names) for lb in labels])))
+    n_box = len(groups) * len(labels)
+    fig, axes = plots.plt.subplots(len(outputs), 1, figsize=(max(6.0, 0.9 * n_box + 2), 4.2 *
+                                   len(outputs)), squeeze=False)
+    for ax, o in zip(axes[:, 0], outputs):
+        pos, ticks, data, cols, finite = [], [], [], [], []
+        x = 0.0
+        for per, lev in groups:
+            for lb in labels:
+                g = rob[(rob.perturbation == per) & (rob.constraint == lev) &
+                        (rob.controller == lb) & (rob.output == o)]
+                if g.empty:
+                    continue
+                broken = int(g.outcome.isin(BROKEN).sum())
+                v = g.rmse[~g.outcome.isin(BROKEN)].to_numpy(float)
+                v = v[np.isfinite(v)]
+                x += 1
+                pos.append(x)
+                data.append(v)
+                cols.append(colour[lb])
+                finite += list(v)
+                tick = f"{lb}\n{per}" + (f"\n{lev}" if len(set(rob.constraint)) > 1 else "")
+                ticks.append(tick + (f"\n({broken} diverged/failed)" if broken else ""))
+                nom = summ[(summ.perturbation == per) & (summ.constraint == lev) &
+                           (summ.controller == lb) & (summ.output == o)].nominal_rmse
+                if len(nom) and np.isfinite(nom.iloc[0]):
+                    ax.plot([x], [nom.iloc[0]], "kx", ms=8, zorder=4,
+                            label="nominal" if "nominal" not in
+                            ax.get_legend_handles_labels()[1] else None)
+            x += 0.5
+        drawn = [(p, d, c) for p, d, c in zip(pos, data, cols) if len(d)]
+        if drawn:
+            bp = ax.boxplot([d for _, d, _ in drawn], positions=[p for p, _, _ in drawn],
+                            widths=0.6, patch_artist=True, manage_ticks=False,
+                            medianprops={"color": "k"})
+            for patch, (_, _, c) in zip(bp["boxes"], drawn):
+                patch.set_facecolor(c)
+                patch.set_alpha(0.6)
+        ax.set_xticks(pos)
+        ax.set_xticklabels(ticks, fontsize=8)
+        pos_vals = [v for v in finite if v > 0]
+        if pos_vals and max(pos_vals) / min(pos_vals) > 100:
+            ax.set_yscale("log")
+        ax.set_ylabel(f"RMSE of {axis_label(o, y_units.get(o, ''))}")
+        ax.grid(alpha=0.3, axis="y")
+        if ax.get_legend_handles_labels()[1]:
+            ax.legend(loc="best", fontsize=8)
+    fig.suptitle("RMSE over the draws (boxes), nominal run (x)")
+    fig.tight_layout()
+    return fig
+
+
+def _series(folder: Path, rel: str, column: str):
+    df = pd.read_csv(folder / rel, usecols=["t", column])
+    return df["t"].to_numpy(float), df[column].to_numpy(float)
+
+
+def envelope_figure(study: Study, results: tuple, bounds, out: Path):
+    """Return the envelope of y(t) at one level, per controller (columns) and output (rows).
+
+    The min-max band over the draws shaded, their median, the nominal run and the reference.
+
+    Draws that diverged or failed (whose series stop early, or do not exist) are left out
+    of the band, and counted in the subplot's title.
+    """
+    from bench import plots
+    from bench.plants.base import label as axis_label
+    from bench.plants.base import units
+
+    draws, nominal = results
+    cfg = study.cfg
+    plant = cfg.make_plant()
+    labels = [c.label for c in cfg.controllers]
+    colour = dict(zip(labels, plots.colours([c.name for c in cfg.controllers])))
+    outs = list(plant.output_names)
+    y_units = units(plant, "output")
+    fig, axes = plots.plt.subplots(len(outs), len(labels), figsize=(4.2 * len(labels),
+                                   3.4 * len(outs)), squeeze=False, sharex=True)
+    folder, nfolder = study.folder(out), study.nominal_folder(out)
+    for j, lb in enumerate(labels):
+        mine = [r for r in draws if r.spec.controller.label == lb and r.spec.bounds == bounds]
+        nom = next((r for r in nominal if r.spec.controller.label == lb and
+                    r.spec.bounds == bounds), None)
+        for i, o in enumerate(outs):
+            ax = axes[i, j]
+            col = f"y_{o}"
+            t_ref, ys, left = None, [], 0
+            for r in mine:
+                row = r.rows[i]
+                if experiments.status_word(str(row["status"])) in BROKEN or \
+                        not row.get("timeseries"):
+                    left += 1
+                    continue
+                t, y = _series(folder, row["timeseries"], col)
+                if t_ref is None:
+                    t_ref = t
+                ys.append(np.interp(t_ref, t, y))
+            if ys:
+                Y = np.vstack(ys)
+                ax.fill_between(t_ref, Y.min(0), Y.max(0), color=colour[lb], alpha=0.3,
+                                lw=0, label=f"draws, min to max ({len(ys)})")
+                ax.plot(t_ref, np.median(Y, 0), color=colour[lb], lw=1.2,
+                        label="median of the draws")
+            if nom is not None and nom.rows[i].get("timeseries"):
+                t, y = _series(nfolder, nom.rows[i]["timeseries"], col)
+                ax.plot(t, y, color="k", lw=0.9, label="nominal")
+            ax.axhline(cfg.reference[i], label="reference", **plots.REFERENCE_STYLE)
+            ax.set_title(lb + (f" ({left} diverged/failed, not drawn)" if left else ""),
+                         fontsize=9)
+            ax.set_ylabel(axis_label(o, y_units[i]))
+            ax.grid(alpha=0.3)
+            if i == len(outs) - 1:
+                ax.set_xlabel("time [s]")
+            ax.legend(loc="best", fontsize=7)
+    fig.suptitle(f"{study.name}: y(t) over {len(cfg.points)} draws, input constraint "
+                 f"{bounds.label}")
+    fig.tight_layout()
+    return fig
+
