@@ -1,0 +1,172 @@
+"""``bench robust`` (issue 15, item 3): a robustness study over configs' ``[robustness]`` draws.
+
+Each claim is checked against something computed apart: ``robustness.csv`` against the
+sweep runner's own ``metrics.csv`` of the same runs, ``summary.csv`` against a pandas
+recomputation from ``robustness.csv`` and the status texts, ``--resume`` against the saved
+runs' files. The runs are 2 s of simulated time on the flexible joint, 4 draws of K, two
+controllers.
+"""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from bench import robust
+from bench.cli import app
+from bench.results import read_metrics
+
+runner = CliRunner()
+
+TEXT = """
+[experiment]
+name = "{name}"
+dt = 0.01
+t_final = 2.0
+output = "{out}"
+timeseries = false
+
+[plant]
+name = "flexjoint"
+params = {{ K = 100.0 }}
+x0 = [0.0, 0.0, 0.0, 0.0]
+
+[reference]
+y = 0.6
+
+[[controller]]
+name = "lqt_fl"
+Q = 1.0
+R = 1.0
+
+[[controller]]
+name = "sdre"
+Q = 1.0
+R = 1.0
+{robustness}"""
+ROBUST = "\n[robustness]\ndraws = 4\nseed = 3\nparams = { K = 0.2 }\n"
+FILES = ("robustness.csv", "summary.csv", "robustness.md", "robustness.schema.json",
+         "summary.schema.json", "rmse_box.png", "envelope_quick_none.png", "robust.json")
+
+
+def _config(where, name="quick", robustness=ROBUST):
+    path = where / f"{name}.toml"
+    path.write_text(TEXT.format(name=name, out=(where / "unused").as_posix(),
+                                robustness=robustness))
+    return path
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    where = tmp_path_factory.mktemp("robust")
+    path, out = _config(where), where / "study"
+    res = runner.invoke(app, ["robust", str(path), "-q", "--jobs", "2", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    return path, out, res
+
+
+def test_the_verb_runs_end_to_end_and_writes_every_file(study):
+    _, out, res = study
+    for name in FILES:
+        assert (out / name).is_file(), name
+        assert str(out / name) in res.stdout
+    assert (out / "quick" / "metrics.csv").is_file()
+    assert (out / "quick" / "nominal" / "metrics.csv").is_file()
+    assert "success" in res.stdout and "median RMSE" in res.stdout
+    md = (out / "robustness.md").read_text()
+    assert "## quick" in md and "`ok`" in md and "`rmse_median`" in md
+
+
+def test_robustness_csv_has_a_row_per_run_and_output_with_metrics_csvs_metrics(study):
+    _, out, _ = study
+    rob = pd.read_csv(out / "robustness.csv")
+    assert len(rob) == 4 * 2 * 1 * 1  # draws x controllers x levels x outputs
+    assert sorted(set(rob.draw)) == [0, 1, 2, 3] and set(rob.seed) == {3}
+    assert set(rob.controller) == {"lqt_fl", "sdre"} and set(rob.perturbation) == {"quick"}
+    met = read_metrics(out / "quick" / "metrics.csv")
+    both = rob.merge(met, on=["run_key", "output"], suffixes=("", "_m"))
+    assert len(both) == len(rob)
+    for col in (*robust.METRICS, "plant.K", "model.K", "draw"):
+        pd.testing.assert_series_equal(both[col].astype(float), both[f"{col}_m"].astype(float),
+                                       check_names=False)
+    assert (both.status == both.status_m).all()
+    assert set(rob["model.K"]) == {100.0} and rob["plant.K"].between(80, 120).all()
+    import json
+
+    schema = json.loads((out / "robustness.schema.json").read_text())
+    assert [f["name"] for f in schema["fields"]] == list(rob.columns)
+
+
+def test_the_summary_matches_a_recomputation_from_robustness_csv(study):
+    _, out, _ = study
+    rob = pd.read_csv(out / "robustness.csv", keep_default_na=False, na_values=[""])
+    summ = pd.read_csv(out / "summary.csv")
+    word = rob.status.str.split(":").str[0]
+    rob = rob.assign(ok=word == "ok", kept=~word.isin(["diverged", "failed"]))
+    nominal = read_metrics(out / "quick" / "nominal" / "metrics.csv")
+    for (ctrl,), g in rob.groupby(["controller"]):
+        row = summ[summ.controller == ctrl].iloc[0]
+        assert row.draws == 4
+        assert row.success_rate == pytest.approx(g.ok.mean())
+        assert row.rmse_median == pytest.approx(g.rmse[g.kept].median())
+        assert row.n_ok + row.n_not_tracking + row.n_degraded + row.n_diverged + \
+            row.n_failed == 4
+        nom = nominal[nominal.controller == ctrl].iloc[0]
+        assert row.nominal_rmse == pytest.approx(nom.rmse)
+
+
+def test_resume_reruns_nothing(study):
+    path, out, _ = study
+    runs = sorted((out / "quick" / "runs").glob("*.json"))
+    before = {p: p.stat().st_mtime_ns for p in runs}
+    res = runner.invoke(app, ["robust", str(path), "-q", "--out", str(out), "--resume"])
+    assert res.exit_code == 0, res.output
+    assert "10 runs (10 resumed)" in res.stdout  # 8 draws' runs and 2 nominal
+    assert {p: p.stat().st_mtime_ns for p in runs} == before
+
+
+def test_another_study_in_the_folder_is_refused_without_resume_or_overwrite(study):
+    path, out, _ = study
+    res = runner.invoke(app, ["robust", str(path), "-q", "--out", str(out), "--draws", "2"])
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "--resume" in lines[0], res.stderr
+
+
+def test_draws_overrides_robustness_draws_with_the_first_draws(study, tmp_path):
+    path, out, _ = study
+    res = runner.invoke(app, ["robust", str(path), "-q", "--out", str(tmp_path / "two"),
+                              "--draws", "2"])
+    assert res.exit_code == 0, res.output
+    two = pd.read_csv(tmp_path / "two" / "robustness.csv")
+    full = pd.read_csv(out / "robustness.csv")
+    assert len(two) == 2 * 2 and sorted(set(two.draw)) == [0, 1]
+    keys = ["draw", "controller"]
+    pd.testing.assert_frame_equal(two.sort_values(keys).reset_index(drop=True),
+                                  full[full.draw < 2].sort_values(keys).reset_index(drop=True))
+    assert (pd.read_csv(tmp_path / "two" / "summary.csv").draws == 2).all()
+
+
+def test_the_envelope_figure_shows_the_nominal_run_and_the_reference(study):
+    path, out, _ = study
+    s = robust.prepare(path)
+    done = robust.run([s], out, resume=True)
+    fig = robust.envelope_figure(s, done.results["quick"], s.cfg.levels[0], out)
+    assert len(fig.axes) == 2  # one per controller
+    for ax in fig.axes:
+        texts = [t.get_text() for t in ax.get_legend().get_texts()]
+        assert "nominal" in texts and "reference" in texts, texts
+        assert any(t.startswith("draws, min to max") for t in texts), texts
+
+
+def test_a_config_without_robustness_and_an_unknown_path_are_one_line_exit_2(tmp_path):
+    plain = _config(tmp_path, "plain", robustness="")
+    for arg, words in ((plain, (str(plain), "robustness")),
+                       (tmp_path / "nowhere.toml", (str(tmp_path / "nowhere.toml"),))):
+        res = runner.invoke(app, ["robust", str(arg), "-q", "--out", str(tmp_path / "o")])
+        assert res.exit_code == 2, res.output
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and "Traceback" not in res.output, res.stderr
+        assert all(w in lines[0] for w in words), lines[0]
+        assert not (tmp_path / "o").exists()
