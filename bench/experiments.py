@@ -1215,14 +1215,15 @@ def _clean_partials(out: Path) -> None:
                 p.unlink(missing_ok=True)
 
 
-def _planned_files(cfg: ExperimentConfig, pairs: Sequence, record_qp: bool) -> list[str]:
+def _planned_files(cfg: ExperimentConfig, pairs: Sequence, record_qp: bool,
+                   curves: bool = False) -> list[str]:
     """Return the files (relative to the output folder) that a sweep of ``pairs`` writes."""
     files = ["metrics.csv", "metrics.meta.json", SCHEMA]
     if cfg.timeseries:
         files.append(TIMESERIES_SCHEMA)
     for c, spec in pairs:
         files.append(f"{RUNS_DIR}/{spec.key}.json")
-        if cfg.plots and not cfg.points and not c.timeseries:
+        if (curves or cfg.plots and not cfg.points) and not c.timeseries:
             files.append(f"{RUNS_DIR}/{spec.key}{CURVES}")
         if c.timeseries:
             files.append(f"timeseries/{spec.slug}.csv")
@@ -1399,7 +1400,8 @@ _RESULT_KEYS = frozenset({"status", "qp_failures", "qp_max_iter_hits", "qp_inacc
 def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
               scheduler: str | None = None, resume: bool = False, overwrite: bool = False,
               progress: Callable[[RunSpec, RunResult], None] | None = None,
-              record_qp: bool = False) -> tuple[list[RunResult], dict[str, Path]]:
+              record_qp: bool = False, curves: bool = False
+              ) -> tuple[list[RunResult], dict[str, Path]]:
     """Run every run of ``cfg`` (sweep points included) and write all its results.
 
     ``scheduler`` is a Dask scheduler's address, or a client of one from
@@ -1413,6 +1415,10 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
     One writer at a time: the folder's lock (:func:`lock_output`) is held throughout, and
     the stamp (``sweep.json``) lists the files bench writes there, which are all that
     ``overwrite`` removes.
+
+    With ``curves`` every run's curves are kept (``runs/<key>.curves.npz`` when the config
+    writes no time series, and the trajectories in the results), as for a figure, sweep
+    points too: ``bench robust`` draws its envelopes from them.
 
     Raises
     ------
@@ -1441,7 +1447,7 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
                               f"{out} ({exc.strerror})") from None
         lock = lock_output(out, cfg)  # one writer at a time, until this function returns
         return _run_sweep_locked(cfg, out, pairs, chash, jobs, client, resume, overwrite,
-                                 progress, record_qp)
+                                 progress, record_qp, curves)
     finally:
         if lock is not None:
             lock.close()
@@ -1450,7 +1456,7 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
 
 
 def _run_sweep_locked(cfg, out, pairs, chash, jobs, scheduler, resume, overwrite, progress,
-                      record_qp):
+                      record_qp, curves=False):
     """:func:`run_sweep` with the output folder made and its lock held."""
     import json
     import time as _time
@@ -1470,14 +1476,14 @@ def _run_sweep_locked(cfg, out, pairs, chash, jobs, scheduler, resume, overwrite
         recorded = []
     _clean_partials(out)
     new_stamp = not (out / STAMP).exists()
-    files = list(dict.fromkeys(recorded + _planned_files(cfg, pairs, record_qp)))
+    files = list(dict.fromkeys(recorded + _planned_files(cfg, pairs, record_qp, curves)))
     stamp = {"config": chash, "source": str(cfg.source), "name": cfg.name, "files": files}
     if cfg.points:  # each point's values as the config gave them (an integer stays one)
         stamp["sweep"] = [dict(point) for point, _ in cfg.points]
     res_io.atomic_write(out / STAMP, lambda p: p.write_text(json.dumps(stamp) + "\n"))
     # names and sizes only: every sweep point has the same kind of plant
     plant = cfg.make_plant()
-    figures = bool(cfg.plots and not cfg.points)
+    figures = bool(cfg.plots and not cfg.points) or curves  # the runs' curves are kept
     done = {}
     if resume:
         for c, spec in pairs:

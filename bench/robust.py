@@ -5,8 +5,9 @@ table draws the truth's plant parameters (:mod:`bench.sampling`), the controller
 nominal model. Its draws run through the sweep runner (:func:`bench.experiments.run_sweep`)
 into ``<out>/<name>/``, and its nominal run (the config without the table: the truth is the
 model) into ``<out>/<name>/nominal/``, so run keys, ``--resume``, ``--jobs``, a Dask
-scheduler and the per-run atomic files are those of ``bench run``. The robust runs write
-their time series (``experiment.timeseries`` is set), for the envelope figures.
+scheduler and the per-run atomic files are those of ``bench run``. Every run keeps its
+curves for the envelope figures (``runs/<key>.curves.npz``, or its time series when
+``experiment.timeseries`` is on; see :func:`bench.experiments.run_sweep`).
 
 Under ``<out>`` the study writes, each atomically (:func:`bench.results.atomic_write`):
 
@@ -112,11 +113,6 @@ class Study:
         return Path(out) / self.name / NOMINAL_DIR
 
 
-def _with_timeseries(cfg: ExperimentConfig) -> ExperimentConfig:
-    return replace(cfg, timeseries=True,
-                   points=tuple((pt, replace(c, timeseries=True)) for pt, c in cfg.points))
-
-
 def prepare(path: Path, draws: int | None = None) -> Study:
     """Read a config for a robustness study; ``draws`` overrides ``robustness.draws``.
 
@@ -139,7 +135,6 @@ def prepare(path: Path, draws: int | None = None) -> Study:
         # a draw depends on (seed, d) alone: the first draws are those of the full plan
         cfg = cfg_mod._resolve_sweep(dict(cfg.raw, robustness=dict(section, draws=draws)),
                                      cfg.source)
-    cfg = _with_timeseries(cfg)
     nominal = replace(cfg, points=(), point_keys=(),
                       raw={k: v for k, v in cfg.raw.items() if k != "robustness"})
     return Study(cfg.name, cfg, nominal, tuple(sorted(section["params"])))
@@ -224,9 +219,9 @@ def run(studies: Sequence[Study], out: Path, jobs: int = 1, scheduler: str | Non
     results = {}
     for s in studies:
         draws, _ = experiments.run_sweep(s.cfg, s.folder(out), jobs, scheduler, resume,
-                                         overwrite, progress)
+                                         overwrite, progress, curves=True)
         nominal, _ = experiments.run_sweep(s.nominal, s.nominal_folder(out), jobs, scheduler,
-                                           resume, overwrite, progress)
+                                           resume, overwrite, progress, curves=True)
         results[s.name] = (draws, nominal)
     return write(studies, results, out)
 
@@ -489,11 +484,6 @@ def rmse_box_figure(rob: pd.DataFrame, summ: pd.DataFrame, plant, names: dict | 
     return fig
 
 
-def _series(folder: Path, rel: str, column: str):
-    df = pd.read_csv(folder / rel, usecols=["t", column])
-    return df["t"].to_numpy(float), df[column].to_numpy(float)
-
-
 def envelope_figure(study: Study, results: tuple, bounds, out: Path):
     """Return the envelope of y(t) at one level, per controller (columns) and output (rows).
 
@@ -522,27 +512,24 @@ def envelope_figure(study: Study, results: tuple, bounds, out: Path):
                     r.spec.bounds == bounds), None)
         for i, o in enumerate(outs):
             ax = axes[i, j]
-            col = f"y_{o}"
             t_ref, ys, left = None, [], 0
             for r in mine:
-                row = r.rows[i]
-                if experiments.status_word(str(row["status"])) in BROKEN or \
-                        not row.get("timeseries"):
+                c = experiments._curves(r, folder, plant)
+                if experiments.status_word(str(r.rows[i]["status"])) in BROKEN or c is None:
                     left += 1
                     continue
-                t, y = _series(folder, row["timeseries"], col)
                 if t_ref is None:
-                    t_ref = t
-                ys.append(np.interp(t_ref, t, y))
+                    t_ref = np.asarray(c.t, float)
+                ys.append(np.interp(t_ref, c.t, np.asarray(c.y)[:, i]))
             if ys:
                 Y = np.vstack(ys)
                 ax.fill_between(t_ref, Y.min(0), Y.max(0), color=colour[lb], alpha=0.3,
                                 lw=0, label=f"draws, min to max ({len(ys)})")
                 ax.plot(t_ref, np.median(Y, 0), color=colour[lb], lw=1.2,
                         label="median of the draws")
-            if nom is not None and nom.rows[i].get("timeseries"):
-                t, y = _series(nfolder, nom.rows[i]["timeseries"], col)
-                ax.plot(t, y, color="k", lw=0.9, label="nominal")
+            c = experiments._curves(nom, nfolder, plant) if nom is not None else None
+            if c is not None:
+                ax.plot(c.t, np.asarray(c.y)[:, i], color="k", lw=0.9, label="nominal")
             ax.axhline(cfg.reference[i], label="reference", **plots.REFERENCE_STYLE)
             ax.set_title(lb + (f" ({left} diverged/failed, not drawn)" if left else ""),
                          fontsize=9)

@@ -73,6 +73,10 @@ def test_the_verb_runs_end_to_end_and_writes_every_file(study):
         assert str(out / name) in res.stdout
     assert (out / "quick" / "metrics.csv").is_file()
     assert (out / "quick" / "nominal" / "metrics.csv").is_file()
+    # the envelopes' curves kept as each run's curves file, no time series (timeseries = false)
+    assert len(list((out / "quick" / "runs").glob("*.curves.npz"))) == 8
+    assert len(list((out / "quick" / "nominal" / "runs").glob("*.curves.npz"))) == 2
+    assert not (out / "quick" / "timeseries").exists()
     assert "success" in res.stdout and "median RMSE" in res.stdout
     md = (out / "robustness.md").read_text()
     assert "## quick" in md and "`ok`" in md and "`rmse_median`" in md
