@@ -220,8 +220,11 @@ def run(studies: Sequence[Study], out: Path, jobs: int = 1, scheduler: str | Non
     for s in studies:
         draws, _ = experiments.run_sweep(s.cfg, s.folder(out), jobs, scheduler, resume,
                                          overwrite, progress, curves=True)
-        nominal, _ = experiments.run_sweep(s.nominal, s.nominal_folder(out), jobs, scheduler,
-                                           resume, overwrite, progress, curves=True)
+        # one run per controller and level: in this process, unless on a cluster (a pool
+        # of 2 took 2.7 s for the Case A nominal's 4 runs, this process 0.4 s)
+        nominal, _ = experiments.run_sweep(s.nominal, s.nominal_folder(out),
+                                           jobs if scheduler else 1, scheduler, resume,
+                                           overwrite, progress, curves=True)
         results[s.name] = (draws, nominal)
     return write(studies, results, out)
 
@@ -437,9 +440,10 @@ def rmse_box_figure(rob: pd.DataFrame, summ: pd.DataFrame, plant, names: dict | 
     fig, axes = plots.plt.subplots(len(outputs), 1, figsize=(max(6.0, 0.9 * n_box + 2), 4.2 *
                                    len(outputs)), squeeze=False)
     for ax, o in zip(axes[:, 0], outputs):
-        pos, ticks, data, cols, finite = [], [], [], [], []
+        pos, ticks, data, cols, finite, centres = [], [], [], [], [], []
         x = 0.0
         for per, lev in groups:
+            first = x + 1
             for lb in labels:
                 g = rob[(rob.perturbation == per) & (rob.constraint == lev) &
                         (rob.controller == lb) & (rob.output == o)]
@@ -453,14 +457,15 @@ def rmse_box_figure(rob: pd.DataFrame, summ: pd.DataFrame, plant, names: dict | 
                 data.append(v)
                 cols.append(colour[lb])
                 finite += list(v)
-                tick = f"{lb}\n{per}" + (f"\n{lev}" if len(set(rob.constraint)) > 1 else "")
-                ticks.append(tick + (f"\n({broken} diverged/failed)" if broken else ""))
+                ticks.append(lb + (f"\n({broken} diverged\nor failed)" if broken else ""))
                 nom = summ[(summ.perturbation == per) & (summ.constraint == lev) &
                            (summ.controller == lb) & (summ.output == o)].nominal_rmse
                 if len(nom) and np.isfinite(nom.iloc[0]):
                     ax.plot([x], [nom.iloc[0]], "kx", ms=8, zorder=4,
                             label="nominal" if "nominal" not in
                             ax.get_legend_handles_labels()[1] else None)
+            centres.append(((first + x) / 2, per + (f", {lev}" if len(set(rob.constraint)) > 1
+                                                     else "")))
             x += 0.5
         drawn = [(p, d, c) for p, d, c in zip(pos, data, cols) if len(d)]
         if drawn:
@@ -472,6 +477,11 @@ def rmse_box_figure(rob: pd.DataFrame, summ: pd.DataFrame, plant, names: dict | 
                 patch.set_alpha(0.6)
         ax.set_xticks(pos)
         ax.set_xticklabels(ticks, fontsize=8)
+        groups_axis = ax.secondary_xaxis(-0.2)  # the perturbation (and level) under its boxes
+        groups_axis.set_xticks([c for c, _ in centres])
+        groups_axis.set_xticklabels([t for _, t in centres], fontsize=9)
+        groups_axis.tick_params(length=0)
+        groups_axis.spines["bottom"].set_visible(False)
         pos_vals = [v for v in finite if v > 0]
         if pos_vals and max(pos_vals) / min(pos_vals) > 100:
             ax.set_yscale("log")

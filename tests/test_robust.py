@@ -174,3 +174,23 @@ def test_a_config_without_robustness_and_an_unknown_path_are_one_line_exit_2(tmp
         assert len(lines) == 1 and "Traceback" not in res.output, res.stderr
         assert all(w in lines[0] for w in words), lines[0]
         assert not (tmp_path / "o").exists()
+
+
+def test_two_configs_are_two_perturbations_and_one_name_twice_is_refused(tmp_path):
+    one = _config(tmp_path)
+    two = _config(tmp_path, "other", "\n[robustness]\ndraws = 4\nseed = 5\n"
+                  "params = { M = 0.1 }\n")
+    out = tmp_path / "two"
+    res = runner.invoke(app, ["robust", str(one), str(two), "-q", "--draws", "2", "--out",
+                              str(out)])
+    assert res.exit_code == 0, res.output
+    rob = pd.read_csv(out / "robustness.csv")
+    assert len(rob) == 2 * 2 * 2 and set(rob.perturbation) == {"quick", "other"}
+    other = rob[rob.perturbation == "other"]
+    assert other["plant.K"].isna().all() and other["plant.M"].notna().all()
+    assert len(pd.read_csv(out / "summary.csv")) == 2 * 2
+    assert (out / "envelope_other_none.png").is_file() and "## other" in \
+        (out / "robustness.md").read_text()
+    res = runner.invoke(app, ["robust", str(one), str(one), "-q", "--out", str(tmp_path / "x")])
+    assert res.exit_code == 2 and "experiment.name" in res.stderr, res.output
+    assert len([ln for ln in res.stderr.splitlines() if ln.strip()]) == 1
