@@ -378,11 +378,17 @@ def robust(configs: Annotated[list[Path], typer.Argument(
            quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
            = False):
     """Run each config's draws and nominal run; write robustness.csv, a summary, figures."""
-    from bench import experiments
+    from bench import experiments, workload
     from bench import robust as rb
 
+    def budget(c):  # before any draw is resolved: the ceiling of bench run, without --yes
+        work = workload.estimate(c)
+        workload.refuse(work, c.source)
+        if work.seconds > workload.NOTE_S:
+            print(f"{c.source}: {work.describe()}", file=sys.stderr)
+
     try:
-        studies = [rb.prepare(c, draws) for c in configs]
+        studies = [rb.prepare(c, draws, budget) for c in configs]
         out_path = Path(out_dir or Path("results") / "robust" / studies[0].name)
         rb.check(studies, out_path, resume, overwrite)
         if scheduler is not None:  # there before anything is written

@@ -113,8 +113,21 @@ class Study:
         return Path(out) / self.name / NOMINAL_DIR
 
 
-def prepare(path: Path, draws: int | None = None) -> Study:
+class _Read(Exception):
+    """The config as read and checked, before any draw is resolved (see :func:`prepare`)."""
+
+    def __init__(self, cfg: ExperimentConfig):
+        super().__init__()
+        self.cfg = cfg
+
+
+def prepare(path: Path, draws: int | None = None,
+            budget: Callable[[ExperimentConfig], None] | None = None) -> Study:
     """Read a config for a robustness study; ``draws`` overrides ``robustness.draws``.
+
+    ``budget(cfg)`` is called before any draw is resolved, as :func:`bench.config.load`'s
+    (``bench robust`` refuses work past the ceiling, :func:`bench.workload.refuse`), with
+    the number of draws ``draws`` sets.
 
     Raises
     ------
@@ -123,7 +136,15 @@ def prepare(path: Path, draws: int | None = None) -> Study:
     """
     from bench import config as cfg_mod
 
-    cfg = cfg_mod.load(path)
+    def read(c):  # every check of the file done, no draw resolved yet: stop there
+        raise _Read(c)
+
+    try:
+        cfg_mod.load(path, budget=read)
+    except _Read as got:
+        cfg = got.cfg
+    else:  # pragma: no cover - load calls its budget on every config
+        raise AssertionError("bench.config.load did not call its budget")
     section = (cfg.raw or {}).get("robustness")
     if not section:
         raise ConfigError(path, "robustness", "a [robustness] table (bench robust runs its "
@@ -131,10 +152,9 @@ def prepare(path: Path, draws: int | None = None) -> Study:
     if (cfg.raw or {}).get("sweep"):
         raise ConfigError(path, "sweep", "no [sweep] beside [robustness] in bench robust "
                           "(run such a config with bench run)", show_got=False)
-    if draws is not None and draws != section.get("draws"):
-        # a draw depends on (seed, d) alone: the first draws are those of the full plan
-        cfg = cfg_mod._resolve_sweep(dict(cfg.raw, robustness=dict(section, draws=draws)),
-                                     cfg.source)
+    raw = cfg.raw if draws is None else dict(cfg.raw, robustness=dict(section, draws=draws))
+    # a draw depends on (seed, d) alone: --draws N gives the first N draws of the full plan
+    cfg = cfg_mod._resolve_sweep(raw, cfg.source, budget=budget)
     nominal = replace(cfg, points=(), point_keys=(),
                       raw={k: v for k, v in cfg.raw.items() if k != "robustness"})
     return Study(cfg.name, cfg, nominal, tuple(sorted(section["params"])))

@@ -176,6 +176,20 @@ def test_a_config_without_robustness_and_an_unknown_path_are_one_line_exit_2(tmp
         assert not (tmp_path / "o").exists()
 
 
+
+def test_too_many_draws_are_refused_before_any_is_drawn(tmp_path):
+    import time
+
+    t0 = time.perf_counter()
+    res = runner.invoke(app, ["robust", str(_config(tmp_path)), "-q", "--draws", "1000000",
+                              "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "robustness.draws" in lines[0] and "runs" in lines[0], lines
+    assert time.perf_counter() - t0 < 10  # a million draws resolved would take minutes
+    assert not (tmp_path / "o").exists()
+
+
 def test_two_configs_are_two_perturbations_and_one_name_twice_is_refused(tmp_path):
     one = _config(tmp_path)
     two = _config(tmp_path, "other", "\n[robustness]\ndraws = 4\nseed = 5\n"
