@@ -179,12 +179,12 @@ def check(studies: Sequence[Study], out: Path, resume: bool, overwrite: bool) ->
 
     check_destination(out, "--out")
     stamp = _stamp(studies)
-    if not (resume or overwrite) and Path(out).is_dir():
+    if not (resume or overwrite) and Path(out).is_dir():  # the same configs, given any way
         try:
             old = json.loads((Path(out) / STAMP).read_text())
         except (OSError, ValueError):
             old = None
-        if (old is not None and old != stamp) or (old is None and
+        if (old is not None and _settings(old) != _settings(stamp)) or (old is None and
                                                   (Path(out) / "robustness.csv").exists()):
             raise ConfigError(studies[0].cfg.source, "--out", f"a folder without another "
                               f"study's results ({out} holds them; pass --resume to reuse "
@@ -196,6 +196,13 @@ def check(studies: Sequence[Study], out: Path, resume: bool, overwrite: bool) ->
             experiments.guard_output(c, where, resume, overwrite,
                                      experiments.config_hash(c, experiments.plan_runs(c)))
             experiments.check_unlocked(where)
+
+
+def _settings(stamp) -> list:
+    """Return what a stamp says of the runs: the perturbations' names and hashes."""
+    got = stamp.get("perturbations") if isinstance(stamp, dict) else None
+    return [{k: v for k, v in p.items() if k != "source"} for p in got
+            if isinstance(p, dict)] if isinstance(got, list) else []
 
 
 def _stamp(studies: Sequence[Study]) -> dict:

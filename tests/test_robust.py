@@ -208,3 +208,15 @@ def test_two_configs_are_two_perturbations_and_one_name_twice_is_refused(tmp_pat
     res = runner.invoke(app, ["robust", str(one), str(one), "-q", "--out", str(tmp_path / "x")])
     assert res.exit_code == 2 and "experiment.name" in res.stderr, res.output
     assert len([ln for ln in res.stderr.splitlines() if ln.strip()]) == 1
+
+
+def test_a_dask_local_cluster_gives_the_same_robustness_csv(study, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    path, out, _ = study
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  host="127.0.0.1", dashboard_address=None) as cluster:
+        res = runner.invoke(app, ["robust", str(path), "-q", "--scheduler",
+                                  cluster.scheduler_address, "--out", str(tmp_path / "dask")])
+    assert res.exit_code == 0, res.output
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "dask" / "robustness.csv"),
+                                  pd.read_csv(out / "robustness.csv"))
