@@ -535,11 +535,17 @@ def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool 
             kinds[kind] = (cfg, spec)
     todo = list(kinds.values())
     if jobs > 1:  # the workers load the cached loops; the others are compiled
-        todo = [pair for pair in todo if not _cached(*pair)]
+        # a kind tried before in this process is not tried again: a loop numba will not
+        # cache (NUMBA_OPT=0: "dynamic globals") would be compiled once more for nothing
+        todo = [pair for kind, pair in kinds.items()
+                if kind not in _WARMED and not _cached(*pair)]
+        _WARMED.update(kinds)
         names = {spec.controller.name for _, spec in todo}
         if len(names) > 1:  # else this process compiles them as well as several would
-            _compile_in_pool(todo, min(jobs, len(names)))
-            return time.perf_counter() - t0
+            lost = _compile_in_pool(todo, min(jobs, len(names)))
+            # the pairs of a worker that died (and of those its pool took down with it)
+            # are compiled here, unless they reached the cache before
+            todo = [pair for pair in lost if not _cached(*pair)]
     for cfg, spec in todo:
         try:
             engine.compile_only(cfg.make_plant(), build_controller(spec.controller),
@@ -548,6 +554,10 @@ def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool 
         except Exception:  # noqa: BLE001 - the run itself says what went wrong
             continue
     return time.perf_counter() - t0
+
+
+#: The kinds (see :func:`warm`) whose loops this process has had compiled for a pool.
+_WARMED: set = set()
 
 
 def _cached(cfg: ExperimentConfig, spec: RunSpec) -> bool:
@@ -564,10 +574,10 @@ def _cached(cfg: ExperimentConfig, spec: RunSpec) -> bool:
         return True
 
 
-def _compile_some(blobs: list[bytes]) -> None:
+def _compile_some(blobs: list[bytes]) -> bool:
     """Compile the loops of pickled ``(config, spec)`` pairs in a worker, in turn.
 
-    See :func:`warm`.
+    See :func:`warm`. Returns ``True`` once every pair was tried.
     """
     import pickle
 
@@ -579,6 +589,7 @@ def _compile_some(blobs: list[bytes]) -> None:
                                 model_of(cfg))
         except Exception:  # noqa: BLE001 - the run compiles again and records the failure
             continue
+    return True
 
 
 #: Rough compile cost of a controller's loop, against MPC-FL's (measured cold: MPC-TSF's
@@ -586,33 +597,36 @@ def _compile_some(blobs: list[bytes]) -> None:
 _COMPILE_COST = {"mpc_tsf": 3.0, "sdre": 1.3}
 
 
-def _compile_in_pool(pairs, workers: int) -> None:
+def _compile_in_pool(pairs, workers: int) -> list:
     """Compile the loops of ``pairs`` in a pool of ``workers`` processes, into the disk cache.
 
     One task per controller, its loops one after the other in one worker: the loops of a
     controller share its kernels, which a worker compiles once (two workers on the two
     MPC-TSF loops of the arm each took 50 s, against 22 s for one of them alone). The
-    costliest first. A pair that does not pickle, or whose worker dies, is left to its run
-    (which compiles it then, or records a failure).
+    costliest first. A pair that does not pickle is left to its run (which says why).
+    Returns the pairs of the tasks that did not finish (a worker died: the pool takes the
+    others down with it).
     """
     import multiprocessing
     import pickle
     from concurrent.futures import wait
 
-    groups: dict[str, list[bytes]] = {}
+    groups: dict[str, list] = {}
     for cfg, spec in pairs:
         try:
-            groups.setdefault(spec.controller.name, []).append(pickle.dumps((cfg, spec)))
+            blob = pickle.dumps((cfg, spec))
         except Exception:  # noqa: BLE001 - its run goes to a worker no better: said there
             continue
-    tasks = sorted(groups.items(), key=lambda kv: -_COMPILE_COST.get(kv[0], 1.0) * len(kv[1]))
+        groups.setdefault(spec.controller.name, []).append(((cfg, spec), blob))
+    tasks = sorted(groups.values(), key=lambda g: -_COMPILE_COST.get(
+        g[0][0][1].controller.name, 1.0) * len(g))
     ctx = multiprocessing.get_context(START_METHOD)
     if START_METHOD == "forkserver":
         ctx.set_forkserver_preload(["__main__", "bench.experiments"])
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_start_worker,
                                initargs=(os.getpid(), _registry_blob()))
     try:
-        futures = [pool.submit(_compile_some, blobs) for _, blobs in tasks]
+        futures = {pool.submit(_compile_some, [b for _, b in g]): g for g in tasks}
         pending = set(futures)
         while pending:  # bounded waits: Ctrl-C is taken at once
             _, pending = wait(pending, timeout=1.0)
@@ -621,6 +635,11 @@ def _compile_in_pool(pairs, workers: int) -> None:
         raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+    lost = []
+    for fut, g in futures.items():
+        if fut.cancelled() or fut.exception() is not None:
+            lost += [pair for pair, _ in g]
+    return lost
 
 
 def _stop_pool(pool) -> None:

@@ -347,6 +347,11 @@ def test_a_pool_compiles_the_loops_missing_from_the_cache_in_its_workers(tmp_pat
                     s.controller), s.bounds, c.reference, c.dt)
                 loops.append(bound_loop(source(*engine._kernels(pk, ck, c.fl_hold))))
             print(before, after, [len(run.signatures) for run in loops])
+            # an index whose data file is gone is no cache (each worker would compile)
+            from bench.kernels.base import cache_dir
+            name = loops[0].py_func.__module__
+            gone = [p.unlink() for p in cache_dir().rglob(f"{{name}}*.nbc")]
+            print(len(gone) > 0, [experiments._cached(c, s) for c, s in pairs])
         """)
     script = tmp_path / "warm_pool.py"
     script.write_text(code)
@@ -354,5 +359,21 @@ def test_a_pool_compiles_the_loops_missing_from_the_cache_in_its_workers(tmp_pat
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
                          env=env, timeout=600, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["[False,", "False]", "[True,", "True]", "[0,", "0]"], \
-        out.stdout
+    assert out.stdout.split() == ["[False,", "False]", "[True,", "True]", "[0,", "0]",
+                                  "True", "[False,", "True]"], out.stdout
+
+
+def test_a_kind_tried_for_a_pool_is_not_tried_again(monkeypatch):
+    """A loop numba will not cache (``NUMBA_OPT=0``) stays out of the cache after its
+    compile: a second ``warm`` in the same process (``bench run``'s, then ``run_many``'s)
+    must not compile it once more."""
+    cfg = config.load(CONFIGS / "flexjoint_caseA.toml")
+    pairs = experiments.plan_runs(cfg)
+    calls = []
+    monkeypatch.setattr(experiments, "_WARMED", set())
+    monkeypatch.setattr(experiments, "_cached", lambda c, s: False)
+    monkeypatch.setattr(experiments, "_compile_in_pool",
+                        lambda todo, workers: calls.append(len(todo)) or [])
+    experiments.warm(pairs, jobs=2)
+    experiments.warm(pairs, jobs=2)
+    assert calls == [len({s.controller.name for _, s in pairs})]

@@ -70,14 +70,21 @@ def bound_loop(text: str):
 
 
 def is_cached(run) -> bool:
-    """Whether numba's disk cache holds a compiled ``run`` (a dispatcher).
+    """Whether numba's disk cache holds a compiled ``run`` (a dispatcher) for this machine.
 
-    For this numba and this source: a look at the cache's index, nothing compiled. A
-    cache that cannot be read counts as empty.
+    For this numba, this source and this CPU, with its data file: a look at the cache's
+    index, nothing compiled. A cache that cannot be read counts as empty.
     """
-    try:
-        return bool(run._cache._cache_file._load_index())  # numba's own, private: guarded
-    except Exception:  # noqa: BLE001 - another numba: the caller compiles, as it would
+    try:  # numba's own, private: guarded
+        cache = run._cache
+        index = cache._cache_file._load_index()
+        # an entry for this machine (numba's target triple, CPU and features) and this
+        # source, whose data file is there: another CPU's entries, or an index whose data
+        # were deleted, do not count (each worker would compile the loop again)
+        want = cache._index_key(None, run.targetctx.codegen())[1:]
+        return any(key[1:] == want and os.path.exists(cache._cache_file._data_path(name))
+                   for key, name in index.items())
+    except Exception:  # noqa: BLE001 - another numba, an unreadable index: compile
         return False
 
 
