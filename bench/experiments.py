@@ -966,7 +966,7 @@ def write_outputs(cfg: ExperimentConfig, results: list[RunResult], out: Path | N
                     continue
                 figures[b.label] = "ok"
                 written[f"figure {b.label}"] = p
-    if cfg.plots and cfg.points and rows:
+    if cfg.plots and cfg.points and rows and figure_keys(cfg):  # draws of noise alone: none
         figures.update(_sweep_figures(cfg, rows, out, plant, written, names))
     written["metadata"] = out / "metrics.meta.json"
     res_io.write_metadata(written["metadata"], cfg.raw, {

@@ -157,7 +157,7 @@ def prepare(path: Path, draws: int | None = None,
     cfg = cfg_mod._resolve_sweep(raw, cfg.source, budget=budget)
     nominal = replace(cfg, points=(), point_keys=(),
                       raw={k: v for k, v in cfg.raw.items() if k != "robustness"})
-    return Study(cfg.name, cfg, nominal, tuple(sorted(section["params"])))
+    return Study(cfg.name, cfg, nominal, tuple(sorted(section.get("params") or {})))
 
 
 def check(studies: Sequence[Study], out: Path, resume: bool, overwrite: bool) -> None:
@@ -424,7 +424,7 @@ def markdown(studies: Sequence[Study], summ: pd.DataFrame) -> str:
 
 
 def _spreads(s: Study):
-    return sorted((n, float(v)) for n, v in s.cfg.raw["robustness"]["params"].items())
+    return sorted((n, float(v)) for n, v in (s.cfg.raw["robustness"].get("params") or {}).items())
 
 
 # --- figures --------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ controllers.
 
 from __future__ import annotations
 
+import numpy as np
 import pandas as pd
 import pytest
 from typer.testing import CliRunner
@@ -220,3 +221,26 @@ def test_a_dask_local_cluster_gives_the_same_robustness_csv(study, tmp_path):
     assert res.exit_code == 0, res.output
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "dask" / "robustness.csv"),
                                   pd.read_csv(out / "robustness.csv"))
+
+
+@pytest.mark.parametrize("what", ["noise = { q1 = 1e-3 }", "delay = 1",
+                                  "disturbance = { input = [0.5], from = 1.0 }"])
+def test_a_study_of_noise_delay_or_disturbance_alone_runs(tmp_path, what):
+    """A ``[robustness]`` without ``params`` (a traceback before): the study runs, its rows
+    differ from the nominal run's, and ``bench run`` of it draws no sweep figure (nothing
+    is swept) and says nothing of one."""
+    path = _config(tmp_path, robustness=f"\n[robustness]\ndraws = 2\nseed = 3\n{what}\n")
+    out = tmp_path / "study"
+    res = runner.invoke(app, ["robust", str(path), "-q", "--jobs", "1", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    rows = pd.read_csv(out / "robustness.csv")
+    assert len(rows) == 2 * 2 and set(rows.draw) == {0, 1}
+    nominal = pd.read_csv(out / "quick" / "nominal" / "metrics.csv")
+    for ctrl in ("lqt_fl", "sdre"):
+        assert not np.isclose(rows[rows.controller == ctrl].rmse,
+                              nominal[nominal.controller == ctrl].rmse.iloc[0],
+                              rtol=1e-12, atol=0).all()
+    res = runner.invoke(app, ["run", str(path), "-q", "--jobs", "1", "--out",
+                              str(tmp_path / "run")])
+    assert res.exit_code == 0 and "sweep figures not written" not in res.output, res.output
+    assert not (tmp_path / "run" / "figures").exists()
