@@ -74,3 +74,16 @@ def active_set_reference(P, q, G, h, tol=1e-10):
     if best is None:
         raise ValueError("infeasible")
     return best[0], best[1]
+
+
+def assert_refused(res, path: Path, key: str, word: str, out: Path) -> None:
+    """Assert that a CLI result (typer's ``CliRunner``) is the refusal of a bad config.
+
+    Exit code 2; one line on stderr, no traceback, naming the file ``path``, the ``key``
+    and ``word`` of what was expected; nothing written under ``out``.
+    """
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in res.output, res.stderr
+    assert str(path) in lines[0] and key in lines[0] and word in lines[0], lines[0]
+    assert not out.exists()

@@ -21,6 +21,7 @@ from typer.testing import CliRunner
 from bench import config, experiments, sampling
 from bench.cli import app
 from bench.results import read_metrics
+from tests.conftest import assert_refused
 
 runner = CliRunner()
 
@@ -194,11 +195,7 @@ def test_a_normal_draw_that_is_not_physical_fails_its_runs_and_the_rest_run(tmp_
 def test_bad_robustness_is_one_line_exit_2_and_writes_nothing(tmp_path, body, key, word):
     path = _path(tmp_path, f"\n[robustness]\n{body}\n", name="bad.toml")
     res = runner.invoke(app, ["run", str(path), "-q"])
-    assert res.exit_code == 2, res.output
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "Traceback" not in res.output, res.stderr
-    assert str(path) in lines[0] and key in lines[0] and word in lines[0], lines[0]
-    assert not (tmp_path / "out").exists()
+    assert_refused(res, path, key, word, tmp_path / "out")
 
 
 def test_a_sweep_runs_at_every_draw(tmp_path):

@@ -24,6 +24,7 @@ from bench import config, engine, experiments
 from bench.cli import app
 from bench.kernels.base import NoCompiledForm
 from bench.plants import PLANTS
+from tests.conftest import assert_refused
 
 runner = CliRunner()
 
@@ -159,8 +160,4 @@ def test_bad_model_params_are_one_line_exit_2_and_write_nothing(tmp_path, params
     path = tmp_path / "bad.toml"
     path.write_text(_text(tmp_path, f"[model]\nparams = {params}\n", t_final=1.0))
     res = runner.invoke(app, ["run", str(path), "-q"])
-    assert res.exit_code == 2, res.output
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "Traceback" not in res.output, res.stderr
-    assert str(path) in lines[0] and key in lines[0] and word in lines[0], lines[0]
-    assert not (tmp_path / "out").exists()
+    assert_refused(res, path, key, word, tmp_path / "out")

@@ -23,6 +23,7 @@ from bench import config, engine, experiments, sampling
 from bench.cli import app
 from bench.kernels.base import NoCompiledForm
 from bench.perturb import NONE, Perturbation
+from tests.conftest import assert_refused
 
 runner = CliRunner()
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -243,11 +244,7 @@ def test_a_table_of_noise_alone_runs_every_draw(tmp_path):
 def test_bad_perturbation_is_one_line_exit_2_and_writes_nothing(tmp_path, body, key, word):
     path = _path(tmp_path, f"\n[robustness]\ndraws = 2\nseed = 7\n{body}\n", "bad.toml")
     res = runner.invoke(app, ["run", str(path), "-q"])
-    assert res.exit_code == 2, res.output
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "Traceback" not in res.output, res.stderr
-    assert str(path) in lines[0] and key in lines[0] and word in lines[0], lines[0]
-    assert not (tmp_path / "out").exists()
+    assert_refused(res, path, key, word, tmp_path / "out")
 
 
 def test_a_run_too_long_for_memory_is_refused_when_read(tmp_path):
