@@ -547,13 +547,17 @@ def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool 
             # are compiled here, unless they reached the cache before
             todo = [pair for pair in lost if not _cached(*pair)]
     for cfg, spec in todo:
-        try:
-            engine.compile_only(cfg.make_plant(), build_controller(spec.controller),
-                                spec.bounds, cfg.reference, cfg.dt, cfg.fl_hold,
-                                model_of(cfg))
-        except Exception:  # noqa: BLE001 - the run itself says what went wrong
-            continue
+        _compile_pair(cfg, spec)
     return time.perf_counter() - t0
+
+
+def _compile_pair(cfg: ExperimentConfig, spec: RunSpec) -> None:
+    """Compile (or load) the loop of one run; a failure is left to the run, which says it."""
+    try:
+        engine.compile_only(cfg.make_plant(), build_controller(spec.controller), spec.bounds,
+                            cfg.reference, cfg.dt, cfg.fl_hold, model_of(cfg))
+    except Exception:  # noqa: BLE001 - the run itself says what went wrong
+        pass
 
 
 #: The kinds (see :func:`warm`) whose loops this process has had compiled for a pool.
@@ -574,22 +578,15 @@ def _cached(cfg: ExperimentConfig, spec: RunSpec) -> bool:
         return True
 
 
-def _compile_some(blobs: list[bytes]) -> bool:
+def _compile_some(blobs: list[bytes]) -> None:
     """Compile the loops of pickled ``(config, spec)`` pairs in a worker, in turn.
 
-    See :func:`warm`. Returns ``True`` once every pair was tried.
+    See :func:`warm`.
     """
     import pickle
 
     for blob in blobs:
-        try:
-            cfg, spec = pickle.loads(blob)
-            engine.compile_only(cfg.make_plant(), build_controller(spec.controller),
-                                spec.bounds, cfg.reference, cfg.dt, cfg.fl_hold,
-                                model_of(cfg))
-        except Exception:  # noqa: BLE001 - the run compiles again and records the failure
-            continue
-    return True
+        _compile_pair(*pickle.loads(blob))
 
 
 #: Rough compile cost of a controller's loop, against MPC-FL's (measured cold: MPC-TSF's
