@@ -235,6 +235,8 @@ def run(config: ConfigArg,
                 return lambda i, n: bar.update(task, description=f"{config}: {what}",
                                                completed=i, total=n)
             cfg = cfg_mod.load(config, qp, step("resolving sweep points"), budget, engine)
+            if scheduler is None:  # the workers' imports while this process checks
+                experiments.start_workers_early(jobs or _cores())
             experiments.check(cfg, out_dir, step("checking sweep points"))
             if plots is not None:
                 import dataclasses

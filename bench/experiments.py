@@ -27,7 +27,7 @@ from bench.controllers import CONTROLLERS, InputBounds
 from bench.errors import BenchError, ConfigError, quiet_checks
 from bench.metrics import output_metrics
 from bench.plants.base import RUN_NEEDS, lacking
-from bench.simulate import Trajectory
+from bench.simulate import Trajectory, intervals
 
 
 @dataclass(frozen=True)
@@ -604,7 +604,6 @@ def _compile_in_pool(pairs, workers: int) -> list:
     Returns the pairs of the tasks that did not finish (a worker died: the pool takes the
     others down with it).
     """
-    import multiprocessing
     import pickle
     from concurrent.futures import wait
 
@@ -617,9 +616,7 @@ def _compile_in_pool(pairs, workers: int) -> list:
         groups.setdefault(spec.controller.name, []).append(((cfg, spec), blob))
     tasks = sorted(groups.values(), key=lambda g: -_COMPILE_COST.get(
         g[0][0][1].controller.name, 1.0) * len(g))
-    ctx = multiprocessing.get_context(START_METHOD)
-    if START_METHOD == "forkserver":
-        ctx.set_forkserver_preload(["__main__", "bench.experiments"])
+    ctx = _context()
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_start_worker,
                                initargs=(os.getpid(), _registry_blob()))
     try:
@@ -658,6 +655,36 @@ def _stop_pool(pool) -> None:
             pass
 
 
+def _context():
+    """Return the multiprocessing context of the pools (:data:`START_METHOD`)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context(START_METHOD)
+    if START_METHOD == "forkserver":
+        ctx.set_forkserver_preload(list(PRELOAD))
+    return ctx
+
+
+#: What the fork server imports once, for every worker forked from it: bench's loop and
+#: numba besides the modules a run unpickles (numba's import is 0.3 s a worker).
+PRELOAD = ("__main__", "bench.experiments", "bench.engine.build", "bench.kernels.flexjoint",
+           "bench.kernels.twolink", "bench.kernels.mpc_fl")
+
+
+def start_workers_early(jobs: int) -> None:
+    """Start the fork server now, so that its imports overlap this process's check.
+
+    :func:`run_many`'s pools fork their workers from it; started at the first pool
+    instead, its 0.8 s of imports came after the check, before any run. Does nothing for
+    one job or without a fork server.
+    """
+    if jobs > 1 and START_METHOD == "forkserver":
+        from multiprocessing import forkserver
+
+        _context()
+        forkserver.ensure_running()
+
+
 #: The start method of the worker processes: ``forkserver`` where there is one (Linux; the
 #: default from Python 3.14 on), else ``spawn``. Not ``fork``: the parent has threads (the
 #: progress bar's), and a process forked while one of them holds a lock can hang.
@@ -675,7 +702,6 @@ def _run_pool(jobs_list, jobs, progress, record_qp, trajectories=True) -> list[R
     with a status saying why (``lost``: not saved, so that ``--resume`` runs it again), and
     the other runs go on.
     """
-    import multiprocessing
     import pickle
     from concurrent.futures import FIRST_COMPLETED, wait
 
@@ -694,9 +720,7 @@ def _run_pool(jobs_list, jobs, progress, record_qp, trajectories=True) -> list[R
             lose(i, f"cannot send the run to a worker process ({type(exc).__name__}: {exc}); "
                     "define the plant at the top level of an importable module, or use "
                     "--jobs 1")
-    ctx = multiprocessing.get_context(START_METHOD)
-    if START_METHOD == "forkserver":
-        ctx.set_forkserver_preload(["__main__", "bench.experiments"])
+    ctx = _context()
     from bench import memo
 
     # the workers start with what the parent computed (the check built every controller)
@@ -708,27 +732,30 @@ def _run_pool(jobs_list, jobs, progress, record_qp, trajectories=True) -> list[R
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                    initializer=_start_worker, initargs=init)
         try:
-            futures = {pool.submit(_run_in_worker, blobs[i], record_qp, trajectories): i
-                       for i in indices}
+            futures = {pool.submit(_run_chunk_in_worker, [blobs[i] for i in chunk], record_qp,
+                                   trajectories): chunk
+                       for chunk in _chunks(indices, jobs_list, workers)}
             pending = set(futures)
             while pending:
                 # bounded waits: a pool whose worker died is found broken within a second
                 ready, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
                 for fut in ready:
-                    i = futures[fut]
+                    chunk = futures[fut]
                     try:
                         got = fut.result()
                     except BrokenProcessPool:
-                        broken.append(i)
+                        broken += chunk
                         continue
                     except Exception as exc:  # e.g. a result that does not pickle
-                        got = f"the worker process failed ({type(exc).__name__}: {exc})"
-                    if isinstance(got, str):
-                        lose(i, got)
-                        continue
-                    results[i] = got
-                    if progress is not None:
-                        progress(jobs_list[i][1], results[i])
+                        got = [f"the worker process failed ({type(exc).__name__}: {exc})"] \
+                            * len(chunk)
+                    for i, one in zip(chunk, got):
+                        if isinstance(one, str):
+                            lose(i, one)
+                            continue
+                        results[i] = one
+                        if progress is not None:
+                            progress(jobs_list[i][1], results[i])
         except BaseException:  # Ctrl-C, or a crash here: the runs under way stop now
             _stop_pool(pool)
             raise
@@ -745,6 +772,39 @@ def _run_pool(jobs_list, jobs, progress, record_qp, trajectories=True) -> list[R
             lose(j, "its worker process died (killed, out of memory, or a crash in native "
                     "code)")
     return results
+
+
+#: Most runs in one task of a pool (see :func:`_chunks`).
+CHUNK_RUNS = 16
+
+
+def _chunks(indices: list[int], jobs_list, workers: int) -> list[list[int]]:
+    """Group consecutive runs into the tasks of a pool: each about 1/8 of a worker's share.
+
+    A task costs the parent a pickle, a message and a future whatever its size: the 504
+    short runs of ``configs/sweep_flexjoint_mpcfl.toml`` sent one a task spent more in
+    that than in running them. The work of a run is counted as its RK4 sub-steps at
+    ``max_step`` (:mod:`bench.workload`); a task holds at most :data:`CHUNK_RUNS` runs, and a
+    run of more work than a task's share goes alone, so that long runs still spread over
+    the workers. A worker that dies takes its task's runs with it; :func:`_run_pool` runs
+    those again one a pool.
+    """
+    from bench.integrate import substeps
+
+    def work(i):
+        cfg = jobs_list[i][0]
+        return intervals(cfg.t_final, cfg.dt) * substeps(cfg.dt, cfg.max_step)
+
+    share = sum(work(i) for i in indices) / max(1, 8 * workers)
+    out, chunk, held = [], [], 0.0
+    for i in indices:
+        w = work(i)
+        if chunk and (held + w > share or len(chunk) == CHUNK_RUNS):
+            out.append(chunk)
+            chunk, held = [], 0.0
+        chunk.append(i)
+        held += w
+    return out + [chunk] * bool(chunk)
 
 
 def lost_run(cfg: ExperimentConfig, spec: RunSpec, why: str) -> RunResult:
@@ -837,6 +897,12 @@ def _start_worker(parent: int, registry: bytes, memos: bytes = b"") -> None:
             memo.seed(memos)
         except Exception:  # noqa: BLE001 - a cache: without it the runs compute the same
             pass
+
+
+def _run_chunk_in_worker(blobs: list[bytes], record_qp: bool, trajectory: bool = True
+                         ) -> list[RunResult | str]:
+    """Run the pickled runs of one task in turn (:func:`_run_in_worker` each)."""
+    return [_run_in_worker(b, record_qp, trajectory) for b in blobs]
 
 
 def _run_in_worker(blob: bytes, record_qp: bool, trajectory: bool = True) -> RunResult | str:

@@ -348,6 +348,9 @@ def simulate(plant: Plant, controller: Controller, bounds: InputBounds, referenc
     diverged_at = math.nan
     nan_v = (math.nan,) * nu
     controller.reset(plant if model is None else model, dt, bounds)
+    from bench.qp import hildreth
+
+    hildreth.ready()  # Hildreth's compiled solve loaded (else at the first timed QP)
     # the law that realises a held v between samples is the controller's to hand over
     law = controller.hold_law() if callable(getattr(controller, "hold_law", None)) else None
     from bench.perturb import NONE

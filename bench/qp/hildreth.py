@@ -40,8 +40,8 @@ IMPLS = ("auto", "python", "numba")
 
 
 @cache
-def _compiled():
-    """Return the compiled solve, or ``None`` when numba is not installed.
+def _module():
+    """Return :mod:`bench.qp.hildreth_compiled`, or ``None`` when numba is not installed.
 
     Cached: a failed import is not remembered by Python, and MPC-TSF sets up a workspace at
     every sample, so an uncached lookup cost about 100 µs per sample without numba.
@@ -50,8 +50,28 @@ def _compiled():
         from bench.qp import hildreth_compiled
     except ImportError:
         return None
-    _warm_up(hildreth_compiled.solve)
-    return hildreth_compiled.solve
+    return hildreth_compiled
+
+
+@cache
+def _compiled():
+    """Return the compiled solve, loaded and warmed up (:func:`_warm_up`), or ``None``.
+
+    A workspace calls it at its first solve, not when it is made: a run on the compiled
+    engine has Hildreth compiled into its loop, and a sweep's check builds every point's
+    controller, so loading this solve there cost 0.75 s a process for nothing. The loop
+    over the objects' methods calls it before its first timed step (:func:`ready`).
+    """
+    mod = _module()
+    if mod is None:
+        return None
+    _warm_up(mod.solve)
+    return mod.solve
+
+
+def ready() -> None:
+    """Load the compiled solve now (if numba is installed), so that no timed step does."""
+    _compiled()
 
 
 def _warm_up(solve) -> None:
@@ -152,8 +172,9 @@ class HildrethWorkspace:
                  max_iter: int = MAX_ITER, tol: float = TOL, impl: str = "auto"):
         if impl not in IMPLS:
             raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
-        self._fast = _compiled() if impl in ("auto", "numba") else None
-        if impl == "numba" and self._fast is None:
+        # the compiled solve, loaded at the first solve that needs it (see _compiled)
+        self._fast = impl in ("auto", "numba") and _module() is not None
+        if impl == "numba" and not self._fast:
             raise ImportError("impl = 'numba' needs numba: pip install 'bench[fast]'")
         if R is None:
             R = sla.cholesky((P + P.T) / 2, lower=False)
@@ -196,9 +217,9 @@ class HildrethWorkspace:
             if K.min() >= 0.0:  # the unconstrained optimum is feasible: one sweep, lam = 0
                 return QPResult(x_unc.copy(), np.zeros(m), True, 1, "solved")
         self._prepare_rows()
-        if self._fast is not None:
+        if self._fast:
             has = x_unc is not None
-            x, lam, it, ok = self._fast(self._Rinv, self.G, self._PinvGt, self._Ha,
+            x, lam, it, ok = _compiled()(self._Rinv, self.G, self._PinvGt, self._Ha,
                                         np.asarray(q, float), np.asarray(h, float),
                                         x_unc if has else self._empty(q), has,
                                         self.max_iter, self.tol)
