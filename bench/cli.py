@@ -362,8 +362,9 @@ def run(config: ConfigArg,
 @app.command(cls=Verb)
 def robust(configs: Annotated[list[Path], typer.Argument(
                parser=_config, show_default=False,
-               help="Configs with a [robustness] table, one perturbation each (its "
-                    "experiment.name names it).")],
+               help="Configs with a [robustness] table: one perturbation each (its "
+                    "experiment.name names it), or a board of them "
+                    "(robustness.perturbations).")],
            draws: Annotated[int | None, typer.Option(min=1, help="Draws per config, "
                             "overriding robustness.draws (the first N of its plan).")] = None,
            out_dir: Annotated[Path | None, typer.Option("--out", parser=_path, help="Output "
@@ -390,7 +391,7 @@ def robust(configs: Annotated[list[Path], typer.Argument(
             print(f"{c.source}: {work.describe()}", file=sys.stderr)
 
     try:
-        studies = [rb.prepare(c, draws, budget) for c in configs]
+        studies = [s for c in configs for s in rb.prepare(c, draws, budget)]
         out_path = Path(out_dir or Path("results") / "robust" / studies[0].name)
         rb.check(studies, out_path, resume, overwrite)
         if scheduler is not None:  # there before anything is written

@@ -272,6 +272,18 @@ def load(path: str | Path, qp_override: str | None = None,
         On any problem, with a one-line message.
     """
     path = Path(path)
+    return load_data(read(path), path, qp_override, progress, budget, engine)
+
+
+def read(path: Path) -> dict:
+    """Return a config file's TOML document, unchecked (see :func:`load`).
+
+    Raises
+    ------
+    ConfigError
+        On a file that is missing, too large, not UTF-8, not TOML or nested too deep.
+    """
+    path = Path(path)
     try:
         data = tomllib.loads(_read_capped(path).decode("utf-8-sig"))  # a BOM is no error
     except RecursionError:
@@ -291,6 +303,16 @@ def load(path: str | Path, qp_override: str | None = None,
     if _depth(data) > MAX_DEPTH:  # deep enough to exhaust the checks' recursion
         raise ConfigError(path, "", f"TOML nested at most {MAX_DEPTH} levels deep",
                           show_got=False)
+    return data
+
+
+@quiet_checks
+def load_data(data: dict, path: Path, qp_override: str | None = None,
+              progress: Callable[[int, int], None] | None = None,
+              budget: Callable[[ExperimentConfig], None] | None = None,
+              engine: str | None = None) -> ExperimentConfig:
+    """:func:`load` of a TOML document already read from ``path`` (:func:`read`)."""
+    path = Path(path)
     notes: list[str] = []
     if qp_override is not None:
         data, notes = _override_qp(data, qp_override, path)

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -121,9 +122,16 @@ class _Read(Exception):
         self.cfg = cfg
 
 
+#: The keys of one entry of ``robustness.perturbations`` (:func:`perturbations`).
+PERTURBATION_KEYS = ("params", "noise", "delay", "disturbance", "distribution", "draws")
+
+
 def prepare(path: Path, draws: int | None = None,
-            budget: Callable[[ExperimentConfig], None] | None = None) -> Study:
+            budget: Callable[[ExperimentConfig], None] | None = None) -> list[Study]:
     """Read a config for a robustness study; ``draws`` overrides ``robustness.draws``.
+
+    A config is one perturbation, or a board of them: a ``robustness.perturbations`` table
+    of named perturbations (:func:`perturbations`), one study each.
 
     ``budget(cfg)`` is called before any draw is resolved, as :func:`bench.config.load`'s
     (``bench robust`` refuses work past the ceiling, :func:`bench.workload.refuse`), with
@@ -136,25 +144,99 @@ def prepare(path: Path, draws: int | None = None,
     """
     from bench import config as cfg_mod
 
+    data = cfg_mod.read(path)
+    return [_prepare(d, Path(path), draws, budget, where, own)
+            for d, where, own in perturbations(data, Path(path))]
+
+
+def perturbations(data: dict, path: Path) -> list[tuple[dict, str | None, tuple]]:
+    """Return a config's perturbations: ``(document, entry key, entry's keys)`` each.
+
+    Without ``robustness.perturbations`` the config is one (``(data, None, ())``). With it::
+
+        [robustness]
+        draws = 100
+        seed = 1
+        [robustness.perturbations]
+        K_10 = { params = { K = 0.1 } }
+        delay_1 = { delay = 1 }
+
+    each entry is one perturbation named by its key (its ``experiment.name``), with the
+    shared ``seed`` (and ``draws`` and ``distribution``, which it may set for itself: a
+    perturbation that draws nothing, a delay or a disturbance alone, is the same run at
+    every draw, and one draw says it all) and its own ``params``, ``noise``, ``delay``
+    and ``disturbance``. A perturbation key beside the table is refused (it would be
+    unclear which entries it joins).
+    """
+    section = data.get("robustness")
+    if not isinstance(section, dict) or "perturbations" not in section:
+        return [(data, None, ())]
+    table, key = section["perturbations"], "robustness.perturbations"
+    if not isinstance(table, dict) or not table:
+        raise ConfigError(path, key, "a non-empty table of named perturbations, each a "
+                          f"table of {', '.join(PERTURBATION_KEYS)}", table)
+    for k in section:
+        if k in PERTURBATION_KEYS and k not in ("distribution", "draws"):
+            raise ConfigError(path, f"robustness.{k}", "no perturbation key beside "
+                              "robustness.perturbations (write it in each perturbation)",
+                              show_got=False)
+    shared = {k: v for k, v in section.items() if k != "perturbations"}
+    out = []
+    for name, entry in table.items():
+        where = f"{key}.{name}"
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", name):
+            raise ConfigError(path, where, "a perturbation name of letters, digits, '_', "
+                              "'.' and '-' (it names a folder)", name, show_got=False)
+        if not isinstance(entry, dict) or not entry:
+            raise ConfigError(path, where, f"a table of {', '.join(PERTURBATION_KEYS)}",
+                              entry)
+        unknown = sorted(set(entry) - set(PERTURBATION_KEYS))
+        if unknown:
+            raise ConfigError(path, f"{where}.{unknown[0]}", f" (known keys here: "
+                              f"{', '.join(PERTURBATION_KEYS)})", unknown=True)
+        experiment = data.get("experiment")
+        experiment = dict(experiment, name=name) if isinstance(experiment, dict) else experiment
+        out.append((dict(data, experiment=experiment, robustness={**shared, **entry}), where,
+                    tuple(entry)))
+    return out
+
+
+def _prepare(data: dict, path: Path, draws: int | None, budget, where: str | None,
+             own: tuple = ()) -> Study:
+    """:func:`prepare` of one perturbation's document.
+
+    ``where``: the key of its entry in ``robustness.perturbations``, if any; ``own``: the
+    entry's keys (an error in one of them is named under ``where``).
+    """
+    from bench import config as cfg_mod
+
     def read(c):  # every check of the file done, no draw resolved yet: stop there
         raise _Read(c)
 
     try:
-        cfg_mod.load(path, budget=read)
-    except _Read as got:
-        cfg = got.cfg
-    else:  # pragma: no cover - load calls its budget on every config
-        raise AssertionError("bench.config.load did not call its budget")
-    section = (cfg.raw or {}).get("robustness")
-    if not section:
-        raise ConfigError(path, "robustness", "a [robustness] table (bench robust runs its "
-                          "draws; see bench/sampling.py)", show_got=False)
-    if (cfg.raw or {}).get("sweep"):
-        raise ConfigError(path, "sweep", "no [sweep] beside [robustness] in bench robust "
-                          "(run such a config with bench run)", show_got=False)
-    raw = cfg.raw if draws is None else dict(cfg.raw, robustness=dict(section, draws=draws))
-    # a draw depends on (seed, d) alone: --draws N gives the first N draws of the full plan
-    cfg = cfg_mod._resolve_sweep(raw, cfg.source, budget=budget)
+        try:
+            cfg_mod.load_data(data, path, budget=read)
+        except _Read as got:
+            cfg = got.cfg
+        else:  # pragma: no cover - load calls its budget on every config
+            raise AssertionError("bench.config.load did not call its budget")
+        section = (cfg.raw or {}).get("robustness")
+        if not section:
+            raise ConfigError(path, "robustness", "a [robustness] table (bench robust runs "
+                              "its draws; see bench/sampling.py)", show_got=False)
+        if (cfg.raw or {}).get("sweep"):
+            raise ConfigError(path, "sweep", "no [sweep] beside [robustness] in bench robust "
+                              "(run such a config with bench run)", show_got=False)
+        raw = cfg.raw if draws is None else dict(cfg.raw, robustness=dict(section,
+                                                                         draws=draws))
+        # a draw depends on (seed, d) alone: --draws N gives the first N draws of the plan
+        cfg = cfg_mod._resolve_sweep(raw, cfg.source, budget=budget)
+    except ConfigError as exc:  # a key of the entry: named as written
+        head = exc.key.split(".")[1] if exc.key.startswith("robustness.") else ""
+        if where is None or head not in own:
+            raise
+        raise ConfigError(exc.file, where + exc.key[len("robustness"):], exc.expected,
+                          exc.got, show_got=exc.show_got, unknown=exc.unknown) from None
     nominal = replace(cfg, points=(), point_keys=(),
                       raw={k: v for k, v in cfg.raw.items() if k != "robustness"})
     return Study(cfg.name, cfg, nominal, tuple(sorted(section.get("params") or {})))

@@ -82,6 +82,10 @@ def checked(section, path: Path, plant_params, plant: str = "", states=(),
     """
     if not isinstance(section, dict):
         raise ConfigError(path, "robustness", "a table with draws, seed and params", section)
+    if "perturbations" in section:
+        raise ConfigError(path, "robustness.perturbations", "no table of perturbations here "
+                          "(bench robust runs each of them; bench run takes one "
+                          "perturbation's keys in [robustness] itself)", show_got=False)
     unknown = sorted(set(section) - set(ROBUSTNESS_KEYS))
     if unknown:
         raise ConfigError(path, f"robustness.{unknown[0]}", f" (known keys here: "

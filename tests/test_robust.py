@@ -155,7 +155,7 @@ def test_draws_overrides_robustness_draws_with_the_first_draws(study, tmp_path):
 
 def test_the_envelope_figure_shows_the_nominal_run_and_the_reference(study):
     path, out, _ = study
-    s = robust.prepare(path)
+    [s] = robust.prepare(path)
     done = robust.run([s], out, resume=True)
     fig = robust.envelope_figure(s, done.results["quick"], s.cfg.levels[0], out)
     assert len(fig.axes) == 2  # one per controller
@@ -244,3 +244,59 @@ def test_a_study_of_noise_delay_or_disturbance_alone_runs(tmp_path, what):
                               str(tmp_path / "run")])
     assert res.exit_code == 0 and "sweep figures not written" not in res.output, res.output
     assert not (tmp_path / "run" / "figures").exists()
+
+
+BOARD = """
+[robustness]
+draws = 2
+seed = 5
+[robustness.perturbations]
+K_20 = {{ params = {{ K = 0.2 }} }}
+late = {{ delay = 1 }}
+{extra}"""
+
+
+def test_a_board_is_the_same_study_as_one_config_per_perturbation(tmp_path):
+    """``robustness.perturbations``: each entry runs as the config of its own keys would."""
+    board = _config(tmp_path, "board", BOARD.format(extra=""))
+    k20 = _config(tmp_path, "K_20", "\n[robustness]\ndraws = 2\nseed = 5\n"
+                  "params = { K = 0.2 }\n")
+    late = _config(tmp_path, "late", "\n[robustness]\ndraws = 2\nseed = 5\ndelay = 1\n")
+    got, want = tmp_path / "board_out", tmp_path / "apart_out"
+    for args, out in (([board], got), ([k20, late], want)):
+        res = runner.invoke(app, ["robust", *map(str, args), "-q", "--jobs", "1", "--out",
+                                  str(out)])
+        assert res.exit_code == 0, res.output
+    a, b = (pd.read_csv(p / "robustness.csv") for p in (got, want))
+    assert set(a.perturbation) == {"K_20", "late"} and len(a) == 2 * 2 * 2
+    cols = [c for c in a.columns if not c.startswith("compute") and c != "compile_s"]
+    pd.testing.assert_frame_equal(a[cols], b[cols])
+    assert (got / "envelope_late_none.png").is_file()
+
+
+@pytest.mark.parametrize("extra, key", [
+    ("odd = { params = { Z = 0.1 } }", "robustness.perturbations.odd.params.Z"),
+    ("odd = { delay = 0.5 }", "robustness.perturbations.odd.delay"),
+    ("odd = { seed = 3 }", "robustness.perturbations.odd.seed"),
+    ("odd = { delay = 1, draws = 0 }", "robustness.perturbations.odd.draws"),
+    ("'a b' = { delay = 1 }", "robustness.perturbations.a b"),
+    ("odd = 3", "robustness.perturbations.odd"),
+])
+def test_a_bad_board_entry_is_one_line_naming_its_key(tmp_path, extra, key):
+    path = _config(tmp_path, "board", BOARD.format(extra=extra))
+    res = runner.invoke(app, ["robust", str(path), "-q", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and f"{path}: {key}" in lines[0], res.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_perturbation_beside_the_board_and_bench_run_of_a_board_are_refused(tmp_path):
+    beside = _config(tmp_path, "beside", BOARD.format(extra="").replace(
+        "seed = 5\n", "seed = 5\nnoise = { q1 = 1e-3 }\n"))
+    res = runner.invoke(app, ["robust", str(beside), "-q", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "robustness.noise" in res.stderr, res.output
+    board = _config(tmp_path, "board", BOARD.format(extra=""))
+    res = runner.invoke(app, ["run", str(board), "-q", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "robustness.perturbations" in res.stderr, res.output
+    assert "bench robust" in res.stderr and not (tmp_path / "r").exists()
