@@ -41,10 +41,9 @@ from bench.experiments import (
     RunResult,
     _curves,
     _load_run,
-    _save_run,
     most_serious,
     plan_runs,
-    run_many,
+    run_sweeps,
     status_summary,
     status_word,
 )
@@ -135,55 +134,41 @@ class CaseResult:
 def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
               reuse: bool = True,
               progress: Callable[[int, int], None] | None = None) -> dict[str, CaseResult]:
-    """Run every config (all runs in one process pool), reusing the saved runs that are current.
+    """Run every config through the sweep runner, reusing the saved runs that are current.
 
-    Each run is saved as it finishes, as ``bench run`` saves it: ``cache/<name>/runs/<run
-    key>.json``, with the curves its figure needs. A saved run is reused only if it was
-    made by this code (:func:`bench.kernels.base.code_key`) with the same
-    ``experiment.engine`` setting (:func:`bench.experiments._load_run`); a run without
-    such a record (missing, damaged, older code) is run again, alone.
+    One :func:`bench.experiments.run_sweeps` call for all cases (one pool, the costliest
+    runs first): each run is saved as it finishes, as ``bench run`` saves it,
+    ``cache/<name>/runs/<run key>.json``, with the curves its figure needs. A saved run is
+    reused only if it was made by this code (:func:`bench.kernels.base.code_key`) with
+    the same ``experiment.engine`` setting; a run without such a record (missing, damaged,
+    older code) is run again. ``progress(done, total)`` counts the runs that ran.
     """
     from bench.kernels.base import code_key
     from bench.results import metrics_frame
 
-    code = code_key()
-    pairs = {name: plan_runs(cfg) for name, cfg in cfgs.items()}
-    plants = {name: cfg.make_plant() for name, cfg in cfgs.items()}
-    got: dict[tuple[str, str], RunResult] = {}
-    todo = []
-    for name, runs in pairs.items():
-        for c, spec in runs:
-            r = _load_run(cache / name, c, spec, plants[name], True, code=code) if reuse \
-                else None
-            if r is None:
-                todo.append((name, c, spec))
-            else:
-                got[name, spec.key] = r
-    where = {id(spec): (name, c) for name, c, spec in todo}  # run_many hands back our spec
+    names = list(cfgs)
+    total = [0]
     done = [0]
 
     def finished(spec, res):
-        name, c = where[id(spec)]
-        if not res.lost:
-            _save_run(cache / name, c, res, plants[name], figures=True)
         done[0] += 1
         if progress is not None:
-            progress(done[0], len(todo))
+            progress(done[0], total[0])
 
-    # the longest runs first, so that two processes finish together
-    cost = {"mpc_tsf": 4.0, "sdre": 2.0, "nmpc": 60.0}
-    slower = {"python": 50.0}  # the kernels interpreted (SDRE's step 2 ms against 10 µs)
-    todo.sort(key=lambda t: -cost.get(t[2].controller.name, 1.0) * t[1].t_final
-              * slower.get(t[1].engine, 1.0))
-    for (name, _, spec), r in zip(todo, run_many([(c, s) for _, c, s in todo], jobs,
-                                                  finished)):
-        got[name, spec.key] = r
+    work = [(cfgs[n], cache / n) for n in names]
+    if progress is not None:  # what is left to run, for the bar's total
+        code = code_key()
+        for cfg, folder in work:
+            plant = cfg.make_plant()
+            total[0] += sum(not reuse or _load_run(folder, c, spec, plant, True, code=code)
+                            is None for c, spec in plan_runs(cfg))
+    got = run_sweeps(work, jobs, resume=reuse, overwrite=True, progress=finished,
+                     curves=True, code=code_key(), outputs=False)
     out: dict[str, CaseResult] = {}
-    for name, cfg in cfgs.items():
-        runs = [got[name, spec.key] for _, spec in pairs[name]]
+    for name, (runs, _) in zip(names, got):
         reused = sum(r.resumed for r in runs)
         df = metrics_frame([row for r in runs for row in r.rows])
-        out[name] = CaseResult(cfg, df, runs, reused, cache / name)
+        out[name] = CaseResult(cfgs[name], df, runs, reused, cache / name)
     return out
 
 

@@ -1518,90 +1518,154 @@ def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
     BenchError
         When another bench process is writing in ``out``.
     """
-    out = Path(out or cfg.output)
-    pairs = plan_runs(cfg)
-    chash = config_hash(cfg, pairs)
-    guard_output(cfg, out, resume, overwrite, chash)
-    for sub in WRITTEN_DIRS:  # found before a run, not after the first one
-        if (out / sub).is_dir() and not os.access(out / sub, os.W_OK):
-            raise ConfigError(cfg.source, "experiment.output", f"a folder whose {sub}/ can "
-                              "be written (read-only, or not this user's)", str(out / sub))
+    return run_sweeps([(cfg, Path(out or cfg.output))], jobs, scheduler, resume, overwrite,
+                      progress, record_qp, curves)[0]
+
+
+def run_sweeps(work: Sequence[tuple[ExperimentConfig, Path]], jobs: int = 1,
+               scheduler: str | None = None, resume: bool = False, overwrite: bool = False,
+               progress: Callable[[RunSpec, RunResult], None] | None = None,
+               record_qp: bool = False, curves: bool = False, code: str | None = None,
+               outputs: bool = True) -> list[tuple[list[RunResult], dict[str, Path]]]:
+    """:func:`run_sweep` of several ``(config, output folder)`` at once: the one sweep runner.
+
+    Every study goes through it: ``bench run`` (one config), ``bench robust`` (each
+    perturbation's draws and nominal run) and ``bench compare`` (the paper's cases). All
+    their runs go to one pool (or cluster), the costliest first (:func:`_cost`), so that
+    the workers finish together and start once; each run is saved in its own config's
+    folder as it finishes, and each folder gets its files at the end. Returns
+    ``(results, files written)`` per config, in ``work`` order.
+
+    ``code`` (a :func:`bench.kernels.base.code_key`): with ``resume``, a saved run is
+    reused only if this code made it, under the same ``experiment.engine`` setting
+    (``bench compare``'s reuse; ``--resume`` trusts the run key alone). Without
+    ``outputs`` no ``metrics.csv``, metadata or figures are written (the caller makes
+    its own from the results; the runs are saved all the same).
+    """
+    from contextlib import ExitStack
+
+    work = [(cfg, Path(out)) for cfg, out in work]
+    plans = []
+    for cfg, out in work:
+        pairs = plan_runs(cfg)
+        chash = config_hash(cfg, pairs)
+        guard_output(cfg, out, resume, overwrite, chash)
+        for sub in WRITTEN_DIRS:  # found before a run, not after the first one
+            if (out / sub).is_dir() and not os.access(out / sub, os.W_OK):
+                raise ConfigError(cfg.source, "experiment.output", f"a folder whose {sub}/ "
+                                  "can be written (read-only, or not this user's)",
+                                  str(out / sub))
+        plans.append((pairs, chash))
     client = scheduler
     if isinstance(scheduler, str):  # before anything is written: a wrong address leaves nothing
         from bench.distributed import connect
 
         client = connect(scheduler)
-    lock = None
     try:
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ConfigError(cfg.source, "experiment.output", "a folder that can be made",
-                              f"{out} ({exc.strerror})") from None
-        lock = lock_output(out, cfg)  # one writer at a time, until this function returns
-        return _run_sweep_locked(cfg, out, pairs, chash, jobs, client, resume, overwrite,
-                                 progress, record_qp, curves)
+        with ExitStack() as locks:
+            for cfg, out in work:
+                try:
+                    out.mkdir(parents=True, exist_ok=True)
+                except OSError as exc:
+                    raise ConfigError(cfg.source, "experiment.output", "a folder that can be "
+                                      "made", f"{out} ({exc.strerror})") from None
+                # one writer at a time, until the runs are written
+                locks.enter_context(lock_output(out, cfg))
+            return _run_sweeps_locked(work, plans, jobs, client, resume, overwrite, progress,
+                                      record_qp, curves, code, outputs)
     finally:
-        if lock is not None:
-            lock.close()
         if client is not None:
             client.close()  # closed already when the runs went to it; closing twice is fine
 
 
-def _run_sweep_locked(cfg, out, pairs, chash, jobs, scheduler, resume, overwrite, progress,
-                      record_qp, curves=False):
-    """:func:`run_sweep` with the output folder made and its lock held."""
-    import json
+#: Rough cost of a run's sample against MPC-FL's, to hand out the costliest runs first.
+_STEP_COST = {"mpc_tsf": 4.0, "sdre": 2.0, "nmpc": 60.0}
+#: The same for the engines: the kernels interpreted (SDRE's step 2 ms against 10 µs).
+_ENGINE_COST = {"python": 50.0}
+
+
+def _cost(cfg: ExperimentConfig, spec: RunSpec) -> float:
+    """Return a rough cost of a run, to order a pool's runs (:func:`run_sweeps`)."""
+    return _STEP_COST.get(spec.controller.name, 1.0) * cfg.t_final / cfg.dt * \
+        _ENGINE_COST.get(cfg.engine, 1.0)
+
+
+class _Folder:
+    """One config's output folder in :func:`run_sweeps`: its stamp written, its saved runs."""
+
+    def __init__(self, cfg, out, pairs, chash, resume, overwrite, record_qp, curves, code):
+        import json
+
+        from bench import results as res_io
+
+        self.cfg, self.out, self.pairs = cfg, out, pairs
+        try:
+            old = json.loads((out / STAMP).read_text())
+            old = old if isinstance(old, dict) else {}
+        except (OSError, ValueError):
+            old = {}
+        recorded = _recorded_files(out, old) if (out / STAMP).exists() else []
+        if overwrite and not resume and recorded:
+            # the old results go (bench's own files, as the stamp lists them, and nothing
+            # else): a new run must not pick up any of them
+            _remove_recorded(out, recorded)
+            recorded = []
+        _clean_partials(out)
+        self.new_stamp = not (out / STAMP).exists()
+        files = list(dict.fromkeys(recorded + _planned_files(cfg, pairs, record_qp, curves)))
+        stamp = {"config": chash, "source": str(cfg.source), "name": cfg.name, "files": files}
+        if cfg.points:  # each point's values as the config gave them (an integer stays one)
+            stamp["sweep"] = [dict(point) for point, _ in cfg.points]
+        res_io.atomic_write(out / STAMP, lambda p: p.write_text(json.dumps(stamp) + "\n"))
+        # names and sizes only: every sweep point has the same kind of plant
+        self.plant = cfg.make_plant()
+        self.figures = bool(cfg.plots and not cfg.points) or curves  # the runs' curves kept
+        self.done = {}
+        if resume:
+            for c, spec in pairs:
+                r = _load_run(out, c, spec, self.plant, self.figures, record_qp, code)
+                if r is not None:
+                    self.done[spec.key] = r
+        self.by_key = {s.key: c for c, s in pairs}
+
+    def forget_stamp(self) -> None:
+        """Nothing ran (e.g. no scheduler there): leave no new stamp behind."""
+        if self.new_stamp and not any((self.out / RUNS_DIR).glob("*.json")):
+            (self.out / STAMP).unlink(missing_ok=True)
+
+
+def _run_sweeps_locked(work, plans, jobs, scheduler, resume, overwrite, progress, record_qp,
+                       curves, code, outputs):
+    """:func:`run_sweeps` with the output folders made and their locks held."""
     import time as _time
 
-    from bench import results as res_io
-
-    try:
-        old = json.loads((out / STAMP).read_text())
-        old = old if isinstance(old, dict) else {}
-    except (OSError, ValueError):
-        old = {}
-    recorded = _recorded_files(out, old) if (out / STAMP).exists() else []
-    if overwrite and not resume and recorded:
-        # the old results go (bench's own files, as the stamp lists them, and nothing
-        # else): a new run must not pick up any of them
-        _remove_recorded(out, recorded)
-        recorded = []
-    _clean_partials(out)
-    new_stamp = not (out / STAMP).exists()
-    files = list(dict.fromkeys(recorded + _planned_files(cfg, pairs, record_qp, curves)))
-    stamp = {"config": chash, "source": str(cfg.source), "name": cfg.name, "files": files}
-    if cfg.points:  # each point's values as the config gave them (an integer stays one)
-        stamp["sweep"] = [dict(point) for point, _ in cfg.points]
-    res_io.atomic_write(out / STAMP, lambda p: p.write_text(json.dumps(stamp) + "\n"))
-    # names and sizes only: every sweep point has the same kind of plant
-    plant = cfg.make_plant()
-    figures = bool(cfg.plots and not cfg.points) or curves  # the runs' curves are kept
-    done = {}
-    if resume:
-        for c, spec in pairs:
-            r = _load_run(out, c, spec, plant, figures, record_qp)
-            if r is not None:
-                done[spec.key] = r
-    todo = [(c, s) for c, s in pairs if s.key not in done]
-    by_key = {s.key: c for c, s in pairs}
+    folders = [_Folder(cfg, out, pairs, chash, resume, overwrite, record_qp, curves, code)
+               for (cfg, out), (pairs, chash) in zip(work, plans)]
+    todo = [(f, c, s) for f in folders for c, s in f.pairs if s.key not in f.done]
+    order = sorted(range(len(todo)), key=lambda i: -_cost(todo[i][1], todo[i][2]))
+    owner = {id(todo[i][2]): todo[i][0] for i in order}  # run_many hands back our spec
 
     def finished(spec, res):
+        f = owner[id(spec)]
         if not res.lost:
-            _save_run(out, by_key[spec.key], res, plant, figures)
+            _save_run(f.out, f.by_key[spec.key], res, f.plant, f.figures)
         if progress is not None:
             progress(spec, res)
 
     t0 = _time.perf_counter()
     try:
-        ran = run_many(todo, jobs, finished, record_qp, scheduler,
-                       trajectories=bool(cfg.timeseries or figures))
-    except BenchError:  # nothing ran (e.g. no scheduler there): leave no stamp behind
-        if new_stamp and not any((out / RUNS_DIR).glob("*.json")):
-            (out / STAMP).unlink(missing_ok=True)
+        ran = run_many([todo[i][1:] for i in order], jobs, finished, record_qp, scheduler,
+                       trajectories=any(f.cfg.timeseries or f.figures for f in folders))
+    except BenchError:
+        for f in folders:
+            f.forget_stamp()
         raise
     wall = _time.perf_counter() - t0
-    new = {s.key: r for (_, s), r in zip(todo, ran)}
-    results = [done.get(s.key) or new[s.key] for _, s in pairs]
-    written = write_outputs(cfg, results, out, wall, timeseries=False)
-    return results, written
+    new = {(id(todo[i][0]), todo[i][2].key): r for i, r in zip(order, ran)}
+    out = []
+    for f in folders:
+        results = [f.done.get(s.key) or new[id(f), s.key] for _, s in f.pairs]
+        written = write_outputs(f.cfg, results, f.out, wall, timeseries=False) if outputs \
+            else {}
+        out.append((results, written))
+    return out

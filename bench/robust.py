@@ -325,16 +325,12 @@ def run(studies: Sequence[Study], out: Path, jobs: int = 1, scheduler: str | Non
         progress: Callable | None = None) -> Outcome:
     """Run every perturbation's draws and nominal run, then write the study's files."""
     out = Path(out)
-    results = {}
-    for s in studies:
-        draws, _ = experiments.run_sweep(s.cfg, s.folder(out), jobs, scheduler, resume,
-                                         overwrite, progress, curves=True)
-        # one run per controller and level: in this process, unless on a cluster (a pool
-        # of 2 took 2.7 s for the Case A nominal's 4 runs, this process 0.4 s)
-        nominal, _ = experiments.run_sweep(s.nominal, s.nominal_folder(out),
-                                           jobs if scheduler else 1, scheduler, resume,
-                                           overwrite, progress, curves=True)
-        results[s.name] = (draws, nominal)
+    # one pool for every perturbation's draws and nominal run (bench.experiments.run_sweeps)
+    work = [(c, where) for s in studies
+            for c, where in ((s.cfg, s.folder(out)), (s.nominal, s.nominal_folder(out)))]
+    got = experiments.run_sweeps(work, jobs, scheduler, resume, overwrite, progress,
+                                 curves=True)
+    results = {s.name: (got[2 * i][0], got[2 * i + 1][0]) for i, s in enumerate(studies)}
     return write(studies, results, out)
 
 
