@@ -39,14 +39,14 @@ from bench import paper
 from bench.config import ExperimentConfig, load
 from bench.experiments import (
     RunResult,
-    _curves,
-    _load_run,
     most_serious,
     plan_runs,
     run_sweeps,
     status_summary,
     status_word,
 )
+from bench.experiments.folders import _load_run
+from bench.experiments.outputs import _curves
 
 CONTROLLERS = ("sdre", "mpc_tsf", "lqt_fl", "mpc_fl")  # the paper's row order
 LQT_FORMS = ("error", "integral", "augmented")

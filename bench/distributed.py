@@ -74,7 +74,8 @@ def run_on_cluster(jobs_list: Sequence, address, progress: Callable | None = Non
     """
     from dask.distributed import wait
 
-    from bench.experiments import _pin_blas_threads, lost_run, run_one
+    from bench.experiments import lost_run, run_one
+    from bench.experiments.pool import _pin_blas_threads
 
     client = connect(address) if isinstance(address, str) else address
     address = client.scheduler.address

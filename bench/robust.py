@@ -46,6 +46,7 @@ import pandas as pd
 from bench import experiments
 from bench.config import ExperimentConfig
 from bench.errors import ConfigError
+from bench.experiments.outputs import _curves
 
 #: The folder, under a perturbation's, of its nominal run.
 NOMINAL_DIR = "nominal"
@@ -629,7 +630,7 @@ def envelope_figure(study: Study, results: tuple, bounds, out: Path):
             ax = axes[i, j]
             t_ref, ys, left = None, [], 0
             for r in mine:
-                c = experiments._curves(r, folder, plant)
+                c = _curves(r, folder, plant)
                 if experiments.status_word(str(r.rows[i]["status"])) in BROKEN or c is None:
                     left += 1
                     continue
@@ -642,7 +643,7 @@ def envelope_figure(study: Study, results: tuple, bounds, out: Path):
                                 lw=0, label=f"draws, min to max ({len(ys)})")
                 ax.plot(t_ref, np.median(Y, 0), color=colour[lb], lw=1.2,
                         label="median of the draws")
-            c = experiments._curves(nom, nfolder, plant) if nom is not None else None
+            c = _curves(nom, nfolder, plant) if nom is not None else None
             if c is not None:
                 ax.plot(c.t, np.asarray(c.y)[:, i], color="k", lw=0.9, label="nominal")
             ax.axhline(cfg.reference[i], label="reference", **plots.REFERENCE_STYLE)

@@ -28,14 +28,9 @@ from bench.config import ExperimentConfig, intervals
 from bench.controllers import InputBounds
 from bench.controllers.feedback_linearization import brunovsky
 from bench.errors import ConfigError
-from bench.experiments import (
-    RunSpec,
-    _check_point,
-    _rows,
-    build_controller,
-    most_serious,
-    simulate_config,
-)
+from bench.experiments import RunSpec, build_controller, most_serious, simulate_config
+from bench.experiments.check import _check_point
+from bench.experiments.runs import _rows
 from bench.metrics import output_metrics
 
 

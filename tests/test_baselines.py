@@ -88,7 +88,8 @@ def test_sdre_counts_the_samples_where_newton_kleinman_failed(monkeypatch):
     # there, the run goes on, and metrics.csv counts those samples in `fallbacks`
     import bench.controllers.sdre as sdre_mod
     from bench import config as cfg_mod
-    from bench.experiments import _rows, plan
+    from bench.experiments import plan
+    from bench.experiments.runs import _rows
     from tests.conftest import CONFIGS
 
     real, calls = sdre_mod.newton_kleinman, [0]

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from bench import config, engine, experiments
+from bench.experiments import pool
 from bench.kernels.base import NoCompiledForm
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -331,6 +332,7 @@ def test_a_pool_compiles_the_loops_missing_from_the_cache_in_its_workers(tmp_pat
         import dataclasses
         from bench import config, engine, experiments
         from bench.engine.build import bound_loop, source
+        from bench.experiments import pool
 
         if __name__ == "__main__":
             cfg = config.load({str(CONFIGS / "flexjoint_caseA.toml")!r})
@@ -338,9 +340,9 @@ def test_a_pool_compiles_the_loops_missing_from_the_cache_in_its_workers(tmp_pat
                                                         if c.name in ("lqt_fl", "mpc_fl")])
             pairs = experiments.plan_runs(cfg)
             assert len(pairs) == 2
-            before = [experiments._cached(c, s) for c, s in pairs]
+            before = [pool._cached(c, s) for c, s in pairs]
             experiments.warm(pairs, jobs=2)
-            after = [experiments._cached(c, s) for c, s in pairs]
+            after = [pool._cached(c, s) for c, s in pairs]
             loops = []
             for c, s in pairs:
                 pk, ck = engine.compiled_form(c.make_plant(), experiments.build_controller(
@@ -351,7 +353,7 @@ def test_a_pool_compiles_the_loops_missing_from_the_cache_in_its_workers(tmp_pat
             from bench.kernels.base import cache_dir
             name = loops[0].py_func.__module__
             gone = [p.unlink() for p in cache_dir().rglob(f"{{name}}*.nbc")]
-            print(len(gone) > 0, [experiments._cached(c, s) for c, s in pairs])
+            print(len(gone) > 0, [pool._cached(c, s) for c, s in pairs])
         """)
     script = tmp_path / "warm_pool.py"
     script.write_text(code)
@@ -370,9 +372,9 @@ def test_a_kind_tried_for_a_pool_is_not_tried_again(monkeypatch):
     cfg = config.load(CONFIGS / "flexjoint_caseA.toml")
     pairs = experiments.plan_runs(cfg)
     calls = []
-    monkeypatch.setattr(experiments, "_WARMED", set())
-    monkeypatch.setattr(experiments, "_cached", lambda c, s: False)
-    monkeypatch.setattr(experiments, "_compile_in_pool",
+    monkeypatch.setattr(pool, "_WARMED", set())
+    monkeypatch.setattr(pool, "_cached", lambda c, s: False)
+    monkeypatch.setattr(pool, "_compile_in_pool",
                         lambda todo, workers: calls.append(len(todo)) or [])
     experiments.warm(pairs, jobs=2)
     experiments.warm(pairs, jobs=2)

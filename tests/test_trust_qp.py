@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 from bench import config as cfg_mod
 from bench import experiments
 from bench.cli import app
+from bench.experiments import runs
 from bench.qp import setup
 from bench.qp.hildreth import HildrethWorkspace
 from bench.qp.problem import GAP_TOL, KKT_TOL, is_inaccurate, kkt_residuals
@@ -422,10 +423,10 @@ def test_a_level_that_cannot_hold_the_band_is_not_ok_however_long_the_output_sta
 
 def test_an_output_without_a_step_is_not_a_tracking_failure_on_a_mimo_plant():
     # "theta1: no step: ..." was read as a tracking failure (the output's name before it)
-    assert experiments._is_tracking_reason("theta1: never reached 90% of the reference")
-    assert not experiments._is_tracking_reason("theta1: no step: the output starts at the "
+    assert runs._is_tracking_reason("theta1: never reached 90% of the reference")
+    assert not runs._is_tracking_reason("theta1: no step: the output starts at the "
                                                "reference")
-    assert not experiments._is_tracking_reason("no step: the output starts at the reference")
+    assert not runs._is_tracking_reason("no step: the output starts at the reference")
 
 
 def test_resume_with_record_qp_reruns_the_runs_whose_qps_are_missing(tmp_path):

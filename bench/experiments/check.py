@@ -1,0 +1,112 @@
+"""Every controller built once before any run, so that a bad setting fails first.
+
+:func:`check` builds each distinct controller of the config, and of every sweep point, on
+its model at each level, and refuses what the plant rejects with a one-line error naming
+the entry (or the sweep key that set the value); under ``engine = "compiled"`` a run
+without a compiled form is refused too.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from bench import engine
+from bench.config import ControllerConfig, ExperimentConfig, require_members
+from bench.controllers import CONTROLLERS
+from bench.errors import ConfigError, quiet_checks
+from bench.experiments.plan import build_controller
+from bench.experiments.pool import _pin_blas_threads
+from bench.experiments.runs import model_of
+from bench.plants.base import RUN_NEEDS, lacking
+
+
+@quiet_checks
+def check(cfg: ExperimentConfig, out: Path | None = None,
+          progress: Callable[[int, int], None] | None = None) -> None:
+    """Build every controller on the plant once, so that a bad setting fails before any run.
+
+    With a sweep, every point's controllers are built too (each distinct one once), and a
+    failure names the sweep key that set the value; ``progress(done, total)`` is called as
+    each point is checked.
+
+    Raises
+    ------
+    ConfigError
+        Naming the controller entry (or sweep key) whose settings the plant rejects, or an
+        output path (``out``, that is ``--out``, else ``experiment.output``) in a file.
+    """
+    from bench.results import check_destination
+
+    _pin_blas_threads()  # it builds every controller: a small solve on two BLAS threads
+    # that another process holds took 6 ms instead of 10 us
+    key = "experiment.output" if out is None else "--out"
+    check_destination(cfg.output if out is None else out, key, source=cfg.source)
+    if out is not None:  # the config checked its names against its own folder's file system
+        from bench.config import _check_name_lengths
+
+        _check_name_lengths(cfg.source, cfg.name, cfg.controllers, cfg.levels, Path(out))
+    seen: set[str] = set()
+    _check_point(cfg, None, None, seen)
+    for j, ((_, c), (where, keys)) in enumerate(zip(cfg.points, cfg.point_keys)):
+        _check_point(c, where, keys, seen)
+        if progress is not None:
+            progress(j + 1, len(cfg.points))
+
+
+def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
+                 seen: set[str]) -> None:
+    """Build each controller of one point on its model, skipping those built before."""
+    from bench import sweep
+
+    plant = cfg.make_plant()
+    require_members(cfg.source, cfg.plant, plant, RUN_NEEDS)
+    model = cfg.make_model()  # what the controllers are built on (the plant, without one)
+    for i, cc in enumerate(cfg.controllers):
+        sig = repr((cfg.model_params, cc))
+        if sig in seen:
+            continue
+        seen.add(sig)
+        missing = lacking(model, getattr(CONTROLLERS[cc.name], "plant_needs", ()))
+        for b in {b.label: b for b in cfg.levels}.values():
+            try:
+                build_controller(cc).reset(model, cfg.dt, b)
+            except AttributeError:
+                if not missing:
+                    raise
+                break  # a member the controller needs: said below
+            except (ValueError, TypeError, np.linalg.LinAlgError, MemoryError) as exc:
+                key, expected, got, show = f"controller[{i}]", \
+                    f"settings that fit plant {cfg.plant!r} ({exc})", None, False
+                if isinstance(exc, ValueError) and len(exc.args) == 3:
+                    k, expected, got = exc.args  # (key, expected, got) from a parameter check
+                    key, show = f"controller[{i}].{k}", True
+                if keys:
+                    skey = sweep.sweep_key_of(key, keys) or next(
+                        (v for p, v in keys.items() if p.startswith(f"controller[{i}].")
+                         or p.startswith(("plant.", "model."))), None)
+                    if skey is not None:
+                        key = f"{where}.{skey}"
+                raise ConfigError(cfg.source, key, expected, got, show_got=show) from None
+        if missing:
+            raise ConfigError(cfg.source, f"controller[{i}]", f"a plant with "
+                              f"{', '.join(missing)}, which {cc.name} needs (plant "
+                              f"{cfg.plant!r} lacks it)", show_got=False)
+        if cfg.engine == "compiled":
+            _check_compiled(cfg, plant, cc, i)
+
+
+def _check_compiled(cfg: ExperimentConfig, plant, cc: ControllerConfig, i: int) -> None:
+    """Refuse ``engine = "compiled"`` for a controller (or plant) without a compiled form."""
+    from bench.kernels.base import NoCompiledForm
+
+    for b in {b.label: b for b in cfg.levels}.values():
+        try:
+            engine.compiled_form(plant, build_controller(cc), b, cfg.reference, cfg.dt,
+                                 model_of(cfg))
+        except NoCompiledForm as exc:
+            raise ConfigError(cfg.source, "experiment.engine", f"a run with a compiled form "
+                              f"for engine = 'compiled' (controller[{i}]: {exc}); 'auto' runs "
+                              f"it on the Python engine", "compiled") from None

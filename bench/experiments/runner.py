@@ -1,0 +1,211 @@
+"""The one sweep runner: several configs' runs in one pool, each saved in its own folder.
+
+:func:`run_sweeps` is what ``bench run``, ``bench robust`` and ``bench compare`` go
+through; :func:`run_sweep` is it for one config.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from bench.config import ExperimentConfig
+from bench.errors import BenchError, ConfigError
+from bench.experiments.folders import (
+    RUNS_DIR,
+    STAMP,
+    WRITTEN_DIRS,
+    _clean_partials,
+    _load_run,
+    _planned_files,
+    _recorded_files,
+    _remove_recorded,
+    _save_run,
+    guard_output,
+    lock_output,
+)
+from bench.experiments.outputs import write_outputs
+from bench.experiments.plan import RunResult, RunSpec, config_hash, plan_runs
+from bench.experiments.pool import run_many
+
+
+def run_sweep(cfg: ExperimentConfig, out: Path | None = None, jobs: int = 1,
+              scheduler: str | None = None, resume: bool = False, overwrite: bool = False,
+              progress: Callable[[RunSpec, RunResult], None] | None = None,
+              record_qp: bool = False, curves: bool = False
+              ) -> tuple[list[RunResult], dict[str, Path]]:
+    """Run every run of ``cfg`` (sweep points included) and write all its results.
+
+    ``scheduler`` is a Dask scheduler's address, or a client of one from
+    :func:`bench.distributed.connect` (``bench run`` connects before it prints anything).
+
+    Each finished run is saved at once under ``<out>/runs/<key>.json`` (and its time
+    series), atomically; ``metrics.csv`` is assembled from all runs at the end, in plan
+    order, so that it does not depend on which process finished first. With ``resume``
+    the runs that already have a saved result are not run again.
+
+    One writer at a time: the folder's lock (:func:`lock_output`) is held throughout, and
+    the stamp (``sweep.json``) lists the files bench writes there, which are all that
+    ``overwrite`` removes.
+
+    With ``curves`` every run's curves are kept (``runs/<key>.curves.npz`` when the config
+    writes no time series, and the trajectories in the results), as for a figure, sweep
+    points too: ``bench robust`` draws its envelopes from them.
+
+    Raises
+    ------
+    BenchError
+        When another bench process is writing in ``out``.
+    """
+    return run_sweeps([(cfg, Path(out or cfg.output))], jobs, scheduler, resume, overwrite,
+                      progress, record_qp, curves)[0]
+
+
+def run_sweeps(work: Sequence[tuple[ExperimentConfig, Path]], jobs: int = 1,
+               scheduler: str | None = None, resume: bool = False, overwrite: bool = False,
+               progress: Callable[[RunSpec, RunResult], None] | None = None,
+               record_qp: bool = False, curves: bool = False, code: str | None = None,
+               outputs: bool = True) -> list[tuple[list[RunResult], dict[str, Path]]]:
+    """:func:`run_sweep` of several ``(config, output folder)`` at once: the one sweep runner.
+
+    Every study goes through it: ``bench run`` (one config), ``bench robust`` (each
+    perturbation's draws and nominal run) and ``bench compare`` (the paper's cases). All
+    their runs go to one pool (or cluster), the costliest first (:func:`_cost`), so that
+    the workers finish together and start once; each run is saved in its own config's
+    folder as it finishes, and each folder gets its files at the end. Returns
+    ``(results, files written)`` per config, in ``work`` order.
+
+    ``code`` (a :func:`bench.kernels.base.code_key`): with ``resume``, a saved run is
+    reused only if this code made it, under the same ``experiment.engine`` setting
+    (``bench compare``'s reuse; ``--resume`` trusts the run key alone). Without
+    ``outputs`` no ``metrics.csv``, metadata or figures are written (the caller makes
+    its own from the results; the runs are saved all the same).
+    """
+    from contextlib import ExitStack
+
+    work = [(cfg, Path(out)) for cfg, out in work]
+    plans = []
+    for cfg, out in work:
+        pairs = plan_runs(cfg)
+        chash = config_hash(cfg, pairs)
+        guard_output(cfg, out, resume, overwrite, chash)
+        for sub in WRITTEN_DIRS:  # found before a run, not after the first one
+            if (out / sub).is_dir() and not os.access(out / sub, os.W_OK):
+                raise ConfigError(cfg.source, "experiment.output", f"a folder whose {sub}/ "
+                                  "can be written (read-only, or not this user's)",
+                                  str(out / sub))
+        plans.append((pairs, chash))
+    client = scheduler
+    if isinstance(scheduler, str):  # before anything is written: a wrong address leaves nothing
+        from bench.distributed import connect
+
+        client = connect(scheduler)
+    try:
+        with ExitStack() as locks:
+            for cfg, out in work:
+                try:
+                    out.mkdir(parents=True, exist_ok=True)
+                except OSError as exc:
+                    raise ConfigError(cfg.source, "experiment.output", "a folder that can be "
+                                      "made", f"{out} ({exc.strerror})") from None
+                # one writer at a time, until the runs are written
+                locks.enter_context(lock_output(out, cfg))
+            return _run_sweeps_locked(work, plans, jobs, client, resume, overwrite, progress,
+                                      record_qp, curves, code, outputs)
+    finally:
+        if client is not None:
+            client.close()  # closed already when the runs went to it; closing twice is fine
+
+
+#: Rough cost of a run's sample against MPC-FL's, to hand out the costliest runs first.
+_STEP_COST = {"mpc_tsf": 4.0, "sdre": 2.0, "nmpc": 60.0}
+#: The same for the engines: the kernels interpreted (SDRE's step 2 ms against 10 µs).
+_ENGINE_COST = {"python": 50.0}
+
+
+def _cost(cfg: ExperimentConfig, spec: RunSpec) -> float:
+    """Return a rough cost of a run, to order a pool's runs (:func:`run_sweeps`)."""
+    return _STEP_COST.get(spec.controller.name, 1.0) * cfg.t_final / cfg.dt * \
+        _ENGINE_COST.get(cfg.engine, 1.0)
+
+
+class _Folder:
+    """One config's output folder in :func:`run_sweeps`: its stamp written, its saved runs."""
+
+    def __init__(self, cfg, out, pairs, chash, resume, overwrite, record_qp, curves, code):
+        import json
+
+        from bench import results as res_io
+
+        self.cfg, self.out, self.pairs = cfg, out, pairs
+        try:
+            old = json.loads((out / STAMP).read_text())
+            old = old if isinstance(old, dict) else {}
+        except (OSError, ValueError):
+            old = {}
+        recorded = _recorded_files(out, old) if (out / STAMP).exists() else []
+        if overwrite and not resume and recorded:
+            # the old results go (bench's own files, as the stamp lists them, and nothing
+            # else): a new run must not pick up any of them
+            _remove_recorded(out, recorded)
+            recorded = []
+        _clean_partials(out)
+        self.new_stamp = not (out / STAMP).exists()
+        files = list(dict.fromkeys(recorded + _planned_files(cfg, pairs, record_qp, curves)))
+        stamp = {"config": chash, "source": str(cfg.source), "name": cfg.name, "files": files}
+        if cfg.points:  # each point's values as the config gave them (an integer stays one)
+            stamp["sweep"] = [dict(point) for point, _ in cfg.points]
+        res_io.atomic_write(out / STAMP, lambda p: p.write_text(json.dumps(stamp) + "\n"))
+        # names and sizes only: every sweep point has the same kind of plant
+        self.plant = cfg.make_plant()
+        self.figures = bool(cfg.plots and not cfg.points) or curves  # the runs' curves kept
+        self.done = {}
+        if resume:
+            for c, spec in pairs:
+                r = _load_run(out, c, spec, self.plant, self.figures, record_qp, code)
+                if r is not None:
+                    self.done[spec.key] = r
+        self.by_key = {s.key: c for c, s in pairs}
+
+    def forget_stamp(self) -> None:
+        """Nothing ran (e.g. no scheduler there): leave no new stamp behind."""
+        if self.new_stamp and not any((self.out / RUNS_DIR).glob("*.json")):
+            (self.out / STAMP).unlink(missing_ok=True)
+
+
+def _run_sweeps_locked(work, plans, jobs, scheduler, resume, overwrite, progress, record_qp,
+                       curves, code, outputs):
+    """:func:`run_sweeps` with the output folders made and their locks held."""
+    import time as _time
+
+    folders = [_Folder(cfg, out, pairs, chash, resume, overwrite, record_qp, curves, code)
+               for (cfg, out), (pairs, chash) in zip(work, plans)]
+    todo = [(f, c, s) for f in folders for c, s in f.pairs if s.key not in f.done]
+    order = sorted(range(len(todo)), key=lambda i: -_cost(todo[i][1], todo[i][2]))
+    owner = {id(todo[i][2]): todo[i][0] for i in order}  # run_many hands back our spec
+
+    def finished(spec, res):
+        f = owner[id(spec)]
+        if not res.lost:
+            _save_run(f.out, f.by_key[spec.key], res, f.plant, f.figures)
+        if progress is not None:
+            progress(spec, res)
+
+    t0 = _time.perf_counter()
+    try:
+        ran = run_many([todo[i][1:] for i in order], jobs, finished, record_qp, scheduler,
+                       trajectories=any(f.cfg.timeseries or f.figures for f in folders))
+    except BenchError:
+        for f in folders:
+            f.forget_stamp()
+        raise
+    wall = _time.perf_counter() - t0
+    new = {(id(todo[i][0]), todo[i][2].key): r for i, r in zip(order, ran)}
+    out = []
+    for f in folders:
+        results = [f.done.get(s.key) or new[id(f), s.key] for _, s in f.pairs]
+        written = write_outputs(f.cfg, results, f.out, wall, timeseries=False) if outputs \
+            else {}
+        out.append((results, written))
+    return out
