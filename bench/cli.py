@@ -382,7 +382,7 @@ def robust(configs: Annotated[list[Path], typer.Argument(
            = False):
     """Run each config's draws and nominal run; write robustness.csv, a summary, figures."""
     from bench import experiments, workload
-    from bench import robust as rb
+    from bench.studies import robust as rb
 
     def budget(c):  # before any draw is resolved: the ceiling of bench run, without --yes
         work = workload.estimate(c)
@@ -475,7 +475,8 @@ def compare(configs: Annotated[Path | None, typer.Option(
                                                       "the nmpc extra).")] = True,
             engine: EngineOpt = None):
     """Regenerate the paper's Tables 3, 4, 6 and 7, its claims and figures beside its values."""
-    from bench import compare as cmp
+    from bench.studies import compare as cmp
+    from bench.studies import timing
 
     chosen = {"joint": (cmp.JOINT,), "arm": (cmp.ARM,), "all": cmp.STUDIES}.get(study)
     if chosen is None:
@@ -509,7 +510,7 @@ def compare(configs: Annotated[Path | None, typer.Option(
               f"{sum(r.reused for r in res.values())} runs reused) in {wall:.1f} s with {jobs} "
               f"process(es); wrote {len(written)} files under {out_dir}")
     out.print(f"runs by status: {cmp.status_counts(res)} (the tables say which)")
-    spent = cmp.time_by_controller(res)
+    spent = timing.time_by_controller(res)
     if spent:
         out.print("where the time went (run wall time, summed over the workers): "
                   + ", ".join(f"{c} {s:.1f} s ({n} runs)" for c, n, s in spent)
@@ -534,7 +535,7 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
     from bench import config as cfg_mod
     from bench import experiments
     from bench import results as res_io
-    from bench import solvers as slv
+    from bench.studies import solvers as slv
 
     try:
         if configs:
@@ -588,11 +589,11 @@ def speed(config: ConfigArg,
           repeats: Annotated[int, typer.Option(min=1, help="Whole-run repeats (median).")] = 3):
     """Time the MPC-FL step against the closed-form floor (Eq. 40), and whole runs."""
     from bench import config as cfg_mod
-    from bench import studies
+    from bench.studies import speed as spd
 
     try:
         cfg = cfg_mod.load(config)
-        studies.check_speed(cfg, repeats)
+        spd.check_speed(cfg, repeats)
     except BenchError as exc:
         _fail(exc)
     _warn(cfg)
@@ -605,7 +606,7 @@ def speed(config: ConfigArg,
         table.add_column(escape(c))
     floor = None
     for b in cfg.levels:
-        s = studies.speed(cfg, b, repeats, engines)
+        s = spd.speed(cfg, b, repeats, engines)
         floor = s["timer_floor_us"]
         for e in engines:
             d = s[e]
@@ -635,18 +636,18 @@ def hold_study(config: ConfigArg,
     """Compare holding u and holding v (FL law in the integration) at several dt."""
     from bench import config as cfg_mod
     from bench import results as res_io
-    from bench import studies
+    from bench.studies import hold
 
     dts = tuple(dt or (0.01, 0.005, 0.001))
     try:
         if csv is not None:
             res_io.check_destination(csv, "--csv", folder=False)
         cfg = cfg_mod.load(config)
-        studies.check_hold_study(cfg, dts)
+        hold.check_hold_study(cfg, dts)
     except BenchError as exc:
         _fail(exc)
     _warn(cfg)
-    rows = studies.hold_study(cfg, dts)
+    rows = hold.hold_study(cfg, dts)
     table = Table(title=f"FL hold study, {cfg.name}")
     cols = list(rows[0])
     for c in cols:

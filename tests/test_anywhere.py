@@ -84,7 +84,7 @@ def test_bench_run_reads_a_shipped_config_by_name_from_any_folder(tmp_path, monk
 
 
 def test_bench_solvers_defaults_to_the_shipped_configs_from_any_folder(tmp_path, monkeypatch):
-    from bench import solvers
+    from bench.studies import solvers
 
     seen = []
 

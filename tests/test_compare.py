@@ -6,9 +6,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench import compare as cmp
 from bench import paper
 from bench.experiments import status_word
+from bench.studies import compare as cmp
+from bench.studies import tables, timing
 from tests.conftest import CONFIGS, ROOT
 
 COMMITTED = ROOT / "results" / "paper"
@@ -83,8 +84,8 @@ def test_comparison_marks_na_cells():
     ours = pd.DataFrame([{"controller": c, "constraint": "±0.56", "output": "q1",
                           "rise_time_s": 1.0, "settling_time_s": float("nan"),
                           "overshoot": 0.1, "u_min": -0.56, "u_max": 0.56, "rmse": 0.2}
-                         for c in cmp.CONTROLLERS])
-    t = cmp.comparison_table(4, ours, None)
+                         for c in tables.CONTROLLERS])
+    t = tables.comparison_table(4, ours, None)
     t = t[t.constraint == "±0.56"]
     sdre = t[(t.controller == "sdre") & (t.metric == "rise_time_s")].iloc[0]
     assert sdre["paper"] == paper.NA and sdre["mark"] == "paper N/A, ours a value"
@@ -128,7 +129,7 @@ def test_paper_values_are_complete_and_typos_noted():
 def test_time_by_controller_accounts_for_every_run(study):
     _, _, results = study
     runs = [r for c in results.values() for r in c.runs or ()]
-    spent = cmp.time_by_controller(results)
+    spent = timing.time_by_controller(results)
     names = [c for c, _, _ in spent]
     assert sorted(names) == sorted({r.spec.controller.name for r in runs})
     assert "lqt_fl" in names and not any("[" in c for c in names)  # the forms fold in

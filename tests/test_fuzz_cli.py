@@ -152,7 +152,7 @@ def _check(case: Case, monkeypatch) -> None:
 @pytest.fixture
 def no_work(monkeypatch):
     """Make compare's and solvers' work fail the test: they are only to refuse."""
-    from bench import compare, solvers
+    from bench.studies import compare, solvers
 
     def work(*args, **kwargs):
         raise AssertionError("work started on an input that was to be refused")

@@ -92,7 +92,7 @@ levels = [4.5]
 
 
 def test_the_beyond_table_prices_each_controller_against_mpc_fl(tmp_path):
-    from bench.compare import beyond_table
+    from bench.studies.beyond import beyond_table
     from tests.conftest import CONFIGS
 
     text = (CONFIGS / "beyond_twolink.toml").read_text().replace(

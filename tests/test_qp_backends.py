@@ -11,7 +11,7 @@ from bench.metrics import output_metrics
 from bench.plants import TwoLink
 from bench.qp import QP_BACKENDS, installed, setup
 from bench.simulate import simulate
-from bench.solvers import SETTINGS
+from bench.studies.solvers import SETTINGS
 from tests.conftest import CONFIGS, active_set_reference, random_qp
 
 BACKENDS = installed()

@@ -14,9 +14,9 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from bench import robust
 from bench.cli import app
 from bench.results import read_metrics
+from bench.studies import robust
 
 runner = CliRunner()
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from bench import config as cfg_mod
-from bench import solvers
+from bench.studies import solvers
 from tests.conftest import CONFIGS
 
 

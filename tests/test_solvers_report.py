@@ -13,9 +13,10 @@ import pandas as pd
 import pytest
 
 from bench import config as cfg_mod
-from bench import plots, solvers
+from bench import plots
 from bench.qp import check_options, installed, setup
 from bench.qp.qpsolvers_backend import osqp_settings
+from bench.studies import solvers
 from tests.conftest import CONFIGS, active_set_reference, random_qp
 
 SCI = re.compile(r"^-?\d\.\de[+-]\d\d$")

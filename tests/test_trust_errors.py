@@ -236,7 +236,7 @@ def test_a_missing_config_or_a_folder_is_one_line(tmp_path, command):
 
 # --- item 10: bench compare's --out, --configs and its cache ---------------------------------
 def _no_runs(monkeypatch):
-    from bench import compare as cmp
+    from bench.studies import compare as cmp
 
     def refuse(*args, **kw):
         raise AssertionError("a run started")
@@ -271,8 +271,8 @@ def test_compare_study_nope_is_one_line(tmp_path):
 @pytest.fixture
 def cache(tmp_path):
     """A config's saved runs, made by a first run_cases; returns (cfgs, cache, first)."""
-    from bench import compare as cmp
     from bench.config import load
+    from bench.studies import compare as cmp
 
     cfgs = {"small": load(_small(tmp_path, levels='["none", 4.5]'))}
     first = cmp.run_cases(cfgs, tmp_path / "runs", jobs=1)
@@ -289,7 +289,7 @@ _COLS = ["controller", "constraint", "output", "y_final", "rmse", "u_max", "run_
 @pytest.mark.parametrize("damage", ["not json {", "[1, 2]", '{"key": "x"}', "", "\x00\xff",
                                     "other key", "no rows", "no curves", "gone"])
 def test_a_damaged_saved_run_is_a_miss_and_only_that_run_is_redone(cache, damage):
-    from bench import compare as cmp
+    from bench.studies import compare as cmp
 
     cfgs, where, first = cache
     runs = where / "small" / "runs"
@@ -315,8 +315,8 @@ def test_a_damaged_saved_run_is_a_miss_and_only_that_run_is_redone(cache, damage
 def test_runs_saved_by_other_code_or_another_engine_are_not_reused(cache, monkeypatch):
     import dataclasses
 
-    from bench import compare as cmp
     from bench.kernels import base
+    from bench.studies import compare as cmp
 
     cfgs, where, first = cache
     monkeypatch.setattr(base, "code_key", lambda: "0123456789abcdef")
@@ -329,7 +329,7 @@ def test_runs_saved_by_other_code_or_another_engine_are_not_reused(cache, monkey
 
 
 def test_a_figure_draws_the_reused_runs_beside_the_redone_one(cache):
-    from bench import compare as cmp
+    from bench.studies import compare as cmp
 
     cfgs, where, first = cache
     (where / "small" / "runs" / f"{first.run_key.iloc[0]}.json").unlink()  # the unbounded run
@@ -386,13 +386,13 @@ def test_a_destination_in_a_read_only_folder_is_refused(tmp_path, monkeypatch):
 
 def test_hold_study_refuses_a_dt_given_twice():
     from bench import config as cfg_mod
-    from bench import studies
     from bench.errors import ConfigError
+    from bench.studies import hold
     from tests.conftest import CONFIGS
 
     cfg = cfg_mod.load(CONFIGS / "flexjoint_caseB.toml")
     with pytest.raises(ConfigError, match="given once each"):
-        studies.check_hold_study(cfg, (0.01, 0.005, 0.01))
+        hold.check_hold_study(cfg, (0.01, 0.005, 0.01))
 
 
 def test_a_read_only_subfolder_of_out_is_refused_before_any_run(tmp_path, monkeypatch):

@@ -316,15 +316,16 @@ def test_bench_run_prints_warnings_and_the_status_counts(tmp_path):
 
 
 def test_the_comparison_tables_mark_runs_that_are_not_ok():
-    from bench import compare as cmp
+    from bench.studies import compare as cmp
+    from bench.studies import tables
 
     ours = pd.DataFrame([{"controller": c, "constraint": "±0.56", "output": "q1",
                           "rise_time_s": 1.0, "settling_time_s": float("nan"),
                           "overshoot": 0.1, "u_min": -0.56, "u_max": 0.56, "rmse": 0.2,
                           "status": "ok" if c != "sdre" else
                           "degraded: 3 fallbacks of 10 samples; not tracking: x"}
-                         for c in cmp.CONTROLLERS])
-    table, notes = cmp.with_status(cmp.comparison_table(4, ours, None), ours, None)
+                         for c in tables.CONTROLLERS])
+    table, notes = tables.with_status(tables.comparison_table(4, ours, None), ours, None)
     t = table[table.constraint == "±0.56"]
     assert set(t[t.controller == "sdre"].status) == {"degraded"}
     assert set(t[t.controller != "sdre"].status) == {""}

@@ -9,13 +9,14 @@ import pytest
 from typer.testing import CliRunner
 
 from bench import config as cfg_mod
-from bench import results, studies
+from bench import results
 from bench import simulate as sim
 from bench.cli import app
 from bench.controllers import CONTROLLERS, InputBounds
 from bench.errors import ConfigError
 from bench.plants import PLANTS
 from bench.simulate import simulate
+from bench.studies.hold import hold_study
 from tests.conftest import CONFIGS
 
 runner = CliRunner()
@@ -100,7 +101,7 @@ def test_bench_run_refuses_it_in_one_line(tmp_path):
 def test_hold_study_refuses_a_dt_that_does_not_divide_t_final(tmp_path):
     cfg = cfg_mod.load(write(tmp_path, 0.2))
     with pytest.raises(ConfigError, match="nearest valid lengths") as info:
-        studies.hold_study(cfg, dts=(0.01, 0.003))  # 0.2 / 0.003 = 66.7: checked before any run
+        hold_study(cfg, dts=(0.01, 0.003))  # 0.2 / 0.003 = 66.7: checked before any run
     assert info.value.file == "--dt"
 
 
