@@ -241,7 +241,7 @@ def _no_runs(monkeypatch):
     def refuse(*args, **kw):
         raise AssertionError("a run started")
 
-    monkeypatch.setattr(cmp, "run_many", refuse)
+    monkeypatch.setattr(cmp, "run_cases", refuse)
 
 
 @pytest.mark.parametrize("where", ["file", "inside"])
