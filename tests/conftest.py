@@ -87,3 +87,21 @@ def assert_refused(res, path: Path, key: str, word: str, out: Path) -> None:
     assert len(lines) == 1 and "Traceback" not in res.output, res.stderr
     assert str(path) in lines[0] and key in lines[0] and word in lines[0], lines[0]
     assert not out.exists()
+
+
+def load_shipped(path: Path, draws: int = 2) -> list:
+    """Return a shipped config as the verb that runs it reads it: a list of configs.
+
+    A robustness board (``robustness.perturbations``) is what ``bench robust`` reads: each
+    perturbation's draws (the first ``draws`` of them) and its nominal config; any other
+    config is what ``bench run`` reads.
+    """
+    import tomllib
+
+    from bench import config as cfg_mod
+    from bench.studies import robust
+
+    section = tomllib.loads(Path(path).read_text()).get("robustness") or {}
+    if "perturbations" in section:
+        return [c for s in robust.prepare(path, draws) for c in (s.cfg, s.nominal)]
+    return [cfg_mod.load(path)]

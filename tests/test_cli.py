@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from bench import config as cfg_mod
 from bench.cli import app
 from bench.results import METRIC_COLUMNS
-from tests.conftest import CONFIGS
+from tests.conftest import CONFIGS, load_shipped
 
 runner = CliRunner()
 
@@ -202,8 +202,8 @@ def test_bad_cli_options(args, word):
 
 def test_shipped_configs_load():
     for path in sorted(CONFIGS.glob("*.toml")):
-        cfg = cfg_mod.load(path)
-        assert cfg.controllers and cfg.levels
+        for cfg in load_shipped(path):
+            assert cfg.controllers and cfg.levels
 
 
 def test_case_b_uses_the_texts_levels():
