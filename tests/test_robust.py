@@ -300,3 +300,31 @@ def test_a_perturbation_beside_the_board_and_bench_run_of_a_board_are_refused(tm
     res = runner.invoke(app, ["run", str(board), "-q", "--out", str(tmp_path / "r")])
     assert res.exit_code == 2 and "robustness.perturbations" in res.stderr, res.output
     assert "bench robust" in res.stderr and not (tmp_path / "r").exists()
+
+
+def test_the_box_figure_wraps_a_board_into_rows_of_panels_and_counts_broken_draws():
+    """A panel a perturbation, rows of ``BOX_COLUMNS``; the diverged draws are not boxed but
+    counted under the box, as robustness.csv has them."""
+    from bench.plants import PLANTS
+
+    rows, summ = [], []
+    for i in range(7):
+        for c in ("lqt_fl", "sdre"):
+            for d in range(5):
+                broken = c == "sdre" and d < i % 3
+                rows.append({"perturbation": f"p{i}", "constraint": "none", "controller": c,
+                             "output": "q1", "draw": d, "rmse": 0.1 * (d + 1),
+                             "outcome": "diverged" if broken else "ok"})
+            summ.append({"perturbation": f"p{i}", "constraint": "none", "controller": c,
+                         "output": "q1", "nominal_rmse": 0.05})
+    rob = pd.DataFrame(rows)
+    fig = robust.rmse_box_figure(rob, pd.DataFrame(summ), PLANTS["flexjoint"]())
+    shown = [ax for ax in fig.axes if ax.get_visible()]
+    assert len(shown) == 7 and len(fig.axes) == 2 * robust.BOX_COLUMNS
+    for i, ax in enumerate(shown):
+        assert ax.get_title() == f"p{i}"
+        labels = [t.get_text() for t in ax.get_xticklabels()]
+        n = int(((rob.perturbation == f"p{i}") & (rob.controller == "sdre") &
+                 (rob.outcome == "diverged")).sum())
+        assert labels[0] == "lqt_fl"
+        assert labels[1] == ("sdre" + (f"\n{n} div./\nfailed" if n else ""))

@@ -526,12 +526,18 @@ def figures(studies, results, rob: pd.DataFrame, summ: pd.DataFrame, out: Path) 
     return written
 
 
-def rmse_box_figure(rob: pd.DataFrame, summ: pd.DataFrame, plant, names: dict | None = None):
-    """Return the RMSE box plots: per output, a box per perturbation x level x controller.
+#: Panels per row of :func:`rmse_box_figure`.
+BOX_COLUMNS = 5
 
-    Diverged and failed draws are not drawn (their RMSE says nothing): their count is in the
-    box's tick label. The nominal run's RMSE is a black x. Log scale when the RMSEs span
-    more than two decades.
+
+def rmse_box_figure(rob: pd.DataFrame, summ: pd.DataFrame, plant, names: dict | None = None):
+    """Return the RMSE box plots: a panel per output x perturbation x level, a box per controller.
+
+    The panels wrap into rows of :data:`BOX_COLUMNS` (a board of 15 perturbations drew one
+    row 56 inches wide) and share the y axis, so that boxes compare across panels.
+    Diverged and failed draws are not drawn (their RMSE says nothing): their count is in
+    the box's tick label. The nominal run's RMSE is a black x. Log scale when the RMSEs
+    span more than two decades.
     """
     from bench import plots
     from bench.plants.base import label as axis_label
@@ -542,60 +548,54 @@ def rmse_box_figure(rob: pd.DataFrame, summ: pd.DataFrame, plant, names: dict | 
     groups = list(dict.fromkeys(zip(rob.perturbation, rob.constraint)))
     labels = list(dict.fromkeys(rob.controller))
     colour = dict(zip(labels, plots.colours([plots._kind(lb, names) for lb in labels])))
-    n_box = len(groups) * len(labels)
-    fig, axes = plots.plt.subplots(len(outputs), 1, figsize=(max(6.0, 0.9 * n_box + 2), 4.2 *
-                                   len(outputs)), squeeze=False)
-    for ax, o in zip(axes[:, 0], outputs):
-        pos, ticks, data, cols, finite, centres = [], [], [], [], [], []
-        x = 0.0
-        for per, lev in groups:
-            first = x + 1
-            for lb in labels:
-                g = rob[(rob.perturbation == per) & (rob.constraint == lev) &
-                        (rob.controller == lb) & (rob.output == o)]
-                if g.empty:
-                    continue
-                broken = int(g.outcome.isin(BROKEN).sum())
-                v = g.rmse[~g.outcome.isin(BROKEN)].to_numpy(float)
-                v = v[np.isfinite(v)]
-                x += 1
-                pos.append(x)
-                data.append(v)
-                cols.append(colour[lb])
-                finite += list(v)
-                ticks.append(lb + (f"\n({broken} diverged\nor failed)" if broken else ""))
-                nom = summ[(summ.perturbation == per) & (summ.constraint == lev) &
-                           (summ.controller == lb) & (summ.output == o)].nominal_rmse
-                if len(nom) and np.isfinite(nom.iloc[0]):
-                    ax.plot([x], [nom.iloc[0]], "kx", ms=8, zorder=4,
-                            label="nominal" if "nominal" not in
-                            ax.get_legend_handles_labels()[1] else None)
-            centres.append(((first + x) / 2, per + (f", {lev}" if len(set(rob.constraint)) > 1
-                                                     else "")))
-            x += 0.5
-        drawn = [(p, d, c) for p, d, c in zip(pos, data, cols) if len(d)]
-        if drawn:
-            bp = ax.boxplot([d for _, d, _ in drawn], positions=[p for p, _, _ in drawn],
-                            widths=0.6, patch_artist=True, manage_ticks=False,
-                            medianprops={"color": "k"})
-            for patch, (_, _, c) in zip(bp["boxes"], drawn):
-                patch.set_facecolor(c)
-                patch.set_alpha(0.6)
-        ax.set_xticks(pos)
-        ax.set_xticklabels(ticks, fontsize=8)
-        groups_axis = ax.secondary_xaxis(-0.2)  # the perturbation (and level) under its boxes
-        groups_axis.set_xticks([c for c, _ in centres])
-        groups_axis.set_xticklabels([t for _, t in centres], fontsize=9)
-        groups_axis.tick_params(length=0)
-        groups_axis.spines["bottom"].set_visible(False)
-        pos_vals = [v for v in finite if v > 0]
-        if pos_vals and max(pos_vals) / min(pos_vals) > 100:
-            ax.set_yscale("log")
-        ax.set_ylabel(f"RMSE of {axis_label(o, y_units.get(o, ''))}")
+    panels = [(o, per, lev) for o in outputs for per, lev in groups]
+    ncol = min(BOX_COLUMNS, len(panels))
+    nrow = -(-len(panels) // ncol)
+    fig, axes = plots.plt.subplots(nrow, ncol, figsize=(max(6.0, (0.55 * len(labels) + 1.0)
+                                                        * ncol), 3.2 * nrow),
+                                   squeeze=False, sharey=True)
+    finite = []
+    for ax, (o, per, lev) in zip(axes.flat, panels):
+        ticks, nominal = [], []
+        for x, lb in enumerate(labels, start=1):
+            g = rob[(rob.perturbation == per) & (rob.constraint == lev) &
+                    (rob.controller == lb) & (rob.output == o)]
+            broken = int(g.outcome.isin(BROKEN).sum())
+            v = g.rmse[~g.outcome.isin(BROKEN)].to_numpy(float)
+            v = v[np.isfinite(v)]
+            finite += list(v)
+            ticks.append(lb + (f"\n{broken} div./\nfailed" if broken else ""))
+            if len(v):
+                bp = ax.boxplot([v], positions=[x], widths=0.6, patch_artist=True,
+                                manage_ticks=False, medianprops={"color": "k"})
+                bp["boxes"][0].set_facecolor(colour[lb])
+                bp["boxes"][0].set_alpha(0.6)
+            nom = summ[(summ.perturbation == per) & (summ.constraint == lev) &
+                       (summ.controller == lb) & (summ.output == o)].nominal_rmse
+            if len(nom) and np.isfinite(nom.iloc[0]):
+                nominal.append((x, nom.iloc[0]))
+        if nominal:
+            ax.plot(*zip(*nominal), "kx", ms=7, zorder=4, label="nominal")
+        ax.set_xticks(range(1, len(labels) + 1))
+        ax.set_xticklabels(ticks, fontsize=7)
+        ax.set_xlim(0.4, len(labels) + 0.6)
+        head = per + (f", {lev}" if len(set(rob.constraint)) > 1 else "")
+        ax.set_title(head + (f" ({o})" if len(outputs) > 1 else ""), fontsize=9)
         ax.grid(alpha=0.3, axis="y")
-        if ax.get_legend_handles_labels()[1]:
-            ax.legend(loc="best", fontsize=8)
-    fig.suptitle("RMSE over the draws (boxes), nominal run (x)")
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    pos_vals = [v for v in finite if v > 0]
+    if pos_vals and max(pos_vals) / min(pos_vals) > 100:
+        axes[0, 0].set_yscale("log")
+    for r in range(nrow):
+        o = panels[min(r * ncol, len(panels) - 1)][0]
+        axes[r, 0].set_ylabel(f"RMSE of {axis_label(o, y_units.get(o, ''))}" if len(outputs)
+                              == 1 else "RMSE", fontsize=9)
+    handles, names_ = axes.flat[0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles[:1], names_[:1], loc="upper right", fontsize=8)
+    fig.suptitle("RMSE over the draws (boxes; diverged and failed draws counted under the "
+                 "box), nominal run (x)", fontsize=10)
     fig.tight_layout()
     return fig
 
