@@ -368,7 +368,8 @@ def robust(configs: Annotated[list[Path], typer.Argument(
            draws: Annotated[int | None, typer.Option(min=1, help="Draws per config, "
                             "overriding robustness.draws (the first N of its plan).")] = None,
            out_dir: Annotated[Path | None, typer.Option("--out", parser=_path, help="Output "
-                              "folder (default: results/robust/<first config's name>).")]
+                              "folder (default: a board's experiment.output, else "
+                              "results/robust/<first config's name>).")]
            = None,
            jobs: Annotated[int | None, typer.Option(min=1, help="Processes (default: the "
                            "number of cores).")] = None,
@@ -392,7 +393,7 @@ def robust(configs: Annotated[list[Path], typer.Argument(
 
     try:
         studies = [s for c in configs for s in rb.prepare(c, draws, budget)]
-        out_path = Path(out_dir or Path("results") / "robust" / studies[0].name)
+        out_path = Path(out_dir or rb.default_output(studies))
         rb.check(studies, out_path, resume, overwrite)
         if scheduler is not None:  # there before anything is written
             from bench.distributed import connect

@@ -272,6 +272,20 @@ def test_a_board_is_the_same_study_as_one_config_per_perturbation(tmp_path):
     cols = [c for c in a.columns if not c.startswith("compute") and c != "compile_s"]
     pd.testing.assert_frame_equal(a[cols], b[cols])
     assert (got / "envelope_late_none.png").is_file()
+    # the table at the head of robustness.md says what summary.csv says, a row a perturbation
+    summ = pd.read_csv(got / "summary.csv")
+    md = (got / "robustness.md").read_text()
+    head = md.split("## At a glance", 1)[1].split("\n## ", 1)[0]
+    rows = [ln for ln in head.splitlines() if ln.startswith("| ") and "---" not in ln][1:]
+    assert [r.split(" | ")[0][2:] for r in rows] == ["K_20", "late"]
+    for r in rows:
+        name, *cells = [c.strip() for c in r.strip("| ").split(" | ")]
+        for lb, cell in zip(["lqt_fl", "sdre"], cells):
+            want = summ[(summ.perturbation == name) & (summ.controller == lb)].iloc[0]
+            assert cell.split()[0] == f"{want.success_rate:.0%}"
+            assert ("div." in cell) == bool(want.n_diverged)
+    assert "2 draws (uniform relative spread K ±0.2; seed 5)" in md
+    assert "1 draw" not in md and "input delay 1 sample(s)" in md
 
 
 @pytest.mark.parametrize("extra, key", [

@@ -105,6 +105,8 @@ class Study:
     cfg: ExperimentConfig
     nominal: ExperimentConfig
     drawn: tuple[str, ...]
+    #: Whether it is an entry of a board (``robustness.perturbations``, :func:`perturbations`).
+    board: bool = False
 
     def folder(self, out: Path) -> Path:
         """Return the folder of the draws' runs under a study's output folder."""
@@ -240,7 +242,19 @@ def _prepare(data: dict, path: Path, draws: int | None, budget, where: str | Non
                           exc.got, show_got=exc.show_got, unknown=exc.unknown) from None
     nominal = replace(cfg, points=(), point_keys=(),
                       raw={k: v for k, v in cfg.raw.items() if k != "robustness"})
-    return Study(cfg.name, cfg, nominal, tuple(sorted(section.get("params") or {})))
+    return Study(cfg.name, cfg, nominal, tuple(sorted(section.get("params") or {})),
+                 board=where is not None)
+
+
+def default_output(studies: Sequence[Study]) -> Path:
+    """Return where ``bench robust`` writes without ``--out``.
+
+    A board's ``experiment.output`` (``results/robustness/<board>`` for the shipped ones:
+    the command regenerates the committed board in place); else
+    ``results/robust/<first perturbation's name>``.
+    """
+    first = studies[0]
+    return Path(first.cfg.output) if first.board else Path("results") / "robust" / first.name
 
 
 def check(studies: Sequence[Study], out: Path, resume: bool, overwrite: bool) -> None:
@@ -463,13 +477,11 @@ def markdown(studies: Sequence[Study], summ: pd.DataFrame) -> str:
              "nothing failed. Median, p90 and worst are over the draws that neither diverged "
              "nor failed (settling: those that settle); diverged and failed draws are "
              "counted apart.", ""]
+    lines += glance(studies, summ)
     for s in studies:
         d = summ[summ.perturbation == s.name]
-        spreads = ", ".join(f"{n} ±{sp:g}" for n, sp in _spreads(s))
-        dist = (s.cfg.raw["robustness"].get("distribution") or "uniform")
         lines += [f"## {s.name}", "",
-                  f"{len(s.cfg.points)} draws ({dist}, relative spread {spreads}, seed "
-                  f"{s.cfg.raw['robustness']['seed']}), from `{s.cfg.source}`.", "",
+                  f"{describe(s)}, from `{s.cfg.source}`.", "",
                   "| controller | level | output | success | median RMSE | p90 RMSE | worst "
                   "RMSE | nominal RMSE | median settling [s] | p90 settling [s] | worst "
                   "settling [s] | worst overshoot | ok / not tracking / degraded / diverged / "
@@ -500,6 +512,57 @@ def markdown(studies: Sequence[Study], summ: pd.DataFrame) -> str:
               "Each perturbation's runs are under `<perturbation>/` (as `bench run` writes "
               "them) and its nominal run under `<perturbation>/nominal/`.", ""]
     return "\n".join(lines)
+
+
+def describe(s: Study) -> str:
+    """Return what a perturbation is, in words: its draws, spreads, noise, delay, disturbance."""
+    rob = s.cfg.raw["robustness"]
+    parts = []
+    if _spreads(s):
+        dist = rob.get("distribution") or "uniform"
+        parts.append(f"{dist} relative spread " +
+                     ", ".join(f"{n} ±{sp:g}" for n, sp in _spreads(s)))
+    if rob.get("noise"):
+        parts.append("measurement noise (std) " +
+                     ", ".join(f"{k} {v:g}" for k, v in rob["noise"].items()))
+    if rob.get("delay"):
+        parts.append(f"input delay {rob['delay']} sample(s)")
+    if rob.get("disturbance"):
+        dist = rob["disturbance"]
+        parts.append(f"input disturbance {list(dist.get('input', []))} from t = "
+                     f"{dist.get('from', 0.0):g} s")
+    n = len(s.cfg.points)
+    return f"{n} draw{'s' * (n != 1)} ({'; '.join(parts)}; seed {rob['seed']})"
+
+
+def glance(studies: Sequence[Study], summ: pd.DataFrame) -> list[str]:
+    """Return the table at the head of ``robustness.md``: success rate per perturbation.
+
+    A row per perturbation (and level and output, when there are several), a column per
+    controller; each cell the share of ``ok`` draws and, if any, how many diverged.
+    """
+    labels = list(dict.fromkeys(summ.controller))
+    many = summ.constraint.nunique() > 1 or summ.output.nunique() > 1
+    lines = ["## At a glance", "",
+             "Share of the draws that are `ok` (and how many diverged), per perturbation and "
+             "controller; the sections below have the quantiles.", "",
+             "| perturbation | " + ("level | output | " if many else "") + " | ".join(labels)
+             + " |", "|---|" + ("---|---|" if many else "") + "---|" * len(labels)]
+    for s in studies:
+        d = summ[summ.perturbation == s.name]
+        for (lev, out), g in d.groupby(["constraint", "output"], sort=False):
+            cells = []
+            for lb in labels:
+                r = g[g.controller == lb]
+                if r.empty:
+                    cells.append("—")
+                    continue
+                r = r.iloc[0]
+                div = f" ({r.n_diverged} div.)" if r.n_diverged else ""
+                cells.append(f"{r.success_rate:.0%}{div}")
+            lines.append(f"| {s.name} | " + (f"{lev} | {out} | " if many else "") +
+                         " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def _spreads(s: Study):
