@@ -121,3 +121,48 @@ def compare_speed(session):
         session.log(f"bench compare --no-variant --no-beyond, run {i + 1}: {walls[-1]:.1f} s")
     session.log(f"median of {n}: {statistics.median(walls):.1f} s; all: "
                 + ", ".join(f"{w:.1f}" for w in sorted(walls)) + " s")
+
+
+@nox.session(python=PY)
+def robust_speed(session):
+    """Issue 15's targets for ``bench robust``: a 100-draw board of the joint's four
+    controllers (400 runs of 30 s) with ``--jobs 1`` and ``--jobs 2``, interleaved, N times
+    each (default 2); the walls, their medians, the ratio, and whether the two
+    ``robustness.csv`` agree apart from the compute columns. ``nox -s robust_speed -- 3``."""
+    import re
+    import statistics
+    import time
+    from pathlib import Path
+
+    n = int(session.posargs[0]) if session.posargs else 2
+    session.install(".")
+    tmp = Path(session.create_tmp())
+    text = Path("configs/robust_flexjoint_caseA.toml").read_text()
+    text = re.sub(r"^t_final = .*$", "t_final = 30.0", text, count=1, flags=re.M)
+    text = text.split("[robustness.perturbations]")[0] + \
+        "[robustness.perturbations]\nK_10 = { params = { K = 0.1 } }\n"
+    cfg = tmp / "board_30s.toml"
+    cfg.write_text(text)
+    walls = {"1": [], "2": []}
+    for i in range(n):
+        for jobs in ("1", "2"):
+            out = tmp / f"jobs{jobs}_{i}"
+            t0 = time.perf_counter()
+            session.run("bench", "robust", str(cfg), "-q", "--jobs", jobs, "--out", str(out),
+                        "--overwrite", silent=True)
+            walls[jobs].append(time.perf_counter() - t0)
+            session.log(f"--jobs {jobs}, run {i + 1}: {walls[jobs][-1]:.1f} s")
+    m1, m2 = (statistics.median(walls[j]) for j in ("1", "2"))
+    session.log(f"400 runs of 30 s: median --jobs 1 {m1:.1f} s, --jobs 2 {m2:.1f} s, "
+                f"ratio {m1 / m2:.2f}")
+    import csv
+
+    def rows(path):
+        with open(path) as fh:
+            return [{k: v for k, v in r.items() if not k.startswith("compute")
+                     and k != "compile_s"} for r in csv.DictReader(fh)]
+    same = rows(tmp / "jobs1_0" / "robustness.csv") == rows(tmp / "jobs2_0" / "robustness.csv")
+    session.log(f"robustness.csv with --jobs 1 and --jobs 2 identical apart from compute "
+                f"columns: {same}")
+    if not same:
+        session.error("the two boards differ")

@@ -342,3 +342,40 @@ def test_the_box_figure_wraps_a_board_into_rows_of_panels_and_counts_broken_draw
                  (rob.outcome == "diverged")).sum())
         assert labels[0] == "lqt_fl"
         assert labels[1] == ("sdre" + (f"\n{n} div./\nfailed" if n else ""))
+
+
+def test_a_killed_study_resumes_to_the_same_board(tmp_path):
+    """``bench robust`` killed mid-way (SIGKILL: no clean-up) and run again with
+    ``--resume`` writes the board an uninterrupted run writes, running only what was not
+    saved. The Python engine, so that the runs last long enough to be killed among."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    path = _config(tmp_path, robustness="\n[robustness]\ndraws = 6\nseed = 3\n"
+                   "params = { K = 0.2 }\n")
+    path.write_text(path.read_text().replace("t_final = 2.0", "t_final = 4.0\n"
+                                             "engine = \"python\""))
+    out, whole = tmp_path / "killed", tmp_path / "whole"
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "robust", str(path), "-q",
+                             "--jobs", "1", "--out", str(out)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    t0 = time.time()
+    while len(list((out / "quick" / "runs").glob("*.json"))) < 2:
+        assert proc.poll() is None and time.time() - t0 < 300, "no runs saved in time"
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGSTOP)  # held: it cannot finish before the kill
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=60)
+    saved = len(list((out / "quick" / "runs").glob("*.json")))
+    assert 2 <= saved < 12 and not (out / "robustness.csv").exists()
+    res = runner.invoke(app, ["robust", str(path), "-q", "--jobs", "1", "--out", str(out),
+                              "--resume"])
+    assert res.exit_code == 0 and f"({saved} resumed)" in res.output, res.output
+    assert runner.invoke(app, ["robust", str(path), "-q", "--jobs", "2", "--out",
+                               str(whole)]).exit_code == 0
+    a, b = (pd.read_csv(p / "robustness.csv") for p in (out, whole))
+    keep = [c for c in a.columns if not c.startswith("compute") and c != "compile_s"]
+    pd.testing.assert_frame_equal(a[keep], b[keep])

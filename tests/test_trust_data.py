@@ -225,8 +225,11 @@ def test_a_run_file_without_one_row_per_output_is_run_again(tmp_path, rows):
 # --- item 17: workers die with their parent ------------------------------------------------
 def test_the_workers_die_with_a_killed_parent(tmp_path):
     psutil = pytest.importorskip("psutil")
-    # runs of about 20 s each: a worker left behind would still be computing
-    path = sweep_config(tmp_path, t_final=200.0, grid='{ "mpc_fl.p" = [0.3, 0.5] }')
+    # runs of tens of seconds each on the Python engine (compiled, they end in a tenth of a
+    # second, before a loaded machine shows a worker at work): one left behind would still
+    # be computing
+    path = sweep_config(tmp_path, t_final=200.0, grid='{ "mpc_fl.p" = [0.3, 0.5] }',
+                        extra='engine = "python"')
     proc = start(["run", str(path), "-q", "--jobs", "2"])
     parent = psutil.Process(proc.pid)
     kids = []
