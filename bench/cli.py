@@ -382,17 +382,33 @@ def robust(configs: Annotated[list[Path], typer.Argument(
            quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
            = False):
     """Run each config's draws and nominal run; write robustness.csv, a summary, figures."""
+    import dataclasses
+
     from bench import experiments, workload
     from bench.studies import robust as rb
 
-    def budget(c):  # before any draw is resolved: the ceiling of bench run, without --yes
+    works: list = []
+
+    def budget(c):  # before any draw is resolved: the ceiling of bench run, on the whole study
         work = workload.estimate(c)
-        workload.refuse(work, c.source)
-        if work.seconds > workload.NOTE_S:
-            print(f"{c.source}: {work.describe()}", file=sys.stderr)
+        total = dataclasses.replace(work, runs=work.runs + sum(w.runs for w in works),
+                                    points=work.points + sum(w.points for w in works))
+        try:
+            workload.refuse(total, c.source, "bench robust has no --yes: give fewer draws "
+                            "or perturbations")
+        except BenchError as exc:
+            if draws is not None and exc.key == "robustness.draws":
+                print(f"--draws: {exc.expected}, got {draws}", file=sys.stderr)
+                raise typer.Exit(code=2) from None
+            raise
+        works.append(work)
 
     try:
         studies = [s for c in configs for s in rb.prepare(c, draws, budget)]
+        seconds = sum(w.seconds for w in works)
+        if seconds > workload.NOTE_S:
+            print(f"bench robust: {sum(w.runs for w in works):,} runs, about "
+                  f"{workload._duration(seconds)} in one process", file=sys.stderr)
         out_path = Path(out_dir or rb.default_output(studies))
         rb.check(studies, out_path, resume, overwrite)
         if scheduler is not None:  # there before anything is written
@@ -438,7 +454,8 @@ def robust(configs: Annotated[list[Path], typer.Argument(
     summ = done.summary
     for s in studies:
         d = summ[summ.perturbation == s.name]
-        table = Table(title=f"{s.name}: {len(s.cfg.points)} draws")
+        n = len(s.cfg.points)
+        table = Table(title=f"{s.name}: {n} draw{'s' * (n != 1)}")
         many = d.constraint.nunique() > 1 or d.output.nunique() > 1
         heads = ["controller"] + (["level", "output"] if many else []) + \
             ["success", "median RMSE", "p90 RMSE", "worst overshoot", "nominal RMSE"]

@@ -137,7 +137,7 @@ def estimate(cfg) -> Workload:
                     (runs_key, samples_key, "experiment.max_step", finest_key))
 
 
-def refuse(work: Workload, path) -> None:
+def refuse(work: Workload, path, past: str = "`bench run --yes` runs past it") -> None:
     """Refuse work past the ceiling, naming the key that drives it.
 
     Raises
@@ -161,8 +161,8 @@ def refuse(work: Workload, path) -> None:
         key = max(factors)[1]
     else:
         return
-    raise ConfigError(path, key, f"{what} (the ceiling; `bench run --yes` runs past it), got "
-                      f"{work.describe()}", show_got=False)
+    raise ConfigError(path, key, f"{what} (the ceiling; {past}), got {work.describe()}",
+                      show_got=False)
 
 
 def _runs_of(section: dict | None, label: str, path) -> int:

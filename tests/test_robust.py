@@ -9,6 +9,8 @@ controllers.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -186,7 +188,7 @@ def test_too_many_draws_are_refused_before_any_is_drawn(tmp_path):
                               "--out", str(tmp_path / "o")])
     assert res.exit_code == 2, res.output
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "robustness.draws" in lines[0] and "runs" in lines[0], lines
+    assert len(lines) == 1 and lines[0].startswith("--draws: ") and "runs" in lines[0], lines
     assert time.perf_counter() - t0 < 10  # a million draws resolved would take minutes
     assert not (tmp_path / "o").exists()
 
@@ -295,6 +297,8 @@ def test_a_board_is_the_same_study_as_one_config_per_perturbation(tmp_path):
     ("odd = { delay = 1, draws = 0 }", "robustness.perturbations.odd.draws"),
     ("'a b' = { delay = 1 }", "robustness.perturbations.a b"),
     ("odd = 3", "robustness.perturbations.odd"),
+    ("odd = { draws = 2 }", "robustness.perturbations.odd"),
+    ("'robustness.csv' = { delay = 1 }", "robustness.perturbations.robustness.csv"),
 ])
 def test_a_bad_board_entry_is_one_line_naming_its_key(tmp_path, extra, key):
     path = _config(tmp_path, "board", BOARD.format(extra=extra))
@@ -310,6 +314,11 @@ def test_a_perturbation_beside_the_board_and_bench_run_of_a_board_are_refused(tm
         "seed = 5\n", "seed = 5\nnoise = { q1 = 1e-3 }\n"))
     res = runner.invoke(app, ["robust", str(beside), "-q", "--out", str(tmp_path / "o")])
     assert res.exit_code == 2 and "robustness.noise" in res.stderr, res.output
+    odd = _config(tmp_path, "odd", BOARD.format(extra="").replace("seed = 5\n",
+                                                                  "seed = 5\nfoo = 1\n"))
+    res = runner.invoke(app, ["robust", str(odd), "-q", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "robustness.foo" in res.stderr, res.output
+    assert "perturbations" in res.stderr and "noise" not in res.stderr
     board = _config(tmp_path, "board", BOARD.format(extra=""))
     res = runner.invoke(app, ["run", str(board), "-q", "--out", str(tmp_path / "r")])
     assert res.exit_code == 2 and "robustness.perturbations" in res.stderr, res.output
@@ -408,3 +417,47 @@ def test_a_committed_boards_summary_and_table_are_its_robustness_csv(board):
         cells = [f"{r.success_rate:.0%}" + (f" ({r.n_diverged} div.)" if r.n_diverged else "")
                  for r in d.itertuples()]
         assert f"| {s.name} | " + " | ".join(cells) + " |" in md
+
+
+def test_a_boards_draws_default_folder_and_ceiling_are_the_whole_boards(tmp_path):
+    """``--draws`` sets the draws, but not past an entry's own count (a one-draw entry stays one);
+    without ``experiment.output`` a board writes under results/robust/<its name>; the
+    ceiling on work counts every perturbation's runs together."""
+    board = _config(tmp_path, "board", BOARD.format(extra="").replace(
+        "late = { delay = 1 }", "late = { delay = 1, draws = 1 }"))
+    studies = robust.prepare(board, draws=5)
+    assert [len(s.cfg.points) for s in studies] == [5, 1]
+    studies = robust.prepare(board, draws=1)
+    assert [len(s.cfg.points) for s in studies] == [1, 1]
+    text = board.read_text().replace('output = "', 'xoutput = "')
+    board.write_text("\n".join(ln for ln in text.splitlines() if "xoutput" not in ln))
+    assert robust.default_output(robust.prepare(board)) == Path("results/robust/board")
+    big = _config(tmp_path, "big", BOARD.format(extra="").replace("draws = 2", "draws = 30000"))
+    res = runner.invoke(app, ["robust", str(big), "-q", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "robustness.draws" in res.stderr, res.output
+    assert "bench robust has no --yes" in res.stderr and "--yes` runs" not in res.stderr
+    res = runner.invoke(app, ["robust", str(board), "-q", "--draws", "100000000", "--out",
+                              str(tmp_path / "o")])
+    assert res.exit_code == 2 and res.stderr.startswith("--draws: "), res.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_study_folder_another_writer_holds_is_refused_and_order_does_not_matter(tmp_path):
+    from bench.experiments import lock_output
+
+    board = _config(tmp_path, "board", BOARD.format(extra=""))
+    out = tmp_path / "o"
+    out.mkdir()
+    held = lock_output(out, robust.prepare(board)[0].cfg)
+    try:
+        res = runner.invoke(app, ["robust", str(board), "-q", "--out", str(out)])
+        assert res.exit_code == 2 and "another bench process" in res.stderr, res.output
+        assert len([ln for ln in res.stderr.splitlines() if ln.strip()]) == 1
+    finally:
+        held.close()
+    one = _config(tmp_path, "one", "\n[robustness]\ndraws = 1\nseed = 2\n"
+                  "params = { J = 0.1 }\n")
+    for order in ([board, one], [one, board]):  # the same study, given either way
+        res = runner.invoke(app, ["robust", *map(str, order), "-q", "--draws", "1",
+                                  "--jobs", "1", "--out", str(out)])
+        assert res.exit_code == 0, res.output

@@ -323,9 +323,14 @@ def _run_pool(jobs_list, jobs, progress, record_qp, trajectories=True) -> list[R
             pool.shutdown(wait=True, cancel_futures=True)
         return broken
 
-    # a worker that died took the pool's other runs with it: those go again, each alone,
-    # so that only the run that kills its worker is lost
-    for i in one_pool(sorted(blobs), jobs):
+    # a worker that died took the pool's other runs with it: those go again, in a new pool
+    # of as many workers (a worker killed from outside: the rest runs at full speed), and
+    # what breaks that one too goes again each alone, so that only the run that kills its
+    # worker is lost
+    broken = one_pool(sorted(blobs), jobs)
+    if broken and jobs > 1:
+        broken = one_pool(broken, jobs)
+    for i in broken:
         for j in one_pool([i], 1):
             lose(j, "its worker process died (killed, out of memory, or a crash in native "
                     "code)")

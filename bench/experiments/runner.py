@@ -91,6 +91,10 @@ def run_sweeps(work: Sequence[tuple[ExperimentConfig, Path]], jobs: int = 1,
         chash = config_hash(cfg, pairs)
         guard_output(cfg, out, resume, overwrite, chash)
         for sub in WRITTEN_DIRS:  # found before a run, not after the first one
+            if (out / sub).exists() and not (out / sub).is_dir():
+                raise ConfigError(cfg.source, "experiment.output", f"a folder whose {sub} "
+                                  "is a folder bench can write in (it is a file)",
+                                  str(out / sub))
             if (out / sub).is_dir() and not os.access(out / sub, os.W_OK):
                 raise ConfigError(cfg.source, "experiment.output", f"a folder whose {sub}/ "
                                   "can be written (read-only, or not this user's)",

@@ -105,8 +105,11 @@ class Study:
     cfg: ExperimentConfig
     nominal: ExperimentConfig
     drawn: tuple[str, ...]
-    #: Whether it is an entry of a board (``robustness.perturbations``, :func:`perturbations`).
-    board: bool = False
+    #: The board's ``experiment.name`` when it is an entry of one (``robustness.
+    #: perturbations``, :func:`perturbations`), else empty; and the board's
+    #: ``experiment.output`` if its config writes one.
+    board: str = ""
+    board_output: str = ""
 
     def folder(self, out: Path) -> Path:
         """Return the folder of the draws' runs under a study's output folder."""
@@ -125,6 +128,12 @@ class _Read(Exception):
         self.cfg = cfg
 
 
+#: The keys of ``[robustness]`` beside ``robustness.perturbations``.
+BOARD_KEYS = ("draws", "seed", "distribution", "perturbations")
+#: The files a study writes in its folder: no perturbation (a folder there) may be named so.
+RESERVED = frozenset(("robustness.csv", "summary.csv", "robustness.md", STAMP,
+                      "robustness.schema.json", "summary.schema.json", "rmse_box.png",
+                      ".bench.lock"))
 #: The keys of one entry of ``robustness.perturbations`` (:func:`perturbations`).
 PERTURBATION_KEYS = ("params", "noise", "delay", "disturbance", "distribution", "draws")
 
@@ -148,7 +157,8 @@ def prepare(path: Path, draws: int | None = None,
     from bench import config as cfg_mod
 
     data = cfg_mod.read(path)
-    return [_prepare(d, Path(path), draws, budget, where, own)
+    board = data.get("experiment") if isinstance(data.get("experiment"), dict) else {}
+    return [_prepare(d, Path(path), draws, budget, where, own, board)
             for d, where, own in perturbations(data, Path(path))]
 
 
@@ -183,6 +193,14 @@ def perturbations(data: dict, path: Path) -> list[tuple[dict, str | None, tuple]
             raise ConfigError(path, f"robustness.{k}", "no perturbation key beside "
                               "robustness.perturbations (write it in each perturbation)",
                               show_got=False)
+    unknown = sorted(set(section) - set(BOARD_KEYS))
+    if unknown:
+        raise ConfigError(path, f"robustness.{unknown[0]}", f" (known keys beside "
+                          f"robustness.perturbations: {', '.join(BOARD_KEYS)})", unknown=True)
+    if isinstance(data.get("sweep"), dict) or "sweep" in data:
+        raise ConfigError(path, "sweep", "no [sweep] in a board (bench robust runs no sweep "
+                          "points: write the values in [plant] and [[controller]])",
+                          show_got=False)
     shared = {k: v for k, v in section.items() if k != "perturbations"}
     out = []
     for name, entry in table.items():
@@ -190,6 +208,10 @@ def perturbations(data: dict, path: Path) -> list[tuple[dict, str | None, tuple]
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", name):
             raise ConfigError(path, where, "a perturbation name of letters, digits, '_', "
                               "'.' and '-' (it names a folder)", name, show_got=False)
+        if name in RESERVED:
+            raise ConfigError(path, where, "a perturbation name that is none of the files "
+                              f"bench robust writes ({', '.join(sorted(RESERVED))})", name,
+                              show_got=False)
         if not isinstance(entry, dict) or not entry:
             raise ConfigError(path, where, f"a table of {', '.join(PERTURBATION_KEYS)}",
                               entry)
@@ -197,6 +219,9 @@ def perturbations(data: dict, path: Path) -> list[tuple[dict, str | None, tuple]
         if unknown:
             raise ConfigError(path, f"{where}.{unknown[0]}", f" (known keys here: "
                               f"{', '.join(PERTURBATION_KEYS)})", unknown=True)
+        if not set(entry) & {"params", "noise", "delay", "disturbance"}:
+            raise ConfigError(path, where, "a perturbation: one of params, noise, delay and "
+                              "disturbance at least", entry)
         experiment = data.get("experiment")
         experiment = dict(experiment, name=name) if isinstance(experiment, dict) else experiment
         out.append((dict(data, experiment=experiment, robustness={**shared, **entry}), where,
@@ -205,7 +230,7 @@ def perturbations(data: dict, path: Path) -> list[tuple[dict, str | None, tuple]
 
 
 def _prepare(data: dict, path: Path, draws: int | None, budget, where: str | None,
-             own: tuple = ()) -> Study:
+             own: tuple = (), board_of: dict | None = None) -> Study:
     """:func:`prepare` of one perturbation's document.
 
     ``where``: the key of its entry in ``robustness.perturbations``, if any; ``own``: the
@@ -230,8 +255,10 @@ def _prepare(data: dict, path: Path, draws: int | None, budget, where: str | Non
         if (cfg.raw or {}).get("sweep"):
             raise ConfigError(path, "sweep", "no [sweep] beside [robustness] in bench robust "
                               "(run such a config with bench run)", show_got=False)
-        raw = cfg.raw if draws is None else dict(cfg.raw, robustness=dict(section,
-                                                                         draws=draws))
+        # --draws sets the count (the first N draws of the plan); a board entry's own count
+        # (a perturbation that draws nothing: one run says it all) is a ceiling it keeps
+        n = draws if draws is None or "draws" not in own else min(draws, section["draws"])
+        raw = cfg.raw if n is None else dict(cfg.raw, robustness=dict(section, draws=n))
         # a draw depends on (seed, d) alone: --draws N gives the first N draws of the plan
         cfg = cfg_mod._resolve_sweep(raw, cfg.source, budget=budget)
     except ConfigError as exc:  # a key of the entry: named as written
@@ -242,8 +269,10 @@ def _prepare(data: dict, path: Path, draws: int | None, budget, where: str | Non
                           exc.got, show_got=exc.show_got, unknown=exc.unknown) from None
     nominal = replace(cfg, points=(), point_keys=(),
                       raw={k: v for k, v in cfg.raw.items() if k != "robustness"})
+    board = board_of or {}
     return Study(cfg.name, cfg, nominal, tuple(sorted(section.get("params") or {})),
-                 board=where is not None)
+                 board=str(board.get("name", "")) if where is not None else "",
+                 board_output=str(board.get("output", "")) if where is not None else "")
 
 
 def default_output(studies: Sequence[Study]) -> Path:
@@ -254,7 +283,9 @@ def default_output(studies: Sequence[Study]) -> Path:
     ``results/robust/<first perturbation's name>``.
     """
     first = studies[0]
-    return Path(first.cfg.output) if first.board else Path("results") / "robust" / first.name
+    if first.board:
+        return Path(first.board_output or Path("results") / "robust" / first.board)
+    return Path("results") / "robust" / first.name
 
 
 def check(studies: Sequence[Study], out: Path, resume: bool, overwrite: bool) -> None:
@@ -268,13 +299,19 @@ def check(studies: Sequence[Study], out: Path, resume: bool, overwrite: bool) ->
     """
     seen: dict[str, Path] = {}
     for s in studies:
+        key = f"robustness.perturbations.{s.name}" if s.board else "experiment.name"
         if s.name in seen:
-            raise ConfigError(s.cfg.source, "experiment.name", f"a perturbation name apart "
-                              f"from {seen[s.name]}'s", s.name)
+            raise ConfigError(s.cfg.source, key, f"a perturbation name apart from "
+                              f"{seen[s.name]}'s", s.name)
+        if s.name in RESERVED:
+            raise ConfigError(s.cfg.source, key, "a perturbation name that is none of the "
+                              f"files bench robust writes ({', '.join(sorted(RESERVED))})",
+                              s.name, show_got=False)
         seen[s.name] = s.cfg.source
     from bench.results import check_destination
 
     check_destination(out, "--out")
+    experiments.check_unlocked(Path(out))  # another study writing here: refused now
     stamp = _stamp(studies)
     if not (resume or overwrite) and Path(out).is_dir():  # the same configs, given any way
         try:
@@ -298,8 +335,10 @@ def check(studies: Sequence[Study], out: Path, resume: bool, overwrite: bool) ->
 def _settings(stamp) -> list:
     """Return what a stamp says of the runs: the perturbations' names and hashes."""
     got = stamp.get("perturbations") if isinstance(stamp, dict) else None
-    return [{k: v for k, v in p.items() if k != "source"} for p in got
-            if isinstance(p, dict)] if isinstance(got, list) else []
+    # the same perturbations given in any order are the same study
+    return sorted(([{k: v for k, v in p.items() if k != "source"} for p in got
+                    if isinstance(p, dict)] if isinstance(got, list) else []),
+                  key=lambda p: json.dumps(p, sort_keys=True, default=str))
 
 
 def _stamp(studies: Sequence[Study]) -> dict:
@@ -340,13 +379,20 @@ def run(studies: Sequence[Study], out: Path, jobs: int = 1, scheduler: str | Non
         progress: Callable | None = None) -> Outcome:
     """Run every perturbation's draws and nominal run, then write the study's files."""
     out = Path(out)
-    # one pool for every perturbation's draws and nominal run (bench.experiments.run_sweeps)
-    work = [(c, where) for s in studies
-            for c, where in ((s.cfg, s.folder(out)), (s.nominal, s.nominal_folder(out)))]
-    got = experiments.run_sweeps(work, jobs, scheduler, resume, overwrite, progress,
-                                 curves=True)
-    results = {s.name: (got[2 * i][0], got[2 * i + 1][0]) for i, s in enumerate(studies)}
-    return write(studies, results, out)
+    out.mkdir(parents=True, exist_ok=True)
+    # one writer of the study's folder at a time (each perturbation's folder has its own)
+    lock = experiments.lock_output(out, studies[0].cfg)
+    try:
+        # one pool for every perturbation's draws and nominal run (experiments.run_sweeps)
+        work = [(c, where) for s in studies
+                for c, where in ((s.cfg, s.folder(out)), (s.nominal, s.nominal_folder(out)))]
+        got = experiments.run_sweeps(work, jobs, scheduler, resume, overwrite, progress,
+                                     curves=True)
+        results = {s.name: (got[2 * i][0], got[2 * i + 1][0]) for i, s in enumerate(studies)}
+        return write(studies, results, out)
+    finally:
+        if lock is not None:
+            lock.close()
 
 
 def robustness_frame(studies: Sequence[Study], results: dict) -> pd.DataFrame:
