@@ -139,8 +139,8 @@ def robust_speed(session):
     tmp = Path(session.create_tmp())
     text = Path("configs/robust_flexjoint_caseA.toml").read_text()
     text = re.sub(r"^t_final = .*$", "t_final = 30.0", text, count=1, flags=re.M)
-    text = text.split("[robustness.perturbations]")[0] + \
-        "[robustness.perturbations]\nK_10 = { params = { K = 0.1 } }\n"
+    text = text.split("\n[robustness.perturbations]\n")[0] + \
+        "\n[robustness.perturbations]\nK_10 = { params = { K = 0.1 } }\n"
     cfg = tmp / "board_30s.toml"
     cfg.write_text(text)
     walls = {"1": [], "2": []}
