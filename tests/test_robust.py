@@ -390,7 +390,8 @@ def test_a_killed_study_resumes_to_the_same_board(tmp_path):
     pd.testing.assert_frame_equal(a[keep], b[keep])
 
 
-@pytest.mark.parametrize("board", ["robust_flexjoint_caseA", "robust_flexjoint_caseB_g1"])
+@pytest.mark.parametrize("board", ["robust_flexjoint_caseA", "robust_flexjoint_caseB_g1",
+                                   "robust_twolink_caseC"])
 def test_a_committed_boards_summary_and_table_are_its_robustness_csv(board):
     """The committed boards (results/robustness/, 5,268 runs each: too long to run here):
     their summary.csv and robustness.md's table recomputed from their robustness.csv, and
@@ -402,21 +403,26 @@ def test_a_committed_boards_summary_and_table_are_its_robustness_csv(board):
     summ = pd.read_csv(where / "summary.csv")
     studies = robust.prepare(ROOT / "configs" / f"{board}.toml", draws=1)
     assert list(dict.fromkeys(rob.perturbation)) == [s.name for s in studies]
-    assert len(summ) == len(studies) * 4
+    n_out = rob.output.nunique()
+    assert len(summ) == len(studies) * 4 * n_out
     word = rob.status.str.split(":").str[0]
     rob = rob.assign(ok=word == "ok", kept=~word.isin(["diverged", "failed"]))
     md = (where / "robustness.md").read_text()
-    for (per, ctrl), g in rob.groupby(["perturbation", "controller"], sort=False):
-        row = summ[(summ.perturbation == per) & (summ.controller == ctrl)].iloc[0]
+    for (per, ctrl, out), g in rob.groupby(["perturbation", "controller", "output"],
+                                           sort=False):
+        row = summ[(summ.perturbation == per) & (summ.controller == ctrl) &
+                   (summ.output == out)].iloc[0]
         assert row.draws == len(g) == (1 if per in ("delay_1", "disturbance") else 100)
         assert row.success_rate == pytest.approx(g.ok.mean())
         assert row.rmse_median == pytest.approx(g.rmse[g.kept].median(), nan_ok=True)
         assert row.n_diverged == (word[g.index] == "diverged").sum()
-    for s in studies:  # the glance table's row of each perturbation
-        d = summ[summ.perturbation == s.name]
-        cells = [f"{r.success_rate:.0%}" + (f" ({r.n_diverged} div.)" if r.n_diverged else "")
-                 for r in d.itertuples()]
-        assert f"| {s.name} | " + " | ".join(cells) + " |" in md
+    for s in studies:  # the glance table's row of each perturbation (and level, output)
+        for (lev, out), d in summ[summ.perturbation == s.name].groupby(
+                ["constraint", "output"], sort=False):
+            cells = [f"{r.success_rate:.0%}" + (f" ({r.n_diverged} div.)" if r.n_diverged
+                                                 else "") for r in d.itertuples()]
+            head = f"| {s.name} | " + (f"{lev} | {out} | " if n_out > 1 else "")
+            assert head + " | ".join(cells) + " |" in md
 
 
 def test_a_boards_draws_default_folder_and_ceiling_are_the_whole_boards(tmp_path):
