@@ -267,6 +267,9 @@ def _prepare(data: dict, path: Path, draws: int | None, budget, where: str | Non
             raise
         raise ConfigError(exc.file, where + exc.key[len("robustness"):], exc.expected,
                           exc.got, show_got=exc.show_got, unknown=exc.unknown) from None
+    # no figures in the perturbations' folders: the study draws its own (the sweep figures
+    # of a 100-draw perturbation took 7 s in this process, a third of a 400-run board)
+    cfg = replace(cfg, plots=False)
     nominal = replace(cfg, points=(), point_keys=(),
                       raw={k: v for k, v in cfg.raw.items() if k != "robustness"})
     board = board_of or {}
