@@ -471,6 +471,12 @@ def robust(configs: Annotated[list[Path], typer.Argument(
     reused = sum(r.resumed for a, b in done.results.values() for r in (*a, *b))
     out.print(f"bench robust: {n} runs" + (f" ({reused} resumed)" if reused else "") +
               f" in {wall:.1f} s")
+    every = [r for a, b in done.results.values() for r in (*a, *b)]
+    out.print(f"runs: {experiments.status_summary(r.status for r in every)}")
+    lost = sum(r.lost for r in every)
+    if lost:
+        print(f"bench robust: {lost} run(s) lost with their worker process (recorded as "
+              "failed); the same command with --resume runs them again", file=sys.stderr)
     for p in done.written.values():
         out.print(f"wrote {escape(str(p))}")
 

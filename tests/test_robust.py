@@ -81,6 +81,12 @@ def test_the_verb_runs_end_to_end_and_writes_every_file(study):
     assert len(list((out / "quick" / "nominal" / "runs").glob("*.curves.npz"))) == 2
     assert not (out / "quick" / "timeseries").exists()
     assert "success" in res.stdout and "median RMSE" in res.stdout
+    rob = pd.read_csv(out / "robustness.csv")
+    nominal = pd.read_csv(out / "quick" / "nominal" / "metrics.csv")
+    statuses = list(rob.status) + list(nominal.status)
+    from bench.experiments import status_summary
+
+    assert f"runs: {status_summary(statuses)}" in res.stdout  # every run's status, counted
     md = (out / "robustness.md").read_text()
     assert "## quick" in md and "`ok`" in md and "`rmse_median`" in md
 
