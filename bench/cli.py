@@ -442,8 +442,13 @@ def robust(configs: Annotated[list[Path], typer.Argument(
     except BenchError as exc:
         _fail(exc)
     except KeyboardInterrupt:
-        print(f"interrupted: runs saved under {out_path}; the same command with --resume "
-              "does the rest", file=sys.stderr)
+        kept = rb.saved(studies, out_path)
+        if kept:
+            print(f"interrupted: {kept} runs saved under {out_path}; the same command with "
+                  "--resume does the rest", file=sys.stderr)
+        else:
+            print("interrupted before any run was saved; the same command starts again",
+                  file=sys.stderr)
         raise typer.Exit(code=130) from None
     except OSError as exc:
         print(f"--out: could not write under {out_path} ({exc})", file=sys.stderr)

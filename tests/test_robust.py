@@ -473,3 +473,45 @@ def test_a_study_folder_another_writer_holds_is_refused_and_order_does_not_matte
         res = runner.invoke(app, ["robust", *map(str, order), "-q", "--draws", "1",
                                   "--jobs", "1", "--out", str(out)])
         assert res.exit_code == 0, res.output
+
+
+def test_overwrite_with_fewer_perturbations_removes_the_others_but_no_users_file(tmp_path):
+    """``--overwrite`` of a study by one with fewer perturbations: the one left out goes
+    (its folders and envelope figure, bench's own files), but a file of the user's in its
+    folder stays, and with it the folder."""
+    board = _config(tmp_path, "board", BOARD.format(extra="mine = { delay = 1 }"))
+    out = tmp_path / "o"
+    args = ["-q", "--jobs", "1", "--draws", "1", "--out", str(out)]
+    assert runner.invoke(app, ["robust", str(board), *args]).exit_code == 0
+    assert (out / "late").is_dir() and (out / "envelope_late_none.png").is_file()
+    (out / "mine" / "notes.txt").write_text("mine")
+    fewer = _config(tmp_path, "fewer", BOARD.format(extra="").replace(
+        "late = { delay = 1 }\n", ""))
+    res = runner.invoke(app, ["robust", str(fewer), *args, "--overwrite"])
+    assert res.exit_code == 0, res.output
+    assert not (out / "late").exists() and not (out / "envelope_late_none.png").exists()
+    assert (out / "mine" / "notes.txt").read_text() == "mine"
+    assert not (out / "mine" / "runs").exists() and not (out / "mine" / "nominal").exists()
+    assert not (out / "envelope_mine_none.png").exists()
+    assert set(pd.read_csv(out / "robustness.csv").perturbation) == {"K_20"}
+
+
+def test_an_interrupt_says_how_many_runs_are_saved(tmp_path, monkeypatch):
+    board = _config(tmp_path, "board", BOARD.format(extra=""))
+    out = tmp_path / "o"
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(robust, "run", interrupted)
+    res = runner.invoke(app, ["robust", str(board), "-q", "--out", str(out)])
+    assert res.exit_code == 130
+    assert res.stderr.splitlines() == ["interrupted before any run was saved; the same "
+                                       "command starts again"]
+    monkeypatch.undo()
+    assert runner.invoke(app, ["robust", str(board), "-q", "--jobs", "1", "--draws", "1",
+                               "--out", str(out)]).exit_code == 0
+    monkeypatch.setattr(robust, "run", interrupted)
+    res = runner.invoke(app, ["robust", str(board), "-q", "--draws", "1", "--out", str(out),
+                              "--resume"])
+    # 2 perturbations x (1 draw + the nominal run) x 2 controllers
+    assert res.exit_code == 130 and res.stderr.startswith("interrupted: 8 runs saved under")

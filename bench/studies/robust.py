@@ -386,6 +386,8 @@ def run(studies: Sequence[Study], out: Path, jobs: int = 1, scheduler: str | Non
     # one writer of the study's folder at a time (each perturbation's folder has its own)
     lock = experiments.lock_output(out, studies[0].cfg)
     try:
+        if overwrite and not resume:
+            _remove_old_perturbations(out, {s.name for s in studies})
         # one pool for every perturbation's draws and nominal run (experiments.run_sweeps)
         work = [(c, where) for s in studies
                 for c, where in ((s.cfg, s.folder(out)), (s.nominal, s.nominal_folder(out)))]
@@ -396,6 +398,50 @@ def run(studies: Sequence[Study], out: Path, jobs: int = 1, scheduler: str | Non
     finally:
         if lock is not None:
             lock.close()
+
+
+def _remove_old_perturbations(out: Path, keep: set) -> None:
+    """Remove what bench wrote for the perturbations of the folder's old study not in ``keep``.
+
+    ``--overwrite`` with fewer perturbations left the others' folders and envelopes, which
+    then read as part of the new study. Only bench's own files go (each folder's stamp
+    lists them, :func:`bench.experiments.folders._remove_recorded`), then the folders left
+    empty; a file of anyone else keeps its folder.
+    """
+    from bench.experiments import folders as fo
+
+    try:
+        old = json.loads((out / STAMP).read_text())
+    except (OSError, ValueError):
+        return
+    names = [p.get("name") for p in old.get("perturbations", []) if isinstance(p, dict)] \
+        if isinstance(old, dict) else []
+    for name in names:
+        if not isinstance(name, str) or name in keep or name in RESERVED or \
+                not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", name):
+            continue
+        for folder in (out / name / NOMINAL_DIR, out / name):
+            try:
+                stamp = json.loads((folder / fo.STAMP).read_text())
+            except (OSError, ValueError):
+                continue
+            fo._remove_recorded(folder, fo._recorded_files(folder, stamp))
+            for f in (fo.STAMP, fo.LOCK):
+                (folder / f).unlink(missing_ok=True)
+            for sub in sorted(folder.rglob("*"), key=lambda p: -len(p.parts)):
+                if sub.is_dir() and not any(sub.iterdir()):
+                    sub.rmdir()
+            if folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()
+        for png in out.glob(f"envelope_{glob_escape(name)}_*.png"):
+            png.unlink(missing_ok=True)
+
+
+def glob_escape(name: str) -> str:
+    """Return ``name`` with the characters :meth:`Path.glob` reads as patterns escaped."""
+    import glob
+
+    return glob.escape(name)
 
 
 def robustness_frame(studies: Sequence[Study], results: dict) -> pd.DataFrame:
