@@ -350,7 +350,7 @@ def _chunks(indices: list[int], jobs_list, workers: int) -> list[list[int]]:
     ``max_step`` (:mod:`bench.workload`); a task holds at most :data:`CHUNK_RUNS` runs, and a
     run of more work than a task's share goes alone, so that long runs still spread over
     the workers. A worker that dies takes its task's runs with it; :func:`_run_pool` runs
-    those again one a pool.
+    those again (in a new pool, then what breaks that one too one run a pool).
     """
     from bench.integrate import substeps
 

@@ -66,7 +66,8 @@ def run_sweeps(work: Sequence[tuple[ExperimentConfig, Path]], jobs: int = 1,
                scheduler: str | None = None, resume: bool = False, overwrite: bool = False,
                progress: Callable[[RunSpec, RunResult], None] | None = None,
                record_qp: bool = False, curves: bool = False, code: str | None = None,
-               outputs: bool = True) -> list[tuple[list[RunResult], dict[str, Path]]]:
+               outputs: bool = True, left: Callable[[int], None] | None = None
+               ) -> list[tuple[list[RunResult], dict[str, Path]]]:
     """:func:`run_sweep` of several ``(config, output folder)`` at once: the one sweep runner.
 
     Every study goes through it: ``bench run`` (one config), ``bench robust`` (each
@@ -80,7 +81,8 @@ def run_sweeps(work: Sequence[tuple[ExperimentConfig, Path]], jobs: int = 1,
     reused only if this code made it, under the same ``experiment.engine`` setting
     (``bench compare``'s reuse; ``--resume`` trusts the run key alone). Without
     ``outputs`` no ``metrics.csv``, metadata or figures are written (the caller makes
-    its own from the results; the runs are saved all the same).
+    its own from the results; the runs are saved all the same). ``left(n)`` is called
+    with the number of runs to run (those not resumed) before the first starts.
     """
     from contextlib import ExitStack
 
@@ -116,7 +118,7 @@ def run_sweeps(work: Sequence[tuple[ExperimentConfig, Path]], jobs: int = 1,
                 # one writer at a time, until the runs are written
                 locks.enter_context(lock_output(out, cfg))
             return _run_sweeps_locked(work, plans, jobs, client, resume, overwrite, progress,
-                                      record_qp, curves, code, outputs)
+                                      record_qp, curves, code, outputs, left)
     finally:
         if client is not None:
             client.close()  # closed already when the runs went to it; closing twice is fine
@@ -170,7 +172,6 @@ class _Folder:
                 r = _load_run(out, c, spec, self.plant, self.figures, record_qp, code)
                 if r is not None:
                     self.done[spec.key] = r
-        self.by_key = {s.key: c for c, s in pairs}
 
     def forget_stamp(self) -> None:
         """Nothing ran (e.g. no scheduler there): leave no new stamp behind."""
@@ -179,33 +180,35 @@ class _Folder:
 
 
 def _run_sweeps_locked(work, plans, jobs, scheduler, resume, overwrite, progress, record_qp,
-                       curves, code, outputs):
+                       curves, code, outputs, left=None):
     """:func:`run_sweeps` with the output folders made and their locks held."""
     import time as _time
 
     folders = [_Folder(cfg, out, pairs, chash, resume, overwrite, record_qp, curves, code)
                for (cfg, out), (pairs, chash) in zip(work, plans)]
-    todo = [(f, c, s) for f in folders for c, s in f.pairs if s.key not in f.done]
-    order = sorted(range(len(todo)), key=lambda i: -_cost(todo[i][1], todo[i][2]))
-    owner = {id(todo[i][2]): todo[i][0] for i in order}  # run_many hands back our spec
+    todo = sorted(((f, c, s) for f in folders for c, s in f.pairs if s.key not in f.done),
+                  key=lambda t: -_cost(t[1], t[2]))
+    owner = {id(s): (f, c) for f, c, s in todo}  # run_many hands back our spec
+    if left is not None:
+        left(len(todo))
 
     def finished(spec, res):
-        f = owner[id(spec)]
+        f, c = owner[id(spec)]
         if not res.lost:
-            _save_run(f.out, f.by_key[spec.key], res, f.plant, f.figures)
+            _save_run(f.out, c, res, f.plant, f.figures)
         if progress is not None:
             progress(spec, res)
 
     t0 = _time.perf_counter()
     try:
-        ran = run_many([todo[i][1:] for i in order], jobs, finished, record_qp, scheduler,
+        ran = run_many([(c, s) for _, c, s in todo], jobs, finished, record_qp, scheduler,
                        trajectories=any(f.cfg.timeseries or f.figures for f in folders))
     except BenchError:
         for f in folders:
             f.forget_stamp()
         raise
     wall = _time.perf_counter() - t0
-    new = {(id(todo[i][0]), todo[i][2].key): r for i, r in zip(order, ran)}
+    new = {(id(f), s.key): r for (f, _, s), r in zip(todo, ran)}
     out = []
     for f in folders:
         results = [f.done.get(s.key) or new[id(f), s.key] for _, s in f.pairs]

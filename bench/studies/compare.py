@@ -42,8 +42,7 @@ import pandas as pd
 
 from bench import paper
 from bench.config import ExperimentConfig, load
-from bench.experiments import RunResult, plan_runs, run_sweeps, status_summary
-from bench.experiments.folders import _load_run
+from bench.experiments import RunResult, run_sweeps, status_summary
 from bench.experiments.outputs import _curves
 from bench.studies.audits import (
     _ARM_AUDIT_NOTE,
@@ -171,20 +170,17 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
     total = [0]
     done = [0]
 
+    def left(n):  # what is left to run (the saved runs read once, by the runner)
+        total[0] = n
+
     def finished(spec, res):
         done[0] += 1
         if progress is not None:
             progress(done[0], total[0])
 
     work = [(cfgs[n], cache / n) for n in names]
-    if progress is not None:  # what is left to run, for the bar's total
-        code = code_key()
-        for cfg, folder in work:
-            plant = cfg.make_plant()
-            total[0] += sum(not reuse or _load_run(folder, c, spec, plant, True, code=code)
-                            is None for c, spec in plan_runs(cfg))
     got = run_sweeps(work, jobs, resume=reuse, overwrite=True, progress=finished,
-                     curves=True, code=code_key(), outputs=False)
+                     curves=True, code=code_key(), outputs=False, left=left)
     out: dict[str, CaseResult] = {}
     for name, (runs, _) in zip(names, got):
         reused = sum(r.resumed for r in runs)

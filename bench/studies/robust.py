@@ -33,6 +33,7 @@ draws whose output never settles (their settling time does not exist).
 
 from __future__ import annotations
 
+import glob
 import json
 import math
 import re
@@ -111,6 +112,10 @@ class Study:
     board: str = ""
     board_output: str = ""
 
+    def parts(self, out: Path) -> tuple:
+        """Return ``((draws' config, its folder), (nominal config, its folder))``."""
+        return (self.cfg, self.folder(out)), (self.nominal, self.nominal_folder(out))
+
     def folder(self, out: Path) -> Path:
         """Return the folder of the draws' runs under a study's output folder."""
         return Path(out) / self.name
@@ -134,6 +139,8 @@ BOARD_KEYS = ("draws", "seed", "distribution", "perturbations")
 RESERVED = frozenset(("robustness.csv", "summary.csv", "robustness.md", STAMP,
                       "robustness.schema.json", "summary.schema.json", "rmse_box.png",
                       ".bench.lock"))
+#: A perturbation's name: it names a folder.
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
 #: The keys of one entry of ``robustness.perturbations`` (:func:`perturbations`).
 PERTURBATION_KEYS = ("params", "noise", "delay", "disturbance", "distribution", "draws")
 
@@ -205,13 +212,9 @@ def perturbations(data: dict, path: Path) -> list[tuple[dict, str | None, tuple]
     out = []
     for name, entry in table.items():
         where = f"{key}.{name}"
-        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", name):
+        if not NAME.fullmatch(name):
             raise ConfigError(path, where, "a perturbation name of letters, digits, '_', "
                               "'.' and '-' (it names a folder)", name, show_got=False)
-        if name in RESERVED:
-            raise ConfigError(path, where, "a perturbation name that is none of the files "
-                              f"bench robust writes ({', '.join(sorted(RESERVED))})", name,
-                              show_got=False)
         if not isinstance(entry, dict) or not entry:
             raise ConfigError(path, where, f"a table of {', '.join(PERTURBATION_KEYS)}",
                               entry)
@@ -328,7 +331,7 @@ def check(studies: Sequence[Study], out: Path, resume: bool, overwrite: bool) ->
                               "the runs that match, --overwrite to replace them, or another "
                               "--out)", show_got=False)
     for s in studies:
-        for c, where in ((s.cfg, s.folder(out)), (s.nominal, s.nominal_folder(out))):
+        for c, where in s.parts(out):
             experiments.check(c, where)
             experiments.guard_output(c, where, resume, overwrite,
                                      experiments.config_hash(c, experiments.plan_runs(c)))
@@ -361,7 +364,7 @@ def saved(studies: Sequence[Study], out: Path) -> int:
     """Return how many of the studies' runs have a saved result under ``out``."""
     n = 0
     for s in studies:
-        for c, where in ((s.cfg, s.folder(out)), (s.nominal, s.nominal_folder(out))):
+        for c, where in s.parts(out):
             n += sum((where / experiments.RUNS_DIR / f"{spec.key}.json").exists()
                      for _, spec in experiments.plan_runs(c))
     return n
@@ -389,8 +392,7 @@ def run(studies: Sequence[Study], out: Path, jobs: int = 1, scheduler: str | Non
         if overwrite and not resume:
             _remove_old_perturbations(out, {s.name for s in studies})
         # one pool for every perturbation's draws and nominal run (experiments.run_sweeps)
-        work = [(c, where) for s in studies
-                for c, where in ((s.cfg, s.folder(out)), (s.nominal, s.nominal_folder(out)))]
+        work = [part for s in studies for part in s.parts(out)]
         got = experiments.run_sweeps(work, jobs, scheduler, resume, overwrite, progress,
                                      curves=True)
         results = {s.name: (got[2 * i][0], got[2 * i + 1][0]) for i, s in enumerate(studies)}
@@ -418,7 +420,7 @@ def _remove_old_perturbations(out: Path, keep: set) -> None:
         if isinstance(old, dict) else []
     for name in names:
         if not isinstance(name, str) or name in keep or name in RESERVED or \
-                not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", name):
+                not NAME.fullmatch(name):
             continue
         for folder in (out / name / NOMINAL_DIR, out / name):
             try:
@@ -433,15 +435,8 @@ def _remove_old_perturbations(out: Path, keep: set) -> None:
                     sub.rmdir()
             if folder.is_dir() and not any(folder.iterdir()):
                 folder.rmdir()
-        for png in out.glob(f"envelope_{glob_escape(name)}_*.png"):
+        for png in out.glob(f"envelope_{glob.escape(name)}_*.png"):
             png.unlink(missing_ok=True)
-
-
-def glob_escape(name: str) -> str:
-    """Return ``name`` with the characters :meth:`Path.glob` reads as patterns escaped."""
-    import glob
-
-    return glob.escape(name)
 
 
 def robustness_frame(studies: Sequence[Study], results: dict) -> pd.DataFrame:
