@@ -234,9 +234,9 @@ def run(config: ConfigArg,
             def step(what):
                 return lambda i, n: bar.update(task, description=f"{config}: {what}",
                                                completed=i, total=n)
-            cfg = cfg_mod.load(config, qp, step("resolving sweep points"), budget, engine)
-            if scheduler is None:  # the workers' imports while this process checks
+            if scheduler is None:  # the workers' imports while this process reads, checks
                 experiments.start_workers_early(jobs or _cores())
+            cfg = cfg_mod.load(config, qp, step("resolving sweep points"), budget, engine)
             experiments.check(cfg, out_dir, step("checking sweep points"))
             if plots is not None:
                 import dataclasses
@@ -403,6 +403,9 @@ def robust(configs: Annotated[list[Path], typer.Argument(
             raise
         works.append(work)
 
+    if scheduler is None:  # the workers' imports while this process reads and checks
+        # (matplotlib's too: the workers draw the figures)
+        experiments.start_workers_early(jobs or _cores(), ("bench.plots",))
     try:
         studies = [s for c in configs for s in rb.prepare(c, draws, budget)]
         seconds = sum(w.seconds for w in works)
@@ -515,6 +518,9 @@ def compare(configs: Annotated[Path | None, typer.Option(
         print(f"--engine: expected auto, compiled or python, got {engine!r}", file=sys.stderr)
         raise typer.Exit(code=2)
     t0 = time.perf_counter()
+    from bench import experiments
+
+    experiments.start_workers_early(jobs)  # the workers' imports while this process reads
     try:
         if configs is None:
             from bench import shipped

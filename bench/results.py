@@ -16,9 +16,12 @@ from collections.abc import Callable
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:  # pandas is imported where a table is made: a worker saving runs needs none
+    import pandas as pd
 
 #: Columns of ``metrics.csv``, one row per (run, output), and their dtypes.
 METRIC_COLUMNS: dict[str, str] = {
@@ -69,6 +72,9 @@ PACKAGES = ("bench", "numpy", "scipy", "control", "qpsolvers", "osqp", "proxsuit
 
 #: How the temporary files of :func:`atomic_write` end.
 TMP_SUFFIX = ".bench.tmp"
+#: The temporary files of :func:`atomic_write` being written now in this process (a worker
+#: stopped by SIGTERM removes them, :func:`bench.experiments.pool._start_worker`).
+WRITING: set[Path] = set()
 
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
@@ -82,15 +88,18 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
                                dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp_path, 0o666 & ~umask)  # mkstemp makes it private; results are for sharing
+    WRITING.add(tmp_path)
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_path, 0o666 & ~umask)  # mkstemp makes it private; results are to share
         write(tmp_path)
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+    finally:
+        WRITING.discard(tmp_path)
 
 
 def check_destination(path: Path, option: str, folder: bool = True, source=None) -> None:
@@ -184,6 +193,8 @@ def metrics_frame(rows: list[dict]) -> pd.DataFrame:
     rows = [r | {k: json.dumps(r[k]) for k in extra if isinstance(r.get(k), (list, tuple))}
             for r in rows] if extra else rows
     types = {k: sweep_dtype([r.get(k) for r in rows]) for k in extra}  # before pandas
+    import pandas as pd
+
     df = pd.DataFrame(rows, columns=list(METRIC_COLUMNS) + extra)  # makes 3 and NaN floats
     return df.astype(METRIC_COLUMNS | types)
 
@@ -194,6 +205,8 @@ def sweep_dtype(values) -> str:
     ``boolean`` if all are booleans, ``Int64`` (nullable) if all are integers, ``float64``
     if all are numbers, else ``string``.
     """
+    import pandas as pd
+
     vals = [v for v in values if v is not None and not (isinstance(v, float) and v != v)
             and v is not pd.NA]
     if vals and all(isinstance(v, (bool, np.bool_)) for v in vals):
@@ -224,6 +237,8 @@ def read_metrics(path: Path) -> pd.DataFrame:
     A sweep column gets the type its ``metrics.schema.json`` beside it gives (an integer
     key stays an integer); without that file, what pandas infers.
     """
+    import pandas as pd
+
     df = pd.read_csv(path, dtype={k: v for k, v in METRIC_COLUMNS.items() if v == "string"})
     types = {k: v for k, v in METRIC_COLUMNS.items() if k in df.columns}
     schema = Path(path).with_name("metrics.schema.json")
@@ -278,6 +293,8 @@ def write_timeseries(path: Path, traj, plant, bounds=None) -> None:
     cols["compute_us"] = np.concatenate([traj.compute_s * 1e6, last])
     cols["qp_iterations"] = np.concatenate([np.asarray(traj.qp_iterations, int),
                                             last.astype(int)])
+    import pandas as pd
+
     df = pd.DataFrame(cols)
     atomic_write(path, lambda p: df.to_csv(p, index=False, float_format="%.10g"))
 

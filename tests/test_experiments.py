@@ -1,5 +1,6 @@
 """A sweep records failures and goes on; result files are never half-written."""
 
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -96,3 +97,24 @@ def test_atomic_write_keeps_the_old_file_when_writing_fails(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["metrics.csv"]
     atomic_write(target, lambda p: pd.DataFrame({"a": [1]}).to_csv(p, index=False))
     assert target.read_text() == "a\n1\n"
+
+
+def _twice_where(x: int) -> tuple[int, int]:
+    return os.getpid(), 2 * x
+
+
+def _fails_in_a_worker(x: int) -> int:
+    if os.getpid() != int(os.environ["BENCH_TEST_PARENT"]):
+        raise RuntimeError("not here")
+    return x + 1
+
+
+def test_map_in_workers_keeps_the_order_and_redoes_here_what_failed_there(monkeypatch):
+    from bench.experiments import map_in_workers
+
+    got = map_in_workers(_twice_where, [(1,), (2,), (3,)], 2)
+    assert [v for _, v in got] == [2, 4, 6]
+    assert {pid for pid, _ in got} - {os.getpid()}  # made in other processes
+    monkeypatch.setenv("BENCH_TEST_PARENT", str(os.getpid()))
+    assert map_in_workers(_fails_in_a_worker, [(1,), (2,)], 2) == [2, 3]  # made here again
+    assert map_in_workers(_twice_where, [(5,)], 2) == [(os.getpid(), 10)]  # one call: here

@@ -9,6 +9,7 @@ controllers.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -171,6 +172,32 @@ def test_the_envelope_figure_shows_the_nominal_run_and_the_reference(study):
         texts = [t.get_text() for t in ax.get_legend().get_texts()]
         assert "nominal" in texts and "reference" in texts, texts
         assert any(t.startswith("draws, min to max") for t in texts), texts
+
+
+def test_one_process_writes_the_same_files_as_the_workers_that_save_and_draw(study, tmp_path):
+    """--jobs 2 (the study): each worker saves the runs it ran and draws figures; --jobs 1
+    does all of it in one process. Same runs, curves and figures, byte for byte."""
+    path, out, _ = study
+    one = tmp_path / "one"
+    res = runner.invoke(app, ["robust", str(path), "-q", "--jobs", "1", "--out", str(one)])
+    assert res.exit_code == 0, res.output
+    for name in ("rmse_box.png", "envelope_quick_none.png"):
+        assert (one / name).read_bytes() == (out / name).read_bytes(), name
+    a, b = pd.read_csv(one / "robustness.csv"), pd.read_csv(out / "robustness.csv")
+    keep = [c for c in a.columns if not c.startswith("compute") and c != "compile_s"]
+    pd.testing.assert_frame_equal(a[keep], b[keep])
+    curves = sorted((out / "quick" / "runs").glob("*.curves.npz"))
+    assert len(curves) == 8
+    for c in curves:
+        with np.load(c) as x, np.load(one / "quick" / "runs" / c.name) as y:
+            assert all(np.array_equal(x[k], y[k]) for k in ("t", "y", "u"))
+    for j in (out / "quick" / "runs").glob("*.json"):  # the rows each worker saved
+        rows = [{k: v for k, v in r.items() if not k.startswith("compute") and k != "compile_s"}
+                for r in json.loads(j.read_text())["rows"]]
+        again = [{k: v for k, v in r.items() if not k.startswith("compute")
+                  and k != "compile_s"}
+                 for r in json.loads((one / "quick" / "runs" / j.name).read_text())["rows"]]
+        assert rows == again
 
 
 def test_a_config_without_robustness_and_an_unknown_path_are_one_line_exit_2(tmp_path):

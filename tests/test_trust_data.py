@@ -484,3 +484,42 @@ def test_the_interrupt_hint_resumes_into_the_same_folder(tmp_path):
     assert f"{saved} resumed" in done.stdout
     assert len(pd.read_csv(mine / "metrics.csv")) == n_runs
     assert not (tmp_path / "o").exists()  # not into the config's own folder
+
+
+# --- workers that save their own runs ---------------------------------------------------------
+def _save_slowly(path: str, ready: str) -> None:
+    """In a process set up as a pool's worker: start writing ``path``, say so, and hang."""
+    from bench.experiments import pool
+    from bench.results import atomic_write
+
+    pool._start_worker(os.getppid(), pool._registry_blob())
+
+    def write(tmp):
+        tmp.write_text("half a run")
+        Path(ready).touch()
+        time.sleep(60)
+
+    atomic_write(Path(path), write)
+
+
+def test_a_worker_stopped_while_it_saves_a_run_leaves_no_temporary_file(tmp_path):
+    """The parent stops its workers with SIGTERM (Ctrl-C, :func:`pool._stop_pool`); a worker
+    stopped in the middle of saving a run removes its temporary file, and the run's file
+    is not there (half a run is never a result)."""
+    import multiprocessing
+
+    from bench.results import TMP_SUFFIX
+
+    target, ready = tmp_path / "runs" / "key.json", tmp_path / "ready"
+    proc = multiprocessing.get_context("spawn").Process(
+        target=_save_slowly, args=(str(target), str(ready)))
+    proc.start()
+    t0 = time.time()
+    while not ready.exists() and time.time() - t0 < 60 and proc.is_alive():
+        time.sleep(0.02)
+    assert ready.exists() and list(target.parent.glob(f".*{TMP_SUFFIX}"))  # it is writing
+    proc.terminate()  # SIGTERM, as _stop_pool sends
+    proc.join(30)
+    assert proc.exitcode == 128 + signal.SIGTERM
+    assert not target.exists()
+    assert not list(target.parent.glob(f".*{TMP_SUFFIX}"))

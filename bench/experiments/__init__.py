@@ -49,7 +49,13 @@ from bench.experiments.plan import (
     plan_runs,
     sweep_keys,
 )
-from bench.experiments.pool import run_experiment, run_many, start_workers_early, warm
+from bench.experiments.pool import (
+    map_in_workers,
+    run_experiment,
+    run_many,
+    start_workers_early,
+    warm,
+)
 from bench.experiments.runner import run_sweep, run_sweeps
 from bench.experiments.runs import (
     STATUS_RULES,
@@ -72,6 +78,7 @@ __all__ = [
     "guard_output", "lock_output", "lost_run", "model_of", "most_serious",
     "perturbation_of", "plan", "plan_runs", "run_experiment", "run_many", "run_one",
     "run_status", "run_sweep", "run_sweeps", "simulate_config", "start_workers_early",
+    "map_in_workers",
     "status_of", "status_summary", "status_word", "sweep_keys", "warm", "write_outputs",
     "write_qps",
 ]

@@ -49,6 +49,7 @@ class RunResult:
     qps: list | None = None
     resumed: bool = False  # read back from a saved run (``--resume``), not run now
     lost: bool = False  # failed for want of a worker process, not by itself: not saved
+    saved: bool = False  # saved in its output folder already, by the worker that ran it
 
 
 def build_controller(cc: ControllerConfig):

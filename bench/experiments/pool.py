@@ -40,12 +40,20 @@ def _pin_blas_threads() -> None:
 def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 1,
              progress: Callable[[RunSpec, RunResult], None] | None = None,
              record_qp: bool = False, scheduler: str | None = None,
-             trajectories: bool = True) -> list[RunResult]:
+             trajectories: bool = True,
+             saves: Sequence[tuple] | None = None) -> list[RunResult]:
     """Run ``(config, spec)`` pairs, in ``jobs`` processes when ``jobs > 1``.
 
     Without ``trajectories`` the worker processes send back the rows only (a run's
     trajectory pickles to 150 kB a thousand samples, and passing it cost a sweep of
     short runs more than running them); a run in this process keeps its own.
+
+    ``saves`` (one ``(folder, figures)`` a run, as :func:`~bench.experiments.folders.
+    _save_run` takes them): in a pool, each worker saves the runs it ran there itself, and
+    sends back their rows only (``saved``; their curves are in their files). Saving in
+    this process took it 3 ms a run of 30 s, CPU the two workers of a 2-core machine
+    wanted. A run whose worker could not save it comes back whole, for this process to
+    save (and say why it cannot).
 
     With ``scheduler`` (a Dask scheduler address, or a client of one from
     :func:`bench.distributed.connect`) the runs go to that Dask cluster
@@ -67,7 +75,7 @@ def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 
                 progress(spec, res)
         return out
     warm(jobs_list, record_qp, jobs)
-    return _run_pool(jobs_list, jobs, progress, record_qp, trajectories)
+    return _run_pool(jobs_list, jobs, progress, record_qp, trajectories, saves)
 
 
 def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool = False,
@@ -219,28 +227,65 @@ def _context():
 
     ctx = multiprocessing.get_context(START_METHOD)
     if START_METHOD == "forkserver":
-        ctx.set_forkserver_preload(list(PRELOAD))
+        ctx.set_forkserver_preload(list(PRELOAD) + _PRELOAD_MORE)
     return ctx
 
 
 #: What the fork server imports once, for every worker forked from it: bench's loop and
-#: numba besides the modules a run unpickles (numba's import is 0.3 s a worker).
+#: numba besides the modules a run unpickles (numba's import is 0.3 s a worker), and numba's
+#: CPU target made ready (:mod:`bench.engine.preload`, 0.3-0.5 s a worker).
 PRELOAD = ("__main__", "bench.experiments", "bench.engine.build", "bench.kernels.flexjoint",
-           "bench.kernels.twolink", "bench.kernels.mpc_fl")
+           "bench.kernels.twolink", "bench.kernels.mpc_fl", "bench.engine.preload")
 
 
-def start_workers_early(jobs: int) -> None:
+def start_workers_early(jobs: int, preload: Sequence[str] = ()) -> None:
     """Start the fork server now, so that its imports overlap this process's check.
 
     :func:`run_many`'s pools fork their workers from it; started at the first pool
-    instead, its 0.8 s of imports came after the check, before any run. Does nothing for
-    one job or without a fork server.
+    instead, its 0.8 s of imports came after the check, before any run. ``preload``: more
+    modules for it to import, which every worker then has (``bench robust`` draws its
+    figures in workers, :func:`map_in_workers`, that need matplotlib's 0.7 s of imports).
+    Does nothing for one job or without a fork server.
     """
     if jobs > 1 and START_METHOD == "forkserver":
         from multiprocessing import forkserver
 
+        _PRELOAD_MORE[:] = [m for m in preload if m not in PRELOAD]
         _context()
         forkserver.ensure_running()
+
+
+#: The modules of :func:`start_workers_early`'s ``preload``.
+_PRELOAD_MORE: list[str] = []
+
+
+def map_in_workers(fn: Callable, calls: Sequence[tuple], jobs: int) -> list:
+    """Return ``[fn(*args) for args in calls]``, computed in up to ``jobs`` worker processes.
+
+    For work after the runs that splits into a few independent pieces (``bench robust``'s
+    figures). A call that could not be made there (arguments that do not pickle, a worker
+    that died, an error in ``fn``) is made in this process instead, so that it raises here
+    as it would without workers.
+    """
+    if jobs <= 1 or len(calls) <= 1:
+        return [fn(*args) for args in calls]
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(calls)), mp_context=_context(),
+                               initializer=_start_worker,
+                               initargs=(os.getpid(), _registry_blob()))
+    try:
+        futures = [pool.submit(fn, *args) for args in calls]
+        out = []
+        for fut, args in zip(futures, calls):
+            try:
+                out.append(fut.result())
+            except Exception:  # noqa: BLE001 - made again here, where it says what is wrong
+                out.append(fn(*args))
+        return out
+    except BaseException:
+        _stop_pool(pool)
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 #: The start method of the worker processes: ``forkserver`` where there is one (Linux; the
@@ -252,7 +297,8 @@ START_METHOD = "forkserver" if os.name == "posix" and __import__("sys").platform
 _WORKER_ERROR: list[str] = []
 
 
-def _run_pool(jobs_list, jobs, progress, record_qp, trajectories=True) -> list[RunResult]:
+def _run_pool(jobs_list, jobs, progress, record_qp, trajectories=True,
+              saves=None) -> list[RunResult]:
     """:func:`run_many` in a pool of ``jobs`` worker processes.
 
     A run that cannot go to a worker (its config does not pickle), that a worker cannot
@@ -273,7 +319,7 @@ def _run_pool(jobs_list, jobs, progress, record_qp, trajectories=True) -> list[R
     blobs = {}
     for i, (cfg, spec) in enumerate(jobs_list):
         try:
-            blobs[i] = pickle.dumps((cfg, spec))
+            blobs[i] = pickle.dumps((cfg, spec, saves[i] if saves else None))
         except Exception as exc:  # e.g. a plant class defined inside a function
             lose(i, f"cannot send the run to a worker process ({type(exc).__name__}: {exc}); "
                     "define the plant at the top level of an importable module, or use "
@@ -389,7 +435,8 @@ def _registry_blob() -> bytes:
 def _start_worker(parent: int, registry: bytes, memos: bytes = b"") -> None:
     """Set up a worker process: one BLAS thread, the parent's registrations, its death.
 
-    It starts with the parent's memo tables (:mod:`bench.memo`).
+    It starts with the parent's memo tables (:mod:`bench.memo`). Stopped by the parent
+    (SIGTERM), it removes the temporary file of a run it was saving, and exits.
 
     It ignores SIGINT, which the terminal sends to the parent and the workers alike: the
     parent stops the workers itself (:func:`_run_pool`).
@@ -426,6 +473,18 @@ def _start_worker(parent: int, registry: bytes, memos: bytes = b"") -> None:
         os._exit(1)
 
     threading.Thread(target=watch, daemon=True, name="bench-parent-watch").start()
+
+    def stopped(signum, frame):  # the parent stops the pool (Ctrl-C): no half-written file
+        from bench.results import WRITING
+
+        for tmp in list(WRITING):
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+        os._exit(128 + signum)
+
+    signal.signal(signal.SIGTERM, stopped)
     # Ctrl-C reaches the whole process group; the parent decides (it stops the workers and
     # saves what finished): a worker interrupted between two runs could hang the pool
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -462,15 +521,17 @@ def _run_chunk_in_worker(blobs: list[bytes], record_qp: bool, trajectory: bool =
 
 
 def _run_in_worker(blob: bytes, record_qp: bool, trajectory: bool = True) -> RunResult | str:
-    """Run one pickled ``(config, spec)`` in a worker; a string says why it could not.
+    """Run one pickled ``(config, spec, save)`` in a worker; a string says why it could not.
 
-    Without ``trajectory`` the result goes back without it (its rows say all the rest).
+    Without ``trajectory`` the result goes back without it (its rows say all the rest);
+    with ``save`` (``(folder, figures)``), the run is saved there first (``saved``), and
+    goes back without it too.
     """
     import pickle
 
     try:
-        cfg, spec = pickle.loads(blob)
-        cfg.make_plant()
+        cfg, spec, save = pickle.loads(blob)
+        plant = cfg.make_plant()
         build_controller(spec.controller)
     except Exception as exc:
         why = f"{type(exc).__name__}: {exc}"
@@ -479,7 +540,15 @@ def _run_in_worker(blob: bytes, record_qp: bool, trajectory: bool = True) -> Run
         return (f"the worker process could not load what the run needs ({why}); make the "
                 "module that defines it importable, or use --jobs 1")
     res = run_one(cfg, spec, record_qp)
-    if not trajectory:
+    if save is not None:
+        from bench.experiments.folders import _save_run
+
+        try:
+            _save_run(save[0], cfg, res, plant, save[1])
+            res.saved = True
+        except Exception:  # noqa: BLE001 - the parent saves it, and says what went wrong
+            return res
+    if not trajectory or res.saved:
         res.trajectory = None
     return res
 

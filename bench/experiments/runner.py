@@ -194,7 +194,7 @@ def _run_sweeps_locked(work, plans, jobs, scheduler, resume, overwrite, progress
 
     def finished(spec, res):
         f, c = owner[id(spec)]
-        if not res.lost:
+        if not res.lost and not res.saved:
             _save_run(f.out, c, res, f.plant, f.figures)
         if progress is not None:
             progress(spec, res)
@@ -202,7 +202,8 @@ def _run_sweeps_locked(work, plans, jobs, scheduler, resume, overwrite, progress
     t0 = _time.perf_counter()
     try:
         ran = run_many([(c, s) for _, c, s in todo], jobs, finished, record_qp, scheduler,
-                       trajectories=any(f.cfg.timeseries or f.figures for f in folders))
+                       trajectories=any(f.cfg.timeseries or f.figures for f in folders),
+                       saves=[(f.out, f.figures) for f, _, _ in todo])
     except BenchError:
         for f in folders:
             f.forget_stamp()

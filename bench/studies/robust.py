@@ -396,7 +396,7 @@ def run(studies: Sequence[Study], out: Path, jobs: int = 1, scheduler: str | Non
         got = experiments.run_sweeps(work, jobs, scheduler, resume, overwrite, progress,
                                      curves=True)
         results = {s.name: (got[2 * i][0], got[2 * i + 1][0]) for i, s in enumerate(studies)}
-        return write(studies, results, out)
+        return write(studies, results, out, jobs if scheduler is None else 1)
     finally:
         if lock is not None:
             lock.close()
@@ -497,8 +497,11 @@ def summary_frame(rob: pd.DataFrame, nominal: dict) -> pd.DataFrame:
     return pd.DataFrame(out, columns=list(SUMMARY_FIELDS))
 
 
-def write(studies: Sequence[Study], results: dict, out: Path) -> Outcome:
-    """Write the study's files from the runs' results (see the module docstring)."""
+def write(studies: Sequence[Study], results: dict, out: Path, jobs: int = 1) -> Outcome:
+    """Write the study's files from the runs' results (see the module docstring).
+
+    The figures are drawn in up to ``jobs`` processes.
+    """
     from bench import results as res_io
     from bench import schema
 
@@ -543,7 +546,7 @@ def write(studies: Sequence[Study], results: dict, out: Path) -> Outcome:
     written["robustness.md"] = out / "robustness.md"
     md = markdown(studies, summ)
     res_io.atomic_write(out / "robustness.md", lambda p: p.write_text(md, encoding="utf-8"))
-    written.update(figures(studies, results, rob, summ, out))
+    written.update(figures(studies, results, rob, summ, out, jobs))
     written[STAMP] = out / STAMP
     stamp = json.dumps(_stamp(studies)) + "\n"
     res_io.atomic_write(out / STAMP, lambda p: p.write_text(stamp))
@@ -660,23 +663,41 @@ def _spreads(s: Study):
 
 
 # --- figures --------------------------------------------------------------------------------
-def figures(studies, results, rob: pd.DataFrame, summ: pd.DataFrame, out: Path) -> dict:
-    """Write the box plot and the envelope figures; return them by name."""
-    from bench import plots
+def figures(studies, results, rob: pd.DataFrame, summ: pd.DataFrame, out: Path,
+            jobs: int = 1) -> dict:
+    """Write the box plot and the envelope figures, in up to ``jobs`` processes.
 
-    written = {}
+    Returns them by name. A board of 13 perturbations has 14 figures of about 0.8 s each
+    (:func:`bench.experiments.map_in_workers`).
+    """
     plant = studies[0].cfg.make_plant()
     names = {c.label: c.name for s in studies for c in s.cfg.controllers}
-    fig = rmse_box_figure(rob, summ, plant, names)
-    plots.save(fig, out / "rmse_box.png", dpi=100)
-    written["rmse_box.png"] = out / "rmse_box.png"
+    calls = [(_draw_box, rob, summ, plant, names, out / "rmse_box.png")]
     for s in studies:
         for b in s.cfg.levels:
-            fig = envelope_figure(s, results[s.name], b, out)
-            name = f"envelope_{s.name}_{b.slug}.png"
-            plots.save(fig, out / name, dpi=100)
-            written[name] = out / name
-    return written
+            calls.append((_draw_envelope, s, results[s.name], b, out,
+                          out / f"envelope_{s.name}_{b.slug}.png"))
+    done = experiments.map_in_workers(_draw, calls, jobs)
+    return {p.name: p for p in done}
+
+
+def _draw(draw, *args) -> Path:
+    """Call ``draw(*args)`` (one figure of :func:`figures`); return the file it wrote."""
+    return draw(*args)
+
+
+def _draw_box(rob, summ, plant, names, path: Path) -> Path:
+    from bench import plots
+
+    plots.save(rmse_box_figure(rob, summ, plant, names), path, dpi=100)
+    return path
+
+
+def _draw_envelope(study, results, bounds, out: Path, path: Path) -> Path:
+    from bench import plots
+
+    plots.save(envelope_figure(study, results, bounds, out), path, dpi=100)
+    return path
 
 
 #: Panels per row of :func:`rmse_box_figure`.
