@@ -18,7 +18,6 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -118,8 +117,10 @@ def main(version: Annotated[bool, typer.Option("--version", callback=_version, i
          = False):
     """Benchmark harness for nonlinear MPC tracking control with input constraints."""
 # Rich falls back to 80 columns when not on a terminal (CI logs, pipes): too narrow for tables.
-out = Console(width=None if sys.stdout.isatty() else 150)
-err = Console(stderr=True)
+#: bench prints names, labels, paths and prose as they are: never as Rich markup, in which
+#: ``nmpc[sqp-qrqp]`` read as ``nmpc`` and ``chi = [x'; e]`` lost its brackets.
+out = Console(width=None if sys.stdout.isatty() else 150, markup=False)
+err = Console(stderr=True, markup=False)
 
 
 def _fail(exc: BenchError) -> None:
@@ -137,7 +138,7 @@ def _warn(*cfgs) -> None:
 def _fmt(v, digits=4) -> str:
     if isinstance(v, float):
         return "—" if math.isnan(v) else f"{v:.{digits}f}"
-    return escape(str(v))  # labels such as lqt_fl[integral] are not Rich markup
+    return str(v)
 
 
 def _fmt_swept(v) -> str:
@@ -146,7 +147,7 @@ def _fmt_swept(v) -> str:
         return "—"
     if isinstance(v, float):
         return repr(v)  # the shortest form that reads back as the same float: 50.0, 0.0001
-    return escape(str(v))
+    return str(v)
 
 
 def _path(value: str | Path) -> Path:
@@ -226,7 +227,8 @@ def run(config: ConfigArg,
             print(f"{config}: {work.describe()}", file=sys.stderr)
 
     try:
-        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+        with Progress(TextColumn("{task.description}", markup=False), BarColumn(),
+                      MofNCompleteColumn(),
                       TimeElapsedColumn(), console=err, disable=quiet or not err.is_terminal,
                       transient=True) as bar:
             task = bar.add_task(f"{config}: reading", total=None)
@@ -279,7 +281,8 @@ def run(config: ConfigArg,
     def saved() -> int:
         return sum((where / experiments.RUNS_DIR / f"{s.key}.json").exists() for _, s in pairs)
     try:
-        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+        with Progress(TextColumn("{task.description}", markup=False), BarColumn(),
+                      MofNCompleteColumn(),
                       TimeElapsedColumn(), console=err, disable=quiet or not err.is_terminal,
                       transient=True) as bar:
             task = bar.add_task(f"{cfg.name}", total=n_runs,
@@ -344,7 +347,7 @@ def run(config: ConfigArg,
         cols = dict([*list(cols.items())[:at], *((k, k) for k in swept),
                      *list(cols.items())[at:]])
         for c, head in cols.items():
-            table.add_column(escape(head), overflow="fold",
+            table.add_column(head, overflow="fold",
                              max_width=60 if c == "status" else None)
         for r in results:
             for row in r.rows:
@@ -424,7 +427,8 @@ def robust(configs: Annotated[list[Path], typer.Argument(
     pairs = rb.pairs(studies)
     t0 = time.perf_counter()
     try:
-        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+        with Progress(TextColumn("{task.description}", markup=False), BarColumn(),
+                      MofNCompleteColumn(),
                       TimeElapsedColumn(), console=err, disable=quiet or not err.is_terminal,
                       transient=True) as bar:
             task = bar.add_task("bench robust", total=len(pairs),
@@ -468,10 +472,10 @@ def robust(configs: Annotated[list[Path], typer.Argument(
         heads = ["controller"] + (["level", "output"] if many else []) + \
             ["success", "median RMSE", "p90 RMSE", "worst overshoot", "nominal RMSE"]
         for h in heads:
-            table.add_column(escape(h))
+            table.add_column(h)
         for r in d.itertuples():
-            table.add_row(*([escape(r.controller)] +
-                            ([escape(r.constraint), escape(r.output)] if many else []) +
+            table.add_row(*([r.controller] +
+                            ([r.constraint, r.output] if many else []) +
                             [f"{r.success_rate:.0%} ({r.n_ok}/{r.draws})", _fmt(r.rmse_median),
                              _fmt(r.rmse_p90), _fmt(r.overshoot_worst), _fmt(r.nominal_rmse)]))
         out.print(table)
@@ -486,7 +490,7 @@ def robust(configs: Annotated[list[Path], typer.Argument(
         print(f"bench robust: {lost} run(s) lost with their worker process (recorded as "
               "failed); the same command with --resume runs them again", file=sys.stderr)
     for p in done.written.values():
-        out.print(f"wrote {escape(str(p))}")
+        out.print(f"wrote {p}")
 
 
 @app.command(cls=Verb)
@@ -526,7 +530,8 @@ def compare(configs: Annotated[Path | None, typer.Option(
             from bench import shipped
 
             configs = shipped.configs_dir()
-        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+        with Progress(TextColumn("{task.description}", markup=False), BarColumn(),
+                      MofNCompleteColumn(),
                       TimeElapsedColumn(), console=err, disable=not err.is_terminal,
                       transient=True) as bar:
             task = bar.add_task("bench compare", total=None)
@@ -602,20 +607,20 @@ def solvers(configs: Annotated[list[Path] | None, typer.Argument(
                         f"and the closed form (n/a: does not apply; see report.md)")
     for c in ("family", "method", "median [µs]", "p90 [µs]", "sgm [µs]", "failed",
               "success", "max error", "cap hits"):
-        table.add_column(escape(c))
+        table.add_column(c)
     d = summary[summary.group.isin(["-", group])].sort_values(["family", "sgm_us"])
     f = slv.FORMATS
 
     def cell(col, v):
         return slv.NA if v != v else f[col](v)
     for r in d.itertuples():
-        table.add_row(r.family, escape(r.method), cell("median_us", r.median_us),
+        table.add_row(r.family, r.method, cell("median_us", r.median_us),
                       cell("p90_us", r.p90_us), cell("sgm_us", r.sgm_us),
                       f"{r.failed}/{r.instances}", cell("success_rate", r.success_rate),
                       cell("max_error", r.max_error), cell("cap_hits", r.cap_hits))
     out.print(table)
     for c in chosen:
-        out.print(escape(c.text().replace("**", "").replace("`", "")))
+        out.print(c.text().replace("**", "").replace("`", ""))
     out.print(f"wrote {', '.join(str(p) for p in written.values())}")
 
 
@@ -638,7 +643,7 @@ def speed(config: ConfigArg,
                         "interleaved")
     for c in ("bound", "engine", "samples", "QP active", "run wall [ms]", "step [µs]",
               "closed form (Eq. 40) [µs]", "ratio", "compile or load [s]"):
-        table.add_column(escape(c))
+        table.add_column(c)
     floor = None
     for b in cfg.levels:
         s = spd.speed(cfg, b, repeats, engines)
@@ -686,7 +691,7 @@ def hold_study(config: ConfigArg,
     table = Table(title=f"FL hold study, {cfg.name}")
     cols = list(rows[0])
     for c in cols:
-        table.add_column(escape(c))
+        table.add_column(c)
     for row in rows:
         table.add_row(*[_fmt(row[c], 6 if c == "chain_drift" else 4) for c in cols])
     out.print(table)

@@ -67,6 +67,18 @@ def test_smoke_run_writes_every_file(tmp_path):
     assert not list(out.rglob("*.tmp"))
 
 
+def test_labels_and_paths_print_as_they_are_not_as_rich_markup(tmp_path):
+    """``mpc_fl[b]`` printed as ``mpc_fl`` when the console read it as markup, and escaping
+    it by hand left a backslash wherever a call forgot; the console reads no markup."""
+    text = base(tmp_path).replace('name = "mpc_fl"', 'name = "mpc_fl"\nlabel = "mpc_fl[b]"')
+    text = text.replace((tmp_path / "out").as_posix(), (tmp_path / "out[1]").as_posix())
+    res = runner.invoke(app, ["run", str(write(tmp_path, text)), "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert "mpc_fl[b]" in res.stdout and "[-1, 2]" in res.stdout
+    assert str(tmp_path / "out[1]" / "metrics.csv") in res.stdout.replace("\n", "")
+    assert "\\[" not in res.stdout
+
+
 def test_case_a_settles_with_small_overshoot(tmp_path):
     text = (CONFIGS / "flexjoint_caseA.toml").read_text().replace(
         'output = "results/flexjoint_caseA"', f'output = "{(tmp_path / "a").as_posix()}"')
