@@ -123,12 +123,36 @@ def compare_speed(session):
                 + ", ".join(f"{w:.1f}" for w in sorted(walls)) + " s")
 
 
+def _parallel_ceiling(session) -> float:
+    """Return how much faster two CPU-bound processes get through twice the work of one.
+
+    ``2 x t1 / t2``, a pure-Python loop of about a second: 2.0 on two free cores; less
+    when the host's other tenants share them, which no ``--jobs`` can beat.
+    """
+    import subprocess
+    import sys
+    import time
+
+    loop = [sys.executable, "-c", "s = 0\nfor i in range(15_000_000): s += i"]
+    t0 = time.perf_counter()
+    subprocess.run(loop, check=True)
+    t1 = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    procs = [subprocess.Popen(loop) for _ in range(2)]
+    for p in procs:
+        p.wait()
+    t2 = time.perf_counter() - t0
+    session.log(f"one CPU-bound process {t1:.2f} s, two at once {t2:.2f} s")
+    return 2 * t1 / t2
+
+
 @nox.session(python=PY)
 def robust_speed(session):
     """Issue 15's targets for ``bench robust``: a 100-draw board of the joint's four
     controllers (400 runs of 30 s) with ``--jobs 1`` and ``--jobs 2``, interleaved, N times
     each (default 2); the walls, their medians, the ratio, and whether the two
-    ``robustness.csv`` agree apart from the compute columns. ``nox -s robust_speed -- 3``."""
+    ``robustness.csv`` agree apart from the compute columns; before each pair, the machine's
+    own parallel ceiling (:func:`_parallel_ceiling`). ``nox -s robust_speed -- 3``."""
     import re
     import statistics
     import time
@@ -144,7 +168,9 @@ def robust_speed(session):
     cfg = tmp / "board_30s.toml"
     cfg.write_text(text)
     walls = {"1": [], "2": []}
+    ceilings = []
     for i in range(n):
+        ceilings.append(_parallel_ceiling(session))
         for jobs in ("1", "2"):
             out = tmp / f"jobs{jobs}_{i}"
             t0 = time.perf_counter()
@@ -155,6 +181,8 @@ def robust_speed(session):
     m1, m2 = (statistics.median(walls[j]) for j in ("1", "2"))
     session.log(f"400 runs of 30 s: median --jobs 1 {m1:.1f} s, --jobs 2 {m2:.1f} s, "
                 f"ratio {m1 / m2:.2f}")
+    session.log(f"this machine's own ceiling meanwhile (two CPU-bound processes against one, "
+                f"2 x t1 / t2): {', '.join(f'{c:.2f}' for c in ceilings)}")
     import csv
 
     def rows(path):

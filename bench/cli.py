@@ -407,8 +407,7 @@ def robust(configs: Annotated[list[Path], typer.Argument(
         works.append(work)
 
     if scheduler is None:  # the workers' imports while this process reads and checks
-        # (matplotlib's too: the workers draw the figures)
-        experiments.start_workers_early(jobs or _cores(), ("bench.plots",))
+        experiments.start_workers_early(jobs or _cores())
     try:
         studies = [s for c in configs for s in rb.prepare(c, draws, budget)]
         seconds = sum(w.seconds for w in works)

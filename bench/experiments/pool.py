@@ -227,36 +227,31 @@ def _context():
 
     ctx = multiprocessing.get_context(START_METHOD)
     if START_METHOD == "forkserver":
-        ctx.set_forkserver_preload(list(PRELOAD) + _PRELOAD_MORE)
+        ctx.set_forkserver_preload(list(PRELOAD))
     return ctx
 
 
 #: What the fork server imports once, for every worker forked from it: bench's loop and
-#: numba besides the modules a run unpickles (numba's import is 0.3 s a worker), and numba's
-#: CPU target made ready (:mod:`bench.engine.preload`, 0.3-0.5 s a worker).
+#: numba besides the modules a run unpickles (numba's import is 0.3 s a worker). No more:
+#: the first pool waits for the server's imports, which the parent's reading and checking
+#: of the config (0.8-1.1 s) barely hide; matplotlib (0.7 s) or numba's CPU target (0.4 s)
+#: there made every run start later by as much as each worker saved.
 PRELOAD = ("__main__", "bench.experiments", "bench.engine.build", "bench.kernels.flexjoint",
-           "bench.kernels.twolink", "bench.kernels.mpc_fl", "bench.engine.preload")
+           "bench.kernels.twolink", "bench.kernels.mpc_fl")
 
 
-def start_workers_early(jobs: int, preload: Sequence[str] = ()) -> None:
-    """Start the fork server now, so that its imports overlap this process's check.
+def start_workers_early(jobs: int) -> None:
+    """Start the fork server now, so that its imports overlap this process's reading and check.
 
     :func:`run_many`'s pools fork their workers from it; started at the first pool
-    instead, its 0.8 s of imports came after the check, before any run. ``preload``: more
-    modules for it to import, which every worker then has (``bench robust`` draws its
-    figures in workers, :func:`map_in_workers`, that need matplotlib's 0.7 s of imports).
-    Does nothing for one job or without a fork server.
+    instead, its 0.8 s of imports came after the check, before any run. Does nothing for
+    one job or without a fork server.
     """
     if jobs > 1 and START_METHOD == "forkserver":
         from multiprocessing import forkserver
 
-        _PRELOAD_MORE[:] = [m for m in preload if m not in PRELOAD]
         _context()
         forkserver.ensure_running()
-
-
-#: The modules of :func:`start_workers_early`'s ``preload``.
-_PRELOAD_MORE: list[str] = []
 
 
 def map_in_workers(fn: Callable, calls: Sequence[tuple], jobs: int) -> list:
