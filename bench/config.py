@@ -29,10 +29,9 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
-from bench import sampling
-from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS, InputBounds
+from bench import registry, sampling
+from bench.controllers import InputBounds
 from bench.errors import ConfigError, quiet_checks
-from bench.plants import PLANTS
 from bench.plants.base import lacking
 from bench.qp import QP_BACKENDS, backend_options, check_options
 from bench.simulate import STATE_LIMIT, intervals
@@ -213,7 +212,7 @@ class ExperimentConfig:
 
     def make_plant(self):
         """Return a fresh plant object."""
-        return PLANTS[self.plant](self.plant_params, self.x0)
+        return registry.get("plant", self.plant)(self.plant_params, self.x0)
 
     @property
     def has_model(self) -> bool:
@@ -222,7 +221,7 @@ class ExperimentConfig:
 
     def make_model(self):
         """Return a fresh plant object with the model's parameters, what controllers see."""
-        return PLANTS[self.plant](self.model_params, self.x0)
+        return registry.get("plant", self.plant)(self.model_params, self.x0)
 
     def resolved(self) -> dict:
         """Return every setting as used, defaults filled in, for the metadata file."""
@@ -437,7 +436,7 @@ def _resolve_sweep(data: dict, path: Path, progress=None, budget=None) -> Experi
     base = resolve(base_data, path)
     plan = None
     if "robustness" in data:
-        cls = PLANTS[base.plant]
+        cls = registry.get("plant", base.plant)
         plan = sampling.checked(data["robustness"], path, base.plant_params, base.plant,
                                 cls.state_names, cls.n_u)
         _check_drawn_not_swept(plan, section, path)
@@ -526,7 +525,7 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     except ValidationError as exc:
         raise _from_validation(exc, path, RawConfig) from None
 
-    plant_cls = _lookup(PLANTS, raw.plant.name, path, "plant.name", "plant")
+    plant_cls = _component("plant", raw.plant.name, path, "plant.name")
     # what is read here of the class itself; bench.experiments.check looks for the rest
     require_members(path, raw.plant.name, plant_cls,
                     ("Params", "n_x", "n_u", "n_y", "state_names", "output_names"))
@@ -573,16 +572,23 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     controllers = []
     for i, c in enumerate(raw.controller):
         key = f"controller[{i}]"
-        _lookup(CONTROLLERS, c.name, path, f"{key}.name", "controller")
+        cls = _component("controller", c.name, path, f"{key}.name")
+        missing = lacking(cls, ("Params", "reset()", "step()"))
+        if missing:
+            raise ConfigError(path, f"{key}.name", f"a controller class with "
+                              f"{', '.join(missing)} (controller {c.name!r} lacks "
+                              f"{'it' if len(missing) == 1 else 'them'})",
+                              show_got=False)
         qp = c.qp or raw.qp.backend
         _lookup(QP_BACKENDS, qp, path, f"{key}.qp", "QP back end")
         opts = dict(raw.qp.options if qp == raw.qp.backend else {})
         opts.update(c.qp_options or {})
         _check_options(qp, opts, path, f"{key}.qp_options")
-        params = _dataclass_from(CONTROLLER_PARAMS[c.name], dict(c.model_extra or {}), path,
+        params = _dataclass_from(cls.Params, dict(c.model_extra or {}), path,
                                  key, extra_keys=("name", "label", "qp", "qp_options"),
                                  what=f"controller {c.name!r}")
-        controllers.append(ControllerConfig(c.name, c.label or c.name, params, qp, opts))
+        controllers.append(ControllerConfig(c.name, c.label or registry.default_label(c.name, cls),
+                                            params, qp, opts))
     labels = [c.label for c in controllers]
     for i, lab in enumerate(labels):
         if labels.index(lab) != i:
@@ -714,12 +720,26 @@ def _did_you_mean(word: str, options) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-def _lookup(registry: dict, name: str, path: Path, key: str, what: str):
-    if name not in registry:
-        installed = " (the ones installed here)" if registry is QP_BACKENDS else ""
-        raise ConfigError(path, key, f"a {what} name, one of {', '.join(sorted(registry))}"
-                          f"{installed}{_did_you_mean(name, registry)}", name)
-    return registry[name]
+def _component(kind: str, name: str, path: Path, key: str) -> type:
+    """Return the plant or controller class a config names (:mod:`bench.registry`)."""
+    try:
+        cls = registry.find(kind, name)
+    except registry.PluginError as exc:
+        raise ConfigError(path, key, f"a {kind} that loads: {exc}", name) from None
+    if cls is None:
+        names = registry.known(kind)
+        raise ConfigError(path, key, f"a {kind} name, one of {', '.join(names)}, or "
+                          f"'package.module:Name' of a {kind} class of your own"
+                          f"{_did_you_mean(name, names)}", name)
+    return cls
+
+
+def _lookup(table: dict, name: str, path: Path, key: str, what: str):
+    if name not in table:
+        installed = " (the ones installed here)" if table is QP_BACKENDS else ""
+        raise ConfigError(path, key, f"a {what} name, one of {', '.join(sorted(table))}"
+                          f"{installed}{_did_you_mean(name, table)}", name)
+    return table[name]
 
 
 def _check_options(backend: str, options: dict, path: Path, key: str) -> None:

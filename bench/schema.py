@@ -231,8 +231,7 @@ def param_doc(cls, name: str) -> tuple[str, str]:
 
 def sweep_key_doc(cfg, key: str) -> tuple[str, str]:
     """Return a sweep key's unit and what it sets (``mpc_fl.Tp``: ``s``, the horizon)."""
-    from bench.controllers import CONTROLLER_PARAMS
-    from bench.plants import PLANTS
+    from bench import registry
 
     if key == "draw":
         return "", "index of the robustness draw (bench.sampling): with the seed, all it depends on"
@@ -241,10 +240,12 @@ def sweep_key_doc(cfg, key: str) -> tuple[str, str]:
     head, _, param = key.rpartition(".")
     if head in ("plant", "model"):
         what = "plant parameter" if head == "plant" else "parameter of the controllers' model"
-        cls, what = getattr(PLANTS.get(cfg.plant), "Params", None), f"{what} {param}"
+        cls, what = getattr(registry.find("plant", cfg.plant), "Params", None), \
+            f"{what} {param}"
     else:
         name = next((c.name for c in cfg.controllers if c.label == head), None)
-        cls, what = CONTROLLER_PARAMS.get(name), f"parameter {param} of controller {head}"
+        cls = getattr(registry.find("controller", name), "Params", None) if name else None
+        what = f"parameter {param} of controller {head}"
     unit, text = param_doc(cls, param) if cls is not None else ("", "")
     return unit, f"{what}" + (f" ({text})" if text else "")
 

@@ -1,18 +1,21 @@
 """A user adds a controller: a state feedback about the reference, as the README shows it.
 
-The class below is the README's example, word for word; the test registers it as the README
-says and runs it with ``bench run`` on the flexible joint.
+``MODULE`` is the README's example, word for word: the test writes it into a package of the
+user's own (``mylab``, outside bench), names it in the config as
+``mylab.state_feedback:StateFeedback``, and runs it with ``bench run`` on the flexible
+joint, with no edit to bench's registry.
 """
 
-from dataclasses import dataclass, field
-
-import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from bench import controllers
 from bench.cli import app
-from bench.controllers import InputBounds, StepResult, saturate
+
+MODULE = '''from dataclasses import dataclass, field
+
+import numpy as np
+
+from bench.controllers.base import InputBounds, StepResult, saturate
 
 
 @dataclass(frozen=True)
@@ -33,6 +36,7 @@ class StateFeedback:
     qp: str = "hildreth"  # unused: it solves no QP
     qp_options: dict = field(default_factory=dict)
     name = "state_feedback"
+    Params = StateFeedbackParams
     plant_needs = ("equilibrium()",)
 
     def reset(self, plant, dt, bounds: InputBounds):
@@ -45,7 +49,7 @@ class StateFeedback:
         x_ref, u_ref = self.plant.equilibrium(r)
         u = u_ref - self.K @ (np.asarray(x, float) - x_ref)
         return StepResult(u=saturate(u, self.bounds), u_raw=u)
-
+'''
 
 CONFIG = """
 [experiment]
@@ -58,7 +62,7 @@ name = "flexjoint"
 [reference]
 y = 0.6
 [[controller]]
-name = "state_feedback"
+name = "mylab.state_feedback:StateFeedback"
 K = [-44.07, 1.19, 45.23, 9.56]
 [[controller]]
 name = "mpc_fl"
@@ -68,9 +72,18 @@ levels = ["none", 6.0]
 
 
 @pytest.fixture
-def with_state_feedback(monkeypatch):
-    monkeypatch.setitem(controllers.CONTROLLERS, "state_feedback", StateFeedback)
-    monkeypatch.setitem(controllers.CONTROLLER_PARAMS, "state_feedback", StateFeedbackParams)
+def with_state_feedback(tmp_path_factory, monkeypatch):
+    """The user's package ``mylab`` on the path, as after ``pip install -e .`` of it."""
+    where = tmp_path_factory.mktemp("user")
+    (where / "mylab").mkdir()
+    (where / "mylab" / "__init__.py").write_text("")
+    (where / "mylab" / "state_feedback.py").write_text(MODULE)
+    monkeypatch.syspath_prepend(str(where))
+    yield
+    import sys
+
+    for name in ("mylab", "mylab.state_feedback"):
+        sys.modules.pop(name, None)
 
 
 def test_a_new_controller_runs_beside_the_shipped_ones(tmp_path, with_state_feedback):
@@ -106,3 +119,24 @@ def test_a_new_controllers_bad_gains_are_a_one_line_error(tmp_path, with_state_f
         assert key in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
         assert "Traceback" not in res.output
         assert not out.exists()
+
+
+@pytest.mark.parametrize("name, word", [
+    ("mylab.nope:StateFeedback", "module 'mylab.nope' does not import (ModuleNotFoundError"),
+    ("mylab.state_feedback:Nope", "module 'mylab.state_feedback' has no 'Nope'"),
+    ("mylab.state_feedback:saturate", "is a function, not a class"),
+    ("mylab.state_feedback:StateFeedbackParams",
+     "a controller class with Params, reset(), step() (controller"),
+    ("state_fedback", "or 'package.module:Name' of a controller class of your own"),
+])
+def test_a_name_that_does_not_load_is_a_one_line_error(tmp_path, with_state_feedback, name,
+                                                       word):
+    out = tmp_path / "o"
+    path = tmp_path / "bad.toml"
+    path.write_text(CONFIG.format(out=out.as_posix()).replace(
+        "mylab.state_feedback:StateFeedback", name))
+    res = CliRunner().invoke(app, ["run", str(path)])
+    assert res.exit_code == 2, res.output
+    line = res.stderr.strip()
+    assert "controller[0].name" in line and word in line and len(line.splitlines()) == 1, line
+    assert not out.exists()

@@ -27,6 +27,7 @@ class Broken:
     qp: str = "hildreth"
     qp_options: dict = field(default_factory=dict)
     name = "broken"
+    Params = _NoParams
 
     def reset(self, plant, dt, bounds):
         self.n_u = plant.n_u
@@ -42,7 +43,6 @@ class Broken:
 @pytest.fixture
 def with_broken(monkeypatch):
     monkeypatch.setitem(controllers.CONTROLLERS, "broken", Broken)
-    monkeypatch.setitem(controllers.CONTROLLER_PARAMS, "broken", _NoParams)
 
 
 def test_failed_and_diverged_runs_are_recorded_and_the_sweep_goes_on(tmp_path, with_broken):

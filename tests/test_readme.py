@@ -26,7 +26,7 @@ def test_every_config_key_is_documented():
         QPSection,
         ReferenceSection,
     )
-    from bench.controllers import CONTROLLER_PARAMS
+    from bench.controllers import CONTROLLERS
     from bench.plants import PLANTS
 
     readme = (ROOT / "README.md").read_text()
@@ -49,8 +49,8 @@ def test_every_config_key_is_documented():
     for name, cls in PLANTS.items():
         for f in fields(cls.Params):
             assert f"`plant.params.{f.name}`" in readme
-    for name, cls in CONTROLLER_PARAMS.items():
-        for f in fields(cls):
+    for name, cls in CONTROLLERS.items():
+        for f in fields(cls.Params):
             assert f"`controller.{f.name}`" in readme, f"{name}: {f.name}"
 
 
@@ -116,21 +116,18 @@ def test_every_docs_page_is_linked_from_the_readme():
 
 
 def test_the_readme_controller_example_is_the_tested_one():
+    from tests.test_adding_a_controller import MODULE
+
     readme = (ROOT / "README.md").read_text()
-    block = readme.split("### Add a controller", 1)[1].split("```python\n", 1)[1]
-    block = block.split("```", 1)[0]
-    start = "@dataclass(frozen=True)\nclass StateFeedbackParams"
-    shown = block[block.index(start):block.index("\n# bench/controllers/__init__.py")]
+    section = readme.split("### Add a controller", 1)[1].split("\n## ", 1)[0]
+    block = section.split("```python\n", 1)[1].split("```", 1)[0]
+    shown = block.split("\n", 1)[1]  # after the comment naming the file
+    assert shown == MODULE  # the module the test writes into the user's package
+    tomls = [t.split("```")[0] for t in section.split("```toml\n")[1:]]
+    assert 'state_feedback = "mylab.state_feedback:StateFeedback"' in tomls[0]
+    toml = tomls[1]
     test_file = (ROOT / "tests" / "test_adding_a_controller.py").read_text()
-    tested = test_file[test_file.index(start):test_file.index("\nCONFIG = ")]
-
-    def lines(s):
-        return [ln for ln in s.splitlines() if ln.strip()]
-
-    assert lines(shown) == lines(tested)
-    for entry in ('CONTROLLERS["state_feedback"] = StateFeedback',
-                  'CONTROLLER_PARAMS["state_feedback"] = StateFeedbackParams'):
-        assert entry in block
-    toml = readme.split("### Add a controller", 1)[1].split("```toml\n", 1)[1].split("```")[0]
+    assert 'name = "mylab.state_feedback:StateFeedback"' in toml and \
+        'name = "mylab.state_feedback:StateFeedback"' in test_file
     gains = re.search(r"^K = (\[.*?\])", toml, re.M).group(1)
     assert f"K = {gains}" in test_file  # the gains the test runs

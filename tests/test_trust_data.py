@@ -404,13 +404,12 @@ def test_a_plant_the_workers_cannot_load_fails_its_runs_and_nothing_hangs(tmp_pa
 
 
 def test_a_worker_that_dies_fails_only_its_own_run(tmp_path, monkeypatch):
-    from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS
+    from bench.controllers import CONTROLLERS
 
     path = sweep_config(tmp_path, t_final=0.3, grid='{ "mpc_fl.p" = [0.3, 0.5] }')
     path.write_text(path.read_text().replace('name = "lqt_fl"', 'name = "lqt_fl"\n'
                                              '[[controller]]\nname = "dies"'))
     monkeypatch.setitem(CONTROLLERS, "dies", Dies)
-    monkeypatch.setitem(CONTROLLER_PARAMS, "dies", DiesParams)
     monkeypatch.setenv("BENCH_TEST_PARENT", str(os.getpid()))
     cfg = cfg_mod.load(path)
     results, _ = run_sweep(cfg, jobs=2)
@@ -421,13 +420,12 @@ def test_a_worker_that_dies_fails_only_its_own_run(tmp_path, monkeypatch):
 
 def test_a_run_a_dask_worker_cannot_load_fails_alone(tmp_path, monkeypatch):
     distributed = pytest.importorskip("distributed")
-    from bench.controllers import CONTROLLER_PARAMS, CONTROLLERS
+    from bench.controllers import CONTROLLERS
 
     path = sweep_config(tmp_path, t_final=0.3, grid='{ "mpc_fl.p" = [0.5] }')
     path.write_text(path.read_text().replace('name = "lqt_fl"', 'name = "lqt_fl"\n'
                                              '[[controller]]\nname = "dies"'))
     monkeypatch.setitem(CONTROLLERS, "dies", Dies)  # in this process only, not on Dask's
-    monkeypatch.setitem(CONTROLLER_PARAMS, "dies", DiesParams)
     monkeypatch.setenv("BENCH_TEST_PARENT", str(os.getpid()))
     cfg = cfg_mod.load(path)
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
@@ -447,6 +445,7 @@ class Dies:
     """A controller whose worker process dies as its run starts (as if killed)."""
 
     name = "dies"
+    Params = DiesParams
 
     def __init__(self, params=None, qp=None, qp_options=None):
         self.params = params

@@ -1,4 +1,8 @@
-"""Controllers by the lowercase name used in configs, CSV files and plot legends."""
+"""Controllers by the lowercase name used in configs, CSV files and plot legends.
+
+Each class carries its parameter dataclass as ``Params`` (as plants do); a plugin's
+controller is found by :mod:`bench.registry`, without an entry here.
+"""
 
 from bench.controllers.base import Controller, InputBounds, StepResult, saturate
 from bench.controllers.lqt_fl import LqtFl, LqtFlParams
@@ -17,16 +21,6 @@ CONTROLLERS: dict[str, type] = {
     "nmpc": Nmpc,  # beyond the paper; needs the nmpc extra (CasADi)
 }
 
-#: Parameter dataclass of each controller, for config validation.
-CONTROLLER_PARAMS: dict[str, type] = {
-    "mpc_fl": MpcFlParams,
-    "lqt_fl": LqtFlParams,
-    "mpc_tsf": MpcTsfParams,
-    "sdre": SdreParams,
-    "mpc_jl": MpcJlParams,
-    "nmpc": NmpcParams,
-}
-
-__all__ = ["CONTROLLERS", "CONTROLLER_PARAMS", "Controller", "InputBounds", "LqtFl",
+__all__ = ["CONTROLLERS", "Controller", "InputBounds", "LqtFl",
            "LqtFlParams", "MpcFl", "MpcFlParams", "MpcJl", "MpcJlParams", "MpcTsf",
            "MpcTsfParams", "Nmpc", "NmpcParams", "Sdre", "SdreParams", "StepResult", "saturate"]

@@ -78,6 +78,7 @@ class LqtFl:
     qp: str = "hildreth"  # unused: LQT-FL solves no QP
     qp_options: dict = field(default_factory=dict)
     name = "lqt_fl"
+    Params = LqtFlParams  # the parameters a config gives, checked against it
     #: Whether it solves a QP with its back end ``qp`` (else its rows' ``qp`` is empty).
     solves_qp = False
     #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.

@@ -66,6 +66,7 @@ class MpcTsf:
     qp: str = "hildreth"
     qp_options: dict = field(default_factory=dict)
     name = "mpc_tsf"
+    Params = MpcTsfParams  # the parameters a config gives, checked against it
     #: Whether it solves a QP with its back end ``qp`` (else its rows' ``qp`` is empty).
     solves_qp = True
     #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.

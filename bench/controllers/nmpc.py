@@ -103,6 +103,7 @@ class Nmpc:
     qp: str = "hildreth"  # unused: the NLP solver is params.solver
     qp_options: dict = field(default_factory=dict)
     name = "nmpc"
+    Params = NmpcParams  # the parameters a config gives, checked against it
     #: Whether it solves a QP with its back end ``qp`` (else its rows' ``qp`` is empty).
     solves_qp = False
     #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.

@@ -137,6 +137,7 @@ class Sdre:
     qp: str = "hildreth"  # unused: SDRE solves no QP
     qp_options: dict = field(default_factory=dict)
     name = "sdre"
+    Params = SdreParams  # the parameters a config gives, checked against it
     #: Whether it solves a QP with its back end ``qp`` (else its rows' ``qp`` is empty).
     solves_qp = False
     #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.

@@ -13,9 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import engine
+from bench import engine, registry
 from bench.config import ControllerConfig, ExperimentConfig, require_members
-from bench.controllers import CONTROLLERS
 from bench.errors import ConfigError, quiet_checks
 from bench.experiments.plan import build_controller
 from bench.experiments.pool import _pin_blas_threads
@@ -69,7 +68,7 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
         if sig in seen:
             continue
         seen.add(sig)
-        missing = lacking(model, getattr(CONTROLLERS[cc.name], "plant_needs", ()))
+        missing = lacking(model, getattr(registry.get("controller", cc.name), "plant_needs", ()))
         for b in {b.label: b for b in cfg.levels}.values():
             try:
                 build_controller(cc).reset(model, cfg.dt, b)

@@ -234,13 +234,13 @@ def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant,
     With ``figures`` (the sweep draws figures) and no time series, the curves a figure
     needs go to ``runs/<key>.curves.npz``, so that a resumed run is drawn too. The rows
     last, so that a run counts as done only when all its files are in place. The record
-    names the code that made it (:func:`bench.kernels.base.code_key`) and the config's
+    names the code that made it (:func:`bench.registry.runs_code_key`) and the config's
     engine setting, for a reader that reuses only what this code would make now.
     """
     import json
 
+    from bench import registry
     from bench import results as res_io
-    from bench.kernels import base
 
     if cfg.timeseries and res.trajectory is not None:
         res_io.write_timeseries(out / "timeseries" / f"{res.spec.slug}.csv", res.trajectory,
@@ -256,7 +256,8 @@ def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant,
     record = {"key": res.spec.key, "run": res.spec.slug, "status": res.status,
               "wall_s": res.wall_s, "rows": res.rows,
               "has_timeseries": bool(cfg.timeseries and res.trajectory is not None),
-              "status_rules": STATUS_RULES, "code": base.code_key(), "engine": cfg.engine}
+              "status_rules": STATUS_RULES, "code": registry.runs_code_key(),
+              "engine": cfg.engine}
     res_io.atomic_write(out / RUNS_DIR / f"{res.spec.key}.json",
                         lambda p: p.write_text(json.dumps(record, default=float)))
 
@@ -277,7 +278,7 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant,
     the curves its figure needs, or with ``record_qp`` its recorded QPs; nor when its rows
     are not one per output (damaged); nor when it was saved under older status rules
     (:data:`STATUS_RULES`), whose statuses would not say what a fresh run's say. With
-    ``code`` (a :func:`bench.kernels.base.code_key`), a run saved by other code or under
+    ``code`` (a :func:`bench.registry.runs_code_key`), a run saved by other code or under
     another ``experiment.engine`` setting is not done either (``bench compare``'s reuse;
     ``--resume`` trusts the run key alone).
     """

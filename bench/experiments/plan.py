@@ -11,8 +11,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from bench import registry
 from bench.config import ControllerConfig, ExperimentConfig
-from bench.controllers import CONTROLLERS, InputBounds
+from bench.controllers import InputBounds
 from bench.simulate import Trajectory
 
 
@@ -54,7 +55,8 @@ class RunResult:
 
 def build_controller(cc: ControllerConfig):
     """Return a new controller object for a config entry."""
-    return CONTROLLERS[cc.name](params=cc.params, qp=cc.qp, qp_options=dict(cc.qp_options))
+    cls = registry.get("controller", cc.name)  # a plugin's imported here, in any process
+    return cls(params=cc.params, qp=cc.qp, qp_options=dict(cc.qp_options))
 
 
 def plan(cfg: ExperimentConfig) -> list[RunSpec]:

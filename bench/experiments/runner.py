@@ -77,7 +77,7 @@ def run_sweeps(work: Sequence[tuple[ExperimentConfig, Path]], jobs: int = 1,
     folder as it finishes, and each folder gets its files at the end. Returns
     ``(results, files written)`` per config, in ``work`` order.
 
-    ``code`` (a :func:`bench.kernels.base.code_key`): with ``resume``, a saved run is
+    ``code`` (a :func:`bench.registry.runs_code_key`): with ``resume``, a saved run is
     reused only if this code made it, under the same ``experiment.engine`` setting
     (``bench compare``'s reuse; ``--resume`` trusts the run key alone). Without
     ``outputs`` no ``metrics.csv``, metadata or figures are written (the caller makes

@@ -16,9 +16,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from bench import engine
+from bench import engine, registry
 from bench.config import ControllerConfig, ExperimentConfig
-from bench.controllers import CONTROLLERS, InputBounds
+from bench.controllers import InputBounds
 from bench.experiments.plan import RunResult, RunSpec, build_controller
 from bench.metrics import output_metrics
 from bench.simulate import Trajectory
@@ -289,7 +289,7 @@ def solves_qp(cc: ControllerConfig) -> bool:
     setting) do not, and their rows' ``qp`` is empty. A user's controller class without the
     attribute is taken to solve one (its rows name the back end, as before).
     """
-    return bool(getattr(CONTROLLERS.get(cc.name), "solves_qp", True))
+    return bool(getattr(registry.find("controller", cc.name), "solves_qp", True))
 
 
 def lost_run(cfg: ExperimentConfig, spec: RunSpec, why: str) -> RunResult:

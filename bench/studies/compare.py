@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench import paper
+from bench import paper, registry
 from bench.config import ExperimentConfig, load
 from bench.experiments import RunResult, run_sweeps, status_summary
 from bench.experiments.outputs import _curves
@@ -159,11 +159,10 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
     One :func:`bench.experiments.run_sweeps` call for all cases (one pool, the costliest
     runs first): each run is saved as it finishes, as ``bench run`` saves it,
     ``cache/<name>/runs/<run key>.json``, with the curves its figure needs. A saved run is
-    reused only if it was made by this code (:func:`bench.kernels.base.code_key`) with
+    reused only if it was made by this code (:func:`bench.registry.runs_code_key`) with
     the same ``experiment.engine`` setting; a run without such a record (missing, damaged,
     older code) is run again. ``progress(done, total)`` counts the runs that ran.
     """
-    from bench.kernels.base import code_key
     from bench.results import metrics_frame
 
     names = list(cfgs)
@@ -180,7 +179,8 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
 
     work = [(cfgs[n], cache / n) for n in names]
     got = run_sweeps(work, jobs, resume=reuse, overwrite=True, progress=finished,
-                     curves=True, code=code_key(), outputs=False, left=left)
+                     curves=True, code=registry.runs_code_key(), outputs=False,
+                     left=left)
     out: dict[str, CaseResult] = {}
     for name, (runs, _) in zip(names, got):
         reused = sum(r.resumed for r in runs)
