@@ -365,7 +365,7 @@ def run(config: ConfigArg,
 @app.command(cls=Verb)
 def robust(configs: Annotated[list[Path], typer.Argument(
                parser=_config, show_default=False,
-               help="Configs with a [robustness] table: one perturbation each (its "
+               help="Configs with a \\[robustness] table: one perturbation each (its "
                     "experiment.name names it), or a board of them "
                     "(robustness.perturbations).")],
            draws: Annotated[int | None, typer.Option(min=1, help="Draws per config, "

@@ -101,6 +101,13 @@ def get(kind: str, name: str) -> type:
     return cls
 
 
+def forget() -> None:
+    """Unregister every plugin :func:`find` registered in this process (for tests)."""
+    for (kind, name) in list(_FOUND):
+        registry(kind).pop(name, None)
+    _FOUND.clear()
+
+
 def known(kind: str) -> list[str]:
     """Return the names a config can give for ``kind``: bench's and the entry points'."""
     points = [ep.name for ep in metadata.entry_points(group=GROUPS[kind])]

@@ -82,8 +82,11 @@ def with_state_feedback(tmp_path_factory, monkeypatch):
     yield
     import sys
 
+    from bench import registry
+
     for name in ("mylab", "mylab.state_feedback"):
         sys.modules.pop(name, None)
+    registry.forget()  # the next test's package is another one
 
 
 def test_a_new_controller_runs_beside_the_shipped_ones(tmp_path, with_state_feedback):

@@ -79,6 +79,22 @@ def test_labels_and_paths_print_as_they_are_not_as_rich_markup(tmp_path):
     assert "\\[" not in res.stdout
 
 
+def test_every_help_text_prints_its_words_and_brackets():
+    """Typer reads help texts as Rich markup: an unescaped ``[robustness]`` vanished from
+    ``bench robust --help``. Each option's and argument's help prints whole."""
+    from typer.main import get_command
+
+    group = get_command(app)
+    for name, cmd in group.commands.items():
+        res = runner.invoke(app, [name, "--help"], terminal_width=400)
+        assert res.exit_code == 0, name
+        shown = " ".join(res.stdout.replace("│", " ").split())
+        for param in cmd.params:
+            help_text = (getattr(param, "help", None) or "").replace("\\[", "[")
+            for word in (w for w in help_text.split() if "[" in w):
+                assert word in shown, (name, param.name, word)
+
+
 def test_case_a_settles_with_small_overshoot(tmp_path):
     text = (CONFIGS / "flexjoint_caseA.toml").read_text().replace(
         'output = "results/flexjoint_caseA"', f'output = "{(tmp_path / "a").as_posix()}"')

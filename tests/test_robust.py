@@ -259,7 +259,8 @@ def test_a_dask_local_cluster_gives_the_same_robustness_csv(study, tmp_path):
 
 
 @pytest.mark.parametrize("what", ["noise = { q1 = 1e-3 }", "delay = 1",
-                                  "disturbance = { input = [0.5], from = 1.0 }"])
+                                  "disturbance = { input = [0.5], from = 1.0 }",
+                                  "disturbance = { input = 0.5, from = 1.0 }"])
 def test_a_study_of_noise_delay_or_disturbance_alone_runs(tmp_path, what):
     """A ``[robustness]`` without ``params`` (a traceback before): the study runs, its rows
     differ from the nominal run's, and ``bench run`` of it draws no sweep figure (nothing

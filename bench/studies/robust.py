@@ -622,8 +622,9 @@ def describe(s: Study) -> str:
         parts.append(f"input delay {rob['delay']} sample(s)")
     if rob.get("disturbance"):
         dist = rob["disturbance"]
-        parts.append(f"input disturbance {list(dist.get('input', []))} from t = "
-                     f"{dist.get('from', 0.0):g} s")
+        u = dist.get("input", [])
+        u = [float(v) for v in (u if isinstance(u, list) else [u])]  # a number: one input
+        parts.append(f"input disturbance {u} from t = {dist.get('from', 0.0):g} s")
     n = len(s.cfg.points)
     return f"{n} draw{'s' * (n != 1)} ({'; '.join(parts)}; seed {rob['seed']})"
 
