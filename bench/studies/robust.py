@@ -65,7 +65,8 @@ BROKEN = ("diverged", "failed")
 SUMMARY_FIELDS: dict[str, tuple[str, str, str]] = {  # name: (type, unit, description)
     "perturbation": ("string", "", "the perturbation: experiment.name of its config"),
     "controller": ("string", "", "the controller's label"),
-    "constraint": ("string", "input", "the constraint level"),
+    "constraint": ("string", "", "the constraint level: its label (none, ±1.8, ...), in the "
+                   "input's unit"),
     "output": ("string", "", "the output measured"),
     "draws": ("integer", "", "draws of the perturbation (runs of this controller and level)"),
     "success_rate": ("number", "", "share (0 to 1) of the draws whose status is ok: the "
@@ -569,16 +570,26 @@ def markdown(studies: Sequence[Study], summ: pd.DataFrame) -> str:
              "fallback, the state never left the envelope (experiment.state_limit), and "
              "nothing failed. Median, p90 and worst are over the draws that neither diverged "
              "nor failed (settling: those that settle); diverged and failed draws are "
-             "counted apart.", ""]
+             "counted apart. The status words are those of README 'Metrics and statuses'.",
+             "",
+             "Success looks at the end of the run, not the way there: a draw that swings far "
+             "and comes back into the band is `ok`, and the worst overshoot says how far it "
+             "went. A run counts as diverged only once its state leaves "
+             "experiment.state_limit; one that ends far off inside it is `not tracking`.", ""]
     lines += glance(studies, summ)
+    from bench.plants.base import units
+
+    plant = studies[0].cfg.make_plant()
+    shared = set(units(plant, "output"))
+    unit = f" [{shared.pop()}]" if len(shared) == 1 and "" not in shared else ""
     for s in studies:
         d = summ[summ.perturbation == s.name]
         lines += [f"## {s.name}", "",
                   f"{describe(s)}, from `{s.cfg.source}`.", "",
-                  "| controller | level | output | success | median RMSE | p90 RMSE | worst "
-                  "RMSE | nominal RMSE | median settling [s] | p90 settling [s] | worst "
-                  "settling [s] | worst overshoot | ok / not tracking / degraded / diverged / "
-                  "failed |",
+                  f"| controller | level | output | success | median RMSE{unit} | p90 "
+                  f"RMSE{unit} | worst RMSE{unit} | nominal RMSE{unit} | median settling [s] "
+                  f"| p90 settling [s] | worst settling [s] | worst overshoot{unit} | ok / not "
+                  "tracking / degraded / diverged / failed |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in d.itertuples():
             counts = " / ".join(str(getattr(r, f"n_{w.replace(' ', '_')}")) for w in WORDS)
@@ -673,7 +684,8 @@ def figures(studies, results, rob: pd.DataFrame, summ: pd.DataFrame, out: Path,
     """
     plant = studies[0].cfg.make_plant()
     names = {c.label: c.name for s in studies for c in s.cfg.controllers}
-    calls = [(_draw_box, rob, summ, plant, names, out / "rmse_box.png")]
+    board = studies[0].board or ", ".join(s.name for s in studies)
+    calls = [(_draw_box, rob, summ, plant, names, out / "rmse_box.png", board)]
     for s in studies:
         for b in s.cfg.levels:
             calls.append((_draw_envelope, s, results[s.name], b, out,
@@ -687,10 +699,10 @@ def _draw(draw, *args) -> Path:
     return draw(*args)
 
 
-def _draw_box(rob, summ, plant, names, path: Path) -> Path:
+def _draw_box(rob, summ, plant, names, path: Path, board: str = "") -> Path:
     from bench import plots
 
-    plots.save(rmse_box_figure(rob, summ, plant, names), path, dpi=100)
+    plots.save(rmse_box_figure(rob, summ, plant, names, board), path, dpi=100)
     return path
 
 
@@ -705,7 +717,8 @@ def _draw_envelope(study, results, bounds, out: Path, path: Path) -> Path:
 BOX_COLUMNS = 5
 
 
-def rmse_box_figure(rob: pd.DataFrame, summ: pd.DataFrame, plant, names: dict | None = None):
+def rmse_box_figure(rob: pd.DataFrame, summ: pd.DataFrame, plant, names: dict | None = None,
+                    board: str = ""):
     """Return the RMSE box plots: a panel per output x perturbation x level, a box per controller.
 
     The panels wrap into rows of :data:`BOX_COLUMNS` (a board of 15 perturbations drew one
@@ -726,8 +739,8 @@ def rmse_box_figure(rob: pd.DataFrame, summ: pd.DataFrame, plant, names: dict | 
     panels = [(o, per, lev) for o in outputs for per, lev in groups]
     ncol = min(BOX_COLUMNS, len(panels))
     nrow = -(-len(panels) // ncol)
-    fig, axes = plots.plt.subplots(nrow, ncol, figsize=(max(6.0, (0.55 * len(labels) + 1.0)
-                                                        * ncol), 3.2 * nrow),
+    fig, axes = plots.plt.subplots(nrow, ncol, figsize=(max(8.0, (0.55 * len(labels) + 1.0)
+                                                        * ncol), 3.2 * nrow + 0.8),
                                    squeeze=False, sharey=True)
     finite = []
     for ax, (o, per, lev) in zip(axes.flat, panels):
@@ -762,16 +775,21 @@ def rmse_box_figure(rob: pd.DataFrame, summ: pd.DataFrame, plant, names: dict | 
     pos_vals = [v for v in finite if v > 0]
     if pos_vals and max(pos_vals) / min(pos_vals) > 100:
         axes[0, 0].set_yscale("log")
+    shared = {y_units.get(o, "") for o in outputs}
     for r in range(nrow):
         o = panels[min(r * ncol, len(panels) - 1)][0]
         axes[r, 0].set_ylabel(f"RMSE of {axis_label(o, y_units.get(o, ''))}" if len(outputs)
-                              == 1 else "RMSE", fontsize=9)
+                              == 1 else axis_label("RMSE", shared.pop()) if len(shared) == 1
+                              else "RMSE", fontsize=9)
     handles, names_ = axes.flat[0].get_legend_handles_labels()
     if handles:
-        fig.legend(handles[:1], names_[:1], loc="upper right", fontsize=8)
-    fig.suptitle("RMSE over the draws (boxes; diverged and failed draws counted under the "
-                 "box), nominal run (x)", fontsize=10)
-    fig.tight_layout()
+        axes.flat[0].legend(handles[:1], names_[:1], loc="upper right", fontsize=8)
+    levels = sorted(set(rob.constraint))
+    fig.suptitle((f"{board}: " if board else "") + "RMSE over the draws"
+                 + (f", input constraint {levels[0]}" if len(levels) == 1 else "") +
+                 "\nboxes: the draws (diverged and failed ones counted under the box); "
+                 "x: the nominal run", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.75 / fig.get_figheight()))
     return fig
 
 
@@ -812,7 +830,9 @@ def envelope_figure(study: Study, results: tuple, bounds, out: Path):
                 if t_ref is None:
                     t_ref = np.asarray(c.t, float)
                 ys.append(np.interp(t_ref, c.t, np.asarray(c.y)[:, i]))
-            if ys:
+            if len(ys) == 1:  # one draw (a delay, a disturbance): its curve, no band
+                ax.plot(t_ref, ys[0], color=colour[lb], lw=1.2, label="the draw")
+            elif ys:
                 Y = np.vstack(ys)
                 ax.fill_between(t_ref, Y.min(0), Y.max(0), color=colour[lb], alpha=0.3,
                                 lw=0, label=f"draws, min to max ({len(ys)})")
@@ -829,7 +849,8 @@ def envelope_figure(study: Study, results: tuple, bounds, out: Path):
             if i == len(outs) - 1:
                 ax.set_xlabel("time [s]")
             ax.legend(loc="best", fontsize=7)
-    fig.suptitle(f"{study.name}: y(t) over {len(cfg.points)} draws, input constraint "
+    n = len(cfg.points)
+    fig.suptitle(f"{study.name}: y(t) over {n} draw{'s' * (n != 1)}, input constraint "
                  f"{bounds.label}")
     fig.tight_layout()
     return fig
