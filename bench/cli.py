@@ -368,8 +368,10 @@ def robust(configs: Annotated[list[Path], typer.Argument(
                help="Configs with a \\[robustness] table: one perturbation each (its "
                     "experiment.name names it), or a board of them "
                     "(robustness.perturbations).")],
-           draws: Annotated[int | None, typer.Option(min=1, help="Draws per config, "
-                            "overriding robustness.draws (the first N of its plan).")] = None,
+           draws: Annotated[int | None, typer.Option(min=1, help="Draws per "
+                            "perturbation, overriding robustness.draws (the first N of its "
+                            "plan); a board entry with fewer draws of its own keeps them.")]
+           = None,
            out_dir: Annotated[Path | None, typer.Option("--out", parser=_path, help="Output "
                               "folder (default: a board's experiment.output, else "
                               "results/robust/<first config's name>).")]
@@ -410,10 +412,10 @@ def robust(configs: Annotated[list[Path], typer.Argument(
         experiments.start_workers_early(jobs or _cores())
     try:
         studies = [s for c in configs for s in rb.prepare(c, draws, budget)]
-        seconds = sum(w.seconds for w in works)
+        seconds = sum(w.seconds for w in works)  # the draws' (the nominal runs are few)
         if seconds > workload.NOTE_S:
-            print(f"bench robust: {sum(w.runs for w in works):,} runs, about "
-                  f"{workload._duration(seconds)} in one process", file=sys.stderr)
+            print(f"bench robust: {len(rb.pairs(studies)):,} runs (draws and nominal runs), "
+                  f"about {workload._duration(seconds)} in one process", file=sys.stderr)
         out_path = Path(out_dir or rb.default_output(studies))
         rb.check(studies, out_path, resume, overwrite)
         if scheduler is not None:  # there before anything is written
