@@ -200,6 +200,37 @@ def test_one_process_writes_the_same_files_as_the_workers_that_save_and_draw(stu
         assert rows == again
 
 
+@pytest.mark.parametrize("damage", ["empty", "no outputs", "not a zip"])
+def test_a_damaged_curves_file_is_run_again_by_resume(study, tmp_path, damage):
+    """A curves file that does not hold this plant's curves (emptied, mis-shaped, torn)
+    passed --resume, and the envelope figure then failed with a traceback."""
+    import shutil
+
+    path, out, _ = study
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    victim = sorted((copy / "quick" / "runs").glob("*.curves.npz"))[0]
+    if damage == "not a zip":
+        victim.write_bytes(b"PK\x03\x04 torn")
+    else:
+        ny = 0 if damage == "no outputs" else 1
+        np.savez(victim, t=np.zeros(0 if damage == "empty" else 2),
+                 y=np.zeros((0 if damage == "empty" else 2, ny)), u=np.zeros((0, 1)))
+    res = runner.invoke(app, ["robust", str(path), "-q", "--jobs", "1", "--out", str(copy),
+                              "--resume"])
+    assert res.exit_code == 0, res.output
+    assert "(1 resumed)" not in res.stdout and "10 runs (9 resumed)" in res.stdout
+    with np.load(victim) as z:
+        assert z["t"].size > 2 and z["y"].shape == (z["t"].size, 1)
+    for name in ("robustness.csv", "rmse_box.png", "envelope_quick_none.png"):
+        if name.endswith(".csv"):
+            a, b = pd.read_csv(copy / name), pd.read_csv(out / name)
+            keep = [c for c in a.columns if not c.startswith("compute") and c != "compile_s"]
+            pd.testing.assert_frame_equal(a[keep], b[keep])
+        else:
+            assert (copy / name).read_bytes() == (out / name).read_bytes()
+
+
 def test_a_config_without_robustness_and_an_unknown_path_are_one_line_exit_2(tmp_path):
     plain = _config(tmp_path, "plain", robustness="")
     for arg, words in ((plain, (str(plain), "robustness")),
@@ -425,9 +456,9 @@ def test_a_killed_study_resumes_to_the_same_board(tmp_path):
 
 
 @pytest.mark.parametrize("board", ["robust_flexjoint_caseA", "robust_flexjoint_caseB_g1",
-                                   "robust_twolink_caseC"])
+                                   "robust_twolink_caseC", "robust_twolink_caseD"])
 def test_a_committed_boards_summary_and_table_are_its_robustness_csv(board):
-    """The committed boards (results/robustness/, 5,268 runs each: too long to run here):
+    """The committed boards (results/robustness/, 4,460-5,268 runs each: too long to run here):
     their summary.csv and robustness.md's table recomputed from their robustness.csv, and
     the draws those of the shipped config."""
     from tests.conftest import ROOT

@@ -412,10 +412,14 @@ def test_a_worker_that_dies_fails_only_its_own_run(tmp_path, monkeypatch):
     monkeypatch.setitem(CONTROLLERS, "dies", Dies)
     monkeypatch.setenv("BENCH_TEST_PARENT", str(os.getpid()))
     cfg = cfg_mod.load(path)
+    (cfg.output / "runs").mkdir(parents=True)
+    monkeypatch.setenv("BENCH_TEST_STRAY", str(cfg.output / "runs"))
     results, _ = run_sweep(cfg, jobs=2)
     dead = [r for r in results if r.spec.controller.label == "dies"]
     assert dead and all(r.status.startswith("failed: its worker process died") for r in dead)
     assert not any(r.status.startswith(UNFINISHED) for r in results if r not in dead)
+    # the killed workers' temporary files are gone once the sweep is done
+    assert not list(cfg.output.rglob("*.bench.tmp"))
 
 
 def test_a_run_a_dask_worker_cannot_load_fails_alone(tmp_path, monkeypatch):
@@ -452,6 +456,9 @@ class Dies:
 
     def reset(self, plant, dt, bounds):
         if os.environ.get("BENCH_TEST_PARENT") != str(os.getpid()):
+            stray = os.environ.get("BENCH_TEST_STRAY")
+            if stray:  # as if killed while it saved a run: its temporary file stays
+                Path(stray, f".x.json.{os.getpid()}.abc.bench.tmp").write_text("half")
             os._exit(9)
 
     def step(self, t, x, r):  # pragma: no cover - never reached

@@ -306,7 +306,7 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant,
     if cfg.timeseries and ran and not (record.get("has_timeseries") and ts.exists()):
         return None
     if figures and ran and not ts.exists() and not _curves_readable(
-            out / RUNS_DIR / f"{spec.key}{CURVES}"):
+            out / RUNS_DIR / f"{spec.key}{CURVES}", plant.n_y, plant.n_u):
         return None  # its figure's curves are missing or damaged: it runs again
     from bench.results import METRIC_COLUMNS
 
@@ -324,13 +324,22 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant,
     return RunResult(spec, None, rows, status, float(record.get("wall_s", 0.0)), resumed=True)
 
 
-def _curves_readable(path: Path) -> bool:
-    """Whether ``path`` is a whole curves file (``t``, ``y``, ``u``) of :func:`_save_run`."""
+def _curves_readable(path: Path, n_y: int, n_u: int) -> bool:
+    """Whether ``path`` is a whole curves file of :func:`_save_run` for this plant.
+
+    ``t`` the sample times (at least one, finite, increasing), ``y`` a row of ``n_y``
+    outputs at each, ``u`` a row of ``n_u`` inputs per interval (one fewer, or fewer still
+    for a run that diverged); anything else (empty, mis-shaped, not a zip) is a miss, and
+    the run runs again.
+    """
     try:
         with np.load(path) as z:
-            return all(z[k].size >= 0 for k in ("t", "y", "u"))
+            t, y, u = z["t"], z["y"], z["u"]
     except Exception:  # noqa: BLE001 - missing, truncated, not a zip, not ours: a miss
         return False
+    return (t.ndim == 1 and t.size >= 1 and bool(np.all(np.isfinite(t)))
+            and bool(np.all(np.diff(t) > 0)) and y.shape == (t.size, n_y)
+            and u.ndim == 2 and u.shape[1] == n_u and u.shape[0] < t.size)
 
 
 #: Row entries that are results of the run (kept from a saved run on resume); the others

@@ -208,6 +208,9 @@ def _run_sweeps_locked(work, plans, jobs, scheduler, resume, overwrite, progress
         for f in folders:
             f.forget_stamp()
         raise
+    finally:  # the workers are gone and the locks held: a temporary file left is a killed
+        for f in folders:  # worker's (SIGKILL, which it cannot clean up after)
+            _clean_partials(f.out)
     wall = _time.perf_counter() - t0
     new = {(id(f), s.key): r for (f, _, s), r in zip(todo, ran)}
     out = []

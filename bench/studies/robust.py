@@ -389,7 +389,10 @@ def run(studies: Sequence[Study], out: Path, jobs: int = 1, scheduler: str | Non
     out.mkdir(parents=True, exist_ok=True)
     # one writer of the study's folder at a time (each perturbation's folder has its own)
     lock = experiments.lock_output(out, studies[0].cfg)
+    from bench.experiments.folders import _clean_partials
+
     try:
+        _clean_partials(out)  # what a killed figure worker left, before we write again
         if overwrite and not resume:
             _remove_old_perturbations(out, {s.name for s in studies})
         # one pool for every perturbation's draws and nominal run (experiments.run_sweeps)
@@ -399,6 +402,7 @@ def run(studies: Sequence[Study], out: Path, jobs: int = 1, scheduler: str | Non
         results = {s.name: (got[2 * i][0], got[2 * i + 1][0]) for i, s in enumerate(studies)}
         return write(studies, results, out, jobs if scheduler is None else 1)
     finally:
+        _clean_partials(out)  # the figure workers are gone: what one killed left
         if lock is not None:
             lock.close()
 
@@ -776,11 +780,11 @@ def rmse_box_figure(rob: pd.DataFrame, summ: pd.DataFrame, plant, names: dict | 
     if pos_vals and max(pos_vals) / min(pos_vals) > 100:
         axes[0, 0].set_yscale("log")
     shared = {y_units.get(o, "") for o in outputs}
+    rmse = axis_label("RMSE", next(iter(shared))) if len(shared) == 1 else "RMSE"
     for r in range(nrow):
         o = panels[min(r * ncol, len(panels) - 1)][0]
         axes[r, 0].set_ylabel(f"RMSE of {axis_label(o, y_units.get(o, ''))}" if len(outputs)
-                              == 1 else axis_label("RMSE", shared.pop()) if len(shared) == 1
-                              else "RMSE", fontsize=9)
+                              == 1 else rmse, fontsize=9)
     handles, names_ = axes.flat[0].get_legend_handles_labels()
     if handles:
         axes.flat[0].legend(handles[:1], names_[:1], loc="upper right", fontsize=8)
