@@ -492,6 +492,35 @@ def test_the_interrupt_hint_resumes_into_the_same_folder(tmp_path):
     assert not (tmp_path / "o").exists()  # not into the config's own folder
 
 
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads /proc (Linux)")
+def test_the_fork_server_ignores_ctrl_c_from_its_start(tmp_path):
+    """A Ctrl-C in the first seconds hit the fork server while it imported bench, and its
+    KeyboardInterrupt traceback followed bench's one-line message. It is started with
+    SIGINT ignored: seen in its signal mask from its first moments, before its imports end."""
+    psutil = pytest.importorskip("psutil")  # with distributed, in the test extra
+
+    path = sweep_config(tmp_path, t_final=3.0, grid='{ "mpc_fl.p" = [0.3, 0.4] }')
+    proc = start(["run", str(path), "--out", str(tmp_path / "o"), "--jobs", "2", "-q"])
+    try:
+        server, t0 = None, time.time()
+        while server is None and time.time() - t0 < 60 and proc.poll() is None:
+            for child in psutil.Process(proc.pid).children():
+                try:
+                    if "forkserver" in " ".join(child.cmdline()):
+                        server = child
+                except psutil.Error:
+                    pass
+            time.sleep(0.005)
+        assert server is not None, "no fork server started"
+        status = Path(f"/proc/{server.pid}/status").read_text()
+        ignored = int(next(ln for ln in status.splitlines()
+                           if ln.startswith("SigIgn:")).split()[1], 16)
+        assert ignored & (1 << (signal.SIGINT - 1)), status
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+
+
 # --- workers that save their own runs ---------------------------------------------------------
 def _save_slowly(path: str, ready: str) -> None:
     """In a process set up as a pool's worker: start writing ``path``, say so, and hang."""

@@ -228,6 +228,7 @@ def _context():
     ctx = multiprocessing.get_context(START_METHOD)
     if START_METHOD == "forkserver":
         ctx.set_forkserver_preload(list(PRELOAD))
+        _ensure_forkserver()
     return ctx
 
 
@@ -248,10 +249,29 @@ def start_workers_early(jobs: int) -> None:
     one job or without a fork server.
     """
     if jobs > 1 and START_METHOD == "forkserver":
-        from multiprocessing import forkserver
-
         _context()
+
+
+def _ensure_forkserver() -> None:
+    """Start the fork server (if it is not running), deaf to Ctrl-C.
+
+    It imports :data:`PRELOAD` for a second or two, in this process group: a Ctrl-C then
+    printed its ``KeyboardInterrupt`` traceback under bench's one-line message. Started with
+    SIGINT ignored (kept across its ``exec``), it leaves Ctrl-C to this process, which stops
+    the workers itself.
+    """
+    import signal
+    import threading
+    from multiprocessing import forkserver
+
+    if threading.current_thread() is not threading.main_thread():
         forkserver.ensure_running()
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        forkserver.ensure_running()
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def map_in_workers(fn: Callable, calls: Sequence[tuple], jobs: int) -> list:
