@@ -438,7 +438,8 @@ def _resolve_sweep(data: dict, path: Path, progress=None, budget=None) -> Experi
     if "robustness" in data:
         cls = registry.get("plant", base.plant)
         plan = sampling.checked(data["robustness"], path, base.plant_params, base.plant,
-                                cls.state_names, cls.n_u)
+                                cls.state_names, cls.n_u, base.t_final,
+                                intervals(base.t_final, base.dt))
         _check_drawn_not_swept(plan, section, path)
         n *= plan.draws
     if budget is not None:

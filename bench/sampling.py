@@ -69,11 +69,14 @@ def _is_int(v) -> bool:
 
 
 def checked(section, path: Path, plant_params, plant: str = "", states=(),
-            n_u: int | None = None) -> Plan:
+            n_u: int | None = None, t_final: float | None = None,
+            samples: int | None = None) -> Plan:
     """Check a ``[robustness]`` section against the nominal plant parameters (a dataclass).
 
     ``states`` (the plant's state names) and ``n_u`` (its number of inputs) check
-    ``noise`` and ``disturbance``.
+    ``noise`` and ``disturbance``; the run's ``t_final`` and its number of ``samples``
+    check that a delay and a disturbance act within it (a delay of the whole run, or a
+    disturbance from its end on, would leave the nominal run).
 
     Raises
     ------
@@ -104,6 +107,14 @@ def checked(section, path: Path, plant_params, plant: str = "", states=(),
         raise ConfigError(path, "robustness.distribution", "one of "
                           f"{', '.join(map(repr, DISTRIBUTIONS))}", dist)
     perturb = _perturb(section, path, tuple(states), n_u)
+    if samples is not None and perturb.get("delay", 0) >= samples:
+        raise ConfigError(path, "robustness.delay", f"fewer samples than the run has "
+                          f"({samples}: experiment.t_final / dt), else no command reaches "
+                          "the plant", section["delay"])
+    start = perturb.get("disturbance", {}).get("from")
+    if t_final is not None and start is not None and start >= t_final:
+        raise ConfigError(path, "robustness.disturbance.from", f"a time before "
+                          f"experiment.t_final = {t_final:g} s, else it never acts", start)
     if "params" not in section and not perturb:
         raise ConfigError(path, "robustness.params", "a value, or one of noise, delay and "
                           "disturbance (the section has none)", show_got=False)

@@ -231,6 +231,22 @@ def test_a_damaged_curves_file_is_run_again_by_resume(study, tmp_path, damage):
             assert (copy / name).read_bytes() == (out / name).read_bytes()
 
 
+def test_a_study_and_a_bench_run_do_not_share_a_folder(study, tmp_path):
+    """bench robust into a bench run's folder (or one perturbation's folder of a board), and
+    bench run into a board's folder, mixed their files; each is one line, exit 2."""
+    path, out, _ = study
+    res = runner.invoke(app, ["run", str(path), "-q", "--jobs", "1", "--out", str(out)])
+    assert res.exit_code == 2 and "robust.json" in res.stderr, res.output
+    assert len(res.stderr.strip().splitlines()) == 1
+    for where in (out / "quick", out / "quick" / "nominal"):
+        before = sorted(p.name for p in where.iterdir())
+        res = runner.invoke(app, ["robust", str(path), "-q", "--jobs", "1", "--out",
+                                  str(where), "--overwrite"])
+        assert res.exit_code == 2 and "--out" in res.stderr, res.output
+        assert len(res.stderr.strip().splitlines()) == 1
+        assert sorted(p.name for p in where.iterdir()) == before  # nothing written
+
+
 def test_a_config_without_robustness_and_an_unknown_path_are_one_line_exit_2(tmp_path):
     plain = _config(tmp_path, "plain", robustness="")
     for arg, words in ((plain, (str(plain), "robustness")),
@@ -364,6 +380,10 @@ def test_a_board_is_the_same_study_as_one_config_per_perturbation(tmp_path):
     ("odd = 3", "robustness.perturbations.odd"),
     ("odd = { draws = 2 }", "robustness.perturbations.odd"),
     ("'robustness.csv' = { delay = 1 }", "robustness.perturbations.robustness.csv"),
+    ("envelope_x_none = { delay = 1 }", "robustness.perturbations.envelope_x_none"),
+    ("odd = { delay = 200 }", "robustness.perturbations.odd.delay"),  # the whole run
+    ("odd = { disturbance = { input = [0.5], from = 2.0 } }",  # from the end on
+     "robustness.perturbations.odd.disturbance.from"),
 ])
 def test_a_bad_board_entry_is_one_line_naming_its_key(tmp_path, extra, key):
     path = _config(tmp_path, "board", BOARD.format(extra=extra))
@@ -553,6 +573,19 @@ def test_overwrite_with_fewer_perturbations_removes_the_others_but_no_users_file
     assert not (out / "mine" / "runs").exists() and not (out / "mine" / "nominal").exists()
     assert not (out / "envelope_mine_none.png").exists()
     assert set(pd.read_csv(out / "robustness.csv").perturbation) == {"K_20"}
+
+
+def test_overwrite_removes_a_bracketed_perturbation_too(tmp_path):
+    """A config's experiment.name may hold brackets (a board key may not): --overwrite
+    without it left its folder and envelope behind."""
+    one, two = _config(tmp_path, "one[1]"), _config(tmp_path, "two")
+    out = tmp_path / "o"
+    args = ["-q", "--jobs", "1", "--draws", "1", "--out", str(out)]
+    assert runner.invoke(app, ["robust", str(one), str(two), *args]).exit_code == 0
+    assert (out / "one[1]").is_dir() and (out / "envelope_one[1]_none.png").is_file()
+    assert runner.invoke(app, ["robust", str(two), *args, "--overwrite"]).exit_code == 0
+    assert not (out / "one[1]").exists() and not (out / "envelope_one[1]_none.png").exists()
+    assert (out / "two").is_dir()
 
 
 def test_an_interrupt_says_how_many_runs_are_saved(tmp_path, monkeypatch):

@@ -42,6 +42,10 @@ def guard_output(cfg: ExperimentConfig, out: Path, resume: bool, overwrite: bool
     """
     import json
 
+    if (out / "robust.json").exists():  # even with --overwrite: a study's, not a config's
+        raise ConfigError(cfg.source, "experiment.output", "a folder that is not a bench "
+                          f"robust study's ({out} holds its robust.json; give another "
+                          "--out)", show_got=False)
     if resume or overwrite or not out.is_dir():
         return
     stamp = out / STAMP

@@ -142,6 +142,10 @@ RESERVED = frozenset(("robustness.csv", "summary.csv", "robustness.md", STAMP,
                       ".bench.lock"))
 #: A perturbation's name: it names a folder.
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
+#: A perturbation name read back from a study's stamp, for ``--overwrite`` to remove its
+#: files: a board key (:data:`NAME`) or a config's experiment.name (which may hold ``[ ]``),
+#: never a path (``..``).
+OLD_NAME = re.compile(r"[A-Za-z0-9_\[\]][A-Za-z0-9_.\-\[\]]{0,99}")
 #: The keys of one entry of ``robustness.perturbations`` (:func:`perturbations`).
 PERTURBATION_KEYS = ("params", "noise", "delay", "disturbance", "distribution", "draws")
 
@@ -310,14 +314,21 @@ def check(studies: Sequence[Study], out: Path, resume: bool, overwrite: bool) ->
         if s.name in seen:
             raise ConfigError(s.cfg.source, key, f"a perturbation name apart from "
                               f"{seen[s.name]}'s", s.name)
-        if s.name in RESERVED:
+        if s.name in RESERVED or s.name.startswith("envelope_"):
             raise ConfigError(s.cfg.source, key, "a perturbation name that is none of the "
-                              f"files bench robust writes ({', '.join(sorted(RESERVED))})",
-                              s.name, show_got=False)
+                              f"files bench robust writes ({', '.join(sorted(RESERVED))}) "
+                              "and does not start as its figures do (envelope_)", s.name,
+                              show_got=False)
         seen[s.name] = s.cfg.source
     from bench.results import check_destination
 
     check_destination(out, "--out")
+    own = (Path(out) / STAMP).exists()
+    for other in ("sweep.json", "metrics.csv"):  # a bench run's folder, or a perturbation's
+        if not own and (Path(out) / other).exists():
+            raise ConfigError(studies[0].cfg.source, "--out", f"a folder that is not another "
+                              f"command's output ({out} holds {other}: a bench run's, or one "
+                              "perturbation's folder of a board)", show_got=False)
     experiments.check_unlocked(Path(out))  # another study writing here: refused now
     stamp = _stamp(studies)
     if not (resume or overwrite) and Path(out).is_dir():  # the same configs, given any way
@@ -425,7 +436,7 @@ def _remove_old_perturbations(out: Path, keep: set) -> None:
         if isinstance(old, dict) else []
     for name in names:
         if not isinstance(name, str) or name in keep or name in RESERVED or \
-                not NAME.fullmatch(name):
+                not OLD_NAME.fullmatch(name):
             continue
         for folder in (out / name / NOMINAL_DIR, out / name):
             try:
