@@ -136,3 +136,24 @@ def test_a_dask_worker_imports_the_plugin_itself(lab, tmp_path, monkeypatch):
             sys.modules.pop(name)
         registry.forget()
     assert [r.status for r in results] == ["ok"] * 4
+
+
+def test_each_capability_is_a_declared_protocol_that_names_what_to_implement():
+    """A plugin author reads what SDRE, MPC-TSF, NMPC and the FL controllers ask of a plant
+    in bench.plants.base; the controllers ask exactly that, and the built-in plants have it."""
+    from bench.controllers import CONTROLLERS
+    from bench.plants import PLANTS
+    from bench.plants import base as pb
+
+    assert pb.needs(pb.FeedbackLinearizable) == ("relative_degrees", "fl_state()",
+                                                 "linearizing_law()", "fl_input()")
+    asked = {"mpc_fl": pb.FeedbackLinearizable, "lqt_fl": pb.FeedbackLinearizable,
+             "sdre": pb.SdcFactorizable, "mpc_tsf": pb.TakagiSugeno, "nmpc": pb.Symbolic}
+    for name, protocol in asked.items():
+        assert set(pb.needs(protocol)) <= set(CONTROLLERS[name].plant_needs), name
+        for plant in PLANTS.values():
+            assert isinstance(plant(), protocol), (plant.__name__, protocol.__name__)
+    pendulum = plant_test.Pendulum()
+    assert isinstance(pendulum, pb.FeedbackLinearizable)
+    assert not isinstance(pendulum, pb.SdcFactorizable)
+    assert pb.lacking(pendulum, CONTROLLERS["sdre"].plant_needs) == ["sdc_error()"]

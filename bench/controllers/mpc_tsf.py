@@ -29,6 +29,7 @@ from bench.controllers.base import (
 )
 from bench.controllers.laguerre import augmented_model
 from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
+from bench.plants.base import TakagiSugeno, needs
 from bench.plants.fuzzy import TSModel
 
 
@@ -70,7 +71,7 @@ class MpcTsf:
     #: Whether it solves a QP with its back end ``qp`` (else its rows' ``qp`` is empty).
     solves_qp = True
     #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.
-    plant_needs = ("ts_model()",)
+    plant_needs = needs(TakagiSugeno)
 
     def reset(self, plant, dt: float, bounds: InputBounds) -> None:
         """Build the fuzzy model and the Laguerre MPC's state-independent parts."""

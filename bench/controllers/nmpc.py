@@ -41,6 +41,7 @@ from bench.controllers.base import (
     saturate,
     weight_matrix,
 )
+from bench.plants.base import Symbolic, needs
 
 SOLVERS = ("ipopt", "sqp-qrqp", "sqp-osqp")
 
@@ -107,7 +108,7 @@ class Nmpc:
     #: Whether it solves a QP with its back end ``qp`` (else its rows' ``qp`` is empty).
     solves_qp = False
     #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.
-    plant_needs = ("symbolic_dynamics()",)
+    plant_needs = needs(Symbolic)
 
     def reset(self, plant, dt: float, bounds: InputBounds) -> None:
         """Build the NLP and its solver for this plant, interval and bounds."""

@@ -36,6 +36,7 @@ from bench.controllers.base import (
     saturate,
     weight_matrix,
 )
+from bench.plants.base import SdcFactorizable, needs
 
 NK_TOL = 1e-11
 NK_MAX_ITER = 20
@@ -141,7 +142,7 @@ class Sdre:
     #: Whether it solves a QP with its back end ``qp`` (else its rows' ``qp`` is empty).
     solves_qp = False
     #: What it asks of a plant besides :data:`bench.plants.base.RUN_NEEDS`.
-    plant_needs = ("sdc_error()", "equilibrium()")
+    plant_needs = needs(SdcFactorizable) + ("equilibrium()",)
 
     def reset(self, plant, dt: float, bounds: InputBounds) -> None:
         """Prepare the weights; the reference equilibrium is found at the first sample."""

@@ -1,4 +1,4 @@
-"""What a controller may know of a plant: two small protocols.
+"""What a controller may know of a plant: small protocols, one a capability.
 
 A plant is a nonlinear ODE ``x' = f(t, x, u)`` with output ``y = h(x)`` in the
 shape of python-control's ``updfcn(t, x, u, params)``, its parameters living on
@@ -11,6 +11,11 @@ A plant that supports input-state feedback linearization (Section 2.2 of Kuo &
 Pongpanyaporn, 2022) also offers the transformation to Brunovsky coordinates
 ``z(x)`` (Eq. 5) and the linearizing law ``u = alpha(x) + beta(x) v`` (Eqs. 6-7),
 under which ``z`` obeys a chain of integrators per output.
+
+The other capabilities a controller may ask for are declared here too, so that a plugin's
+author reads what to implement and the config check names what is missing
+(:func:`needs`): :class:`SdcFactorizable` (SDRE), :class:`TakagiSugeno` (MPC-TSF) and
+:class:`Symbolic` (NMPC). A controller lists what it asks in ``plant_needs``.
 """
 
 from __future__ import annotations
@@ -74,13 +79,53 @@ class FeedbackLinearizable(Plant, Protocol):
         """Return ``u = alpha(x) + beta(x) v`` (Eq. 6), as fast scalar code."""
 
 
+@runtime_checkable
+class SdcFactorizable(Plant, Protocol):
+    """A plant with a state-dependent coefficient form of its error dynamics (SDRE)."""
+
+    def sdc_error(self, x: Vector, x_ref: Vector, u_ref: Vector
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(A(x), B)`` with ``x' = A(x) (x - x_ref) + B (u - u_ref)`` exactly.
+
+        ``(x_ref, u_ref)`` is an equilibrium (:meth:`Plant.equilibrium`).
+        """
+
+
+@runtime_checkable
+class TakagiSugeno(Plant, Protocol):
+    """A plant with a Takagi-Sugeno fuzzy model (MPC-TSF)."""
+
+    def ts_model(self, premise_range: float) -> object:
+        """Return a :class:`bench.controllers.ts_fuzzy.TSModel` valid on the premise range."""
+
+
+@runtime_checkable
+class Symbolic(Plant, Protocol):
+    """A plant whose ``f`` is also a CasADi expression (NMPC)."""
+
+    def symbolic_dynamics(self, x, u):
+        """Return ``x' = f(x, u)`` as a CasADi expression of CasADi ``x`` and ``u``."""
+
+
+def needs(protocol: type) -> tuple[str, ...]:
+    """Return the members ``protocol`` adds to :class:`Plant`, as ``plant_needs`` lists them.
+
+    Attributes by name, methods with ``()`` (``("relative_degrees", "fl_state()", ...)``).
+    """
+    own = list(protocol.__dict__.get("__annotations__", {}))
+    own += [k for k in protocol.__dict__ if not k.startswith("_") and k not in own]
+    base = set(Plant.__dict__) | set(getattr(Plant, "__annotations__", {}))
+    return tuple(f"{k}()" if callable(protocol.__dict__.get(k)) else k for k in own
+                 if k not in base)
+
+
 #: What every run asks of a plant (the config, :mod:`bench.simulate`, :mod:`bench.results`,
 #: :mod:`bench.plots`): attributes, and methods written with ``()``. Each controller class adds
 #: its own in ``plant_needs``; :func:`bench.experiments.check` looks for all of them.
 RUN_NEEDS = ("name", "n_x", "n_u", "n_y", "state_names", "input_names", "output_names",
              "initial_state()", "dynamics()", "output()")
 #: What a feedback-linearizing controller asks besides (:class:`FeedbackLinearizable`).
-FL_NEEDS = ("relative_degrees", "fl_state()", "linearizing_law()", "fl_input()")
+FL_NEEDS = needs(FeedbackLinearizable)
 
 
 def units(plant, kind: str) -> tuple[str, ...]:
