@@ -146,6 +146,14 @@ def later(res) -> object:
 class Controller(Protocol):
     """A sampled controller: set up once per run by ``reset``, called at each sample.
 
+    What a plugin's controller implements (README "Add a controller"). bench builds it as
+    ``cls(params=Params(...), qp=..., qp_options=...)``, ``Params`` its parameter dataclass,
+    whose fields are the ``[[controller]]`` table's keys (types checked; a
+    ``ValueError(key, expected, got)`` from its ``__post_init__`` is a one-line config
+    error). ``plant_needs`` lists what it asks of a plant (:func:`bench.plants.base.needs`
+    of a capability protocol; the check names what a plant lacks). ``name`` is its label
+    in files and figures unless the config gives ``label``.
+
     Optional members: ``hold_law()``, for a controller that returns a new input ``v``: the
     law ``u = law(x, v)`` that realises a held ``v`` between samples (``fl_hold = "v"``; the
     feedback-linearizing controllers hand the plant's ``fl_input``); without it the loop
@@ -154,6 +162,8 @@ class Controller(Protocol):
     """
 
     name: str
+    Params: type
+    plant_needs: tuple[str, ...]
 
     def reset(self, plant: Plant, dt: float, bounds: InputBounds) -> None:
         """Prepare a run on ``plant`` at control interval ``dt`` [s] within ``bounds``."""
