@@ -185,6 +185,24 @@ class FlexJoint:
                        f"|q1| <= {premise_range:.4f} rad; two rules")
 
     # --- input-state feedback linearization (Eqs. 4-7) -------------------------
+    def symbolic_model(self):
+        """Return Eq. (42) as a :class:`bench.symbolic.SymbolicModel`, this plant's values.
+
+        ``I q1'' + M g L sin q1 + K (q1 - q2) = 0``, ``J q2'' - K (q1 - q2) = u``, ``y = q1``:
+        the one source from which :mod:`bench.symbolic` derives what the methods below
+        write by hand (tests/test_symbolic.py holds the two to each other).
+        """
+        import sympy as sp
+
+        from bench.symbolic import SymbolicModel
+
+        q1, w1, q2, w2, u = sp.symbols("q1 q1_dot q2 q2_dot u", real=True)
+        I, J, M, L, K, g = sp.symbols("I J M L K g", positive=True)  # noqa: E741
+        f = (w1, (-M * g * L * sp.sin(q1) - K * (q1 - q2)) / I, w2, (K * (q1 - q2) + u) / J)
+        p = self.params
+        return SymbolicModel((q1, w1, q2, w2), (u,), f, (q1,),
+                             {I: p.I, J: p.J, M: p.M, L: p.L, K: p.K, g: p.g})
+
     def fl_state(self, x: Vector) -> tuple[float, ...]:
         """Return ``z = [q1, q1', q1'', q1''']`` (Eq. 5 with ``z1 = q1``)."""
         q1, w1, q2, w2 = x

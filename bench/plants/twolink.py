@@ -148,6 +148,31 @@ class TwoLink:
         return np.array([float(y_ref[0]), float(y_ref[1]), 0.0, 0.0]), np.zeros(2)
 
     # --- feedback linearization: v = theta'' ---------------------------------------
+    def symbolic_model(self):
+        """Return Eqs. (47-48) as a :class:`bench.symbolic.SymbolicModel`, this plant's values.
+
+        ``M(theta) theta'' + C(theta, theta') = u``, ``y = theta``, with ``C`` as printed
+        or the textbook vector (:attr:`TwoLinkParams.coriolis`), as :meth:`coriolis`.
+        """
+        import sympy as sp
+
+        from bench.symbolic import SymbolicModel
+
+        th1, th2, w1, w2, u1, u2 = sp.symbols("theta1 theta2 theta1_dot theta2_dot u1 u2",
+                                              real=True)
+        m1, m2, L1, L2 = sp.symbols("m1 m2 L1 L2", positive=True)
+        a = (m1 + m2) * L1**2 + m2 * L2**2
+        b, d = m2 * L1 * L2, m2 * L2**2
+        Mq = sp.Matrix([[a + 2 * b * sp.cos(th2), d + b * sp.cos(th2)],
+                        [d + b * sp.cos(th2), d]])
+        h = b * sp.sin(th2)
+        C = sp.Matrix([-h * (2 * w1 * w2 + w2**2), h * w1**2]) if self._textbook else \
+            sp.Matrix([-h * (2 * w1 * w2 + w1**2), -h * w1 * w2])
+        acc = Mq.LUsolve(sp.Matrix([u1, u2]) - C)
+        p = self.params
+        return SymbolicModel((th1, th2, w1, w2), (u1, u2), (w1, w2, acc[0], acc[1]),
+                             (th1, th2), {m1: p.m1, m2: p.m2, L1: p.L1, L2: p.L2})
+
     def fl_state(self, x: Vector) -> tuple[float, ...]:
         """Return ``z = [theta1, theta1', theta2, theta2']``, one chain per joint."""
         return (x[0], x[2], x[1], x[3])
