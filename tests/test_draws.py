@@ -20,6 +20,7 @@ from typer.testing import CliRunner
 
 from bench import config, experiments, sampling
 from bench.cli import app
+from bench.plants import PLANTS
 from bench.results import read_metrics
 from tests.conftest import assert_refused
 
@@ -71,7 +72,7 @@ def _plan(**kw):
                          kw.pop("distribution", "uniform"), params)
 
 
-NOMINAL = config.PLANTS["flexjoint"].Params()
+NOMINAL = PLANTS["flexjoint"].Params()
 
 
 def test_a_draw_depends_on_its_seed_and_index_alone(tmp_path):
