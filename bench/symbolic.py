@@ -21,7 +21,7 @@ Why sympy and not CasADi's SX: the derivations need symbolic simplification (a L
 derivative that is identically zero, a decoupling matrix that is singular everywhere),
 the inverse of ``D`` as an expression, and the SDC integral in closed form; SX has the
 derivatives but neither of the others. CasADi stays what NMPC runs on
-(:func:`casadi_dynamics` converts).
+(:func:`casadi_function` converts).
 
 Where a derivation fails, :class:`DerivationError` says why in one line: a relative degree
 that is not defined, internal dynamics left over (input-output rather than input-state
@@ -33,6 +33,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
 import sympy as sp
 
 
@@ -74,6 +75,19 @@ class Derived:
 
 
 def _zero(e) -> bool:
+    """Whether ``e`` is identically zero: at random points first (cheap), then simplified."""
+    e = sp.sympify(e)
+    if e == 0:
+        return True
+    free = sorted(e.free_symbols, key=str)
+    rng = np.random.default_rng(0)
+    try:
+        fn = sp.lambdify(free, e, modules="numpy")
+        for _ in range(3):
+            if abs(complex(fn(*rng.uniform(0.3, 1.7, len(free))))) > 1e-9:
+                return False  # nonzero somewhere: not identically zero
+    except (TypeError, ValueError, ZeroDivisionError, OverflowError):
+        pass
     return sp.simplify(e) == 0
 
 
@@ -116,18 +130,18 @@ def derive(model: SymbolicModel) -> Derived:
                                   f"reaches it within {n} derivatives")
         degrees.append(r)
         z += chain
-        rows.append([sp.simplify(c) for c in row])
-        b.append(sp.simplify(lie(e, drift, x)))
+        rows.append(row)
+        b.append(lie(e, drift, x))
     if sum(degrees) != n:
         raise DerivationError(f"relative degrees {tuple(degrees)} add up to {sum(degrees)}, "
                               f"not the {n} states: internal dynamics are left over "
                               "(input-output, not input-state, linearization)")
     D = sp.Matrix(rows)
-    det = sp.simplify(D.det())
-    if det == 0:
+    if _zero(D.det()):
         raise DerivationError(f"the decoupling matrix {D.tolist()} is singular")
-    beta = sp.simplify(D.inv())
-    alpha = sp.simplify(-beta * sp.Matrix(b))
+    # not simplified (seconds on the arm, for expressions only ever evaluated)
+    beta = D.inv()
+    alpha = -beta * sp.Matrix(b)
     return Derived(tuple(degrees), tuple(z), alpha, beta, D, f.jacobian(x), g)
 
 
@@ -158,3 +172,160 @@ def numeric(expr, model: SymbolicModel, extra: Sequence[sp.Symbol] = ()) -> Call
         return fn(*x, *(vals[str(p)] for p in model.params), *more)
 
     return call
+
+
+def casadi_function(model: SymbolicModel, values: dict) -> Callable:
+    """Return ``f(x, u)``, building ``x'`` as a CasADi expression (NMPC).
+
+    At the parameter ``values`` (by name).
+    """
+    import casadi as ca
+
+    fn = sp.lambdify(list(model.states) + list(model.inputs), [e.subs(
+        {p: values[str(p)] for p in model.params}) for e in model.f],
+        modules=[{"sin": ca.sin, "cos": ca.cos, "tan": ca.tan, "exp": ca.exp,
+                  "sqrt": ca.sqrt, "log": ca.log, "tanh": ca.tanh}, "math"])
+
+    def f(x, u):
+        return ca.vertcat(*fn(*[x[i] for i in range(len(model.states))],
+                              *[u[j] for j in range(len(model.inputs))]))
+
+    return f
+
+
+def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: dict,
+                   params: dict, doc: str = "") -> type:
+    """Return a plant class (:class:`bench.plants.base.Plant`) written once, symbolically.
+
+    ``states``, ``inputs`` and ``outputs`` map sympy symbols (outputs: expressions of the
+    states) to their units (``"rad"``); ``f`` is ``x'``, one expression a state; ``params``
+    maps parameter symbols to nominal values, which become the plant's ``Params``
+    dataclass (a symbol declared ``positive=True`` must stay positive). The class offers
+    what the controllers ask, derived (:func:`derive`), none written by hand: the FL law
+    and Brunovsky coordinates (MPC-FL, LQT-FL), the SDC factorization (SDRE), the CasADi
+    dynamics (NMPC), the equilibrium by a root solve. Name it in a config as
+    ``package.module:Class`` like any plugin. The derivation runs once a class, at its
+    first use.
+    """
+    import dataclasses
+
+    model = SymbolicModel(tuple(states), tuple(inputs), tuple(sp.sympify(e) for e in f),
+                          tuple(sp.sympify(e) for e in outputs), dict(params))
+    names = [str(p) for p in params]
+
+    def check(self):
+        for p in params:
+            if p.is_positive and not getattr(self, str(p)) > 0:
+                raise ValueError(str(p), "a positive number", getattr(self, str(p)))
+
+    Params = dataclasses.make_dataclass(
+        f"{name.title().replace('_', '')}Params",
+        [(n, float, dataclasses.field(default=float(v))) for n, v in zip(names, params.values())],
+        frozen=True, namespace={"__post_init__": check})
+    x_syms, u_syms = list(states), list(inputs)
+    p_syms = list(params)
+    e_syms = [sp.Symbol(f"_{s}_e", real=True) for s in x_syms]
+    ue_syms = [sp.Symbol(f"_{s}_e", real=True) for s in u_syms]
+    cache: dict = {}
+
+    def lam(expr, extra=()):
+        return sp.lambdify(x_syms + list(extra) + p_syms, expr, modules="math")
+
+    def parts():
+        if not cache:
+            d = derive(model)
+            fx = sp.Matrix(model.f)
+            A = fx.jacobian(x_syms).subs(dict(zip(u_syms, ue_syms)))
+            s = sp.Symbol("_s", real=True)
+            path = {xi: xe + s * (xi - xe) for xi, xe in zip(x_syms, e_syms)}
+            cache.update(
+                d=d, f=lam(list(model.f), u_syms), h=lam(list(model.h)), z=lam(list(d.z)),
+                alpha=lam(list(d.alpha)), beta=lam(d.beta.tolist()),
+                g=lam(d.jacobian_u.tolist()),
+                # the SDC integrand along the segment from the equilibrium, by quadrature
+                # (Gauss-Legendre, 16 nodes: exact to rounding for these smooth integrands)
+                a_path=sp.lambdify([s] + x_syms + e_syms + ue_syms + p_syms,
+                                   A.xreplace(path).tolist(), modules="math"))
+        return cache
+
+    nodes, weights = np.polynomial.legendre.leggauss(16)
+    nodes, weights = (nodes + 1) / 2, weights / 2
+
+    class SymbolicPlantClass:
+        __doc__ = doc or f"The plant {name!r}, written once symbolically (bench.symbolic)."
+        n_x, n_u, n_y = len(states), len(inputs), len(outputs)
+        state_names = tuple(str(s) for s in states)
+        input_names = tuple(str(s) for s in inputs)
+        output_names = tuple(str(o) for o in outputs)
+        state_units, input_units = tuple(states.values()), tuple(inputs.values())
+        output_units = tuple(outputs.values())
+        symbolic = model
+
+        def __init__(self, params=None, x0=None):
+            self.params = params or Params()
+            self._p = tuple(getattr(self.params, n) for n in names)
+            self.x0 = tuple(float(v) for v in (x0 if x0 is not None else (0.0,) * self.n_x))
+            self._parts = parts()
+            self.relative_degrees = self._parts["d"].relative_degrees
+
+        def initial_state(self):
+            return self.x0
+
+        def dynamics(self, t, x, u):
+            return tuple(float(v) for v in self._parts["f"](*x, *u, *self._p))
+
+        def output(self, x):
+            if type(x).__module__.startswith("casadi"):  # NMPC's output map, as an expression
+                import casadi as ca
+
+                h = sp.lambdify(x_syms + p_syms, list(model.h),
+                                modules=[{"sin": ca.sin, "cos": ca.cos}, "math"])
+                return tuple(h(*[x[i] for i in range(self.n_x)], *self._p))
+            return tuple(float(v) for v in self._parts["h"](*x, *self._p))
+
+        def fl_state(self, x):
+            return tuple(float(v) for v in self._parts["z"](*x, *self._p))
+
+        def linearizing_law(self, x):
+            return (np.array(self._parts["alpha"](*x, *self._p), float),
+                    np.array(self._parts["beta"](*x, *self._p), float))
+
+        def fl_input(self, x, v):
+            a, b = self.linearizing_law(x)
+            return tuple(float(w) for w in a + b @ np.asarray(v, float))
+
+        def equilibrium(self, y_ref):
+            """Return ``(x_e, u_e)`` with ``f(x_e, u_e) = 0`` and ``h(x_e) = y_ref``."""
+            from scipy.optimize import root
+
+            def eqs(w):
+                x, u = w[:self.n_x], w[self.n_x:]
+                return list(self.dynamics(0.0, x, u)) + list(
+                    np.subtract(self.output(x), y_ref))
+
+            guess = np.zeros(self.n_x + self.n_u)
+            sol = root(eqs, guess, tol=1e-14)
+            if not sol.success or not np.allclose(eqs(sol.x), 0.0, atol=1e-9):
+                raise ValueError("reference.y", f"an output {name!r} can hold at rest",
+                                 list(y_ref))
+            return sol.x[:self.n_x], sol.x[self.n_x:]
+
+        def sdc_error(self, x, x_ref, u_ref):
+            """Return ``(A(x), B(x))``, ``x' = A (x - x_ref) + B (u - u_ref)``, exactly.
+
+            ``A(x) = int_0^1 df/dx(x_ref + s (x - x_ref), u_ref) ds`` (line integral);
+            ``B(x) = df/du`` (the model is input-affine).
+            """
+            a_path = self._parts["a_path"]
+            args = (*x, *x_ref, *u_ref, *self._p)
+            A = sum(w * np.array(a_path(s, *args), float) for s, w in zip(nodes, weights))
+            return A, np.array(self._parts["g"](*x, *self._p), float)
+
+        def symbolic_dynamics(self, x, u):
+            return casadi_function(model, dict(zip(names, self._p)))(x, u)
+
+    SymbolicPlantClass.name = name
+    SymbolicPlantClass.Params = Params
+    SymbolicPlantClass.__name__ = SymbolicPlantClass.__qualname__ = name.title().replace(
+        "_", "")
+    return SymbolicPlantClass

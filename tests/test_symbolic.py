@@ -3,6 +3,8 @@ Eqs. (47-48) against what the plants' methods write by hand, at 1,000 random sta
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 import sympy as sp
@@ -83,3 +85,99 @@ def test_what_cannot_be_linearized_is_one_line_saying_why(model, word):
     with pytest.raises(symbolic.DerivationError) as err:
         symbolic.derive(model)
     assert word in str(err.value) and "\n" not in str(err.value)
+
+
+#: A user's plant in about 20 lines: the pendulum of tests/test_adding_a_plant.py, written
+#: once; everything the controllers ask of it is derived.
+SYMBOLIC_PENDULUM = '''import sympy as sp
+
+from bench.symbolic import symbolic_plant
+
+q, q_dot, u = sp.symbols("q q_dot u", real=True)
+m, l, b, g = sp.symbols("m l b g", positive=True)
+
+Pendulum = symbolic_plant(
+    "pendulum",
+    states={q: "rad", q_dot: "rad/s"},
+    inputs={u: "N m"},
+    f=[q_dot, (u - b * q_dot - m * g * l * sp.sin(q)) / (m * l**2)],
+    outputs={q: "rad"},
+    params={m: 1.0, l: 0.5, b: 0.1, g: 9.81},
+)
+'''
+
+PENDULUM_CONFIG = """
+[experiment]
+name = "pendulum"
+dt = 0.01
+t_final = 15.0
+output = "{out}"
+timeseries = false
+plots = false
+[plant]
+name = "{plant}"
+params = {{ b = 0.2 }}
+[reference]
+y = 1.0
+[[controller]]
+name = "mpc_fl"
+p = 1.0
+N = 3
+Tp = 10.0
+[[controller]]
+name = "lqt_fl"
+form = "error"
+{more}
+[constraints]
+levels = ["none", 6.0]
+"""
+
+
+def test_a_plant_written_once_runs_as_the_hand_written_one(tmp_path, monkeypatch):
+    """The symbolic pendulum (a plugin of 20 lines) against the hand-written one: the same
+    metrics from bench run to 1e-9; and SDRE and NMPC, which the hand-written one cannot
+    run (no SDC factorization, no CasADi copy), run on the derived ones."""
+    import casadi as ca
+    import pandas as pd
+    from typer.testing import CliRunner
+
+    from bench import registry
+    from bench.cli import app
+
+    (tmp_path / "mylab").mkdir()
+    (tmp_path / "mylab" / "__init__.py").write_text("")
+    (tmp_path / "mylab" / "sympend.py").write_text(SYMBOLIC_PENDULUM)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    frames = {}
+    try:
+        for who, plant, more in (
+                ("symbolic", "mylab.sympend:Pendulum",
+                 '[[controller]]\nname = "sdre"\n[[controller]]\nname = "nmpc"\nintervals = 10'),
+                ("hand", "tests.test_adding_a_plant:Pendulum", "")):
+            path = tmp_path / f"{who}.toml"
+            path.write_text(PENDULUM_CONFIG.format(out=(tmp_path / who).as_posix(),
+                                                   plant=plant, more=more))
+            res = CliRunner().invoke(app, ["run", str(path), "-q", "--jobs", "1"])
+            assert res.exit_code == 0, res.output
+            frames[who] = pd.read_csv(tmp_path / who / "metrics.csv")
+        pendulum = registry.get("plant", "mylab.sympend:Pendulum")()
+    finally:
+        registry.forget()
+        for name in ("mylab", "mylab.sympend"):
+            sys.modules.pop(name, None)
+    sym, hand = frames["symbolic"], frames["hand"]
+    assert set(sym.controller) == {"mpc_fl", "lqt_fl", "sdre", "nmpc"}
+    runs = sym[sym.controller != "nmpc"]
+    assert (runs.status == "ok").all(), runs[["controller", "constraint", "status"]]
+    assert not sym.status.str.startswith(("failed", "diverged")).any()  # NMPC ran on it
+    fl = sym[sym.controller.isin(["mpc_fl", "lqt_fl"])].reset_index(drop=True)
+    for col in ("rmse", "y_final", "overshoot", "u_min", "u_max", "rise_time_s",
+                "settling_time_s"):
+        np.testing.assert_allclose(fl[col], hand[col], rtol=1e-9, atol=1e-9, err_msg=col)
+    # what NMPC ran on: the derived CasADi f is f
+    xs, us = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    f = ca.Function("f", [xs, us], [pendulum.symbolic_dynamics(xs, us)])
+    for x in states(100):
+        np.testing.assert_allclose(f(x[:2], [x[2]]).full().ravel(),
+                                   pendulum.dynamics(0, x[:2], [x[2]]), rtol=1e-12,
+                                   atol=1e-12)
