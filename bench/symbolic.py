@@ -194,7 +194,7 @@ def casadi_function(model: SymbolicModel, values: dict) -> Callable:
 
 
 def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: dict,
-                   params: dict, doc: str = "") -> type:
+                   params: dict, doc: str = "", class_name: str | None = None) -> type:
     """Return a plant class (:class:`bench.plants.base.Plant`) written once, symbolically.
 
     ``states``, ``inputs`` and ``outputs`` map sympy symbols (outputs: expressions of the
@@ -206,8 +206,13 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
     dynamics (NMPC), the equilibrium by a root solve. Name it in a config as
     ``package.module:Class`` like any plugin. The derivation runs once a class, at its
     first use.
+
+    Bind the class at the top level of its module to the name ``class_name`` (default:
+    ``name`` in title case, ``"maglev"``: ``Maglev``): worker processes find it, and its
+    ``Params`` (``Maglev.Params``), by that name.
     """
     import dataclasses
+    import sys
 
     model = SymbolicModel(tuple(states), tuple(inputs), tuple(sp.sympify(e) for e in f),
                           tuple(sp.sympify(e) for e in outputs), dict(params))
@@ -218,8 +223,10 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
             if p.is_positive and not getattr(self, str(p)) > 0:
                 raise ValueError(str(p), "a positive number", getattr(self, str(p)))
 
+    cls_name = class_name or name.title().replace("_", "")
+    module = sys._getframe(1).f_globals.get("__name__", __name__)
     Params = dataclasses.make_dataclass(
-        f"{name.title().replace('_', '')}Params",
+        "Params",
         [(n, float, dataclasses.field(default=float(v))) for n, v in zip(names, params.values())],
         frozen=True, namespace={"__post_init__": check})
     x_syms, u_syms = list(states), list(inputs)
@@ -326,6 +333,7 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
 
     SymbolicPlantClass.name = name
     SymbolicPlantClass.Params = Params
-    SymbolicPlantClass.__name__ = SymbolicPlantClass.__qualname__ = name.title().replace(
-        "_", "")
+    SymbolicPlantClass.__name__ = SymbolicPlantClass.__qualname__ = cls_name
+    SymbolicPlantClass.__module__ = Params.__module__ = module
+    Params.__qualname__ = f"{cls_name}.Params"
     return SymbolicPlantClass
