@@ -131,3 +131,12 @@ def test_the_readme_controller_example_is_the_tested_one():
         'name = "mylab.state_feedback:StateFeedback"' in test_file
     gains = re.search(r"^K = (\[.*?\])", toml, re.M).group(1)
     assert f"K = {gains}" in test_file  # the gains the test runs
+
+
+def test_the_readme_plant_example_is_the_tested_one():
+    from tests.test_symbolic import SYMBOLIC_PENDULUM
+
+    readme = (ROOT / "README.md").read_text()
+    section = readme.split("### Add a plant", 1)[1].split("### Add a controller", 1)[0]
+    block = section.split("```python\n", 1)[1].split("```", 1)[0]
+    assert block.split("\n", 1)[1] == SYMBOLIC_PENDULUM  # after the comment naming the file
