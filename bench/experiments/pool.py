@@ -49,11 +49,10 @@ def run_many(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], jobs: int = 
     short runs more than running them); a run in this process keeps its own.
 
     ``saves`` (one ``(folder, figures)`` a run, as :func:`~bench.experiments.folders.
-    _save_run` takes them): in a pool, each worker saves the runs it ran there itself, and
-    sends back their rows only (``saved``; their curves are in their files). Saving in
-    this process took it 3 ms a run of 30 s, CPU the two workers of a 2-core machine
-    wanted. A run whose worker could not save it comes back whole, for this process to
-    save (and say why it cannot).
+    _save_run` takes them): in a pool, each worker saves the runs it ran there itself
+    (``saved``; their curves are in their files). Saving in this process took it 3 ms a run
+    of 30 s, CPU the two workers of a 2-core machine wanted. A run whose worker could not
+    save it comes back whole, for this process to save (and say why it cannot).
 
     With ``scheduler`` (a Dask scheduler address, or a client of one from
     :func:`bench.distributed.connect`) the runs go to that Dask cluster
@@ -539,8 +538,7 @@ def _run_in_worker(blob: bytes, record_qp: bool, trajectory: bool = True) -> Run
     """Run one pickled ``(config, spec, save)`` in a worker; a string says why it could not.
 
     Without ``trajectory`` the result goes back without it (its rows say all the rest);
-    with ``save`` (``(folder, figures)``), the run is saved there first (``saved``), and
-    goes back without it too.
+    with ``save`` (``(folder, figures)``), the run is saved there first (``saved``).
     """
     import pickle
 
@@ -563,7 +561,7 @@ def _run_in_worker(blob: bytes, record_qp: bool, trajectory: bool = True) -> Run
             res.saved = True
         except Exception:  # noqa: BLE001 - the parent saves it, and says what went wrong
             return res
-    if not trajectory or res.saved:
+    if not trajectory:
         res.trajectory = None
     return res
 

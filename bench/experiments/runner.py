@@ -66,7 +66,8 @@ def run_sweeps(work: Sequence[tuple[ExperimentConfig, Path]], jobs: int = 1,
                scheduler: str | None = None, resume: bool = False, overwrite: bool = False,
                progress: Callable[[RunSpec, RunResult], None] | None = None,
                record_qp: bool = False, curves: bool = False, code: str | None = None,
-               outputs: bool = True, left: Callable[[int], None] | None = None
+               outputs: bool = True, left: Callable[[int], None] | None = None,
+               trajectories: bool = False
                ) -> list[tuple[list[RunResult], dict[str, Path]]]:
     """:func:`run_sweep` of several ``(config, output folder)`` at once: the one sweep runner.
 
@@ -82,7 +83,10 @@ def run_sweeps(work: Sequence[tuple[ExperimentConfig, Path]], jobs: int = 1,
     (``bench compare``'s reuse; ``--resume`` trusts the run key alone). Without
     ``outputs`` no ``metrics.csv``, metadata or figures are written (the caller makes
     its own from the results; the runs are saved all the same). ``left(n)`` is called
-    with the number of runs to run (those not resumed) before the first starts.
+    with the number of runs to run (those not resumed) before the first starts. With
+    ``trajectories`` every run that ran keeps its whole trajectory in its result (``bench
+    compare``'s checks read them); without, a worker's run comes back without it (its
+    files hold what a figure needs).
     """
     from contextlib import ExitStack
 
@@ -118,7 +122,7 @@ def run_sweeps(work: Sequence[tuple[ExperimentConfig, Path]], jobs: int = 1,
                 # one writer at a time, until the runs are written
                 locks.enter_context(lock_output(out, cfg))
             return _run_sweeps_locked(work, plans, jobs, client, resume, overwrite, progress,
-                                      record_qp, curves, code, outputs, left)
+                                      record_qp, curves, code, outputs, left, trajectories)
     finally:
         if client is not None:
             client.close()  # closed already when the runs went to it; closing twice is fine
@@ -180,7 +184,7 @@ class _Folder:
 
 
 def _run_sweeps_locked(work, plans, jobs, scheduler, resume, overwrite, progress, record_qp,
-                       curves, code, outputs, left=None):
+                       curves, code, outputs, left=None, trajectories=False):
     """:func:`run_sweeps` with the output folders made and their locks held."""
     import time as _time
 
@@ -202,7 +206,7 @@ def _run_sweeps_locked(work, plans, jobs, scheduler, resume, overwrite, progress
     t0 = _time.perf_counter()
     try:
         ran = run_many([(c, s) for _, c, s in todo], jobs, finished, record_qp, scheduler,
-                       trajectories=any(f.cfg.timeseries or f.figures for f in folders),
+                       trajectories=trajectories,
                        saves=[(f.out, f.figures) for f, _, _ in todo])
     except BenchError:
         for f in folders:

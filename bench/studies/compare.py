@@ -180,7 +180,7 @@ def run_cases(cfgs: dict[str, ExperimentConfig], cache: Path, jobs: int = 2,
     work = [(cfgs[n], cache / n) for n in names]
     got = run_sweeps(work, jobs, resume=reuse, overwrite=True, progress=finished,
                      curves=True, code=registry.runs_code_key(), outputs=False,
-                     left=left)
+                     left=left, trajectories=True)
     out: dict[str, CaseResult] = {}
     for name, (runs, _) in zip(names, got):
         reused = sum(r.resumed for r in runs)
