@@ -43,6 +43,10 @@ class ConfigError(BenchError, ValueError):
 
 
 
+class DerivationError(ValueError):
+    """What :mod:`bench.symbolic` cannot derive from a plant's model, in one line."""
+
+
 def quiet_checks(check):
     """Run ``check`` (reading or trying out a config) with warnings held back.
 

@@ -36,9 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import sympy as sp
 
-
-class DerivationError(ValueError):
-    """What cannot be derived from a symbolic model, in one line (``args[0]``)."""
+from bench.errors import DerivationError
 
 
 @dataclass(frozen=True)
@@ -234,26 +232,39 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
     e_syms = [sp.Symbol(f"_{s}_e", real=True) for s in x_syms]
     ue_syms = [sp.Symbol(f"_{s}_e", real=True) for s in u_syms]
     cache: dict = {}
+    sdc_cache: dict = {}
+    basic = {"f": sp.lambdify(x_syms + u_syms + p_syms, list(model.f), modules="math"),
+             "h": sp.lambdify(x_syms + p_syms, list(model.h), modules="math")}
 
     def lam(expr, extra=()):
         return sp.lambdify(x_syms + list(extra) + p_syms, expr, modules="math")
 
     def parts():
+        """Return the feedback linearization's members, derived at their first use.
+
+        A derivation that fails raises :class:`DerivationError` there; the plant's
+        dynamics, its SDC and its CasADi model still work (SDRE and NMPC need no
+        linearization).
+        """
         if not cache:
             d = derive(model)
+            cache.update(d=d, z=lam(list(d.z)), alpha=lam(list(d.alpha)),
+                         beta=lam(d.beta.tolist()))
+        return cache
+
+    def sdc_parts():
+        """Return ``df/du`` and the SDC integrand along the segment from the equilibrium."""
+        if not sdc_cache:
             fx = sp.Matrix(model.f)
             A = fx.jacobian(x_syms).subs(dict(zip(u_syms, ue_syms)))
             s = sp.Symbol("_s", real=True)
             path = {xi: xe + s * (xi - xe) for xi, xe in zip(x_syms, e_syms)}
-            cache.update(
-                d=d, f=lam(list(model.f), u_syms), h=lam(list(model.h)), z=lam(list(d.z)),
-                alpha=lam(list(d.alpha)), beta=lam(d.beta.tolist()),
-                g=lam(d.jacobian_u.tolist()),
-                # the SDC integrand along the segment from the equilibrium, by quadrature
-                # (Gauss-Legendre, 16 nodes: exact to rounding for these smooth integrands)
-                a_path=sp.lambdify([s] + x_syms + e_syms + ue_syms + p_syms,
-                                   A.xreplace(path).tolist(), modules="math"))
-        return cache
+            # integrated by quadrature (Gauss-Legendre, 16 nodes: exact to rounding for
+            # these smooth integrands)
+            sdc_cache.update(g=lam(fx.jacobian(u_syms).tolist()),
+                             a_path=sp.lambdify([s] + x_syms + e_syms + ue_syms + p_syms,
+                                                A.xreplace(path).tolist(), modules="math"))
+        return sdc_cache
 
     nodes, weights = np.polynomial.legendre.leggauss(16)
     nodes, weights = (nodes + 1) / 2, weights / 2
@@ -272,14 +283,20 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
             self.params = params or Params()
             self._p = tuple(getattr(self.params, n) for n in names)
             self.x0 = tuple(float(v) for v in (x0 if x0 is not None else (0.0,) * self.n_x))
-            self._parts = parts()
-            self.relative_degrees = self._parts["d"].relative_degrees
+
+        @property
+        def _parts(self):
+            return parts()
+
+        @property
+        def relative_degrees(self):
+            return parts()["d"].relative_degrees
 
         def initial_state(self):
             return self.x0
 
         def dynamics(self, t, x, u):
-            return tuple(float(v) for v in self._parts["f"](*x, *u, *self._p))
+            return tuple(float(v) for v in basic["f"](*x, *u, *self._p))
 
         def output(self, x):
             if type(x).__module__.startswith("casadi"):  # NMPC's output map, as an expression
@@ -288,7 +305,7 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
                 h = sp.lambdify(x_syms + p_syms, list(model.h),
                                 modules=[{"sin": ca.sin, "cos": ca.cos}, "math"])
                 return tuple(h(*[x[i] for i in range(self.n_x)], *self._p))
-            return tuple(float(v) for v in self._parts["h"](*x, *self._p))
+            return tuple(float(v) for v in basic["h"](*x, *self._p))
 
         def fl_state(self, x):
             return tuple(float(v) for v in self._parts["z"](*x, *self._p))
@@ -323,10 +340,10 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
             ``A(x) = int_0^1 df/dx(x_ref + s (x - x_ref), u_ref) ds`` (line integral);
             ``B(x) = df/du`` (the model is input-affine).
             """
-            a_path = self._parts["a_path"]
+            a_path = sdc_parts()["a_path"]
             args = (*x, *x_ref, *u_ref, *self._p)
             A = sum(w * np.array(a_path(s, *args), float) for s, w in zip(nodes, weights))
-            return A, np.array(self._parts["g"](*x, *self._p), float)
+            return A, np.array(sdc_parts()["g"](*x, *self._p), float)
 
         def symbolic_dynamics(self, x, u):
             return casadi_function(model, dict(zip(names, self._p)))(x, u)

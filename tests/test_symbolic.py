@@ -181,3 +181,63 @@ def test_a_plant_written_once_runs_as_the_hand_written_one(tmp_path, monkeypatch
         np.testing.assert_allclose(f(x[:2], [x[2]]).full().ravel(),
                                    pendulum.dynamics(0, x[:2], [x[2]]), rtol=1e-12,
                                    atol=1e-12)
+
+
+INTERNAL = '''import sympy as sp
+
+from bench.symbolic import symbolic_plant
+
+x1, x2, u = sp.symbols("x1 x2 u", real=True)
+k = sp.Symbol("k", positive=True)
+Internal = symbolic_plant("internal", {x1: "", x2: ""}, {u: ""}, [x2, u - k * x1],
+                          {x2: ""}, {k: 1.0})
+'''
+
+
+def test_a_plant_whose_linearization_fails_is_one_line_and_sdre_still_runs(tmp_path,
+                                                                          monkeypatch):
+    """y = x2 reaches u at once: relative degree 1 of 2 states, internal dynamics. MPC-FL
+    on it is refused at plant.name with the reason; SDRE (no linearization) runs on it."""
+    from typer.testing import CliRunner
+
+    from bench import registry
+    from bench.cli import app
+
+    (tmp_path / "badlab").mkdir()
+    (tmp_path / "badlab" / "__init__.py").write_text("")
+    (tmp_path / "badlab" / "internal.py").write_text(INTERNAL)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    text = """[experiment]
+name = "internal"
+dt = 0.01
+t_final = 2.0
+output = "{out}"
+timeseries = false
+plots = false
+[plant]
+name = "badlab.internal:Internal"
+x0 = [0.5, 0.0]
+[reference]
+y = 0.0
+[[controller]]
+name = "{ctrl}"
+[constraints]
+levels = ["none"]
+"""
+    try:
+        for ctrl in ("mpc_fl", "sdre"):
+            path = tmp_path / f"{ctrl}.toml"
+            path.write_text(text.format(out=(tmp_path / ctrl).as_posix(), ctrl=ctrl))
+            res = CliRunner().invoke(app, ["run", str(path), "-q", "--jobs", "1"])
+            if ctrl == "mpc_fl":
+                assert res.exit_code == 2, res.output
+                line = res.stderr.strip()
+                assert "plant.name" in line and "internal dynamics" in line, line
+                assert len(line.splitlines()) == 1 and "Traceback" not in res.output
+                assert not (tmp_path / ctrl).exists()
+            else:
+                assert res.exit_code == 0, res.output
+    finally:
+        registry.forget()
+        for name in ("badlab", "badlab.internal"):
+            sys.modules.pop(name, None)

@@ -15,7 +15,7 @@ import numpy as np
 
 from bench import engine, registry
 from bench.config import ControllerConfig, ExperimentConfig, require_members
-from bench.errors import ConfigError, quiet_checks
+from bench.errors import ConfigError, DerivationError, quiet_checks
 from bench.experiments.plan import build_controller
 from bench.experiments.pool import _pin_blas_threads
 from bench.experiments.runs import model_of
@@ -72,6 +72,9 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
         for b in {b.label: b for b in cfg.levels}.values():
             try:
                 build_controller(cc).reset(model, cfg.dt, b)
+            except DerivationError as exc:  # a symbolic plant (bench.symbolic)
+                raise ConfigError(cfg.source, "plant.name", f"a plant whose model gives "
+                                  f"what {cc.name} needs ({exc})", cfg.plant) from None
             except AttributeError:
                 if not missing:
                     raise

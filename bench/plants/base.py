@@ -160,8 +160,16 @@ def lacking(plant, needs) -> list[str]:
 
     A name ending in ``()`` must be a method (callable), any other an attribute.
     """
-    return [n for n in needs if not (callable(getattr(plant, n[:-2], None)) if n.endswith("()")
-                                     else hasattr(plant, n))]
+    def has(n):
+        try:
+            value = getattr(plant, n[:-2] if n.endswith("()") else n)
+        except AttributeError:
+            return False
+        except Exception:  # noqa: BLE001 - there, but failing (a derivation): its use says why
+            return True
+        return callable(value) if n.endswith("()") else True
+
+    return [n for n in needs if not has(n)]
 
 
 def jacobians(plant: Plant, x: Vector, u: Vector, rel_step: float = 1e-6
