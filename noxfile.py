@@ -194,3 +194,34 @@ def robust_speed(session):
                 f"columns: {same}")
     if not same:
         session.error("the two boards differ")
+
+
+SYMBOLIC_SPEED = """
+import statistics, timeit
+from bench.plants import FlexJoint, TwoLink
+from bench.symbolic import symbolic_plant
+
+for plant in (FlexJoint(), TwoLink()):
+    m = plant.symbolic_model()
+    Generated = symbolic_plant(plant.name + "_generated", {s: "" for s in m.states},
+                               {s: "" for s in m.inputs}, list(m.f), {h: "" for h in m.h},
+                               m.params)
+    gen = Generated()
+    x, u = [0.3, 0.1, 0.2, -0.1], [1.0] * plant.n_u
+    walls = {"hand-written": [], "generated": []}
+    for _ in range(7):  # interleaved rounds; each the best of 3 x 20,000 calls
+        for name, f in (("hand-written", plant.dynamics), ("generated", gen.dynamics)):
+            walls[name].append(min(timeit.repeat(lambda: f(0.0, x, u), number=20000,
+                                                 repeat=3)) / 20000)
+    h, g = (statistics.median(walls[k]) for k in ("hand-written", "generated"))
+    print(f"{plant.name}: dynamics per call, hand-written {h * 1e6:.3f} us, generated "
+          f"{g * 1e6:.3f} us (medians of 7 rounds), ratio {g / h:.2f} (target <= 1.5)")
+"""
+
+
+@nox.session(python=PY)
+def symbolic_speed(session):
+    """Issue 16's target: a plant's generated dynamics (bench.symbolic, from the built-ins'
+    symbolic models) against the hand-written ones, per evaluation, side by side."""
+    session.install(".")
+    session.run("python", "-c", SYMBOLIC_SPEED)

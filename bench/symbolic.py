@@ -233,8 +233,20 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
     ue_syms = [sp.Symbol(f"_{s}_e", real=True) for s in u_syms]
     cache: dict = {}
     sdc_cache: dict = {}
-    basic = {"f": sp.lambdify(x_syms + u_syms + p_syms, list(model.f), modules="math"),
-             "h": sp.lambdify(x_syms + p_syms, list(model.h), modules="math")}
+    basic = {"h": sp.lambdify(x_syms + p_syms, list(model.h), modules="math")}
+    fast: dict = {}  # x' = f(x, u) with the parameters' values folded in, by those values
+
+    def dynamics_at(values: tuple):
+        """Return ``f(x0, x1, ..., u0, ...)`` for these parameter values, made once each.
+
+        The values folded into the expressions (and common subexpressions shared) make
+        the generated function cost about what a hand-written one does (``nox -s
+        symbolic_speed``).
+        """
+        if values not in fast:
+            exprs = tuple(e.subs(dict(zip(p_syms, values))) for e in model.f)
+            fast[values] = sp.lambdify([x_syms, u_syms], exprs, modules="math", cse=True)
+        return fast[values]
 
     def lam(expr, extra=()):
         return sp.lambdify(x_syms + list(extra) + p_syms, expr, modules="math")
@@ -282,6 +294,7 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
         def __init__(self, params=None, x0=None):
             self.params = params or Params()
             self._p = tuple(getattr(self.params, n) for n in names)
+            self._f = dynamics_at(self._p)
             self.x0 = tuple(float(v) for v in (x0 if x0 is not None else (0.0,) * self.n_x))
 
         @property
@@ -296,7 +309,7 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
             return self.x0
 
         def dynamics(self, t, x, u):
-            return tuple(float(v) for v in basic["f"](*x, *u, *self._p))
+            return self._f(x, u)
 
         def output(self, x):
             if type(x).__module__.startswith("casadi"):  # NMPC's output map, as an expression
@@ -328,8 +341,8 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
                     np.subtract(self.output(x), y_ref))
 
             guess = np.zeros(self.n_x + self.n_u)
-            sol = root(eqs, guess, tol=1e-14)
-            if not sol.success or not np.allclose(eqs(sol.x), 0.0, atol=1e-9):
+            sol = root(eqs, guess, tol=1e-14)  # judged by its residual: at this tolerance
+            if not np.allclose(eqs(sol.x), 0.0, atol=1e-9):  # it reports xtol "too small"
                 raise ValueError("reference.y", f"an output {name!r} can hold at rest",
                                  list(y_ref))
             return sol.x[:self.n_x], sol.x[self.n_x:]
