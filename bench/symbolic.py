@@ -233,6 +233,7 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
     ue_syms = [sp.Symbol(f"_{s}_e", real=True) for s in u_syms]
     cache: dict = {}
     sdc_cache: dict = {}
+    jac_cache: list = []
     basic = {"h": sp.lambdify(x_syms + p_syms, list(model.h), modules="math")}
     fast: dict = {}  # x' = f(x, u) with the parameters' values folded in, by those values
 
@@ -263,6 +264,15 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
             cache.update(d=d, z=lam(list(d.z)), alpha=lam(list(d.alpha)),
                          beta=lam(d.beta.tolist()))
         return cache
+
+    def jacobian_parts():
+        """Return ``df/dx``, ``df/du`` and ``dh/dx`` as functions of ``(x, u, params)``."""
+        if not jac_cache:
+            fx, hx = sp.Matrix(model.f), sp.Matrix(model.h)
+            jac_cache.extend(sp.lambdify(x_syms + u_syms + p_syms, m.tolist(), modules="math")
+                             for m in (fx.jacobian(x_syms), fx.jacobian(u_syms),
+                                       hx.jacobian(x_syms)))
+        return jac_cache
 
     def sdc_parts():
         """Return ``df/du`` and the SDC integrand along the segment from the equilibrium."""
@@ -357,6 +367,10 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
             args = (*x, *x_ref, *u_ref, *self._p)
             A = sum(w * np.array(a_path(s, *args), float) for s, w in zip(nodes, weights))
             return A, np.array(sdc_parts()["g"](*x, *self._p), float)
+
+        def exact_jacobians(self, x, u):
+            """Return ``(df/dx, df/du, dh/dx)`` at ``(x, u)``, derived (MPC-JL's)."""
+            return tuple(np.array(fn(*x, *u, *self._p), float) for fn in jacobian_parts())
 
         def symbolic_dynamics(self, x, u):
             return casadi_function(model, dict(zip(names, self._p)))(x, u)

@@ -67,3 +67,21 @@ def test_the_committed_cases_are_what_their_configs_give(tmp_path, case):
     assert (fresh.status == "ok").all()
     if case == "caseB":  # the bound holds, MPC-FL by its QP on the v-bounds
         assert (fresh.u_min >= 5.0 - 1e-9).all() and (fresh.u_max <= 6.6 + 1e-9).all()
+
+
+def test_mpc_jl_takes_the_derived_jacobians_not_central_differences():
+    from bench.plants import base
+
+    plant = registry.get("plant", "maglev")()
+    x_e, u_e = plant.equilibrium([0.05])
+    A, B, C = base.jacobians(plant, x_e, u_e)  # what MPC-JL linearizes with
+    exact = plant.exact_jacobians(x_e, u_e)
+    for got, want in zip((A, B, C), exact):
+        np.testing.assert_array_equal(got, want)
+    p = plant.params  # by hand: d(y'')/dy at rest = L0 a i^2 / (m (a + y)^3)
+    i_e = x_e[2]
+    assert math.isclose(A[1, 0], p.L0 * p.a * i_e**2 / (p.m * (p.a + 0.05) ** 3),
+                        rel_tol=1e-12)
+    assert math.isclose(A[1, 2], -p.L0 * p.a * i_e / (p.m * (p.a + 0.05) ** 2), rel_tol=1e-12)
+    L = p.L1 + p.L0 / (1 + 0.05 / p.a)
+    assert math.isclose(B[2, 0], 1 / L, rel_tol=1e-12) and B[:2].tolist() == [[0.0], [0.0]]

@@ -176,10 +176,13 @@ def jacobians(plant: Plant, x: Vector, u: Vector, rel_step: float = 1e-6
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return ``(A, B, C)``, the Jacobians of ``f`` and ``h`` at ``(x, u)``.
 
-    Central differences with step ``rel_step * max(1, |x_i|)`` (and likewise for
-    ``u``): exact for the linear parts, and for the smooth ``f`` of these plants
-    accurate to about ``rel_step^2 |f'''|``, near 1e-10.
+    A plant's own exact ones where it has them (``exact_jacobians(x, u)``: a symbolic
+    plant's, :mod:`bench.symbolic`); else central differences with step
+    ``rel_step * max(1, |x_i|)`` (and likewise for ``u``): exact for the linear parts, and
+    for the smooth ``f`` of these plants accurate to about ``rel_step^2 |f'''|``, near 1e-10.
     """
+    if callable(getattr(plant, "exact_jacobians", None)):
+        return plant.exact_jacobians(x, u)
     x, u = np.asarray(x, float), np.asarray(u, float)
 
     def d(fun, at, i):
