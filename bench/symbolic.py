@@ -97,6 +97,11 @@ def lie(e: sp.Expr, vector: Sequence[sp.Expr], states: Sequence[sp.Symbol]) -> s
 def derive(model: SymbolicModel) -> Derived:
     """Derive the relative degrees, ``z``, ``alpha``, ``beta`` and the Jacobians of ``model``.
 
+    Cached on disk, by the model's expressions (``srepr``) under bench's cache folder
+    (:func:`bench.kernels.base.cache_dir`, which bench's own sources key): each worker
+    process of a pool, and the next run, reads it instead of deriving again. A failure is
+    not cached.
+
     Raises
     ------
     DerivationError
@@ -104,6 +109,33 @@ def derive(model: SymbolicModel) -> Derived:
         relative degrees do not add up to the number of states (internal dynamics), or the
         decoupling matrix is singular.
     """
+    import hashlib
+    import pickle
+
+    from bench.kernels.base import cache_dir
+
+    key = hashlib.sha256(sp.srepr((model.states, model.inputs, model.f, model.h,
+                                   tuple(model.params))).encode()).hexdigest()[:20]
+    path = cache_dir() / "symbolic" / f"{key}.pkl"
+    try:
+        with open(path, "rb") as fh:
+            got = pickle.load(fh)
+        if isinstance(got, Derived):
+            return got
+    except Exception:  # noqa: BLE001 - missing, torn or from another sympy: derived again
+        pass
+    out = _derive(model)
+    try:
+        from bench.results import atomic_write
+
+        atomic_write(path, lambda p: p.write_bytes(pickle.dumps(out)))
+    except OSError:  # a cache that cannot be written: derived each time, no worse
+        pass
+    return out
+
+
+def _derive(model: SymbolicModel) -> Derived:
+    """:func:`derive`, uncached."""
     x, u = model.states, model.inputs
     f = sp.Matrix(model.f)
     g = f.jacobian(u)

@@ -241,3 +241,17 @@ levels = ["none"]
         registry.forget()
         for name in ("badlab", "badlab.internal"):
             sys.modules.pop(name, None)
+
+
+def test_a_derivation_is_cached_on_disk_and_a_torn_cache_is_derived_again(tmp_path,
+                                                                        monkeypatch):
+    monkeypatch.setenv("BENCH_CACHE_DIR", str(tmp_path))
+    model = PLANTS["flexjoint"].symbolic_model()
+    first = symbolic.derive(model)
+    (cached,) = tmp_path.glob("*/symbolic/*.pkl")
+    again = symbolic.derive(model)
+    assert again.relative_degrees == first.relative_degrees
+    assert sp.simplify(again.alpha - first.alpha) == sp.zeros(1, 1)
+    cached.write_bytes(b"torn")
+    assert symbolic.derive(model).relative_degrees == (4,)  # derived again, not a failure
+    assert cached.read_bytes() != b"torn"
