@@ -295,9 +295,10 @@ def run(config: ConfigArg,
             if scheduler is None:  # the compiled loops first, said (cold: seconds a kind)
                 bar.update(task, description=f"{cfg.name}: compiling or loading the compiled "
                            "loops (compiled once after an install, then cached)")
+                cold = experiments.uncached(pairs) if not record_qp else 0
                 warm_s = experiments.warm(pairs, record_qp, min(jobs or _cores(), n_runs))
                 bar.update(task, description=f"{cfg.name}")
-                if warm_s > 1.0:  # a compile, not a load: the rows' compile_s show the load
+                if cold:  # a compile, not a load (a load on a busy machine took 1.8 s)
                     print(f"{cfg.name}: compiled loops ready in {warm_s:.1f} s (compiled once "
                           "after an install or a change of bench, then loaded from the "
                           "cache)", file=sys.stderr)

@@ -234,9 +234,11 @@ def test_an_error_after_the_progress_bar_is_the_first_line(tmp_path):
     path = write(tmp_path, 0.05)
     first = _bench("run", str(path), cwd=tmp_path)
     # a success prints nothing on stderr but its warnings (±4.5 cannot hold 0.6 rad), each
-    # one line: no blank line from the progress bar
+    # one line, and, if it compiled a loop, the line that says so: no blank line from the
+    # progress bar
     assert first.returncode == 0
-    assert all(ln.startswith("warning: ") for ln in first.stderr.splitlines()), first.stderr
+    assert all(ln.startswith(("warning: ", "trust: compiled loops ready in "))
+               for ln in first.stderr.splitlines()), first.stderr
     write(tmp_path, 0.06)
     res = _bench("run", str(path), cwd=tmp_path)
     assert res.returncode == 2

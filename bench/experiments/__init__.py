@@ -54,6 +54,7 @@ from bench.experiments.pool import (
     run_experiment,
     run_many,
     start_workers_early,
+    uncached,
     warm,
 )
 from bench.experiments.runner import run_sweep, run_sweeps
@@ -78,7 +79,7 @@ __all__ = [
     "guard_output", "lock_output", "lost_run", "model_of", "most_serious",
     "perturbation_of", "plan", "plan_runs", "run_experiment", "run_many", "run_one",
     "run_status", "run_sweep", "run_sweeps", "simulate_config", "start_workers_early",
-    "map_in_workers",
+    "map_in_workers", "uncached",
     "status_of", "status_summary", "status_word", "sweep_keys", "warm", "write_outputs",
     "write_qps",
 ]

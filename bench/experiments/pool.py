@@ -116,6 +116,16 @@ def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool 
     return time.perf_counter() - t0
 
 
+def uncached(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]]) -> int:
+    """Return how many kinds of compiled run (see :func:`warm`) are not in the disk cache."""
+    kinds = {}
+    for cfg, spec in jobs_list:
+        kind = (cfg.plant, spec.controller.name, cfg.fl_hold, cfg.engine, spec.bounds.active)
+        if kind not in kinds and cfg.engine != "python" and not cfg.refused:
+            kinds[kind] = (cfg, spec)
+    return sum(not _cached(*pair) for pair in kinds.values())
+
+
 def _compile_pair(cfg: ExperimentConfig, spec: RunSpec) -> None:
     """Compile (or load) the loop of one run; a failure is left to the run, which says it."""
     try:
