@@ -38,7 +38,7 @@ from bench.simulate import STATE_LIMIT, intervals
 
 _STRICT = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 #: Names and labels become parts of file names: letters, digits and ``_ . - [ ]`` only.
-_SAFE_NAME = r"^[A-Za-z0-9_.\-\[\]]+$"
+_SAFE_NAME = r"^[A-Za-z0-9_\[\]][A-Za-z0-9_.\-\[\]]*$"  # not "..", nor hidden
 #: Largest RK4 sub-step unless the config says otherwise [s].
 DEFAULT_MAX_STEP = 0.0025
 #: Largest config file read [bytes]: the shipped ones are a few kB; more is not a config.
@@ -780,13 +780,24 @@ def _dataclass_from(cls, values: dict, path: Path, key: str, extra_keys=(), what
 
     ``what`` names the thing whose parameters they are in messages (``controller 'mpc_fl'``).
     """
+    import dataclasses
+
+    if not dataclasses.is_dataclass(cls):
+        raise ConfigError(path, key, f"a {what or 'component'} whose Params is a dataclass "
+                          f"(it is {cls!r})", show_got=False)
     names = [f.name for f in fields(cls)]
     for k in values:
         if k not in names:
             raise ConfigError(path, f"{key}.{k}", f"{_did_you_mean(k, names + list(extra_keys))}"
                               f"; parameters of {what or cls.__name__}: {', '.join(names)}",
                               unknown=True)
-    model = _check_model(cls)
+    try:
+        model = _check_model(cls)
+    except Exception as exc:  # noqa: BLE001 - a plugin's field types bench cannot check
+        raise ConfigError(path, key, f"a {what or 'component'} whose Params fields have types "
+                          f"bench can check ({type(exc).__name__}: "
+                          f"{' '.join(str(exc).split())[:300]})",
+                          show_got=False) from None
     try:
         checked = model.model_validate(values)
     except ValidationError as exc:
@@ -799,6 +810,10 @@ def _dataclass_from(cls, values: dict, path: Path, key: str, extra_keys=(), what
             k, expected, got = exc.args
             raise ConfigError(path, f"{key}.{k}", expected, got) from None
         raise ConfigError(path, key, str(exc), show_got=False) from None
+    except Exception as exc:  # noqa: BLE001 - a plugin's __post_init__ that fails otherwise
+        raise ConfigError(path, key, f"parameters its __post_init__ accepts "
+                          f"({type(exc).__name__}: {' '.join(str(exc).split())})",
+                          show_got=False) from None
 
 
 def _name_max(output: Path) -> int:

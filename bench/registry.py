@@ -65,7 +65,7 @@ def find(kind: str, name: str) -> type | None:
             obj = importlib.import_module(module)
         except Exception as exc:  # noqa: BLE001 - any failure of a user's module, in a line
             raise PluginError(f"module {module!r} does not import ({type(exc).__name__}: "
-                              f"{exc})".splitlines()[0]) from None
+                              f"{' '.join(str(exc).split())})") from None
         for part in attr.split("."):
             if not hasattr(obj, part):
                 raise PluginError(f"module {module!r} has no {attr!r}") from None
@@ -74,12 +74,19 @@ def find(kind: str, name: str) -> type | None:
         points = [ep for ep in metadata.entry_points(group=GROUPS[kind]) if ep.name == name]
         if not points:
             return None
+        own = [ep for ep in points if ep.value.startswith("bench.")]
+        if own:  # bench's own entry point (maglev) is not taken over by another package's
+            points = own
+        elif len({ep.value for ep in points}) > 1:
+            raise PluginError(f"entry point {name!r} of group {GROUPS[kind]!r} is given by "
+                              f"several packages ({', '.join(ep.value for ep in points)}): "
+                              "name one as 'package.module:Name'")
         try:
             obj = points[0].load()
         except Exception as exc:  # noqa: BLE001
             raise PluginError(f"entry point {name!r} of group {GROUPS[kind]!r} "
                               f"({points[0].value}) does not load ({type(exc).__name__}: "
-                              f"{exc})".splitlines()[0]) from None
+                              f"{' '.join(str(exc).split())})") from None
     if not inspect.isclass(obj):
         raise PluginError(f"{name!r} is a {type(obj).__name__}, not a class")
     reg[name] = obj
@@ -123,8 +130,8 @@ def default_label(name: str, cls: type) -> str:
     if not PLUGIN.match(name):
         return name
     own = getattr(cls, "name", None)
-    return own if isinstance(own, str) and re.fullmatch(r"[\w.\-\[\]]+", own) else \
-        cls.__name__.lower()
+    return own if isinstance(own, str) and re.fullmatch(r"[\w\[\]][\w.\-\[\]]*", own) \
+        else cls.__name__.lower()
 
 
 def plugins_key() -> str:
@@ -138,10 +145,15 @@ def plugins_key() -> str:
     h = hashlib.sha256()
     for (kind, name), cls in sorted(_FOUND.items()):
         h.update(f"{kind}:{name}".encode())
-        try:
-            h.update(open(inspect.getfile(cls), "rb").read())
-        except (OSError, TypeError):  # no file (defined in a notebook): its qualified name
-            h.update(f"{cls.__module__}.{cls.__qualname__}".encode())
+        # the files of the class and of every base it inherits from (a change to a base
+        # class's step changes the runs too), bench's own and the standard library's aside
+        for base in cls.__mro__:
+            if base.__module__.split(".")[0] in ("bench", "builtins", "typing", "abc"):
+                continue
+            try:
+                h.update(open(inspect.getfile(base), "rb").read())
+            except (OSError, TypeError):  # no file (a notebook's): its qualified name
+                h.update(f"{base.__module__}.{base.__qualname__}".encode())
     return h.hexdigest()[:16]
 
 

@@ -204,6 +204,32 @@ def numeric(expr, model: SymbolicModel, extra: Sequence[sp.Symbol] = ()) -> Call
     return call
 
 
+def _casadi_map() -> dict:
+    """Return sympy's function names (as lambdify prints them) -> CasADi's."""
+    import casadi as ca
+
+    return {"sin": ca.sin, "cos": ca.cos, "tan": ca.tan, "asin": ca.asin, "acos": ca.acos,
+            "atan": ca.atan, "atan2": ca.atan2, "sinh": ca.sinh, "cosh": ca.cosh,
+            "tanh": ca.tanh, "exp": ca.exp, "log": ca.log, "sqrt": ca.sqrt, "abs": ca.fabs,
+            "Abs": ca.fabs, "sign": ca.sign, "Max": ca.fmax, "Min": ca.fmin,
+            "floor": ca.floor, "ceiling": ca.ceil}
+
+
+def _casadi_ready(exprs) -> None:
+    """Refuse an expression with a function CasADi's map (:func:`_casadi_map`) lacks.
+
+    Anything else fell back to Python's ``math``, which gave NaN (or failed) on CasADi's
+    symbols: NMPC then solved a model of NaN.
+    """
+    names = {type(f).__name__ for e in exprs for f in sp.sympify(e).atoms(sp.Function)}
+    if any(isinstance(e, sp.Basic) and e.has(sp.Piecewise) for e in exprs):
+        names.add("Piecewise")
+    missing = sorted(names - set(_casadi_map()) - {"Abs"})
+    if missing:
+        raise DerivationError(f"no CasADi form for {', '.join(missing)} (NMPC needs the "
+                              f"model in CasADi; known: {', '.join(sorted(_casadi_map()))})")
+
+
 def casadi_function(model: SymbolicModel, values: dict) -> Callable:
     """Return ``f(x, u)``, building ``x'`` as a CasADi expression (NMPC).
 
@@ -211,10 +237,10 @@ def casadi_function(model: SymbolicModel, values: dict) -> Callable:
     """
     import casadi as ca
 
+    _casadi_ready(model.f)
     fn = sp.lambdify(list(model.states) + list(model.inputs), [e.subs(
         {p: values[str(p)] for p in model.params}) for e in model.f],
-        modules=[{"sin": ca.sin, "cos": ca.cos, "tan": ca.tan, "exp": ca.exp,
-                  "sqrt": ca.sqrt, "log": ca.log, "tanh": ca.tanh}, "math"])
+        modules=[_casadi_map()])
 
     def f(x, u):
         return ca.vertcat(*fn(*[x[i] for i in range(len(model.states))],
@@ -244,6 +270,11 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
     import dataclasses
     import sys
 
+    every = [str(v) for v in (*states, *inputs, *params)]
+    twice = sorted({n for n in every if every.count(n) > 1})
+    if twice:
+        raise DerivationError(f"plant {name!r}: {', '.join(twice)} named twice among its "
+                              "states, inputs and parameters")
     model = SymbolicModel(tuple(states), tuple(inputs), tuple(sp.sympify(e) for e in f),
                           tuple(sp.sympify(e) for e in outputs), dict(params))
     names = [str(p) for p in params]
@@ -355,10 +386,8 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
 
         def output(self, x):
             if type(x).__module__.startswith("casadi"):  # NMPC's output map, as an expression
-                import casadi as ca
-
-                h = sp.lambdify(x_syms + p_syms, list(model.h),
-                                modules=[{"sin": ca.sin, "cos": ca.cos}, "math"])
+                _casadi_ready(model.h)
+                h = sp.lambdify(x_syms + p_syms, list(model.h), modules=[_casadi_map()])
                 return tuple(h(*[x[i] for i in range(self.n_x)], *self._p))
             return tuple(float(v) for v in basic["h"](*x, *self._p))
 
@@ -382,12 +411,17 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
                 return list(self.dynamics(0.0, x, u)) + list(
                     np.subtract(self.output(x), y_ref))
 
-            guess = np.zeros(self.n_x + self.n_u)
-            sol = root(eqs, guess, tol=1e-14)  # judged by its residual: at this tolerance
-            if not np.allclose(eqs(sol.x), 0.0, atol=1e-9):  # it reports xtol "too small"
-                raise ValueError("reference.y", f"an output {name!r} can hold at rest",
-                                 list(y_ref))
-            return sol.x[:self.n_x], sol.x[self.n_x:]
+            n = self.n_x + self.n_u
+            rng = np.random.default_rng(0)
+            starts = [np.zeros(n), np.r_[self.x0, np.zeros(self.n_u)], np.ones(n),
+                      *rng.uniform(-2.0, 2.0, size=(8, n))]
+            for guess in starts:  # the first that holds: judged by its residual (at this
+                sol = root(eqs, guess, tol=1e-14)  # tolerance it says xtol is "too small")
+                if np.all(np.isfinite(sol.x)) and np.allclose(eqs(sol.x), 0.0, atol=1e-9):
+                    return sol.x[:self.n_x], sol.x[self.n_x:]
+            raise ValueError("reference.y", f"a reference plant {name!r} can hold at rest "
+                             "(no equilibrium found from 11 starts)",
+                             [float(v) for v in y_ref])
 
         def sdc_error(self, x, x_ref, u_ref):
             """Return ``(A(x), B(x))``, ``x' = A (x - x_ref) + B (u - u_ref)``, exactly.

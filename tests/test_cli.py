@@ -134,6 +134,8 @@ BAD = [
     ('Tp = 100.0', 'Tp = 100.0\nR = 0.0', "controller[0].R", "positive weight"),
     ('name = "smoke"', 'name = "../../etc/x"', "experiment.name", "letters, digits"),
     ('name = "mpc_fl"', 'name = "mpc_fl"\nlabel = "a/b"', "controller[0].label", "letters, digits"),
+    ('name = "smoke"', 'name = ".."', "experiment.name", "letters, digits"),
+    ('name = "mpc_fl"', 'name = "mpc_fl"\nlabel = ".hidden"', "controller[0].label", "letters, digits"),
     ('levels = ["none", 4.5, [-1.0, 2.0]]', 'levels = [1.0, [-1.0, 1.0]]',
      "constraints.levels[1]", "repeats ±1"),
     ('Tp = 100.0', 'Tp = 100.0\nqp_options = { tol = inf }', "controller[0].qp_options.tol",

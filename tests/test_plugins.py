@@ -157,3 +157,116 @@ def test_each_capability_is_a_declared_protocol_that_names_what_to_implement():
     assert isinstance(pendulum, pb.FeedbackLinearizable)
     assert not isinstance(pendulum, pb.SdcFactorizable)
     assert pb.lacking(pendulum, CONTROLLERS["sdre"].plant_needs) == ["sdc_error()"]
+
+
+def test_another_packages_entry_point_does_not_take_over_a_name_of_benchs(tmp_path,
+                                                                         monkeypatch):
+    """A package that declares its own `maglev` does not replace bench's; two other
+    packages giving one name is refused, naming both."""
+    from bench import registry
+    from bench.plants.maglev import Maglev
+
+    for dist, body in (("other-0.1", "[bench.plants]\nmaglev = mylab.pendulum:Pendulum\n"
+                                     "twice = mylab.pendulum:Pendulum\n"),
+                       ("third-0.1", "[bench.plants]\ntwice = mylab.state_feedback:X\n")):
+        info = tmp_path / f"{dist}.dist-info"
+        info.mkdir()
+        (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist[:-4]}\n"
+                                       "Version: 0.1\n")
+        (info / "entry_points.txt").write_text(body)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    try:
+        assert registry.find("plant", "maglev") is Maglev
+        with pytest.raises(registry.PluginError, match="several packages"):
+            registry.find("plant", "twice")
+    finally:
+        registry.forget()
+
+
+def test_a_change_to_a_plugins_base_class_changes_the_code_key(tmp_path, monkeypatch):
+    """--resume and bench compare's reuse key on the plugins' sources: the file of a base
+    class counts too (a subclass's own file did not change when its base's step did)."""
+    from bench import registry
+
+    (tmp_path / "mybase.py").write_text("class Base:\n    gain = 1.0\n")
+    (tmp_path / "mysub.py").write_text("from mybase import Base\n\n\nclass Sub(Base):\n"
+                                       "    name = 'sub'\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    try:
+        registry.find("controller", "mysub:Sub")
+        before = registry.plugins_key()
+        (tmp_path / "mybase.py").write_text("class Base:\n    gain = 0.5\n")
+        assert registry.plugins_key() != before
+    finally:
+        registry.forget()
+        for name in ("mybase", "mysub"):
+            sys.modules.pop(name, None)
+
+
+BAD_CONTROLLERS = '''from dataclasses import dataclass
+
+
+class NotADataclass:
+    pass
+
+
+@dataclass(frozen=True)
+class NoParams:
+    pass
+
+
+class PlainParams:
+    name = "plain"
+    Params = NotADataclass
+
+    def __init__(self, params=None, qp=None, qp_options=None):
+        pass
+
+    def reset(self, plant, dt, bounds):
+        pass
+
+    def step(self, t, x, r):
+        return [0.0]
+
+
+class ResetRaises(PlainParams):
+    name = "raises"
+    Params = NoParams
+
+    def reset(self, plant, dt, bounds):
+        raise RuntimeError("reset exploded")
+
+
+class ResetAttr(ResetRaises):
+    def reset(self, plant, dt, bounds):
+        return self.nonexistent
+'''
+
+
+@pytest.mark.parametrize("cls, key, word", [
+    ("PlainParams", "controller[0]", "whose Params is a dataclass"),
+    ("ResetRaises", "controller[0]", "RuntimeError: reset exploded"),
+    ("ResetAttr", "controller[0]", "AttributeError"),
+])
+def test_a_plugin_that_fails_when_checked_is_one_line(tmp_path, monkeypatch, cls, key, word):
+    from typer.testing import CliRunner
+
+    from bench import registry
+    from bench.cli import app
+
+    (tmp_path / "badctl.py").write_text(BAD_CONTROLLERS)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    path = tmp_path / "c.toml"
+    path.write_text(f'[experiment]\nname = "c"\ndt = 0.01\nt_final = 0.1\n'
+                    f'output = "{(tmp_path / "o").as_posix()}"\n[plant]\nname = "flexjoint"\n'
+                    f'[reference]\ny = 0.6\n[[controller]]\nname = "badctl:{cls}"\n'
+                    '[constraints]\nlevels = ["none"]\n')
+    try:
+        res = CliRunner().invoke(app, ["run", str(path), "-q"])
+    finally:
+        registry.forget()
+        sys.modules.pop("badctl", None)
+    assert res.exit_code == 2, res.output
+    line = res.stderr.strip()
+    assert f"{key}" in line and word in line and len(line.splitlines()) == 1, line
+    assert not (tmp_path / "o").exists()

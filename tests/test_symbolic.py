@@ -255,3 +255,29 @@ def test_a_derivation_is_cached_on_disk_and_a_torn_cache_is_derived_again(tmp_pa
     cached.write_bytes(b"torn")
     assert symbolic.derive(model).relative_degrees == (4,)  # derived again, not a failure
     assert cached.read_bytes() != b"torn"
+
+
+def test_what_a_symbolic_plant_cannot_be_is_said_in_one_line():
+    """A name given twice (a parameter named like a state), a function NMPC's CasADi
+    model has no form for (it gave NaN), and an equilibrium away from the zero start."""
+    import casadi as ca
+
+    from bench.symbolic import DerivationError, symbolic_plant
+
+    q, w, u = sp.symbols("q q_dot u", real=True)
+    with pytest.raises(DerivationError, match="q named twice"):
+        symbolic_plant("clash", {q: "", w: ""}, {u: ""}, [w, u], {q: ""}, {sp.Symbol("q"): 1})
+    erf = symbolic_plant("erf", {q: "", w: ""}, {u: ""}, [w, u - sp.erf(q)], {q: ""}, {})()
+    with pytest.raises(DerivationError, match="no CasADi form for erf"):
+        erf.symbolic_dynamics(ca.SX.sym("x", 2), ca.SX.sym("u", 1))
+    atan = symbolic_plant("atan", {q: "", w: ""}, {u: ""}, [w, u - sp.atan(q)], {q: ""}, {})()
+    f = ca.Function("f", [xs := ca.SX.sym("x", 2), us := ca.SX.sym("u", 1)],
+                    [atan.symbolic_dynamics(xs, us)])
+    np.testing.assert_allclose(f([0.3, 0.1], [0.2]).full().ravel(),
+                               atan.dynamics(0, [0.3, 0.1], [0.2]), rtol=1e-14)
+    square = symbolic_plant("square", {q: "", w: ""}, {u: ""}, [w, u - q], {q**2: ""}, {})()
+    x_e, u_e = square.equilibrium([0.25])  # q = 0.5 (or -0.5): not from q = 0, where d/dq = 0
+    assert abs(x_e[0] ** 2 - 0.25) < 1e-12 and abs(u_e[0] - x_e[0]) < 1e-12
+    with pytest.raises(ValueError) as err:
+        square.equilibrium([-1.0])  # no real q with q^2 = -1
+    assert err.value.args[0] == "reference.y"

@@ -60,9 +60,14 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
     """Build each controller of one point on its model, skipping those built before."""
     from bench import sweep
 
-    plant = cfg.make_plant()
+    try:
+        plant = cfg.make_plant()
+        model = cfg.make_model()  # what the controllers are built on (the plant, without one)
+    except Exception as exc:  # noqa: BLE001 - a plugin's plant that cannot be made, in a line
+        raise ConfigError(cfg.source, "plant.name", f"a plant that can be made with these "
+                          f"settings ({type(exc).__name__}: {' '.join(str(exc).split())})",
+                          show_got=False) from None
     require_members(cfg.source, cfg.plant, plant, RUN_NEEDS)
-    model = cfg.make_model()  # what the controllers are built on (the plant, without one)
     for i, cc in enumerate(cfg.controllers):
         sig = repr((cfg.model_params, cc))
         if sig in seen:
@@ -75,13 +80,19 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
             except DerivationError as exc:  # a symbolic plant (bench.symbolic)
                 raise ConfigError(cfg.source, "plant.name", f"a plant whose model gives "
                                   f"what {cc.name} needs ({exc})", cfg.plant) from None
-            except AttributeError:
-                if not missing:
-                    raise
-                break  # a member the controller needs: said below
-            except (ValueError, TypeError, np.linalg.LinAlgError, MemoryError) as exc:
+            except AttributeError as exc:
+                if missing:
+                    break  # a member the controller needs: said below
+                raise ConfigError(cfg.source, f"controller[{i}]", f"a controller that can be "
+                                  f"set up on plant {cfg.plant!r} (AttributeError: "
+                                  f"{' '.join(str(exc).split())})", show_got=False) from None
+            except Exception as exc:  # noqa: BLE001 - a bad setting, or a plugin's failure
+                why = str(exc) if isinstance(exc, (ValueError, TypeError, MemoryError,
+                                                   np.linalg.LinAlgError)) else \
+                    f"{type(exc).__name__}: {exc}"
                 key, expected, got, show = f"controller[{i}]", \
-                    f"settings that fit plant {cfg.plant!r} ({exc})", None, False
+                    f"settings that fit plant {cfg.plant!r} ({' '.join(why.split())})", None, \
+                    False
                 if isinstance(exc, ValueError) and len(exc.args) == 3:
                     k, expected, got = exc.args  # (key, expected, got) from a parameter check
                     key, show = f"controller[{i}].{k}", True
