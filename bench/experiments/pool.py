@@ -93,11 +93,7 @@ def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool 
     t0 = time.perf_counter()
     if record_qp:  # recorded runs take the Python engine
         return 0.0
-    kinds = {}
-    for cfg, spec in jobs_list:
-        kind = (cfg.plant, spec.controller.name, cfg.fl_hold, cfg.engine, spec.bounds.active)
-        if kind not in kinds and cfg.engine != "python" and not cfg.refused:
-            kinds[kind] = (cfg, spec)
+    kinds = _kinds(jobs_list)
     todo = list(kinds.values())
     if jobs > 1:  # the workers load the cached loops; the others are compiled
         # a kind tried before in this process is not tried again: a loop numba will not
@@ -116,13 +112,22 @@ def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool 
     return time.perf_counter() - t0
 
 
-def uncached(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]]) -> int:
-    """Return how many kinds of compiled run (see :func:`warm`) are not in the disk cache."""
+def _kinds(jobs_list) -> dict:
+    """Return one ``(config, spec)`` of each kind of compiled run in ``jobs_list``, by kind.
+
+    A kind is a plant, a controller, its hold, the engine setting and whether bounds act.
+    """
     kinds = {}
     for cfg, spec in jobs_list:
         kind = (cfg.plant, spec.controller.name, cfg.fl_hold, cfg.engine, spec.bounds.active)
         if kind not in kinds and cfg.engine != "python" and not cfg.refused:
             kinds[kind] = (cfg, spec)
+    return kinds
+
+
+def uncached(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]]) -> int:
+    """Return how many kinds of compiled run (see :func:`warm`) are not in the disk cache."""
+    kinds = _kinds(jobs_list)
     return sum(not _cached(*pair) for pair in kinds.values())
 
 
