@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import sympy as sp
 
+import tests.test_adding_a_plant as plant_test
 from bench import symbolic
 from bench.plants import FlexJoint, TwoLink, TwoLinkParams
 
@@ -106,31 +107,12 @@ Pendulum = symbolic_plant(
 )
 '''
 
-PENDULUM_CONFIG = """
-[experiment]
-name = "pendulum"
-dt = 0.01
-t_final = 15.0
-output = "{out}"
-timeseries = false
-plots = false
-[plant]
-name = "{plant}"
-params = {{ b = 0.2 }}
-[reference]
-y = 1.0
-[[controller]]
-name = "mpc_fl"
-p = 1.0
-N = 3
-Tp = 10.0
-[[controller]]
-name = "lqt_fl"
-form = "error"
-{more}
-[constraints]
-levels = ["none", 6.0]
-"""
+#: The hand-written pendulum's config (tests/test_adding_a_plant.py), for either plant, with
+#: no files but metrics.csv and room for more controllers.
+PENDULUM_CONFIG = plant_test.CONFIG.replace(
+    'output = "{out}"', 'output = "{out}"\ntimeseries = false\nplots = false').replace(
+    '[plant]\nname = "pendulum"', '[plant]\nname = "{plant}"').replace(
+    "[constraints]", "{more}\n[constraints]")
 
 
 def test_a_plant_written_once_runs_as_the_hand_written_one(tmp_path, monkeypatch):
