@@ -152,17 +152,21 @@ def robust_speed(session):
     controllers (400 runs of 30 s) with ``--jobs 1`` and ``--jobs 2``, interleaved, N times
     each (default 2); the walls, their medians, the ratio, and whether the two
     ``robustness.csv`` agree apart from the compute columns; before each pair, the machine's
-    own parallel ceiling (:func:`_parallel_ceiling`). ``nox -s robust_speed -- 3``."""
+    own parallel ceiling (:func:`_parallel_ceiling`). ``nox -s robust_speed -- 3``; a second
+    number sets the draws (``-- 3 500``: 2,000 runs, where the pool's fixed 4 s of start and
+    writing weigh less)."""
     import re
     import statistics
     import time
     from pathlib import Path
 
     n = int(session.posargs[0]) if session.posargs else 2
+    draws = int(session.posargs[1]) if len(session.posargs) > 1 else 100
     session.install(".")
     tmp = Path(session.create_tmp())
     text = Path("configs/robust_flexjoint_caseA.toml").read_text()
     text = re.sub(r"^t_final = .*$", "t_final = 30.0", text, count=1, flags=re.M)
+    text = re.sub(r"^draws = .*$", f"draws = {draws}", text, count=1, flags=re.M)
     text = text.split("\n[robustness.perturbations]\n")[0] + \
         "\n[robustness.perturbations]\nK_10 = { params = { K = 0.1 } }\n"
     cfg = tmp / "board_30s.toml"
@@ -179,7 +183,7 @@ def robust_speed(session):
             walls[jobs].append(time.perf_counter() - t0)
             session.log(f"--jobs {jobs}, run {i + 1}: {walls[jobs][-1]:.1f} s")
     m1, m2 = (statistics.median(walls[j]) for j in ("1", "2"))
-    session.log(f"400 runs of 30 s: median --jobs 1 {m1:.1f} s, --jobs 2 {m2:.1f} s, "
+    session.log(f"{4 * draws} runs of 30 s: median --jobs 1 {m1:.1f} s, --jobs 2 {m2:.1f} s, "
                 f"ratio {m1 / m2:.2f}")
     session.log(f"this machine's own ceiling meanwhile (two CPU-bound processes against one, "
                 f"2 x t1 / t2): {', '.join(f'{c:.2f}' for c in ceilings)}")
@@ -216,6 +220,37 @@ for plant in (FlexJoint(), TwoLink()):
     h, g = (statistics.median(walls[k]) for k in ("hand-written", "generated"))
     print(f"{plant.name}: dynamics per call, hand-written {h * 1e6:.3f} us, generated "
           f"{g * 1e6:.3f} us (medians of 7 rounds), ratio {g / h:.2f} (target <= 1.5)")
+    # compiled: each kernel called 1e6 times inside a compiled loop (its own x each time)
+    import time
+    import numpy as np
+    from numba import njit
+
+    def looped(dyn):
+        @njit
+        def loop(x, u, p, xdot, n):
+            acc = 0.0
+            for i in range(n):
+                x[0] = 0.3 + 1e-9 * i
+                dyn(0.0, x, u, p, xdot)
+                acc += xdot[-1]
+            return acc
+        return loop
+
+    kernels = {"hand-written": plant.kernel(), "generated": gen.kernel()}
+    loops = {k: looped(pk.dynamics) for k, pk in kernels.items()}
+    walls = {k: [] for k in loops}
+    args = (np.array(x), np.array(u))
+    for _ in range(7):
+        for name, loop in loops.items():
+            pk = kernels[name]
+            loop(*args, pk.params, np.zeros(len(x)), 10)  # compiled first
+            t0 = time.perf_counter()
+            loop(*args, pk.params, np.zeros(len(x)), 1_000_000)
+            walls[name].append((time.perf_counter() - t0) / 1e6)
+    h, g = (statistics.median(walls[k]) for k in ("hand-written", "generated"))
+    print(f"{plant.name}: compiled dynamics per call, hand-written {h * 1e9:.1f} ns, "
+          f"generated {g * 1e9:.1f} ns (medians of 7 rounds), ratio {g / h:.2f} "
+          f"(target <= 1.5)")
 """
 
 

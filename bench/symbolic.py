@@ -38,6 +38,12 @@ import sympy as sp
 
 from bench.errors import DerivationError
 
+#: Gauss-Legendre nodes of the SDC's line integral on [0, 1] (and of the derived
+#: Takagi-Sugeno premises'): 32. On the arm, at random states within 3 rad (rad/s) of an
+#: equilibrium, ``A(x) (x - x_e)`` misses ``f(x, u_e) - f(x_e, u_e)`` by 4e-8 of it with
+#: 16 nodes, 3e-12 with 24 and 1e-14 with 32 (the integrand's poles lie near the path).
+SDC_NODES = 32
+
 
 @dataclass(frozen=True)
 class SymbolicModel:
@@ -258,8 +264,10 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
     maps parameter symbols to nominal values, which become the plant's ``Params``
     dataclass (a symbol declared ``positive=True`` must stay positive). The class offers
     what the controllers ask, derived (:func:`derive`), none written by hand: the FL law
-    and Brunovsky coordinates (MPC-FL, LQT-FL), the SDC factorization (SDRE), the CasADi
-    dynamics (NMPC), the equilibrium by a root solve. Name it in a config as
+    and Brunovsky coordinates (MPC-FL, LQT-FL), the SDC factorization (SDRE), a
+    Takagi-Sugeno model (MPC-TSF, :mod:`bench.sector`), the CasADi dynamics (NMPC), the
+    equilibrium by a root solve, and a compiled form whose kernels are printed from the
+    same expressions (:mod:`bench.kernels.generated`). Name it in a config as
     ``package.module:Class`` like any plugin. The derivation runs once a class, at its
     first use.
 
@@ -297,6 +305,7 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
     cache: dict = {}
     sdc_cache: dict = {}
     jac_cache: list = []
+    ts_cache: dict = {}
     basic = {"h": sp.lambdify(x_syms + p_syms, list(model.h), modules="math")}
     fast: dict = {}  # x' = f(x, u) with the parameters' values folded in, by those values
 
@@ -344,14 +353,13 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
             A = fx.jacobian(x_syms).subs(dict(zip(u_syms, ue_syms)))
             s = sp.Symbol("_s", real=True)
             path = {xi: xe + s * (xi - xe) for xi, xe in zip(x_syms, e_syms)}
-            # integrated by quadrature (Gauss-Legendre, 16 nodes: exact to rounding for
-            # these smooth integrands)
+            # integrated by quadrature (Gauss-Legendre, SDC_NODES nodes)
             sdc_cache.update(g=lam(fx.jacobian(u_syms).tolist()),
                              a_path=sp.lambdify([s] + x_syms + e_syms + ue_syms + p_syms,
                                                 A.xreplace(path).tolist(), modules="math"))
         return sdc_cache
 
-    nodes, weights = np.polynomial.legendre.leggauss(16)
+    nodes, weights = np.polynomial.legendre.leggauss(SDC_NODES)
     nodes, weights = (nodes + 1) / 2, weights / 2
 
     class SymbolicPlantClass:
@@ -440,6 +448,25 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
 
         def symbolic_dynamics(self, x, u):
             return casadi_function(model, dict(zip(names, self._p)))(x, u)
+
+        def ts_model(self, premise_range: float):
+            """Return the Takagi-Sugeno model by the sector nonlinearity (:mod:`bench.sector`).
+
+            On the region ``|x_i| <= premise_range``; made once per parameter values and
+            range. Raises :class:`DerivationError` where the structure allows none.
+            """
+            from bench.sector import ts_model
+
+            key = (self._p, premise_range)
+            if key not in ts_cache:
+                ts_cache[key] = ts_model(model, dict(zip(names, self._p)), premise_range)
+            return ts_cache[key]
+
+        def kernel(self):
+            """Return the compiled form, generated (:mod:`bench.kernels.generated`)."""
+            from bench.kernels.generated import plant_kernel
+
+            return plant_kernel(self)
 
     SymbolicPlantClass.name = name
     SymbolicPlantClass.Params = Params

@@ -196,6 +196,7 @@ t_final = 2.0
 output = "{out}"
 timeseries = false
 plots = false
+engine = "python"  # its generated kernels, interpreted: no loop compiled for one test
 [plant]
 name = "badlab.internal:Internal"
 x0 = [0.5, 0.0]

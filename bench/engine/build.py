@@ -54,19 +54,35 @@ def source(dyn, output, law, step, plant_args, check) -> str:
 @functools.cache
 def bound_loop(text: str):
     """Return the ``run`` function of the module with this text (written once, imported)."""
+    name = "bench_loop_" + hashlib.sha256(text.encode()).hexdigest()[:16]
+    return load_module(name, lambda: text).run
+
+
+def load_module(name: str, text):
+    """Import the module ``name`` from the cache folder, writing it first from ``text()``.
+
+    Written once (atomically: a second process sees the whole file or none) and imported
+    by its path under that name, so that a generated loop can import from it by name. A
+    module imported before in this process is that one.
+    """
+    if name in sys.modules:
+        return sys.modules[name]
     folder = cache_dir()
     folder.mkdir(parents=True, exist_ok=True)
-    name = "bench_loop_" + hashlib.sha256(text.encode()).hexdigest()[:16]
     path = folder / f"{name}.py"
-    if not path.exists() or path.read_text() != text:
+    if not path.exists():
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)  # atomic: a second process sees the whole file or none
+        tmp.write_text(text())
+        os.replace(tmp, path)
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module.run
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
+    return module
 
 
 def is_cached(run) -> bool:

@@ -12,8 +12,9 @@ is input-state wherever ``i != 0`` (the decoupling term is proportional to ``i``
 here is derived by hand: :func:`bench.symbolic.symbolic_plant` derives the FL law, the
 Brunovsky coordinates, the SDC factorization, the CasADi model and the equilibrium. bench
 finds it by its entry point (``maglev``, group ``bench.plants``), not by its registry.
-MPC-TSF needs a Takagi-Sugeno model, which the derivation does not make: a config that
-pairs them is refused in one line.
+MPC-TSF has no Takagi-Sugeno model here: the derivation (:mod:`bench.sector`) needs the
+origin to be an equilibrium, and gravity holds the ball's at none (``f(0, 0) = (0, g, 0)``),
+so a config that pairs them is refused in one line saying so.
 """
 
 import sympy as sp
