@@ -85,3 +85,18 @@ def test_mpc_jl_takes_the_derived_jacobians_not_central_differences():
     assert math.isclose(A[1, 2], -p.L0 * p.a * i_e / (p.m * (p.a + 0.05) ** 2), rel_tol=1e-12)
     L = p.L1 + p.L0 / (1 + 0.05 / p.a)
     assert math.isclose(B[2, 0], 1 / L, rel_tol=1e-12) and B[:2].tolist() == [[0.0], [0.0]]
+
+
+def test_a_reference_it_cannot_hold_is_refused_when_checked_not_run(tmp_path):
+    """y = -a puts the ball in the magnet's core (the force's 1/(a + y)^2): no equilibrium,
+    which SDRE and MPC-JL start from. One line at reference.y, before anything runs."""
+    text = (ROOT / "configs" / "maglev_caseA.toml").read_text().replace(
+        "y = 0.05", "y = -0.05").replace(
+        'output = "results/maglev/caseA"', f'output = "{(tmp_path / "o").as_posix()}"')
+    path = tmp_path / "core.toml"
+    path.write_text(text)
+    res = CliRunner().invoke(app, ["run", str(path), "-q"])
+    assert res.exit_code == 2, res.output
+    line = res.stderr.strip()
+    assert line.startswith(f"{path}: reference.y: ") and "sdre needs" in line, line
+    assert len(line.splitlines()) == 1 and not (tmp_path / "o").exists()

@@ -107,8 +107,37 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
             raise ConfigError(cfg.source, f"controller[{i}]", f"a plant with "
                               f"{', '.join(missing)}, which {cc.name} needs (plant "
                               f"{cfg.plant!r} lacks it)", show_got=False)
+        needs = getattr(registry.get("controller", cc.name), "plant_needs", ())
+        if "equilibrium()" in needs:  # SDRE, MPC-JL: the run starts from it
+            _check_equilibrium(cfg, model, cc, where, keys)
         if cfg.engine == "compiled":
             _check_compiled(cfg, plant, cc, i)
+
+
+def _check_equilibrium(cfg: ExperimentConfig, model, cc: ControllerConfig,
+                       where: str | None, keys: dict | None) -> None:
+    """Refuse a reference the model cannot hold at rest, for a controller built about it.
+
+    A symbolic plant finds its equilibrium by a root solve that can fail (no equilibrium
+    there): otherwise every run of that controller failed at its first sample, each saying
+    so in its status, and the sweep reported nothing wrong with the config.
+    """
+    from bench import sweep
+
+    try:
+        model.equilibrium(cfg.reference)
+    except Exception as exc:  # noqa: BLE001 - a plugin's failure, in a line
+        key, expected, got = "reference.y", f"a reference the model of plant {cfg.plant!r} " \
+            f"can hold at rest, which {cc.name} needs ({' '.join(str(exc).split())})", \
+            cfg.reference
+        if isinstance(exc, ValueError) and len(exc.args) == 3:
+            key, expected, got = exc.args
+            expected = f"{expected}, which {cc.name} needs"
+        if keys:
+            skey = sweep.sweep_key_of(key, keys)
+            if skey is not None:
+                key = f"{where}.{skey}"
+        raise ConfigError(cfg.source, key, expected, got) from None
 
 
 def _check_compiled(cfg: ExperimentConfig, plant, cc: ControllerConfig, i: int) -> None:
