@@ -186,6 +186,15 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
+
+def _warn_other_code(results) -> None:
+    """Say on stderr how many resumed runs were saved by other code than this one's."""
+    stale = sum(getattr(r, "other_code", False) for r in results)
+    if stale:
+        print(f"warning: {stale} resumed run(s) were saved by other code (bench's or a "
+              f"plugin's sources changed since): reused as they are; --overwrite runs them "
+              f"again", file=sys.stderr)
+
 @app.command(cls=Verb)
 def run(config: ConfigArg,
         out_dir: Annotated[Path | None, typer.Option("--out", parser=_path, help="Output folder "
@@ -334,6 +343,7 @@ def run(config: ConfigArg,
     if len(said) > 10:
         print(f"warning: and {len(said) - 10} more", file=sys.stderr)
     reused = sum(r.resumed for r in results)
+    _warn_other_code(results)
     title = f"{cfg.name} ({len(results)} runs" + (f", {reused} resumed" if reused else "") + \
         f", {wall:.2f} s)"
     if len(results) <= 60:
@@ -486,6 +496,7 @@ def robust(configs: Annotated[list[Path], typer.Argument(
     out.print(f"bench robust: {n} runs" + (f" ({reused} resumed)" if reused else "") +
               f" in {wall:.1f} s")
     every = [r for a, b in done.results.values() for r in (*a, *b)]
+    _warn_other_code(every)
     out.print(f"runs: {experiments.status_summary(r.status for r in every)}")
     lost = sum(r.lost for r in every)
     if lost:

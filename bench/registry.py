@@ -23,6 +23,7 @@ import importlib
 import inspect
 import re
 from importlib import metadata
+from pathlib import Path
 
 #: The entry-point group of each kind of component.
 GROUPS = {"plant": "bench.plants", "controller": "bench.controllers"}
@@ -108,6 +109,12 @@ def get(kind: str, name: str) -> type:
     return cls
 
 
+def adopt(kind: str, name: str, cls: type) -> None:
+    """Register ``cls`` as the plugin ``name``, found by another process (a worker's start)."""
+    registry(kind)[name] = cls
+    _FOUND[kind, name] = cls
+
+
 def forget() -> None:
     """Unregister every plugin :func:`find` registered in this process (for tests)."""
     for (kind, name) in list(_FOUND):
@@ -134,16 +141,21 @@ def default_label(name: str, cls: type) -> str:
         else cls.__name__.lower()
 
 
-def plugins_key() -> str:
+def plugins_key(names=None) -> str:
     """Return a hash of the source files of the plugins found in this process ('' if none).
 
     A reused run (``bench compare``'s cache) must not outlive a change to a plugin it ran,
-    as it does not outlive a change to bench's own sources.
+    as it does not outlive a change to bench's own sources. ``names``: only the plugins
+    among these ``(kind, name)`` pairs (one run's plant and controller), whatever else this
+    process has found.
     """
-    if not _FOUND:
+    for kind, name in names or ():  # found here too: a worker unpickles a class unfound
+        find(kind, name)
+    found = sorted((k, c) for k, c in _FOUND.items() if names is None or k in names)
+    if not found:
         return ""
     h = hashlib.sha256()
-    for (kind, name), cls in sorted(_FOUND.items()):
+    for (kind, name), cls in found:
         h.update(f"{kind}:{name}".encode())
         # the files of the class and of every base it inherits from (a change to a base
         # class's step changes the runs too), bench's own and the standard library's aside
@@ -151,13 +163,13 @@ def plugins_key() -> str:
             if base.__module__.split(".")[0] in ("bench", "builtins", "typing", "abc"):
                 continue
             try:
-                h.update(open(inspect.getfile(base), "rb").read())
+                h.update(Path(inspect.getfile(base)).read_bytes())
             except (OSError, TypeError):  # no file (a notebook's): its qualified name
                 h.update(f"{base.__module__}.{base.__qualname__}".encode())
     return h.hexdigest()[:16]
 
 
-def runs_code_key() -> str:
+def runs_code_key(names=None) -> str:
     """Return the key of the code that makes a run: bench's and its plugins'.
 
     Bench's sources (:func:`bench.kernels.base.code_key`) and the plugins' found here
@@ -166,5 +178,5 @@ def runs_code_key() -> str:
     """
     from bench.kernels.base import code_key
 
-    plugins = plugins_key()
+    plugins = plugins_key(names)
     return code_key() + (f"+{plugins}" if plugins else "")

@@ -85,7 +85,8 @@ def ts_model(model, values: dict, premise_range: float) -> TSModel:
     if any(abs(e) > 1e-12 for e in rest):
         raise DerivationError(
             f"no Takagi-Sugeno model: f(0, 0) = {[round(e, 6) for e in rest]} is not zero, so "
-            "x' is not A(x) x + B(x) u (bench's fuzzy models have no affine term)")
+            "x' is not A(x) x + B(x) u (bench's fuzzy models have no affine term): drop "
+            "mpc_tsf, or give the plant a ts_model of its own")
     J = f0.jacobian(x)
     premises: list[tuple[sp.Expr, bool]] = []  # (phi, integrated along s x)
     evaluate = []  # per premise (an entry e = a + b phi as written, a, b): phi = (e - a)/b

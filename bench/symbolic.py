@@ -95,6 +95,18 @@ def _zero(e) -> bool:
     return sp.simplify(e) == 0
 
 
+_AFFINE: dict = {}
+
+
+def input_affine(model: SymbolicModel) -> bool:
+    """Whether ``f`` is affine in the inputs (``df/du`` free of ``u``); found once a model."""
+    key = id(model)
+    if key not in _AFFINE:
+        g = sp.Matrix(model.f).jacobian(model.inputs)
+        _AFFINE[key] = (model, all(_zero(sp.diff(gij, uj)) for gij in g for uj in model.inputs))
+    return _AFFINE[key][1]
+
+
 def lie(e: sp.Expr, vector: Sequence[sp.Expr], states: Sequence[sp.Symbol]) -> sp.Expr:
     """Return the Lie derivative of ``e`` along ``vector``: ``sum_k de/dx_k vector_k``."""
     return sp.expand(sum(sp.diff(e, x) * v for x, v in zip(states, vector)))
@@ -145,7 +157,7 @@ def _derive(model: SymbolicModel) -> Derived:
     x, u = model.states, model.inputs
     f = sp.Matrix(model.f)
     g = f.jacobian(u)
-    if any(not _zero(sp.diff(gij, uj)) for gij in g for uj in u):
+    if not input_affine(model):
         raise DerivationError("f is not affine in the inputs (df/du depends on u): no "
                               "feedback linearization of the form u = alpha + beta v")
     drift = f.subs({ui: 0 for ui in u})
@@ -271,9 +283,10 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
     ``package.module:Class`` like any plugin. The derivation runs once a class, at its
     first use.
 
-    Bind the class at the top level of its module to the name ``class_name`` (default:
-    ``name`` in title case, ``"maglev"``: ``Maglev``): worker processes find it, and its
-    ``Params`` (``Maglev.Params``), by that name.
+    Call it at the top level of a module. The class is bound there under ``class_name``
+    too (default: ``name`` in title case, ``"maglev"``: ``Maglev``), whatever variable it
+    is assigned to: worker processes find it, and its ``Params`` (``Maglev.Params``), by
+    that name, which must not be taken by anything else in the module.
     """
     import dataclasses
     import sys
@@ -431,7 +444,19 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
                              "(no equilibrium found from 11 starts)",
                              [float(v) for v in y_ref])
 
-        def sdc_error(self, x, x_ref, u_ref):
+        @property
+        def sdc_error(self):
+            """The SDC factorization (:meth:`_sdc_error`), for an input-affine model only.
+
+            Raises :class:`DerivationError` otherwise, when looked up: SDRE's set-up, and so
+            the config check, says why in one line.
+            """
+            if not input_affine(model):
+                raise DerivationError("no SDC form x' = A(x) (x - x_e) + B(x) (u - u_e): f is "
+                                      "not affine in the inputs (df/du depends on u)")
+            return self._sdc_error
+
+        def _sdc_error(self, x, x_ref, u_ref):
             """Return ``(A(x), B(x))``, ``x' = A (x - x_ref) + B (u - u_ref)``, exactly.
 
             ``A(x) = int_0^1 df/dx(x_ref + s (x - x_ref), u_ref) ds`` (line integral);
@@ -468,6 +493,13 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
 
             return plant_kernel(self)
 
+    caller = sys._getframe(1).f_globals
+    held = caller.get(cls_name)
+    if held is not None and not hasattr(held, "symbolic"):
+        raise DerivationError(f"plant {name!r}: its class is bound in its module as "
+                              f"{cls_name!r}, a name taken there by something else; give "
+                              "symbolic_plant another class_name")
+    caller[cls_name] = SymbolicPlantClass  # pickled by reference: found by this name
     SymbolicPlantClass.name = name
     SymbolicPlantClass.Params = Params
     SymbolicPlantClass.__name__ = SymbolicPlantClass.__qualname__ = cls_name

@@ -264,3 +264,53 @@ def test_what_a_symbolic_plant_cannot_be_is_said_in_one_line():
     with pytest.raises(ValueError) as err:
         square.equilibrium([-1.0])  # no real q with q^2 = -1
     assert err.value.args[0] == "reference.y"
+
+
+def test_a_plant_bound_to_another_name_an_input_inside_a_tanh_and_an_edit_since(
+        tmp_path, monkeypatch):
+    """What a newcomer met: the class assigned to a name other than its own still reaches
+    worker processes; SDRE on a model whose input is inside a tanh is one line when checked
+    (it failed each run with a NameError); ``--resume`` after an edit of the plant says that
+    the runs it reuses were made by other code."""
+    from typer.testing import CliRunner
+
+    from bench import registry
+    from bench.cli import app
+
+    lab = tmp_path / "editlab"
+    lab.mkdir()
+    (lab / "__init__.py").write_text("")
+    (lab / "pend.py").write_text(SYMBOLIC_PENDULUM.replace('"pendulum",', '"pend_edit",'))
+    (lab / "tanh.py").write_text(SYMBOLIC_PENDULUM.replace("(u - b", "(sp.tanh(u) - b"))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    base = PENDULUM_CONFIG.replace("t_final = 15.0", "t_final = 2.0").replace(
+        "[experiment]", '[experiment]\nengine = "python"')
+
+    def run(plant, more, out, *args):
+        path = tmp_path / f"{out}.toml"
+        text = base.format(out=(tmp_path / out).as_posix(), plant=plant, more=more)
+        if more:  # that controller alone
+            text = text[:text.index("[[controller]]")] + text[text.index(more):]
+        path.write_text(text)
+        return CliRunner().invoke(app, ["run", str(path), "-q", *args])
+
+    try:
+        res = run("editlab.pend:Pendulum", "", "two", "--jobs", "2")
+        assert res.exit_code == 0 and "failed" not in res.output, res.output
+        res = run("editlab.tanh:Pendulum", '[[controller]]\nname = "sdre"', "tanh")
+        line = res.stderr.strip()
+        assert res.exit_code == 2 and "not affine in the inputs" in line, res.output
+        assert "sdre" in line and len(line.splitlines()) == 1
+        assert not (tmp_path / "tanh").exists()
+        res = run("editlab.pend:Pendulum", "", "two", "--resume")
+        assert res.exit_code == 0 and "saved by other code" not in res.stderr, res.output
+        (lab / "pend.py").write_text((lab / "pend.py").read_text().replace("b: 0.1", "b: 0.3"))
+        registry.forget()
+        sys.modules.pop("editlab.pend", None)
+        res = run("editlab.pend:Pendulum", "", "two", "--resume")
+        assert res.exit_code == 0, res.output
+        assert "4 resumed run(s) were saved by other code" in res.stderr, res.stderr
+    finally:
+        registry.forget()
+        for name in ("editlab", "editlab.pend", "editlab.tanh"):
+            sys.modules.pop(name, None)

@@ -79,7 +79,8 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
                 build_controller(cc).reset(model, cfg.dt, b)
             except DerivationError as exc:  # a symbolic plant (bench.symbolic)
                 raise ConfigError(cfg.source, "plant.name", f"a plant whose model gives "
-                                  f"what {cc.name} needs ({exc})", cfg.plant) from None
+                                  f"what {cc.name} (controller[{i}]) needs ({exc})",
+                                  cfg.plant) from None
             except AttributeError as exc:
                 if missing:
                     break  # a member the controller needs: said below

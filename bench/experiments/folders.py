@@ -260,7 +260,7 @@ def _save_run(out: Path, cfg: ExperimentConfig, res: RunResult, plant,
     record = {"key": res.spec.key, "run": res.spec.slug, "status": res.status,
               "wall_s": res.wall_s, "rows": res.rows,
               "has_timeseries": bool(cfg.timeseries and res.trajectory is not None),
-              "status_rules": STATUS_RULES, "code": registry.runs_code_key(),
+              "status_rules": STATUS_RULES, "code": registry.runs_code_key(_names(cfg, res.spec)),
               "engine": cfg.engine}
     res_io.atomic_write(out / RUNS_DIR / f"{res.spec.key}.json",
                         lambda p: p.write_text(json.dumps(record, default=float)))
@@ -325,7 +325,15 @@ def _load_run(out: Path, cfg: ExperimentConfig, spec: RunSpec, plant,
             record.get("has_timeseries") else ""
         rows.append(row)
     status = record.get("status", "ok")
-    return RunResult(spec, None, rows, status, float(record.get("wall_s", 0.0)), resumed=True)
+    from bench import registry
+
+    return RunResult(spec, None, rows, status, float(record.get("wall_s", 0.0)), resumed=True,
+                     other_code=record.get("code") != registry.runs_code_key(_names(cfg, spec)))
+
+
+def _names(cfg: ExperimentConfig, spec) -> set:
+    """Return the ``(kind, name)`` of a run's plant and controller (its plugins' key)."""
+    return {("plant", cfg.plant), ("controller", spec.controller.name)}
 
 
 def _curves_readable(path: Path, n_y: int, n_u: int) -> bool:

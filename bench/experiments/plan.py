@@ -51,6 +51,7 @@ class RunResult:
     resumed: bool = False  # read back from a saved run (``--resume``), not run now
     lost: bool = False  # failed for want of a worker process, not by itself: not saved
     saved: bool = False  # saved in its output folder already, by the worker that ran it
+    other_code: bool = False  # resumed, but saved by other code (bench's or a plugin's)
 
 
 def build_controller(cc: ControllerConfig):

@@ -529,9 +529,15 @@ def _start_worker(parent: int, registry: bytes, memos: bytes = b"") -> None:
     except Exception as exc:
         entries = {}
         _WORKER_ERROR.append(f"{type(exc).__name__}: {exc}")
+    from bench import registry as names
+
     for (name, key), blob in entries.items():
         try:
-            registries[name][key] = pickle.loads(blob)
+            if key in registries[name]:  # bench's own
+                registries[name][key] = pickle.loads(blob)
+            else:  # a plugin the parent found: found here too (its code in run keys)
+                names.adopt("plant" if name == "PLANTS" else "controller", key,
+                            pickle.loads(blob))
         except Exception as exc:  # a module that only the parent can import
             _WORKER_ERROR.append(f"{name[:-1].lower()} {key!r}: {type(exc).__name__}: {exc}")
     if memos:

@@ -96,7 +96,7 @@ def _function(head: str, doc: str, body: list[str]) -> list[str]:
 def source(cls) -> str:
     """Return the text of the kernel module of the symbolic plant class ``cls``."""
     from bench.errors import DerivationError
-    from bench.symbolic import derive
+    from bench.symbolic import derive, input_affine
 
     m = cls.symbolic
     X, U, V, P = (sp.IndexedBase(n) for n in ("x", "u", "v", "p"))
@@ -144,15 +144,21 @@ def source(cls) -> str:
     cells = [(i, j) for i in range(nx) for j in range(nx) if jac[i, j] != 0]
     g = f.jacobian(m.inputs)
     bcells = [(i, j) for i in range(nx) for j in range(nu) if g[i, j] != 0]
+    if not input_affine(m):  # no SDC form (SDRE refuses the plant when it is set up)
+        return _finish(lines, table, ps)
     lines += _function("sdc_error(x, x_ref, u_ref, p, A, B)",
                        "x' = A(x) (x - x_ref) + B(x) (u - u_ref): the line integral's SDC.",
                        _sdc_body(jac, cells, on_path, m.states,
                                  ps | {q: UR[j] for j, q in enumerate(on_u)}, hoist)
                        + _block([f"B[{i}, {j}]" for i, j in bcells],
                                 [g[i, j] for i, j in bcells], xs | ps, hoist))
-    # the parameter-only parts, computed once a plant
-    pr = _printer()
-    lines += ["", "", "def parameters(p):",
+    return _finish(lines, table, ps)
+
+
+def _finish(lines: list[str], table: dict, ps: dict) -> str:
+    """Return the module's text: ``lines`` and the function that makes its parameters."""
+    pr = _printer()  # the parameter-only parts, computed once a plant
+    lines = lines + ["", "", "def parameters(p):",
               '    """The kernels\' parameter array: the plant\'s values, then the parts of the',
               '    expressions that depend on them alone (bench.kernels.generated._hoist)."""',
               "    return np.array([*(float(v) for v in p), "
