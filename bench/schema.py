@@ -148,7 +148,10 @@ def timeseries_fields(plant) -> list[dict]:
     The columns of :func:`bench.results.write_timeseries`.
     """
     s_units, y_units, u_units = (units(plant, k) for k in ("state", "output", "input"))
-    degrees = getattr(plant, "relative_degrees", None)
+    try:  # a symbolic plant without a linearization raises here (SDRE runs it all the same)
+        degrees = getattr(plant, "relative_degrees", None)
+    except Exception:  # noqa: BLE001 - no Brunovsky coordinates to name
+        degrees = None
     end = " The last row (t_n, the end) repeats the last interval's value: held to t_n " \
           "(zero-order hold)."
     out = [_field("t", "number", "s", "time of the row: the sample times t_0 .. t_{n-1}, "

@@ -108,24 +108,27 @@ def ts_model(model, values: dict, premise_range: float) -> TSModel:
             f"no Takagi-Sugeno model: {len(premises)} premise variables would make "
             f"2^{len(premises)} rules (at most {MAX_PREMISES} premises); give the plant a "
             "ts_model of its own")
-    nodes, weights = np.polynomial.legendre.leggauss(NODES)
-    nodes, weights = (nodes + 1) / 2, weights / 2
+    rules = {}
+    for n in (NODES, 2 * NODES):  # the second checks the first (see below)
+        s_n, w_n = np.polynomial.legendre.leggauss(n)
+        rules[n] = ((s_n + 1) / 2, w_n / 2)
     fns = [(sp.lambdify([x], e, modules="numpy", cse=True), a, b, integ)
            for (e, a, b), (_, integ) in zip(evaluate, premises)]
 
-    def xi(k, X, integrate=True):
+    def xi(k, X, integrate=True, n=NODES):
         """Premise ``k`` at the states ``X`` (shape ``(n_x,)`` or ``(n_x, m)``).
 
-        ``integrate = False``: its ``phi`` alone, not integrated along ``s X``.
+        ``integrate = False``: its ``phi`` alone, not integrated along ``s X``; ``n``: the
+        quadrature's nodes.
         """
         fn, a, b, integ = fns[k]
         X = np.asarray(X, float)
         if not (integ and integrate):
             return (np.broadcast_to(np.asarray(fn(X), float), X.shape[1:]) - a) / b
-        # all nodes in one call: the states s_q X side by side
+        nodes, weights = rules[n]  # all nodes in one call: the states s_q X side by side
         S = (X[..., None] * nodes).reshape(X.shape[0], -1)
         vals = np.broadcast_to(np.asarray(fn(S), float), S.shape[1:])
-        return (vals.reshape(X.shape[1:] + (NODES,)) @ weights - a) / b
+        return (vals.reshape(X.shape[1:] + (n,)) @ weights - a) / b
 
     lo, hi = [], []
     for k, (phi, _) in enumerate(premises):
@@ -135,8 +138,18 @@ def ts_model(model, values: dict, premise_range: float) -> TSModel:
         if not (math.isfinite(least) and math.isfinite(most)):
             raise DerivationError(f"no Takagi-Sugeno model: premise {str(phi)[:60]} is not "
                                   f"finite on the region |x_i| <= {premise_range:g}")
-        lo.append(least)
-        hi.append(most)
+        # checked at random states of the box: the quadrature against twice its nodes (a
+        # wide range makes phi(s x) oscillate along the path), the bounds against the values
+        X = np.random.default_rng(1).uniform(-premise_range, premise_range, (len(x), 2000))
+        with np.errstate(all="ignore"):
+            got, fine = xi(k, X), xi(k, X, n=2 * NODES)
+        miss = float(np.max(np.abs(got - fine) / np.maximum(1.0, np.abs(fine))))
+        if not miss <= 1e-9:
+            raise DerivationError(f"no Takagi-Sugeno model on |x_i| <= {premise_range:g}: "
+                                  f"the premises' line integral misses by {miss:.1g} there "
+                                  "(too wide for its quadrature): take a smaller premise_range")
+        lo.append(min(least, float(got.min())))
+        hi.append(max(most, float(got.max())))
     n_x, n_u = len(x), len(u)
 
     def consequent(corner):
@@ -178,8 +191,9 @@ def ts_model(model, values: dict, premise_range: float) -> TSModel:
 def _bounds(fun, phi, idx: list[int], n_x: int, r: float) -> tuple[float, float]:
     """Return the least and greatest of ``fun`` on the box ``|x_i| <= r`` (states ``idx``).
 
-    A grid (21 points a side, corners and the origin among them) where the premise
-    depends on at most three states, else 4,000 random points with the corners; then a
+    A grid (a point every 1/8 of a unit, 21 to 4,001 a side, corners and the origin among
+    them) where the premise depends on at most three states, else 4,000 random points with
+    the corners; then a
     bounded local search (L-BFGS-B) from the best point each way. NaN where ``fun``, or the
     ``phi`` it integrates along ``s x`` (which must then be finite on the whole box), is
     not finite at one of the points.
@@ -187,8 +201,9 @@ def _bounds(fun, phi, idx: list[int], n_x: int, r: float) -> tuple[float, float]
     from scipy.optimize import minimize
 
     d = len(idx)
-    if d <= 3:
-        axes = np.linspace(-r, r, 21)
+    if d <= 3:  # a point every 1/8 of a unit, at least 21 and at most 4,001, 201, 41 a side
+        axes = np.linspace(-r, r, max(21, min({1: 4001, 2: 201, 3: 41}.get(d, 21),
+                                              int(8 * r) + 1)))
         pts = np.array(list(itertools.product(axes, repeat=d))).T
     else:
         rng = np.random.default_rng(0)

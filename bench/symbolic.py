@@ -298,6 +298,12 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
                               "states, inputs and parameters")
     model = SymbolicModel(tuple(states), tuple(inputs), tuple(sp.sympify(e) for e in f),
                           tuple(sp.sympify(e) for e in outputs), dict(params))
+    stray = set().union(*(e.free_symbols for e in (*model.f, *model.h))) - \
+        {*states, *inputs, *params}
+    if stray:
+        raise DerivationError(f"plant {name!r}: {', '.join(sorted(map(str, stray)))} appear(s) "
+                              "in f or the outputs but is not declared as a state, an input "
+                              "or a parameter")
     names = [str(p) for p in params]
 
     def check(self):

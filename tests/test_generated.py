@@ -89,3 +89,61 @@ def test_the_third_plant_runs_compiled_as_it_runs_on_its_methods():
     assert runs["compiled"].engine == "compiled" and runs["compiled"].status == "ok"
     np.testing.assert_allclose(runs["compiled"].y, runs["objects"].y, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(runs["compiled"].u, runs["objects"].u, rtol=1e-7, atol=1e-8)
+
+
+def test_names_the_printer_uses_are_names_a_user_may_give():
+    """A parameter "p", a state "x" and a parameter "_v0" with no assumptions (the printer's
+    own names: the parameter array, the state, fl_input's placeholder); an undeclared
+    symbol is refused; a Piecewise keeps its compiled form. The generated kernels, run by
+    the interpreter, against the plant's own methods."""
+    import sympy as sp
+
+    from bench.errors import DerivationError
+    from bench.kernels.interpreted import interpreted
+
+    x, w, u = sp.symbols("x w u")
+    p, v0, m = sp.symbols("p _v0 m")
+    Odd = symbolic_plant("odd", {x: "", w: ""}, {u: ""},
+                         [w, (u - v0 * w - m * p * sp.sin(x)) / m + sp.Piecewise(
+                             (-p * x, x > 1), (0, True))], {x: ""},
+                         {m: 2.0, p: 9.81, v0: 0.3})
+    plant = Odd()
+    pk = plant.kernel()
+    rng = np.random.default_rng(8)
+    fns = {n: interpreted(getattr(pk, n)) for n in ("dynamics", "fl_input")}
+    for _ in range(200):
+        s, uu, v = rng.uniform(-2, 2, 2), rng.uniform(-5, 5, 1), rng.uniform(-5, 5, 1)
+        got = np.zeros(2)
+        fns["dynamics"](0.0, s, uu, pk.params, got)
+        np.testing.assert_allclose(got, plant.dynamics(0.0, s, uu), rtol=1e-12, atol=1e-12)
+        got = np.zeros(1)
+        fns["fl_input"](s, v, pk.params, got)
+        np.testing.assert_allclose(got, plant.fl_input(s, v), rtol=1e-10, atol=1e-10)
+    with pytest.raises(DerivationError, match="t appear"):
+        symbolic_plant("timed", {x: "", w: ""}, {u: ""}, [w, u - sp.Symbol("t")], {x: ""}, {})
+
+
+def test_a_damaged_generated_module_is_written_again(tmp_path, monkeypatch):
+    import sys
+
+    import sympy as sp
+
+    from bench.kernels import generated
+
+    monkeypatch.setenv("BENCH_CACHE_DIR", str(tmp_path))
+    from bench.kernels.base import cache_dir
+
+    q, w, u, k = sp.symbols("q w u k", real=True)
+    Spring = symbolic_plant("spring_damaged", {q: "", w: ""}, {u: ""}, [w, u - k * q**3],
+                            {q: ""}, {k: 1.5})
+    first = generated.plant_kernel(Spring())
+    path = next(cache_dir().glob("bench_plant_*.py"))
+    path.write_text(path.read_text()[:300])  # cut short, as a full disk leaves it
+    sys.modules.pop(path.stem)
+    del Spring._kernel_module
+    again = generated.plant_kernel(Spring())
+    assert again.sdc_error is not None and again.fl_input is not None
+    np.testing.assert_array_equal(again.params, first.params)
+    from bench.engine.build import _intact
+
+    assert _intact(path) and "def sdc_error(" in path.read_text()

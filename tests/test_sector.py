@@ -85,3 +85,17 @@ def test_more_premises_than_the_cap_are_refused_and_the_cap_holds():
         sector.ts_model(chain(sector.MAX_PREMISES + 1), {}, 1.0)
     with pytest.raises(ValueError):
         sector.ts_model(chain(2), {}, -1.0)
+
+
+def test_a_range_too_wide_for_the_quadrature_is_refused_and_a_wide_one_is_exact():
+    """sin(q)/q is the premise: its least value, -0.2172 at q = 4.49, was missed on a grid of
+    21 points for a range of 70, and its integral along s q is not resolved for q ~ 100."""
+    q, w = sp.symbols("q w", real=True)
+    m = model([w, v - 0.1 * w - 19.62 * sp.sin(q)], states=(q, w))
+    ts = sector.ts_model(m, {"k": 2.0}, 70.0)
+    for x in np.random.default_rng(2).uniform(-70, 70, size=(300, 2)):
+        A, B, _ = ts.blend(x)
+        np.testing.assert_allclose(A @ x + B @ [1.0], [x[1], 1.0 - 0.1 * x[1] - 19.62 *
+                                                       np.sin(x[0])], rtol=1e-9, atol=1e-9)
+    with pytest.raises(DerivationError, match="too wide for its quadrature"):
+        sector.ts_model(m, {"k": 2.0}, 100.0)

@@ -194,7 +194,6 @@ name = "internal"
 dt = 0.01
 t_final = 2.0
 output = "{out}"
-timeseries = false
 plots = false
 engine = "python"  # its generated kernels, interpreted: no loop compiled for one test
 [plant]
@@ -218,11 +217,22 @@ levels = ["none"]
                 assert "plant.name" in line and "internal dynamics" in line, line
                 assert len(line.splitlines()) == 1 and "Traceback" not in res.output
                 assert not (tmp_path / ctrl).exists()
-            else:
+            else:  # with its time series, whose columns name no Brunovsky coordinates
                 assert res.exit_code == 0, res.output
+                assert (tmp_path / ctrl / "timeseries").is_dir()
+        (tmp_path / "badlab" / "big.py").write_text(INTERNAL.replace(
+            "u - k * x1", "u - k * x1 * sp.exp(x1**2)"))
+        path.write_text(path.read_text().replace('engine = "python"', 'engine = "compiled"')
+                        .replace("x0 = [0.5, 0.0]", "x0 = [27.0, 0.0]").replace(
+                            "badlab.internal:", "badlab.big:"))
+        # SDRE's set-up takes its SDC at x0, where exp(x1^2) overflows
+        res = CliRunner().invoke(app, ["run", str(path), "-q", "--overwrite"])
+        line = res.stderr.strip()
+        assert res.exit_code == 2 and "controller[0]: expected a run that can be set up" in \
+            line and len(line.splitlines()) == 1, res.output
     finally:
         registry.forget()
-        for name in ("badlab", "badlab.internal"):
+        for name in ("badlab", "badlab.internal", "badlab.big"):
             sys.modules.pop(name, None)
 
 

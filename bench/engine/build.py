@@ -62,17 +62,19 @@ def load_module(name: str, text):
     """Import the module ``name`` from the cache folder, writing it first from ``text()``.
 
     Written once (atomically: a second process sees the whole file or none) and imported
-    by its path under that name, so that a generated loop can import from it by name. A
-    module imported before in this process is that one.
+    by its path under that name, so that a generated loop can import from it by name. Its
+    first line holds a hash of the rest: a file that does not match it (damaged, cut short)
+    is written again. A module imported before in this process is that one.
     """
     if name in sys.modules:
         return sys.modules[name]
     folder = cache_dir()
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{name}.py"
-    if not path.exists():
+    if not _intact(path):
+        body = text()
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(text())
+        tmp.write_text(f"{_HEAD}{_digest(body)}\n{body}")
         os.replace(tmp, path)
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
@@ -83,6 +85,22 @@ def load_module(name: str, text):
         del sys.modules[name]
         raise
     return module
+
+
+_HEAD = "# bench module, sha256 of the rest: "
+
+
+def _digest(body: str) -> str:
+    return hashlib.sha256(body.encode()).hexdigest()
+
+
+def _intact(path) -> bool:
+    """Whether ``path`` is a module :func:`load_module` wrote whole (its hash matches)."""
+    try:
+        head, _, body = path.read_text().partition("\n")
+    except (OSError, UnicodeDecodeError):
+        return False
+    return head == f"{_HEAD}{_digest(body)}"
 
 
 def is_cached(run) -> bool:

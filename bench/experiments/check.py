@@ -153,3 +153,7 @@ def _check_compiled(cfg: ExperimentConfig, plant, cc: ControllerConfig, i: int) 
             raise ConfigError(cfg.source, "experiment.engine", f"a run with a compiled form "
                               f"for engine = 'compiled' (controller[{i}]: {exc}); 'auto' runs "
                               f"it on the Python engine", "compiled") from None
+        except Exception as exc:  # noqa: BLE001 - its set-up (at x0, the reference) fails
+            raise ConfigError(cfg.source, f"controller[{i}]", f"a run that can be set up on "
+                              f"plant {cfg.plant!r} ({type(exc).__name__}: "
+                              f"{' '.join(str(exc).split())})"[:400], show_got=False) from None

@@ -48,6 +48,9 @@ def _hoist(e, params: frozenset, table: dict, first: int):
     """
     if e.is_Atom:
         return e
+    if isinstance(e, (sp.logic.boolalg.Boolean, sp.functions.elementary.piecewise.ExprCondPair)):
+        # a Piecewise's (expression, condition) pair, a condition: its parts, not the whole
+        return e.func(*(_hoist(a, params, table, first) for a in e.args))
     if e.free_symbols <= params:
         return table.setdefault(e, sp.IndexedBase("p")[first + len(table)])
     if isinstance(e, (sp.Add, sp.Mul)):
@@ -96,9 +99,16 @@ def _function(head: str, doc: str, body: list[str]) -> list[str]:
 def source(cls) -> str:
     """Return the text of the kernel module of the symbolic plant class ``cls``."""
     from bench.errors import DerivationError
-    from bench.symbolic import derive, input_affine
+    from bench.symbolic import SymbolicModel, derive, input_affine
 
-    m = cls.symbolic
+    mine = cls.symbolic
+    # the user's symbols renamed, so that none is taken for a name the printer uses (a
+    # parameter "p", a state "_v0"): every one of them is then replaced by x[i], u[j], p[k]
+    ren = {s: sp.Dummy(str(s)) for s in (*mine.states, *mine.inputs, *mine.params)}
+    m = SymbolicModel(tuple(ren[s] for s in mine.states), tuple(ren[s] for s in mine.inputs),
+                      tuple(sp.sympify(e).xreplace(ren) for e in mine.f),
+                      tuple(sp.sympify(e).xreplace(ren) for e in mine.h),
+                      {ren[k]: v for k, v in mine.params.items()})
     X, U, V, P = (sp.IndexedBase(n) for n in ("x", "u", "v", "p"))
     xs = {s: X[i] for i, s in enumerate(m.states)}
     us = {s: U[j] for j, s in enumerate(m.inputs)}
@@ -119,10 +129,13 @@ def source(cls) -> str:
     lines += _function("output(x, p, y)", "y = h(x).",
                        _block([f"y[{i}]" for i in range(len(m.h))], list(m.h), xs | ps, hoist))
     try:
-        d = derive(m)
+        d = derive(mine)  # cached on disk by the user's symbols
     except DerivationError:
         d = None  # no feedback linearization: SDRE and NMPC need none
     if d is not None:
+        d = type(d)(d.relative_degrees, tuple(e.xreplace(ren) for e in d.z),
+                    d.alpha.xreplace(ren), d.beta.xreplace(ren), d.decoupling, d.jacobian_x,
+                    d.jacobian_u)
         n_out = len(d.relative_degrees)
         lines += _function("fl_state(x, p, z)", "The Brunovsky coordinates z(x) (Eq. 5).",
                            _block([f"z[{i}]" for i in range(nx)], list(d.z), xs | ps, hoist))
@@ -131,7 +144,7 @@ def source(cls) -> str:
             "linearizing_law(x, p, alpha, beta)", "alpha(x) and beta(x) (Eq. 7).",
             _block([f"alpha[{i}]" for i in range(nu)] + [f"beta[{i}, {j}]" for i, j in cells],
                    list(d.alpha) + [d.beta[i, j] for i, j in cells], xs | ps, hoist))
-        vs = [sp.Symbol(f"_v{j}") for j in range(n_out)]
+        vs = [sp.Dummy(f"v{j}") for j in range(n_out)]
         law = d.alpha + d.beta * sp.Matrix(vs)
         lines += _function("fl_input(x, v, p, u)", "u = alpha(x) + beta(x) v (Eq. 6).",
                            _block([f"u[{i}]" for i in range(nu)], list(law),
@@ -139,12 +152,12 @@ def source(cls) -> str:
     # SDC: A(x) = sum_k w_k df/dx(x_ref + s_k (x - x_ref), u_ref), B(x) = df/du (x)
     on_path = [sp.Symbol(f"_xs{i}") for i in range(nx)]
     UR = sp.IndexedBase("u_ref")
-    on_u = [sp.Symbol(f"_ur{j}") for j in range(nu)]
+    on_u = [sp.Dummy(f"ur{j}") for j in range(nu)]
     jac = f.jacobian(m.states).xreplace(dict(zip(m.inputs, on_u)))
     cells = [(i, j) for i in range(nx) for j in range(nx) if jac[i, j] != 0]
     g = f.jacobian(m.inputs)
     bcells = [(i, j) for i in range(nx) for j in range(nu) if g[i, j] != 0]
-    if not input_affine(m):  # no SDC form (SDRE refuses the plant when it is set up)
+    if not input_affine(mine):  # no SDC form (SDRE refuses the plant when it is set up)
         return _finish(lines, table, ps)
     lines += _function("sdc_error(x, x_ref, u_ref, p, A, B)",
                        "x' = A(x) (x - x_ref) + B(x) (u - u_ref): the line integral's SDC.",
