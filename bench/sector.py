@@ -11,7 +11,8 @@ numbers ``a`` and ``b`` at the plant's parameter values; entries with the same `
 share one **premise variable**, ``xi(x) = int_0^1 phi(s x) ds`` in ``A`` and
 ``xi(x) = phi(x)`` in ``B``. On the **region**, the box ``|x_i| <= premise_range`` in the
 states a premise depends on, premise ``k`` lies in ``[lo_k, hi_k]`` (found numerically:
-a grid or random points, then a bounded local search from the best of them). The
+a grid or random points, then a bounded local search from the best of them; a peak
+narrower than the grid's spacing can be missed, and the model is then clipped there). The
 ``2^p`` rules are the model at the corners of that box of premises; premise ``k``'s two
 memberships are ``(xi_k - lo_k) / (hi_k - lo_k)`` ("high") and its complement, clipped to
 ``[0, 1]``, and a rule's weight is the product of its premises' memberships (Eq. 15).

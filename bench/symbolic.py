@@ -258,7 +258,7 @@ def casadi_function(model: SymbolicModel, values: dict) -> Callable:
     _casadi_ready(model.f)
     fn = sp.lambdify(list(model.states) + list(model.inputs), [e.subs(
         {p: values[str(p)] for p in model.params}) for e in model.f],
-        modules=[_casadi_map()])
+        modules=[_casadi_map()], dummify=True)
 
     def f(x, u):
         return ca.vertcat(*fn(*[x[i] for i in range(len(model.states))],
@@ -305,6 +305,12 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
                               "in f or the outputs but is not declared as a state, an input "
                               "or a parameter")
     names = [str(p) for p in params]
+    import keyword
+
+    bad = [n for n in names if not n.isidentifier() or keyword.iskeyword(n)]
+    if bad:
+        raise DerivationError(f"plant {name!r}: parameter name(s) {', '.join(bad)} are not "
+                              "Python identifiers (they become plant.params keys)")
 
     def check(self):
         for p in params:
@@ -319,13 +325,15 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
         frozen=True, namespace={"__post_init__": check})
     x_syms, u_syms = list(states), list(inputs)
     p_syms = list(params)
-    e_syms = [sp.Symbol(f"_{s}_e", real=True) for s in x_syms]
-    ue_syms = [sp.Symbol(f"_{s}_e", real=True) for s in u_syms]
+    e_syms = [sp.Dummy(f"{s}_e", real=True) for s in x_syms]  # not a user's "_q_e"
+    ue_syms = [sp.Dummy(f"{s}_e", real=True) for s in u_syms]
     cache: dict = {}
     sdc_cache: dict = {}
     jac_cache: list = []
     ts_cache: dict = {}
-    basic = {"h": sp.lambdify(x_syms + p_syms, list(model.h), modules="math")}
+    # dummify: a symbol named as a function or constant of math ("pi", "sin") is not
+    # taken for it in the generated function
+    basic = {"h": sp.lambdify(x_syms + p_syms, list(model.h), modules="math", dummify=True)}
     fast: dict = {}  # x' = f(x, u) with the parameters' values folded in, by those values
 
     def dynamics_at(values: tuple):
@@ -337,11 +345,12 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
         """
         if values not in fast:
             exprs = tuple(e.subs(dict(zip(p_syms, values))) for e in model.f)
-            fast[values] = sp.lambdify([x_syms, u_syms], exprs, modules="math", cse=True)
+            fast[values] = sp.lambdify([x_syms, u_syms], exprs, modules="math", cse=True,
+                                       dummify=True)
         return fast[values]
 
     def lam(expr, extra=()):
-        return sp.lambdify(x_syms + list(extra) + p_syms, expr, modules="math")
+        return sp.lambdify(x_syms + list(extra) + p_syms, expr, modules="math", dummify=True)
 
     def parts():
         """Return the feedback linearization's members, derived at their first use.
@@ -360,7 +369,8 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
         """Return ``df/dx``, ``df/du`` and ``dh/dx`` as functions of ``(x, u, params)``."""
         if not jac_cache:
             fx, hx = sp.Matrix(model.f), sp.Matrix(model.h)
-            jac_cache.extend(sp.lambdify(x_syms + u_syms + p_syms, m.tolist(), modules="math")
+            jac_cache.extend(sp.lambdify(x_syms + u_syms + p_syms, m.tolist(), modules="math",
+                                         dummify=True)
                              for m in (fx.jacobian(x_syms), fx.jacobian(u_syms),
                                        hx.jacobian(x_syms)))
         return jac_cache
@@ -370,12 +380,13 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
         if not sdc_cache:
             fx = sp.Matrix(model.f)
             A = fx.jacobian(x_syms).subs(dict(zip(u_syms, ue_syms)))
-            s = sp.Symbol("_s", real=True)
+            s = sp.Dummy("s", real=True)  # not a user's "_s"
             path = {xi: xe + s * (xi - xe) for xi, xe in zip(x_syms, e_syms)}
             # integrated by quadrature (Gauss-Legendre, SDC_NODES nodes)
             sdc_cache.update(g=lam(fx.jacobian(u_syms).tolist()),
                              a_path=sp.lambdify([s] + x_syms + e_syms + ue_syms + p_syms,
-                                                A.xreplace(path).tolist(), modules="math"))
+                                                A.xreplace(path).tolist(), modules="math",
+                                                dummify=True))
         return sdc_cache
 
     nodes, weights = np.polynomial.legendre.leggauss(SDC_NODES)
@@ -414,7 +425,8 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
         def output(self, x):
             if type(x).__module__.startswith("casadi"):  # NMPC's output map, as an expression
                 _casadi_ready(model.h)
-                h = sp.lambdify(x_syms + p_syms, list(model.h), modules=[_casadi_map()])
+                h = sp.lambdify(x_syms + p_syms, list(model.h), modules=[_casadi_map()],
+                                dummify=True)
                 return tuple(h(*[x[i] for i in range(self.n_x)], *self._p))
             return tuple(float(v) for v in basic["h"](*x, *self._p))
 

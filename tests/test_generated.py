@@ -147,3 +147,32 @@ def test_a_damaged_generated_module_is_written_again(tmp_path, monkeypatch):
     from bench.engine.build import _intact
 
     assert _intact(path) and "def sdc_error(" in path.read_text()
+
+
+def test_a_parameter_named_as_a_math_constant_or_function_keeps_its_value():
+    """A parameter "pi" beside sympy's pi, one "e", one "_s" (a name bench used for the SDC's
+    path): the plant's Python methods, which lambdify builds, against the hand-computed
+    law; a keyword is refused in one line."""
+    import sympy as sp
+
+    from bench.errors import DerivationError
+
+    q, qd, u = sp.symbols("q qd u")
+    pi_, e_, s_ = sp.symbols("pi e _s", real=True)
+    Names = symbolic_plant("names", {q: "", qd: ""}, {u: ""},
+                           [qd, u - pi_ * qd - sp.pi * sp.sin(q) - e_ * q - s_ * q**3],
+                           {q: ""}, {pi_: 0.5, e_: 2.0, s_: 0.1})
+    plant = Names()
+    rng = np.random.default_rng(9)
+    for x in rng.uniform(-2, 2, size=(100, 2)):
+        alpha, beta = plant.linearizing_law(x)  # u = v - f2(x, 0): q'' = v
+        drift = -0.5 * x[1] - np.pi * np.sin(x[0]) - 2.0 * x[0] - 0.1 * x[0] ** 3
+        np.testing.assert_allclose(alpha, [-drift], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(beta, [[1.0]])
+        x_e, u_e = plant.equilibrium([0.3])
+        A, B = plant.sdc_error(x, x_e, u_e)
+        lhs = np.subtract(plant.dynamics(0, x, u_e), plant.dynamics(0, x_e, u_e))
+        np.testing.assert_allclose(A @ (x - x_e), lhs, rtol=1e-10, atol=1e-10)
+    with pytest.raises(DerivationError, match="not Python identifiers"):
+        symbolic_plant("kw", {q: "", qd: ""}, {u: ""}, [qd, u - sp.Symbol("lambda") * q],
+                       {q: ""}, {sp.Symbol("lambda"): 1.0})
