@@ -30,6 +30,7 @@ import numpy as np
 from bench.controllers.base import InputBounds, StepResult, later
 from bench.controllers.feedback_linearization import brunovsky, v_bounds
 from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
+from bench.controllers.target import check_target, reachable
 from bench.plants.base import FL_NEEDS, FeedbackLinearizable
 
 
@@ -44,6 +45,11 @@ class MpcFlParams:
     Tp : prediction horizon [s] (Eq. 43 prints it as ``T_v``)
     Q : weight on ``chi = [z'; e]``: a scalar times the identity, a diagonal or a matrix
     R : weight on ``v'``: likewise (the paper's ``r``)
+    target : ``"reference"`` (the paper's: track the reference) or ``"reachable"``: track
+        the steady-state target nearest it that the bounds can hold at rest
+        (:mod:`bench.controllers.target`)
+    target_margin : with ``"reachable"``, the share of the bounds' width kept free of the
+        target's equilibrium input on each side
     """
 
     p: float | list[float] = 0.5
@@ -51,9 +57,12 @@ class MpcFlParams:
     Tp: float = 100.0
     Q: float | list[float] | list[list[float]] = 1.0
     R: float | list[float] | list[list[float]] = 1.0
+    target: str = "reference"
+    target_margin: float = 0.05
 
     def __post_init__(self):
         check_settings(self)
+        check_target(self)
 
 
 @dataclass
@@ -109,6 +118,21 @@ class MpcFl:
         self._zdot_src = [int(np.flatnonzero(np.hstack([A[j], B[j]]))[0]) for j in range(n_z)]
         self._y_src = [int(np.flatnonzero(C[i])[0]) for i in range(C.shape[0])]
         self.v = np.zeros(n_in)  # v(t_0 - dt): the plant starts at rest, z' = 0
+        self._aims: dict = {}  # the reference -> what is tracked (the target, if reachable)
+        if self.params.target == "reachable" and not callable(getattr(plant, "equilibrium",
+                                                                      None)):
+            raise ValueError("target", f"'reference' on plant {plant.name!r}, which has no "
+                             "equilibrium map (equilibrium(y))", "reachable")
+
+    def aim(self, r) -> np.ndarray:
+        """Return what the controller tracks for the reference ``r``: ``r``, or its target."""
+        r = np.asarray(r, float)
+        if self.params.target == "reference":
+            return r
+        key = r.tobytes()
+        if key not in self._aims:
+            self._aims[key] = reachable(self.plant, r, self.bounds, self.params.target_margin)
+        return self._aims[key]
 
     def chi(self, x, r: np.ndarray) -> np.ndarray:
         """Return ``chi = [z'; y - r]`` (Eq. 20), with ``z' = A z + B v(t_i - dt)``."""
@@ -131,8 +155,8 @@ class MpcFl:
         return S @ T, self._row_bound - S @ w
 
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
-        """Return ``u`` and ``v`` at this sample."""
-        chi = self.chi(x, r)
+        """Return ``u`` and ``v`` at this sample (tracking :meth:`aim` of ``r``)."""
+        chi = self.chi(x, self.aim(r))
         if self._constrained:
             alpha, beta = self.plant.linearizing_law(x)
             if self._coupled:
@@ -171,4 +195,9 @@ class MpcFl:
         if self.qp_options.get("impl", "auto") == "python":
             raise NoCompiledForm("mpc_fl with qp option impl = 'python'")
         self.reset(plant, dt, bounds)
-        return controller_kernel(self)
+        ck = controller_kernel(self)
+        if self.params.target == "reference":
+            return ck
+        import dataclasses
+
+        return dataclasses.replace(ck, reference=self.aim(reference))

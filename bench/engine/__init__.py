@@ -202,7 +202,8 @@ def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_ho
 
     pm = pk.params if ck.model_params is None else ck.model_params
     world = NONE if perturb is None else perturb
-    args = (x0, r, pk.params, pm, ck.data, np.array([dt, state_limit], float),
+    aim = r if ck.reference is None else np.asarray(ck.reference, float).reshape(ny)
+    args = (x0, aim, pk.params, pm, ck.data, np.array([dt, state_limit], float),
             np.array([nsub, nsub_clip, nsub_switch, int(use_v)], dtype=np.int64), lim)
     pert = world.loop_array(nu)
     t0 = time.perf_counter()

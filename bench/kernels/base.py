@@ -172,6 +172,8 @@ class ControllerKernel:
     failures : the reasons of the step's nonzero return codes, in order
     model_params : the parameters of the plant the controller was built on (its model),
         with which the loop calls ``step`` and the hold law; ``None``: the plant's own
+    reference : what ``step`` is handed as ``r`` instead of the run's reference (a
+        reachable target, :mod:`bench.controllers.target`); ``None``: the reference
     """
 
     step: object
@@ -181,3 +183,4 @@ class ControllerKernel:
     check: object = None
     failures: tuple[str, ...] = ()
     model_params: np.ndarray | None = None
+    reference: np.ndarray | None = None

@@ -1,0 +1,70 @@
+"""MPC-FL with ``target = "reachable"`` (issue 17, item 1): the steady-state target nearest
+the reference that the bounds can hold at rest, against its closed form on the joint
+(``M g L sin y_s = (1 - 2 margin) u_max``), and what the paper's Case B then does."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from bench import engine
+from bench.cli import app
+from bench.controllers.base import InputBounds
+from bench.controllers.mpc_fl import MpcFl, MpcFlParams
+from bench.controllers.target import reachable
+from bench.plants import FlexJoint, TwoLink
+from tests.conftest import ROOT
+
+
+@pytest.mark.parametrize("bound", [4.5, 1.8, 0.56])
+@pytest.mark.parametrize("margin", [0.0, 0.05, 0.2])
+def test_the_joints_target_is_its_closed_form(bound, margin):
+    plant = FlexJoint()
+    y_s = reachable(plant, [0.6], InputBounds((-bound,), (bound,)), margin)
+    mgl = plant.params.M * plant.params.g * plant.params.L
+    assert math.isclose(float(y_s[0]), math.asin((1 - 2 * margin) * bound / mgl),
+                        rel_tol=1e-8)
+    # a reference the bounds hold is its own target; the arm (no gravity) holds any
+    assert reachable(plant, [0.1], InputBounds((-4.5,), (4.5,)), margin)[0] == 0.1
+    np.testing.assert_array_equal(
+        reachable(TwoLink(), [1.0, -2.0], InputBounds((-0.1,) * 2, (0.1,) * 2), margin),
+        [1.0, -2.0])
+
+
+def test_case_b_at_4_5_holds_its_target_without_swinging_over():
+    """100 s at +-4.5 (Table 4's first row): the paper's MPC-FL swings over the top (q1 to
+    about 9.7 rad); tracking the target it settles there, |q1| < pi/2 throughout. Compiled
+    and Python engines agree."""
+    plant, bounds = FlexJoint(), InputBounds((-4.5,), (4.5,))
+    runs = {}
+    for target in ("reference", "reachable"):
+        ctrl = MpcFl(MpcFlParams(target=target), qp_options={"max_iter": 38, "tol": 1e-10})
+        runs[target] = engine.run(plant, ctrl, bounds, [0.6], 0.01, 100.0, 0.0025, "v",
+                                  switch_step=0.000625)
+    plain, aimed = runs["reference"], runs["reachable"]
+    assert np.abs(plain.y[:, 0]).max() > math.pi  # it goes over the top
+    assert np.abs(aimed.y[:, 0]).max() < math.pi / 2
+    y_s = math.asin(0.9 * 4.5 / 9.81)
+    assert abs(aimed.y[-1, 0] - y_s) < 1e-6 and np.abs(aimed.u).max() <= 4.5 + 1e-9
+    ctrl = MpcFl(MpcFlParams(target="reachable"), qp_options={"max_iter": 38, "tol": 1e-10})
+    short = engine.run(plant, ctrl, bounds, [0.6], 0.01, 5.0, 0.0025, "v",
+                       switch_step=0.000625, engine="python")
+    np.testing.assert_allclose(short.y, aimed.y[: len(short.y)], rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("line, word", [
+    ('target = "nearest"', "controller[0].target: expected 'reference' or 'reachable'"),
+    ("target_margin = 0.7", "controller[0].target_margin: expected a share"),
+])
+def test_a_bad_target_is_one_line(tmp_path, line, word):
+    text = (ROOT / "configs" / "flexjoint_caseB.toml").read_text().replace(
+        'R = 1.0             # r = 1', f'R = 1.0\n{line}', 1).replace(
+        'output = "results/flexjoint_caseB"', f'output = "{(tmp_path / "o").as_posix()}"')
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    res = CliRunner().invoke(app, ["run", str(path), "-q"])
+    assert res.exit_code == 2 and word in res.stderr, res.output
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
