@@ -159,9 +159,21 @@ def value_of(resolved: dict, key: str):
     return UNSET
 
 
+#: Controller settings added after runs were first keyed: at their default (the first) they
+#: are left out of the key, with the settings they bring (the second), so that the keys of
+#: runs that do not use them stay as they were. MPC-FL's ``target`` ("reference": the
+#: paper's controller, whose ``target_margin`` is unused).
+LATER = {"target": ("reference", ("target", "target_margin"))}
+
+
 def run_key(resolved: dict, controller_label: str, bounds_label: str) -> str:
     """Return the stable key of one run of a resolved config (see the module docstring)."""
     ctrl = next(c for c in resolved["controllers"] if c["label"] == controller_label)
+    params = ctrl["params"]
+    for key, (default, brought) in LATER.items():
+        if isinstance(params, dict) and key in params and params[key] == default:
+            params = {k: v for k, v in params.items() if k not in brought}
+    ctrl = dict(ctrl, params=params)
     level = next(b for b in resolved["levels"] if b["label"] == bounds_label)
     what = {k: resolved[k] for k in ("dt", "t_final", "max_step", "clip_step", "state_limit",
                                      "fl_hold", "plant", "reference", "settling_band",

@@ -46,7 +46,10 @@ def test_every_config_key_is_documented():
         assert f"`robustness.{key}`" in readme, f"robustness.{key} is not in the README"
     from dataclasses import fields
 
-    for name, cls in PLANTS.items():
+    from bench import registry
+
+    own = dict(PLANTS, maglev=registry.get("plant", "maglev"))  # bench's, by entry point
+    for name, cls in own.items():
         for f in fields(cls.Params):
             assert f"`plant.params.{f.name}`" in readme
     for name, cls in CONTROLLERS.items():
