@@ -68,3 +68,24 @@ def test_a_bad_target_is_one_line(tmp_path, line, word):
     res = CliRunner().invoke(app, ["run", str(path), "-q"])
     assert res.exit_code == 2 and word in res.stderr, res.output
     assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
+def test_the_run_key_has_the_target_only_when_it_is_used(tmp_path):
+    """Runs of the paper's MPC-FL keep the keys they had before ``target`` existed (the
+    committed results name them); a reachable target, and its margin, are in the key."""
+    from bench import config
+    from bench.experiments import plan_runs
+
+    base = (ROOT / "configs" / "flexjoint_caseB.toml").read_text().replace(
+        'output = "results/flexjoint_caseB"', f'output = "{(tmp_path / "o").as_posix()}"')
+
+    def keys(line):
+        path = tmp_path / "k.toml"
+        path.write_text(base.replace('R = 1.0             # r = 1', f'R = 1.0\n{line}', 1))
+        return [s.key for _, s in plan_runs(config.load(path)) if s.controller.name == "mpc_fl"]
+
+    plain = keys("")
+    assert keys('target = "reference"\ntarget_margin = 0.3') == plain
+    aimed = keys('target = "reachable"')
+    assert not set(aimed) & set(plain)
+    assert not set(keys('target = "reachable"\ntarget_margin = 0.1')) & set(aimed)
