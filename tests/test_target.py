@@ -89,3 +89,29 @@ def test_the_run_key_has_the_target_only_when_it_is_used(tmp_path):
     aimed = keys('target = "reachable"')
     assert not set(aimed) & set(plain)
     assert not set(keys('target = "reachable"\ntarget_margin = 0.1')) & set(aimed)
+
+
+@pytest.mark.parametrize("name", ["lqt_fl", "mpc_jl"])
+def test_lqt_fl_and_mpc_jl_track_the_target_too(name):
+    """Case B at +-1.8 for 100 s: each ends at the target, within the bounds; the Python
+    engine's first 5 s are the compiled run's. Without it neither ends there. (LQT-FL in
+    its error form: the integral form winds up under saturation with or without a target,
+    docs/controllers.md.)"""
+    from bench import registry
+
+    plant, bounds = FlexJoint(), InputBounds((-1.8,), (1.8,))
+    cls = registry.get("controller", name)
+    extra = {"form": "error"} if name == "lqt_fl" else {}
+    y_s = math.asin(0.9 * 1.8 / 9.81)
+    runs = {}
+    for kind, t_final in (("compiled", 100.0), ("python", 5.0)):
+        ctrl = cls(cls.Params(target="reachable", **extra))
+        runs[kind] = engine.run(plant, ctrl, bounds, [0.6], 0.01, t_final, 0.0025, "v",
+                                switch_step=0.000625, engine=kind)
+    full = runs["compiled"]
+    assert np.abs(full.u).max() <= 1.8 + 1e-9 and abs(full.y[-1, 0] - y_s) < 1e-3
+    np.testing.assert_allclose(runs["python"].y, full.y[: len(runs["python"].y)], rtol=1e-9,
+                               atol=1e-9)
+    plain = engine.run(plant, cls(cls.Params(**extra)), bounds, [0.6], 0.01, 100.0, 0.0025,
+                       "v", switch_step=0.000625)
+    assert abs(plain.y[-1, 0] - y_s) > 1e-2

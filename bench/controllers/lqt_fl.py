@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg as sla
 
+from bench.controllers import target
 from bench.controllers.base import (
     InputBounds,
     StepResult,
@@ -51,17 +52,22 @@ class LqtFlParams:
     Q : state weight: a scalar times the identity, a diagonal or a matrix
     R : weight on ``v`` (``v'`` for the augmented form)
     form : ``"error"``, ``"integral"`` or ``"augmented"`` (see the module docstring)
+    target, target_margin : as MPC-FL's (:mod:`bench.controllers.target`): ``"reachable"``
+        tracks the steady-state target nearest the reference
     """
 
     Q: float | list[float] | list[list[float]] = 1.0
     R: float | list[float] | list[list[float]] = 1.0
     form: str = "error"
+    target: str = "reference"
+    target_margin: float = 0.05
 
     def __post_init__(self):
         if self.form not in FORMS:
             raise ValueError("form", f"one of {', '.join(FORMS)}", self.form)
         check_weight(self.Q, "Q")
         check_weight(self.R, "R", positive=True)
+        target.check_target(self)
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -105,9 +111,11 @@ class LqtFl:
         self._A, self._B, self._C = A, B, C
         self.v = np.zeros(n_in)
         self.xi = np.zeros(n_y)  # integral of the tracking error
+        target.prepare(self, plant)
 
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
-        """Return the saturated ``u`` and the ``v`` it came from."""
+        """Return the saturated ``u`` and the ``v`` it came from (tracking ``aim(r)``)."""
+        r = target.aim(self, r)
         z = np.array(self.plant.fl_state(x))
         e = self._C @ z - r
         form = self.params.form
@@ -145,4 +153,5 @@ class LqtFl:
         self.reset(plant, dt, bounds)
         data = lqt_fl.pack(self.K, self._A, self._B, self._C, bounds, self.dt,
                            FORMS.index(self.params.form))
-        return ControllerKernel(lqt_fl.step, data, names, holds_v=True)
+        return target.aimed(self, ControllerKernel(lqt_fl.step, data, names, holds_v=True),
+                            reference)

@@ -27,10 +27,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bench.controllers import target
 from bench.controllers.base import InputBounds, StepResult, later
 from bench.controllers.feedback_linearization import brunovsky, v_bounds
 from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
-from bench.controllers.target import check_target, reachable
+from bench.controllers.target import check_target
 from bench.plants.base import FL_NEEDS, FeedbackLinearizable
 
 
@@ -118,21 +119,11 @@ class MpcFl:
         self._zdot_src = [int(np.flatnonzero(np.hstack([A[j], B[j]]))[0]) for j in range(n_z)]
         self._y_src = [int(np.flatnonzero(C[i])[0]) for i in range(C.shape[0])]
         self.v = np.zeros(n_in)  # v(t_0 - dt): the plant starts at rest, z' = 0
-        self._aims: dict = {}  # the reference -> what is tracked (the target, if reachable)
-        if self.params.target == "reachable" and not callable(getattr(plant, "equilibrium",
-                                                                      None)):
-            raise ValueError("target", f"'reference' on plant {plant.name!r}, which has no "
-                             "equilibrium map (equilibrium(y))", "reachable")
+        target.prepare(self, plant)
 
     def aim(self, r) -> np.ndarray:
         """Return what the controller tracks for the reference ``r``: ``r``, or its target."""
-        r = np.asarray(r, float)
-        if self.params.target == "reference":
-            return r
-        key = r.tobytes()
-        if key not in self._aims:
-            self._aims[key] = reachable(self.plant, r, self.bounds, self.params.target_margin)
-        return self._aims[key]
+        return target.aim(self, r)
 
     def chi(self, x, r: np.ndarray) -> np.ndarray:
         """Return ``chi = [z'; y - r]`` (Eq. 20), with ``z' = A z + B v(t_i - dt)``."""
@@ -195,9 +186,4 @@ class MpcFl:
         if self.qp_options.get("impl", "auto") == "python":
             raise NoCompiledForm("mpc_fl with qp option impl = 'python'")
         self.reset(plant, dt, bounds)
-        ck = controller_kernel(self)
-        if self.params.target == "reference":
-            return ck
-        import dataclasses
-
-        return dataclasses.replace(ck, reference=self.aim(reference))
+        return target.aimed(self, controller_kernel(self), reference)

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bench.controllers import target
 from bench.controllers.base import InputBounds, StepResult
 from bench.controllers.laguerre_mpc import LaguerreMPC
 from bench.controllers.mpc_fl import MpcFlParams
@@ -28,10 +29,11 @@ from bench.plants.base import jacobians
 
 @dataclass(frozen=True)
 class MpcJlParams(MpcFlParams):
-    """MPC-JL settings: MPC-FL's ``p, N, Tp, Q, R``.
+    """MPC-JL settings: MPC-FL's ``p, N, Tp, Q, R``, ``target`` and ``target_margin``.
 
     ``Q`` weighs ``chi = [x'; e]`` and ``R`` weighs ``u'``; the defaults are the joint's
-    (Eqs. 43 and 45 agree on them).
+    (Eqs. 43 and 45 agree on them). With ``target = "reachable"`` the model is linearized
+    at the target's equilibrium, and the target is tracked.
     """
 
 
@@ -57,9 +59,11 @@ class MpcJl:
                                              bounds, self.qp, self.qp_options)
         self._ref = None
         self.u = np.zeros(plant.n_u)  # u(t_0 - dt): the plant starts at rest
+        target.prepare(self, plant)
 
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
-        """Return ``u``, the Laguerre MPC's on the linearized model."""
+        """Return ``u``, the Laguerre MPC's on the linearized model (of :func:`aim` of ``r``)."""
+        r = target.aim(self, r)
         key = tuple(r.tolist())
         if self._ref is None or self._ref[0] != key:
             self._linearize(r)
@@ -97,7 +101,8 @@ class MpcJl:
         for name in names:
             plant_kernel.function(name)
         self.reset(plant, dt, bounds)
-        self._linearize(np.asarray(reference, float).reshape(plant.n_y))
+        self._linearize(target.aim(self, np.asarray(reference, float).reshape(plant.n_y)))
         _, x_e, u_e, A, B = self._ref
         data = mpc_jl.pack(self.mpc, A, B, x_e, u_e, bounds)
-        return ControllerKernel(mpc_jl.step, data, names, holds_v=False, check=mpc_jl.check)
+        return target.aimed(self, ControllerKernel(mpc_jl.step, data, names, holds_v=False,
+                                                   check=mpc_jl.check), reference)

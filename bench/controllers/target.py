@@ -37,6 +37,38 @@ def check_target(params) -> None:
         raise ValueError("target_margin", "a share of the bounds' width in [0, 0.5)", m)
 
 
+def prepare(ctrl, plant) -> None:
+    """Set a controller up to aim (its ``reset``): refuse a target the plant cannot give."""
+    ctrl._aims = {}
+    if ctrl.params.target == "reachable" and not callable(getattr(plant, "equilibrium", None)):
+        raise ValueError("target", f"'reference' on plant {plant.name!r}, which has no "
+                         "equilibrium map (equilibrium(y))", "reachable")
+
+
+def aim(ctrl, r) -> np.ndarray:
+    """Return what ``ctrl`` tracks for the reference ``r``: ``r``, or its reachable target.
+
+    ``ctrl`` has ``params.target``, ``params.target_margin``, ``plant`` and ``bounds``, and
+    was set up by :func:`prepare`; the target is found once per reference.
+    """
+    r = np.asarray(r, float)
+    if ctrl.params.target == "reference":
+        return r
+    key = r.tobytes()
+    if key not in ctrl._aims:
+        ctrl._aims[key] = reachable(ctrl.plant, r, ctrl.bounds, ctrl.params.target_margin)
+    return ctrl._aims[key]
+
+
+def aimed(ctrl, kernel, reference):
+    """Return the controller kernel ``kernel`` handed the target of ``reference``."""
+    if ctrl.params.target == "reference":
+        return kernel
+    import dataclasses
+
+    return dataclasses.replace(kernel, reference=aim(ctrl, reference))
+
+
 def admissible(u, bounds, margin: float) -> bool:
     """Whether the input ``u`` lies within ``bounds`` shrunk by ``margin`` of their width.
 
