@@ -186,7 +186,6 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
-
 def _warn_other_code(results) -> None:
     """Say on stderr how many resumed runs were saved by other code than this one's."""
     stale = sum(getattr(r, "other_code", False) for r in results)
@@ -194,6 +193,7 @@ def _warn_other_code(results) -> None:
         print(f"warning: {stale} resumed run(s) were saved by other code (bench's or a "
               f"plugin's sources changed since): reused as they are; --overwrite runs them "
               f"again", file=sys.stderr)
+
 
 @app.command(cls=Verb)
 def run(config: ConfigArg,

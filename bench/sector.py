@@ -37,7 +37,7 @@ import sympy as sp
 
 from bench.errors import DerivationError
 from bench.plants.fuzzy import TSModel
-from bench.symbolic import SDC_NODES
+from bench.symbolic import SDC_NODES, unit_gauss
 
 #: At most this many premise variables (``2^p`` rules: 1,024). The arm's model has nine.
 MAX_PREMISES = 10
@@ -109,10 +109,7 @@ def ts_model(model, values: dict, premise_range: float) -> TSModel:
             f"no Takagi-Sugeno model: {len(premises)} premise variables would make "
             f"2^{len(premises)} rules (at most {MAX_PREMISES} premises); give the plant a "
             "ts_model of its own")
-    rules = {}
-    for n in (NODES, 2 * NODES):  # the second checks the first (see below)
-        s_n, w_n = np.polynomial.legendre.leggauss(n)
-        rules[n] = ((s_n + 1) / 2, w_n / 2)
+    rules = {n: unit_gauss(n) for n in (NODES, 2 * NODES)}  # the second checks the first
     fns = [(sp.lambdify([x], e, modules="numpy", cse=True), a, b, integ)
            for (e, a, b), (_, integ) in zip(evaluate, premises)]
 

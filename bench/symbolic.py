@@ -95,6 +95,20 @@ def _zero(e) -> bool:
     return sp.simplify(e) == 0
 
 
+def model_key(model: SymbolicModel) -> str:
+    """Return a hash of ``model``'s expressions (``srepr``): its derivation's and kernels' key."""
+    import hashlib
+
+    return hashlib.sha256(sp.srepr((model.states, model.inputs, model.f, model.h,
+                                    tuple(model.params))).encode()).hexdigest()[:20]
+
+
+def unit_gauss(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return the ``n`` Gauss-Legendre nodes and weights on ``[0, 1]`` (the line integrals')."""
+    nodes, weights = np.polynomial.legendre.leggauss(n)
+    return (nodes + 1) / 2, weights / 2
+
+
 _AFFINE: dict = {}
 
 
@@ -127,14 +141,11 @@ def derive(model: SymbolicModel) -> Derived:
         relative degrees do not add up to the number of states (internal dynamics), or the
         decoupling matrix is singular.
     """
-    import hashlib
     import pickle
 
     from bench.kernels.base import cache_dir
 
-    key = hashlib.sha256(sp.srepr((model.states, model.inputs, model.f, model.h,
-                                   tuple(model.params))).encode()).hexdigest()[:20]
-    path = cache_dir() / "symbolic" / f"{key}.pkl"
+    path = cache_dir() / "symbolic" / f"{model_key(model)}.pkl"
     try:
         with open(path, "rb") as fh:
             got = pickle.load(fh)
@@ -289,6 +300,7 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
     that name, which must not be taken by anything else in the module.
     """
     import dataclasses
+    import keyword
     import sys
 
     every = [str(v) for v in (*states, *inputs, *params)]
@@ -305,8 +317,6 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
                               "in f or the outputs but is not declared as a state, an input "
                               "or a parameter")
     names = [str(p) for p in params]
-    import keyword
-
     bad = [n for n in names if not n.isidentifier() or keyword.iskeyword(n)]
     if bad:
         raise DerivationError(f"plant {name!r}: parameter name(s) {', '.join(bad)} are not "
@@ -318,7 +328,8 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
                 raise ValueError(str(p), "a positive number", getattr(self, str(p)))
 
     cls_name = class_name or name.title().replace("_", "")
-    module = sys._getframe(1).f_globals.get("__name__", __name__)
+    caller = sys._getframe(1).f_globals  # the module that calls: the class is bound there
+    module = caller.get("__name__", __name__)
     Params = dataclasses.make_dataclass(
         "Params",
         [(n, float, dataclasses.field(default=float(v))) for n, v in zip(names, params.values())],
@@ -389,8 +400,7 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
                                                 dummify=True))
         return sdc_cache
 
-    nodes, weights = np.polynomial.legendre.leggauss(SDC_NODES)
-    nodes, weights = (nodes + 1) / 2, weights / 2
+    nodes, weights = unit_gauss(SDC_NODES)
 
     class SymbolicPlantClass:
         __doc__ = doc or f"The plant {name!r}, written once symbolically (bench.symbolic)."
@@ -511,7 +521,6 @@ def symbolic_plant(name: str, states: dict, inputs: dict, f: Sequence, outputs: 
 
             return plant_kernel(self)
 
-    caller = sys._getframe(1).f_globals
     held = caller.get(cls_name)
     if held is not None and not hasattr(held, "symbolic"):
         raise DerivationError(f"plant {name!r}: its class is bound in its module as "

@@ -31,7 +31,6 @@ from bench.controllers import target
 from bench.controllers.base import InputBounds, StepResult, later
 from bench.controllers.feedback_linearization import brunovsky, v_bounds
 from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
-from bench.controllers.target import check_target
 from bench.plants.base import FL_NEEDS, FeedbackLinearizable
 
 
@@ -63,7 +62,7 @@ class MpcFlParams:
 
     def __post_init__(self):
         check_settings(self)
-        check_target(self)
+        target.check_target(self)
 
 
 @dataclass
@@ -121,10 +120,6 @@ class MpcFl:
         self.v = np.zeros(n_in)  # v(t_0 - dt): the plant starts at rest, z' = 0
         target.prepare(self, plant)
 
-    def aim(self, r) -> np.ndarray:
-        """Return what the controller tracks for the reference ``r``: ``r``, or its target."""
-        return target.aim(self, r)
-
     def chi(self, x, r: np.ndarray) -> np.ndarray:
         """Return ``chi = [z'; y - r]`` (Eq. 20), with ``z' = A z + B v(t_i - dt)``."""
         zv = list(self.plant.fl_state(x))
@@ -146,8 +141,8 @@ class MpcFl:
         return S @ T, self._row_bound - S @ w
 
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
-        """Return ``u`` and ``v`` at this sample (tracking :meth:`aim` of ``r``)."""
-        chi = self.chi(x, self.aim(r))
+        """Return ``u`` and ``v`` at this sample (tracking ``target.aim`` of ``r``)."""
+        chi = self.chi(x, target.aim(self, r))
         if self._constrained:
             alpha, beta = self.plant.linearizing_law(x)
             if self._coupled:

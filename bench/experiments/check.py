@@ -73,7 +73,8 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
         if sig in seen:
             continue
         seen.add(sig)
-        missing = lacking(model, getattr(registry.get("controller", cc.name), "plant_needs", ()))
+        needs = getattr(registry.get("controller", cc.name), "plant_needs", ())
+        missing = lacking(model, needs)
         for b in {b.label: b for b in cfg.levels}.values():
             try:
                 build_controller(cc).reset(model, cfg.dt, b)
@@ -108,7 +109,6 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
             raise ConfigError(cfg.source, f"controller[{i}]", f"a plant with "
                               f"{', '.join(missing)}, which {cc.name} needs (plant "
                               f"{cfg.plant!r} lacks it)", show_got=False)
-        needs = getattr(registry.get("controller", cc.name), "plant_needs", ())
         if "equilibrium()" in needs:  # SDRE, MPC-JL: the run starts from it
             _check_equilibrium(cfg, model, cc, where, keys)
         if cfg.engine == "compiled":
