@@ -115,3 +115,19 @@ def test_lqt_fl_and_mpc_jl_track_the_target_too(name):
     plain = engine.run(plant, cls(cls.Params(**extra)), bounds, [0.6], 0.01, 100.0, 0.0025,
                        "v", switch_step=0.000625)
     assert abs(plain.y[-1, 0] - y_s) > 1e-2
+
+
+def test_an_infinite_bound_keeps_nothing_free_and_holds_any_reference():
+    """No bounds (the default level), or one side only: the infinite side is not shrunk
+    (margin * inf made the shrunk bound NaN, and every such run failed)."""
+    from bench.controllers.target import admissible
+
+    inf = math.inf
+    plant = FlexJoint()
+    assert reachable(plant, [0.6], InputBounds((-inf,), (inf,)), 0.05)[0] == 0.6
+    assert admissible([1e6], InputBounds((-inf,), (inf,)), 0.3)
+    assert admissible([-1e6], InputBounds((-inf,), (4.5,)), 0.05)
+    assert not admissible([4.4], InputBounds((-inf,), (4.5,)), 0.05)  # 4.5 - 0.05 * 4.5
+    assert admissible([4.2], InputBounds((-inf,), (4.5,)), 0.05)
+    y_s = reachable(plant, [0.6], InputBounds((0.0,), (4.5,)), 0.0)  # from u = 0: lo is 0
+    assert math.isclose(float(y_s[0]), math.asin(4.5 / 9.81), rel_tol=1e-8)

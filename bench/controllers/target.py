@@ -51,9 +51,9 @@ def aim(ctrl, r) -> np.ndarray:
     ``ctrl`` has ``params.target``, ``params.target_margin``, ``plant`` and ``bounds``, and
     was set up by :func:`prepare`; the target is found once per reference.
     """
-    r = np.asarray(r, float)
-    if ctrl.params.target == "reference":
+    if ctrl.params.target == "reference":  # at every sample: nothing more
         return r
+    r = np.asarray(r, float)
     key = r.tobytes()
     if key not in ctrl._aims:
         ctrl._aims[key] = reachable(ctrl.plant, r, ctrl.bounds, ctrl.params.target_margin)
@@ -72,12 +72,15 @@ def aimed(ctrl, kernel, reference):
 def admissible(u, bounds, margin: float) -> bool:
     """Whether the input ``u`` lies within ``bounds`` shrunk by ``margin`` of their width.
 
-    A one-sided bound (the other infinite) is shrunk by ``margin * max(1, |bound|)``.
+    A one-sided bound (the other infinite) is shrunk by ``margin * max(1, |bound|)``; an
+    infinite side is not shrunk (no bound, nothing to keep free).
     """
     for ui, lo, hi in zip(np.ravel(u), bounds.u_min, bounds.u_max):
-        width = (hi - lo) if math.isfinite(lo) and math.isfinite(hi) else None
-        lo_s = lo + margin * (width if width is not None else max(1.0, abs(lo)))
-        hi_s = hi - margin * (width if width is not None else max(1.0, abs(hi)))
+        both = math.isfinite(lo) and math.isfinite(hi)
+        lo_s = lo + margin * (hi - lo if both else max(1.0, abs(lo))) if math.isfinite(lo) \
+            else lo
+        hi_s = hi - margin * (hi - lo if both else max(1.0, abs(hi))) if math.isfinite(hi) \
+            else hi
         if not lo_s <= ui <= hi_s:
             return False
     return True
