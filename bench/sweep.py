@@ -162,8 +162,10 @@ def value_of(resolved: dict, key: str):
 #: Controller settings added after runs were first keyed: at their default (the first) they
 #: are left out of the key, with the settings they bring (the second), so that the keys of
 #: runs that do not use them stay as they were. MPC-FL's ``target`` ("reference": the
-#: paper's controller, whose ``target_margin`` is unused).
-LATER = {"target": ("reference", ("target", "target_margin"))}
+#: paper's controller, whose ``target_margin`` is unused) and ``constraint_points`` (1: the
+#: paper's first-sample bounds, whose ``constraint_spacing`` is unused).
+LATER = {"target": ("reference", ("target", "target_margin")),
+         "constraint_points": (1, ("constraint_points", "constraint_spacing"))}
 
 
 def run_key(resolved: dict, controller_label: str, bounds_label: str) -> str:

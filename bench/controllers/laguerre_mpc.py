@@ -180,11 +180,13 @@ class LaguerreMPC:
         """Return ``v'(0) = -K_mpc chi`` (Eq. 40), the closed form without constraints."""
         return -(self.K_mpc @ chi)
 
-    def rate_rows(self, chi: np.ndarray, G: np.ndarray, h: np.ndarray):
+    def rate_rows(self, chi: np.ndarray, G: np.ndarray, h: np.ndarray,
+                  family: str | None = None):
         """Solve with general inequality rows ``G eta <= h`` and return ``(v'(0), QPResult)``.
 
-        For bounds that couple the inputs (the MIMO v-bounds ``u_min - C <= M v <= u_max - C``).
-        The factor of ``Omega`` is kept; only the rows change.
+        For bounds that couple the inputs (the MIMO v-bounds ``u_min - C <= M v <= u_max - C``)
+        or that hold at points of the horizon too (``family``, as recorded: ``siso_points``,
+        ``mimo_points``). The factor of ``Omega`` is kept; only the rows change.
         """
         ws = self.workspace
         if hasattr(ws, "set_rows"):
@@ -194,8 +196,8 @@ class LaguerreMPC:
         q = self.pred.Psi @ chi
         res = _solve_or_fail(ws, q, h, -(self.pred.K_eta @ chi))
         if self.recorder is not None:
-            self._record(q, G, h, res, "mimo_coupled" if self._L0T.shape[0] > 1 else
-                         "siso_box")
+            self._record(q, G, h, res, family or ("mimo_coupled" if self._L0T.shape[0] > 1
+                                                  else "siso_box"))
         return self._L0T @ res.x, res
 
     def rate(self, chi: np.ndarray, v_prev, v_min, v_max):

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bench.controllers import target
+from bench.controllers import horizon, target
 from bench.controllers.base import InputBounds, StepResult, later
 from bench.controllers.feedback_linearization import brunovsky, v_bounds
 from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
@@ -50,6 +50,11 @@ class MpcFlParams:
         (:mod:`bench.controllers.target`)
     target_margin : with ``"reachable"``, the share of the bounds' width kept free of the
         target's equilibrium input on each side
+    constraint_points : the number of points of the prediction where the input bounds are
+        imposed: 1 (the paper's) is the first sample only; more add points
+        ``constraint_spacing``, ``2 constraint_spacing``, ... ahead
+        (:mod:`bench.controllers.horizon`)
+    constraint_spacing : the time between those points [s]
     """
 
     p: float | list[float] = 0.5
@@ -59,10 +64,13 @@ class MpcFlParams:
     R: float | list[float] | list[list[float]] = 1.0
     target: str = "reference"
     target_margin: float = 0.05
+    constraint_points: int = 1
+    constraint_spacing: float = 0.5
 
     def __post_init__(self):
         check_settings(self)
         target.check_target(self)
+        horizon.check_points(self)
 
 
 @dataclass
@@ -119,6 +127,8 @@ class MpcFl:
         self._y_src = [int(np.flatnonzero(C[i])[0]) for i in range(C.shape[0])]
         self.v = np.zeros(n_in)  # v(t_0 - dt): the plant starts at rest, z' = 0
         target.prepare(self, plant)
+        horizon.prepare(self, plant, A, B)
+        self._points_family = ("mimo" if n_in > 1 else "siso") + "_points"
 
     def chi(self, x, r: np.ndarray) -> np.ndarray:
         """Return ``chi = [z'; y - r]`` (Eq. 20), with ``z' = A z + B v(t_i - dt)``."""
@@ -145,6 +155,18 @@ class MpcFl:
         chi = self.chi(x, target.aim(self, r))
         if self._constrained:
             alpha, beta = self.plant.linearizing_law(x)
+            if self._horizon is not None:  # the bounds at points of the prediction too
+                G0, h0 = self.coupled_rows(alpha, beta)
+                G, h = horizon.rows(self, self.plant.fl_state(x), G0, h0)
+                vdot, res = self.mpc.rate_rows(chi, G, h, self._points_family)
+                relaxed = not res.converged  # the points' rows contradict: the first alone
+                if relaxed:
+                    vdot, res = self.mpc.rate_rows(chi, G0, h0)
+                self._eta = res.x
+                self.v = self.v + self.dt * vdot
+                return StepResult(alpha + beta @ self.v, self.v, res.iterations, res.converged,
+                                  qp_failed=res.status == "failed",
+                                  qp_inaccurate=later(res), fallback=relaxed)
             if self._coupled:
                 vdot, res = self.mpc.rate_rows(chi, *self.coupled_rows(alpha, beta))
                 self.v = self.v + self.dt * vdot

@@ -33,8 +33,16 @@ class MpcJlParams(MpcFlParams):
 
     ``Q`` weighs ``chi = [x'; e]`` and ``R`` weighs ``u'``; the defaults are the joint's
     (Eqs. 43 and 45 agree on them). With ``target = "reachable"`` the model is linearized
-    at the target's equilibrium, and the target is tracked.
+    at the target's equilibrium, and the target is tracked. MPC-FL's
+    ``constraint_points`` is not built for it: its bounds, on ``u`` itself, stay on the
+    first sample.
     """
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.constraint_points != 1:
+            raise ValueError("constraint_points", "1 for mpc_jl (the bounds along the horizon "
+                             "are built for mpc_fl only)", self.constraint_points)
 
 
 @dataclass

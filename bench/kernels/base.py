@@ -12,6 +12,8 @@ float array ``p``:
     the Brunovsky coordinates, ``(alpha(x), beta(x))`` and ``u = alpha + beta v``;
 ``sdc_error(x, x_ref, u_ref, p, A, B)``
     the state-dependent coefficients of the error dynamics (SDRE);
+``fl_state_inverse(z, p, x)``
+    the state whose Brunovsky coordinates are ``z`` (MPC-FL's bounds along the horizon);
 ``ts_memberships(x, p, premise_range, h)``
     the Takagi-Sugeno rules' weights at ``x`` (MPC-TSF), for the model the plant's
     ``ts_model(premise_range)`` builds (the range is the controller's setting, a float).
@@ -112,7 +114,7 @@ if not os.environ.get("NUMBA_CACHE_DIR"):
 
 #: The plant kernel functions, in the order :class:`PlantKernel` holds them.
 PLANT_FUNCTIONS = ("dynamics", "output", "fl_state", "linearizing_law", "fl_input",
-                   "sdc_error", "ts_memberships")
+                   "sdc_error", "ts_memberships", "fl_state_inverse")
 
 
 def kernel(fn):
@@ -148,6 +150,7 @@ class PlantKernel:
     fl_input: object = None
     sdc_error: object = None
     ts_memberships: object = None
+    fl_state_inverse: object = None
 
     def function(self, name: str):
         """Return the kernel function ``name``, or raise :class:`NoCompiledForm`."""

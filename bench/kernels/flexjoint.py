@@ -50,6 +50,16 @@ def fl_state(x, p, z):
 
 
 @template
+def fl_state_inverse(z, p, x):
+    """The state whose Brunovsky coordinates are ``z`` (the inverse of Eq. 5)."""
+    q1, w1 = z[0], z[1]
+    x[0] = q1
+    x[1] = w1
+    x[2] = q1 + (z[2] + p[0] * math.sin(q1)) / p[1]
+    x[3] = w1 + (z[3] + p[0] * math.cos(q1) * w1) / p[1]
+
+
+@template
 def drift(x, p):
     """``L_f^4 z1``, the drift of ``z4' = a(x) + b u``."""
     q1, w1, q2 = x[0], x[1], x[2]
@@ -117,4 +127,4 @@ def plant_kernel(plant) -> PlantKernel:
     """Return the compiled form of ``plant``."""
     return PlantKernel("flexjoint", params(plant), dynamics, output, fl_state,
                        linearizing_law, fl_input, sdc_error,
-                       ts_memberships)
+                       ts_memberships, fl_state_inverse)

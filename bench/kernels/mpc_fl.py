@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from bench.kernels import qp
+from bench.controllers.horizon import STEP
 from bench.kernels.base import ControllerKernel, kernel, template
 from bench.kernels.laguerre_mpc import linear_terms
 
@@ -30,7 +31,8 @@ def data(ctrl) -> tuple:
     ws = getattr(mpc, "workspace", None)
     n_eta, m = pred.L0.shape
     n_chi = pred.Psi.shape[1]
-    G = np.ascontiguousarray(mpc.M_bar) if not ctrl._coupled else \
+    general = ctrl._coupled or getattr(ctrl, "_horizon", None) is not None  # S-picked rows
+    G = np.ascontiguousarray(mpc.M_bar) if not general else \
         np.zeros((ctrl._row_select.shape[0], n_eta))
     Rinv = np.ascontiguousarray(ws._Rinv) if ws is not None and hasattr(ws, "_Rinv") else \
         np.zeros((n_eta, n_eta))
@@ -50,15 +52,43 @@ def data(ctrl) -> tuple:
             ctrl.v.astype(float).copy(), f, i, lo.copy(), hi.copy(),
             np.zeros(len(ctrl._zdot_src)), np.zeros(n_chi), np.zeros(m), np.zeros((m, m)),
             np.zeros(rows), np.zeros(n_eta), np.zeros(n_eta), np.zeros(n_eta),
-            np.zeros(rows), np.zeros(4, dtype=np.int64), np.zeros(rows))
+            np.zeros(rows), np.zeros(4, dtype=np.int64), np.zeros(rows)) + _horizon_data(ctrl)
+
+
+def _horizon_data(ctrl) -> tuple:
+    """Return the data of the bounds along the horizon (:mod:`bench.controllers.horizon`).
+
+    Empty arrays when the bounds are on the first sample only; the last entry is
+    ``[on, last]``, ``last`` saying whether the last QP solved had the points' rows.
+    """
+    hz = getattr(ctrl, "_horizon", None)
+    n_eta, m = ctrl.mpc.pred.L0.shape
+    n_z, rows0 = len(ctrl._zdot_src), ctrl._row_select.shape[0]
+    if hz is None or not ctrl._constrained:
+        Z, E, V, F = (np.zeros((0, 0, 0)),) * 4
+        rows_h = 0
+    else:
+        Z, E, V, F = (np.ascontiguousarray(a, dtype=float) for a in hz)
+        rows_h = rows0 * (Z.shape[0] + 1)
+    on = int(hz is not None and ctrl._constrained)
+    work = (np.zeros(n_z), np.zeros(n_z), np.zeros(n_z), np.zeros(m), np.zeros(m), np.zeros(m),
+            np.zeros(m), np.zeros((m, n_z)), np.zeros((m, n_eta)))
+    return (Z, E, V, F, ctrl._eta.astype(float).copy(), np.zeros((rows_h, n_eta)),
+            np.zeros(rows_h), np.zeros((n_eta, rows_h)), np.zeros((rows_h, rows_h)),
+            np.zeros(rows_h), np.zeros(rows_h), np.zeros(n_z + m), work, np.zeros(m),
+            np.zeros((m, m)), np.array([on, 0], dtype=np.int64), np.zeros((n_eta, rows_h)),
+            np.zeros((n_eta, rows0 if on else 0)))
 
 
 @template
-def step(fl_state, linearizing_law, fl_input, t, x, r, p, data, u_cmd, u_raw, v_out, stats):
+def step(fl_state, linearizing_law, fl_input, fl_state_inverse, t, x, r, p, data, u_cmd, u_raw,
+         v_out, stats):
     """Return 0 and write ``u``, ``v`` and the QP's counts for this sample (see the module)."""
     (Psi, K_eta, K_mpc, L0T, Rinv, G, PinvGt, H, row_input, row_sign, S, row_bound,
      zdot_src, y_src, v, f, i, u_min, u_max, z, chi, alpha, beta, h, q, x_unc, eta, lam,
-     info, K) = data
+     info, K) = data[:30]
+    (Zh, Eh, Vh, Fh, eta_prev, Gh, hh, PGh, Hh, lam_h, K_h, w, work, alpha_j, beta_j,
+     hz, Yh, Y0) = data[30:]
     dt, tol = f[0], f[1]
     max_iter, constrained, coupled = i[0], i[1], i[2]
     m, n_z, n_chi, n_eta, rows = v.shape[0], z.shape[0], chi.shape[0], eta.shape[0], h.shape[0]
@@ -80,6 +110,36 @@ def step(fl_state, linearizing_law, fl_input, t, x, r, p, data, u_cmd, u_raw, v_
         fl_input(x, v, p, u_cmd)
     else:
         linearizing_law(x, p, alpha, beta)
+        if hz[0] != 0:  # the bounds at points of the prediction too (controllers.horizon)
+            _first_rows(S, row_bound, L0T, alpha, beta, v, dt, G, h)
+            _point_rows(fl_state_inverse, linearizing_law, fl_input, p, z, v, S, row_bound, Zh,
+                        Eh, Vh, Fh, eta_prev, G, h, Gh, hh, w, work, alpha_j, beta_j)
+            linear_terms(Psi, K_eta, chi, q, x_unc)
+            _solve_rows(Rinv, Gh, PGh, Hh, q, hh, x_unc, max_iter, tol, eta, lam_h, info, K_h,
+                        Yh)
+            hz[1] = 1
+            if info[1] == 0:  # the points' rows contradict: the first sample's alone
+                _solve_rows(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info, K,
+                            Y0)
+                hz[1] = 0
+                stats[3] = 1
+            stats[0], stats[1], stats[2] = info[0], info[1], info[2]
+            for j in range(n_eta):
+                eta_prev[j] = eta[j]
+            for k in range(m):  # v(t_i) = v(t_i - dt) + dt L0^T eta
+                s = 0.0
+                for j in range(n_eta):
+                    s += L0T[k, j] * eta[j]
+                v[k] = v[k] + dt * s
+            for k in range(m):  # u = alpha + beta v (Eq. 6)
+                s = 0.0
+                for j in range(m):
+                    s += beta[k, j] * v[j]
+                u_cmd[k] = alpha[k] + s
+            for k in range(m):
+                u_raw[k] = u_cmd[k]
+                v_out[k] = v[k]
+            return 0
         if coupled != 0:  # the exact rows of MpcFl.coupled_rows: G = S T, h = b - S w
             for a in range(rows):
                 for b in range(n_eta):
@@ -140,6 +200,133 @@ def step(fl_state, linearizing_law, fl_input, t, x, r, p, data, u_cmd, u_raw, v_
 
 
 @kernel
+def _first_rows(S, row_bound, L0T, alpha, beta, v, dt, G, h):
+    """The first sample's rows of :meth:`MpcFl.coupled_rows`: ``G = S T``, ``h = b - S w``."""
+    m, n_eta = v.shape[0], L0T.shape[1]
+    for a in range(G.shape[0]):
+        for b in range(n_eta):
+            s = 0.0
+            for k in range(m):  # (S T)[a, b] with T = dt beta L0^T
+                bl = 0.0
+                for j in range(m):
+                    bl += beta[k, j] * L0T[j, b]
+                s += S[a, k] * (dt * bl)
+            G[a, b] = s
+        s = 0.0
+        for k in range(m):  # S w with w = alpha + beta v
+            bv = 0.0
+            for j in range(m):
+                bv += beta[k, j] * v[j]
+            s += S[a, k] * (alpha[k] + bv)
+        h[a] = row_bound[a] - s
+
+
+@template
+def _point_rows(fl_state_inverse, linearizing_law, fl_input, p, z, v, S, row_bound, Zh, Eh,
+                Vh, Fh, eta_prev, G, h, Gh, hh, w, work, alpha_j, beta_j):
+    """Write the first rows and then each point's into ``(Gh, hh)`` (:func:`horizon.rows`).
+
+    ``work`` holds the scratch: ``z_bar, z_step, x, v_bar, u_bar, u_plus, u_minus`` (vectors)
+    and ``D, T`` (matrices), see :func:`_horizon_data`.
+    """
+    z_bar, z_step, xs, v_bar, u_bar, u_p, u_m, D, T = work
+    n_z, m, rows0, n_eta = z.shape[0], v.shape[0], G.shape[0], G.shape[1]
+    for a in range(rows0):
+        for b in range(n_eta):
+            Gh[a, b] = G[a, b]
+        hh[a] = h[a]
+    for k in range(n_z):
+        w[k] = z[k]
+    for k in range(m):
+        w[n_z + k] = v[k]
+    for jp in range(Zh.shape[0]):
+        for a in range(n_z):  # the prediction of the previous optimum there
+            s = 0.0
+            for b in range(n_z + m):
+                s += Zh[jp, a, b] * w[b]
+            for b in range(n_eta):
+                s += Eh[jp, a, b] * eta_prev[b]
+            z_bar[a] = s
+        for a in range(m):
+            s = 0.0
+            for b in range(n_z + m):
+                s += Vh[jp, a, b] * w[b]
+            for b in range(n_eta):
+                s += Fh[jp, a, b] * eta_prev[b]
+            v_bar[a] = s
+        fl_state_inverse(z_bar, p, xs)
+        linearizing_law(xs, p, alpha_j, beta_j)
+        fl_input(xs, v_bar, p, u_bar)
+        for a in range(n_z):
+            z_step[a] = z_bar[a]
+        for c in range(n_z):  # D = du/dz by forward differences (horizon.input_jacobian)
+            hc = STEP * _pmax1(abs(z_bar[c]))
+            z_step[c] = z_bar[c] + hc
+            fl_state_inverse(z_step, p, xs)
+            fl_input(xs, v_bar, p, u_p)
+            z_step[c] = z_bar[c]
+            for k in range(m):
+                D[k, c] = (u_p[k] - u_bar[k]) / hc
+        for k in range(m):  # T = D E_j + beta_bar F_j
+            for b in range(n_eta):
+                s = 0.0
+                for c in range(n_z):
+                    s += D[k, c] * Eh[jp, c, b]
+                for j in range(m):
+                    s += beta_j[k, j] * Fh[jp, j, b]
+                T[k, b] = s
+        for a in range(rows0):
+            r = rows0 * (jp + 1) + a
+            for b in range(n_eta):  # S T
+                s = 0.0
+                for k in range(m):
+                    s += S[a, k] * T[k, b]
+                Gh[r, b] = s
+            s = 0.0
+            for k in range(m):  # S (u_bar - T eta_bar)
+                te = 0.0
+                for b in range(n_eta):
+                    te += T[k, b] * eta_prev[b]
+                s += S[a, k] * (u_bar[k] - te)
+            hh[r] = row_bound[a] - s
+
+
+@kernel
+def _pmax1(a):
+    """``max(1.0, a)``."""
+    return a if a > 1.0 else 1.0
+
+
+@kernel
+def _solve_rows(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info, K, Y):
+    """Hildreth's procedure on rows that change with the state (their dual matrices first).
+
+    ``P^-1 G^T = Rinv Y`` and ``H = Y^T Y`` with ``Y = Rinv^T G^T`` (``Y`` is scratch).
+    """
+    n, rows = Rinv.shape[0], G.shape[0]
+    if not _feasible(G, h, x_unc):
+        for a in range(n):
+            for b in range(rows):
+                s = 0.0
+                for k in range(a + 1):  # Rinv is upper triangular
+                    s += Rinv[k, a] * G[b, k]
+                Y[a, b] = s
+        for a in range(n):
+            for b in range(rows):
+                s = 0.0
+                for k in range(a, n):
+                    s += Rinv[a, k] * Y[k, b]
+                PinvGt[a, b] = s
+        for a in range(rows):
+            for b in range(rows):
+                s = 0.0
+                for k in range(n):
+                    s += Y[k, a] * Y[k, b]
+                H[a, b] = s
+    qp.hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info, K)
+
+
+@kernel
 def _feasible(G, h, x):
     """Whether ``G x <= h`` holds (a NaN fails it)."""
     for a in range(G.shape[0]):
@@ -155,10 +342,17 @@ def _feasible(G, h, x):
 def check(data):
     """Whether the last step's QP (if it needed Hildreth's sweeps) missed its own tests."""
     G, h, q, eta, lam, info = data[5], data[23], data[24], data[26], data[27], data[28]
+    if data[45][1] != 0:  # the last QP had the points' rows
+        return qp.pending_inaccurate(info, q, data[35], data[36], eta, data[39])
     return qp.pending_inaccurate(info, q, G, h, eta, lam)
 
 
 def controller_kernel(ctrl) -> ControllerKernel:
     """Return the compiled form of an :class:`~bench.controllers.mpc_fl.MpcFl` after ``reset``."""
-    return ControllerKernel(step, data(ctrl), ("fl_state", "linearizing_law", "fl_input"),
+    # the points' inverse of z, or fl_state in its place (the same signature, not called):
+    # a plant without fl_state_inverse keeps its compiled form for the paper's bounds
+    inverse = "fl_state_inverse" if getattr(ctrl, "_horizon", None) is not None else \
+        "fl_state"
+    return ControllerKernel(step, data(ctrl), ("fl_state", "linearizing_law", "fl_input",
+                                               inverse),
                             holds_v=True, check=check, failures=FAILURES)

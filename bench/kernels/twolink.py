@@ -64,6 +64,15 @@ def fl_state(x, p, z):
 
 
 @template
+def fl_state_inverse(z, p, x):
+    """The state whose Brunovsky coordinates are ``z`` (a reordering)."""
+    x[0] = z[0]
+    x[1] = z[2]
+    x[2] = z[1]
+    x[3] = z[3]
+
+
+@template
 def linearizing_law(x, p, alpha, beta):
     """``alpha = C(theta, theta')``, ``beta = M(theta)``."""
     c = math.cos(x[1])
@@ -147,4 +156,4 @@ def plant_kernel(plant) -> PlantKernel:
     """Return the compiled form of ``plant``."""
     return PlantKernel("twolink", params(plant), dynamics, output, fl_state,
                        linearizing_law, fl_input, sdc_error,
-                       ts_memberships)
+                       ts_memberships, fl_state_inverse)

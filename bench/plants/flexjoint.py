@@ -210,6 +210,15 @@ class FlexJoint:
         z4 = -self._mgl_i * math.cos(q1) * w1 - self._k_i * (w1 - w2)
         return (q1, w1, z3, z4)
 
+    def fl_state_inverse(self, z: Vector) -> tuple[float, ...]:
+        """Return the state ``x`` whose Brunovsky coordinates are ``z`` (inverse of Eq. 5).
+
+        ``q2 = q1 + (z3 + (MgL/I) sin q1) I/K`` and ``q2' = q1' + (z4 + (MgL/I) cos(q1) q1') I/K``.
+        """
+        q1, w1, z3, z4 = z
+        return (q1, w1, q1 + (z3 + self._mgl_i * math.sin(q1)) / self._k_i,
+                w1 + (z4 + self._mgl_i * math.cos(q1) * w1) / self._k_i)
+
     def _a(self, x: Vector) -> float:
         """Return ``L_f^4 z1``, the drift of ``z4' = a(x) + b u``."""
         q1, w1, q2, _ = x

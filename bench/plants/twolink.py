@@ -177,6 +177,10 @@ class TwoLink:
         """Return ``z = [theta1, theta1', theta2, theta2']``, one chain per joint."""
         return (x[0], x[2], x[1], x[3])
 
+    def fl_state_inverse(self, z: Vector) -> tuple[float, ...]:
+        """Return the state ``x`` whose Brunovsky coordinates are ``z`` (a reordering)."""
+        return (z[0], z[2], z[1], z[3])
+
     def linearizing_law(self, x: Vector) -> tuple[np.ndarray, np.ndarray]:
         """Return ``alpha = C(theta, theta')`` and ``beta = M(theta)``: ``u = M v + C``.
 
