@@ -51,7 +51,7 @@ def fl_state(x, p, z):
 
 @template
 def fl_state_inverse(z, p, x):
-    """The state whose Brunovsky coordinates are ``z`` (the inverse of Eq. 5)."""
+    """Write into ``x`` the state whose Brunovsky coordinates are ``z`` (Eq. 5 inverted)."""
     q1, w1 = z[0], z[1]
     x[0] = q1
     x[1] = w1

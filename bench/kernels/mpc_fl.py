@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.kernels import qp
 from bench.controllers.horizon import STEP
+from bench.kernels import qp
 from bench.kernels.base import ControllerKernel, kernel, template
 from bench.kernels.laguerre_mpc import linear_terms
 
@@ -201,7 +201,7 @@ def step(fl_state, linearizing_law, fl_input, fl_state_inverse, t, x, r, p, data
 
 @kernel
 def _first_rows(S, row_bound, L0T, alpha, beta, v, dt, G, h):
-    """The first sample's rows of :meth:`MpcFl.coupled_rows`: ``G = S T``, ``h = b - S w``."""
+    """Write the first sample's rows of :meth:`MpcFl.coupled_rows`: ``G = S T``, ``h = b - S w``."""
     m, n_eta = v.shape[0], L0T.shape[1]
     for a in range(G.shape[0]):
         for b in range(n_eta):

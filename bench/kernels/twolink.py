@@ -65,7 +65,7 @@ def fl_state(x, p, z):
 
 @template
 def fl_state_inverse(z, p, x):
-    """The state whose Brunovsky coordinates are ``z`` (a reordering)."""
+    """Write into ``x`` the state whose Brunovsky coordinates are ``z`` (a reordering)."""
     x[0] = z[0]
     x[1] = z[2]
     x[2] = z[1]
