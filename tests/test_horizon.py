@@ -18,6 +18,7 @@ from bench.controllers import horizon
 from bench.controllers.base import InputBounds
 from bench.controllers.mpc_fl import MpcFl, MpcFlParams
 from bench.plants import FlexJoint, TwoLink
+from bench.plants.twolink import TwoLinkParams
 from tests.conftest import ROOT
 
 QP = {"max_iter": 38, "tol": 1e-10}
@@ -62,23 +63,36 @@ def test_the_predicted_z_and_v_are_the_models_as_an_ode_solver_integrates_it():
         np.testing.assert_allclose(V[j] @ w + F[j] @ eta, sol.y[4:5, j], rtol=1e-8, atol=1e-9)
 
 
-def test_the_joints_input_jacobian_is_its_derivative():
-    """``du/dz`` by forward differences against the joint's closed form: ``u = (v - a)/b``
-    with ``a(z) = c sin z1 z2^2 - (c cos z1 + k_i) z3 - k_j (z3 + c sin z1)``, ``c = MgL/I``."""
-    plant = FlexJoint()
-    c, k_i, k_j, b = plant._mgl_i, plant._k_i, plant._k_j, plant._b
+@pytest.mark.parametrize("plant", [FlexJoint(), TwoLink(),
+                                   TwoLink(TwoLinkParams(coriolis="textbook"))])
+def test_the_plants_input_jacobian_is_its_derivative(plant):
+    """``fl_input_jacobian`` (written by hand) against central differences of ``u(z, v) =
+    fl_input(fl_state_inverse(z), v)``; the generic forward differences (a plant without
+    one) agree with it too."""
     rng = np.random.default_rng(3)
+
+    def u_of(z, v):
+        return np.array(plant.fl_input(plant.fl_state_inverse(list(z)), list(v)))
+
+    class Bare:  # the plant without its Jacobian: the generic path
+        def __getattr__(self, name):
+            if name == "fl_input_jacobian":
+                raise AttributeError(name)
+            return getattr(plant, name)
+
     for _ in range(20):
-        z, v = rng.uniform(-1, 1, 4), rng.uniform(-5, 5, 1)
-        u, D, beta = horizon.input_jacobian(plant, z, v)
-        z1, z2, z3 = z[:3]
-        a = c * math.sin(z1) * z2**2 - (c * math.cos(z1) + k_i) * z3 - k_j * (
-            z3 + c * math.sin(z1))
-        da = [c * math.cos(z1) * z2**2 + c * math.sin(z1) * z3 - k_j * c * math.cos(z1),
-              2 * c * math.sin(z1) * z2, -(c * math.cos(z1) + k_i) - k_j, 0.0]
-        assert math.isclose(u[0], (v[0] - a) / b, rel_tol=1e-10, abs_tol=1e-10)
-        np.testing.assert_allclose(D[0], -np.array(da) / b, rtol=1e-5, atol=1e-5)
-        assert beta[0, 0] == 1 / b
+        z, v = rng.uniform(-1.5, 1.5, plant.n_x), rng.uniform(-5, 5, plant.n_u)
+        D = plant.fl_input_jacobian(z, v)
+        num = np.empty_like(D)
+        for k in range(len(z)):
+            e = np.zeros(len(z))
+            e[k] = 1e-6
+            num[:, k] = (u_of(z + e, v) - u_of(z - e, v)) / 2e-6
+        np.testing.assert_allclose(D, num, rtol=1e-6, atol=1e-6 * max(1, np.abs(num).max()))
+        u, D_fd, beta = horizon.input_jacobian(Bare(), z, v)
+        np.testing.assert_allclose(u, u_of(z, v), rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(D_fd, D, rtol=1e-5, atol=1e-5 * max(1, np.abs(D).max()))
+        np.testing.assert_array_equal(horizon.input_jacobian(plant, z, v)[1], D)
 
 
 @pytest.mark.parametrize("plant, lo, hi", [(FlexJoint(), (-4.5,), (4.5,)),

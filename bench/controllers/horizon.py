@@ -107,7 +107,7 @@ def rows(ctrl, z0, G0: np.ndarray, h0: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
     ``z0`` is the present Brunovsky state. Each point's input ``u(z, v) = alpha(x(z)) +
     beta(x(z)) v`` is linearized about the prediction of ``ctrl._eta`` (the previous optimum):
-    ``u ~ u_bar + D (z - z_bar) + beta_bar (v - v_bar)``, ``D`` by forward differences.
+    ``u ~ u_bar + D (z - z_bar) + beta_bar (v - v_bar)`` (:func:`input_jacobian`).
     """
     Z, E, V, F = ctrl._horizon
     plant, S, b = ctrl.plant, ctrl._row_select, ctrl._row_bound
@@ -118,7 +118,7 @@ def rows(ctrl, z0, G0: np.ndarray, h0: np.ndarray) -> tuple[np.ndarray, np.ndarr
         z_bar, v_bar = Z[j] @ w + E[j] @ eta, V[j] @ w + F[j] @ eta
         u_bar, D, beta = input_jacobian(plant, z_bar, v_bar)
         T = D @ E[j] + beta @ F[j]  # d u / d eta
-        Gs.append(S @ T)
+        Gs.append(S @ T)  # S picks one input, signed, per row
         hs.append(b - S @ (u_bar - T @ eta))
     return np.vstack(Gs), np.concatenate(hs)
 
@@ -129,9 +129,11 @@ STEP = 1.5e-8
 
 
 def input_jacobian(plant, z, v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return ``u(z, v)``, ``d u / d z`` (forward differences) and ``beta(x(z))``.
+    """Return ``u(z, v)``, ``d u / d z`` and ``beta(x(z))``.
 
-    ``u(z, v) = alpha(x) + beta(x) v`` with ``x = plant.fl_state_inverse(z)``.
+    ``u(z, v) = alpha(x) + beta(x) v`` with ``x = plant.fl_state_inverse(z)``. ``du/dz`` is
+    the plant's ``fl_input_jacobian(z, v)`` where it has one (the built-in plants: exact, and
+    what the compiled engine takes), else forward differences.
     """
     z = np.asarray(z, float)
     v = list(map(float, v))
@@ -140,11 +142,14 @@ def input_jacobian(plant, z, v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return np.array(plant.fl_input(plant.fl_state_inverse(zz.tolist()), v), float)
 
     u = u_of(z)
+    _, beta = plant.linearizing_law(plant.fl_state_inverse(z.tolist()))
+    if callable(getattr(plant, "fl_input_jacobian", None)):  # the plant's own, exact
+        return u, np.asarray(plant.fl_input_jacobian(z.tolist(), v), float), \
+            np.asarray(beta, float)
     D = np.empty((len(v), len(z)))
     for k in range(len(z)):
         h = STEP * max(1.0, abs(z[k]))
         zp = z.copy()
         zp[k] += h
         D[:, k] = (u_of(zp) - u) / h
-    _, beta = plant.linearizing_law(plant.fl_state_inverse(z.tolist()))
     return u, D, np.asarray(beta, float)

@@ -66,7 +66,8 @@ def compiled_form(plant, controller, bounds, reference, dt, model=None):
     mk = pk if model is plant else model.kernel()
     ck = controller.kernel(model, mk, dt, bounds, np.asarray(reference, float))
     for name in ck.plant_functions:
-        mk.function(name)
+        if isinstance(name, str):  # else a kernel of the controller's own (a stand-in)
+            mk.function(name)
     # numba compiles a read-only array as another type, and pickling (to a pool's workers)
     # drops the flag: writable copies keep one compiled loop per kind in every process
     data = tuple(a.copy() if isinstance(a, np.ndarray) and not a.flags.writeable else a
@@ -156,7 +157,8 @@ def _kernels(pk, ck, fl_hold: str) -> tuple:
 
     law = pk.fl_input if ck.holds_v and fl_hold == "v" else hold_input
     return (pk.dynamics, pk.output, law, ck.step,
-            [pk.function(f) for f in ck.plant_functions], ck.check or no_check)
+            [pk.function(f) if isinstance(f, str) else f for f in ck.plant_functions],
+            ck.check or no_check)
 
 
 def _run_compiled(plant, pk, ck, bounds, reference, dt, t_final, max_step, fl_hold,

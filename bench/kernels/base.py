@@ -12,8 +12,9 @@ float array ``p``:
     the Brunovsky coordinates, ``(alpha(x), beta(x))`` and ``u = alpha + beta v``;
 ``sdc_error(x, x_ref, u_ref, p, A, B)``
     the state-dependent coefficients of the error dynamics (SDRE);
-``fl_state_inverse(z, p, x)``
-    the state whose Brunovsky coordinates are ``z`` (MPC-FL's bounds along the horizon);
+``fl_state_inverse(z, p, x)``, ``fl_input_jacobian(z, v, p, D)``
+    the state whose Brunovsky coordinates are ``z``, and ``du/dz`` of ``u = alpha(x(z)) +
+    beta(x(z)) v`` (MPC-FL's bounds along the horizon);
 ``ts_memberships(x, p, premise_range, h)``
     the Takagi-Sugeno rules' weights at ``x`` (MPC-TSF), for the model the plant's
     ``ts_model(premise_range)`` builds (the range is the controller's setting, a float).
@@ -114,7 +115,8 @@ if not os.environ.get("NUMBA_CACHE_DIR"):
 
 #: The plant kernel functions, in the order :class:`PlantKernel` holds them.
 PLANT_FUNCTIONS = ("dynamics", "output", "fl_state", "linearizing_law", "fl_input",
-                   "sdc_error", "ts_memberships", "fl_state_inverse")
+                   "sdc_error", "ts_memberships", "fl_state_inverse",
+                   "fl_input_jacobian")
 
 
 def kernel(fn):
@@ -151,6 +153,7 @@ class PlantKernel:
     sdc_error: object = None
     ts_memberships: object = None
     fl_state_inverse: object = None
+    fl_input_jacobian: object = None
 
     def function(self, name: str):
         """Return the kernel function ``name``, or raise :class:`NoCompiledForm`."""
@@ -168,7 +171,8 @@ class ControllerKernel:
     ----------
     step : the per-sample kernel
     data : tuple of arrays handed to ``step`` (and ``check``) at every sample
-    plant_functions : names of the plant kernel functions ``step`` takes first, in order
+    plant_functions : the plant kernel functions ``step`` takes first, in order: their names,
+        or a kernel of the controller's own standing in for one it does not call
     holds_v : whether ``v`` is a new input realised by the plant's ``fl_input`` between
         samples (``fl_hold = "v"``); otherwise ``u_cmd`` is held
     check : ``check(data) -> bool`` or ``None`` (no QP to check)
@@ -181,7 +185,7 @@ class ControllerKernel:
 
     step: object
     data: tuple
-    plant_functions: tuple[str, ...] = ()
+    plant_functions: tuple = ()
     holds_v: bool = False
     check: object = None
     failures: tuple[str, ...] = ()

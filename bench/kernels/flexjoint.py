@@ -60,6 +60,17 @@ def fl_state_inverse(z, p, x):
 
 
 @template
+def fl_input_jacobian(z, v, p, D):
+    """Write ``du/dz`` into ``D`` (:meth:`~bench.plants.flexjoint.FlexJoint.fl_input_jacobian`)."""
+    c, z1, z2, z3 = p[0], z[0], z[1], z[2]
+    s, cq = math.sin(z1), math.cos(z1)
+    D[0, 0] = -(c * cq * z2 * z2 + c * s * z3 - p[2] * c * cq) / p[3]
+    D[0, 1] = -(2.0 * c * s * z2) / p[3]
+    D[0, 2] = -(-(c * cq + p[1]) - p[2]) / p[3]
+    D[0, 3] = -0.0 / p[3]
+
+
+@template
 def drift(x, p):
     """``L_f^4 z1``, the drift of ``z4' = a(x) + b u``."""
     q1, w1, q2 = x[0], x[1], x[2]
@@ -127,4 +138,4 @@ def plant_kernel(plant) -> PlantKernel:
     """Return the compiled form of ``plant``."""
     return PlantKernel("flexjoint", params(plant), dynamics, output, fl_state,
                        linearizing_law, fl_input, sdc_error,
-                       ts_memberships, fl_state_inverse)
+                       ts_memberships, fl_state_inverse, fl_input_jacobian)

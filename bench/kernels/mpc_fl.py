@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.controllers.horizon import STEP
 from bench.kernels import qp
 from bench.kernels.base import ControllerKernel, kernel, template
 from bench.kernels.laguerre_mpc import linear_terms
@@ -63,7 +62,7 @@ def _horizon_data(ctrl) -> tuple:
     """
     hz = getattr(ctrl, "_horizon", None)
     n_eta, m = ctrl.mpc.pred.L0.shape
-    n_z, rows0 = len(ctrl._zdot_src), ctrl._row_select.shape[0]
+    n_z, rows0, S = len(ctrl._zdot_src), ctrl._row_select.shape[0], ctrl._row_select
     if hz is None or not ctrl._constrained:
         Z, E, V, F = (np.zeros((0, 0, 0)),) * 4
         rows_h = 0
@@ -71,24 +70,26 @@ def _horizon_data(ctrl) -> tuple:
         Z, E, V, F = (np.ascontiguousarray(a, dtype=float) for a in hz)
         rows_h = rows0 * (Z.shape[0] + 1)
     on = int(hz is not None and ctrl._constrained)
-    work = (np.zeros(n_z), np.zeros(n_z), np.zeros(n_z), np.zeros(m), np.zeros(m), np.zeros(m),
-            np.zeros(m), np.zeros((m, n_z)), np.zeros((m, n_eta)))
+    work = (np.zeros(n_z), np.zeros(n_z), np.zeros(m), np.zeros(m), np.zeros((m, n_z)),
+            np.zeros((m, n_eta)))
     return (Z, E, V, F, ctrl._eta.astype(float).copy(), np.zeros((rows_h, n_eta)),
             np.zeros(rows_h), np.zeros((n_eta, rows_h)), np.zeros((rows_h, rows_h)),
             np.zeros(rows_h), np.zeros(rows_h), np.zeros(n_z + m), work, np.zeros(m),
             np.zeros((m, m)), np.array([on, 0], dtype=np.int64), np.zeros((n_eta, rows_h)),
-            np.zeros((n_eta, rows0 if on else 0)))
+            np.zeros((n_eta, rows0 if on else 0)),
+            np.array([int(np.flatnonzero(r)[0]) for r in S], dtype=np.int64),
+            np.array([r[np.flatnonzero(r)[0]] for r in S], dtype=float))
 
 
 @template
-def step(fl_state, linearizing_law, fl_input, fl_state_inverse, t, x, r, p, data, u_cmd, u_raw,
-         v_out, stats):
+def step(fl_state, linearizing_law, fl_input, fl_state_inverse, fl_input_jacobian, t, x, r, p,
+         data, u_cmd, u_raw, v_out, stats):
     """Return 0 and write ``u``, ``v`` and the QP's counts for this sample (see the module)."""
     (Psi, K_eta, K_mpc, L0T, Rinv, G, PinvGt, H, row_input, row_sign, S, row_bound,
      zdot_src, y_src, v, f, i, u_min, u_max, z, chi, alpha, beta, h, q, x_unc, eta, lam,
      info, K) = data[:30]
     (Zh, Eh, Vh, Fh, eta_prev, Gh, hh, PGh, Hh, lam_h, K_h, w, work, alpha_j, beta_j,
-     hz, Yh, Y0) = data[30:]
+     hz, Yh, Y0, sel_input, sel_sign) = data[30:]
     dt, tol = f[0], f[1]
     max_iter, constrained, coupled = i[0], i[1], i[2]
     m, n_z, n_chi, n_eta, rows = v.shape[0], z.shape[0], chi.shape[0], eta.shape[0], h.shape[0]
@@ -112,8 +113,9 @@ def step(fl_state, linearizing_law, fl_input, fl_state_inverse, t, x, r, p, data
         linearizing_law(x, p, alpha, beta)
         if hz[0] != 0:  # the bounds at points of the prediction too (controllers.horizon)
             _first_rows(S, row_bound, L0T, alpha, beta, v, dt, G, h)
-            _point_rows(fl_state_inverse, linearizing_law, fl_input, p, z, v, S, row_bound, Zh,
-                        Eh, Vh, Fh, eta_prev, G, h, Gh, hh, w, work, alpha_j, beta_j)
+            _point_rows(fl_state_inverse, linearizing_law, fl_input, fl_input_jacobian, p, z, v,
+                        sel_input, sel_sign, row_bound, Zh, Eh, Vh, Fh, eta_prev, G, h, Gh, hh,
+                        w, work, alpha_j, beta_j)
             linear_terms(Psi, K_eta, chi, q, x_unc)
             _solve_rows(Rinv, Gh, PGh, Hh, q, hh, x_unc, max_iter, tol, eta, lam_h, info, K_h,
                         Yh)
@@ -222,14 +224,16 @@ def _first_rows(S, row_bound, L0T, alpha, beta, v, dt, G, h):
 
 
 @template
-def _point_rows(fl_state_inverse, linearizing_law, fl_input, p, z, v, S, row_bound, Zh, Eh,
-                Vh, Fh, eta_prev, G, h, Gh, hh, w, work, alpha_j, beta_j):
+def _point_rows(fl_state_inverse, linearizing_law, fl_input, fl_input_jacobian, p, z, v,
+                sel_input, sel_sign, row_bound, Zh, Eh, Vh, Fh, eta_prev, G, h, Gh, hh, w, work,
+                alpha_j, beta_j):
     """Write the first rows and then each point's into ``(Gh, hh)`` (:func:`horizon.rows`).
 
-    ``work`` holds the scratch: ``z_bar, z_step, x, v_bar, u_bar, u_plus, u_minus`` (vectors)
-    and ``D, T`` (matrices), see :func:`_horizon_data`.
+    ``work`` holds the scratch: ``z_bar, x, v_bar, u_bar`` (vectors) and ``D, T`` (matrices),
+    see :func:`_horizon_data`. ``D`` is the plant's
+    ``fl_input_jacobian`` (a compiled form of the points needs one).
     """
-    z_bar, z_step, xs, v_bar, u_bar, u_p, u_m, D, T = work
+    z_bar, xs, v_bar, u_bar, D, T = work
     n_z, m, rows0, n_eta = z.shape[0], v.shape[0], G.shape[0], G.shape[1]
     for a in range(rows0):
         for b in range(n_eta):
@@ -257,16 +261,7 @@ def _point_rows(fl_state_inverse, linearizing_law, fl_input, p, z, v, S, row_bou
         fl_state_inverse(z_bar, p, xs)
         linearizing_law(xs, p, alpha_j, beta_j)
         fl_input(xs, v_bar, p, u_bar)
-        for a in range(n_z):
-            z_step[a] = z_bar[a]
-        for c in range(n_z):  # D = du/dz by forward differences (horizon.input_jacobian)
-            hc = STEP * _pmax1(abs(z_bar[c]))
-            z_step[c] = z_bar[c] + hc
-            fl_state_inverse(z_step, p, xs)
-            fl_input(xs, v_bar, p, u_p)
-            z_step[c] = z_bar[c]
-            for k in range(m):
-                D[k, c] = (u_p[k] - u_bar[k]) / hc
+        fl_input_jacobian(z_bar, v_bar, p, D)  # D = du/dz
         for k in range(m):  # T = D E_j + beta_bar F_j
             for b in range(n_eta):
                 s = 0.0
@@ -275,26 +270,22 @@ def _point_rows(fl_state_inverse, linearizing_law, fl_input, p, z, v, S, row_bou
                 for j in range(m):
                     s += beta_j[k, j] * Fh[jp, j, b]
                 T[k, b] = s
-        for a in range(rows0):
-            r = rows0 * (jp + 1) + a
-            for b in range(n_eta):  # S T
-                s = 0.0
-                for k in range(m):
-                    s += S[a, k] * T[k, b]
-                Gh[r, b] = s
-            s = 0.0
-            for k in range(m):  # S (u_bar - T eta_bar)
-                te = 0.0
-                for b in range(n_eta):
-                    te += T[k, b] * eta_prev[b]
-                s += S[a, k] * (u_bar[k] - te)
-            hh[r] = row_bound[a] - s
+        for k in range(m):  # u_bar - T eta_bar, kept in u_bar
+            te = 0.0
+            for b in range(n_eta):
+                te += T[k, b] * eta_prev[b]
+            u_bar[k] = u_bar[k] - te
+        for a in range(rows0):  # S picks one input's row, signed: S T and b - S (...)
+            r, k, sg = rows0 * (jp + 1) + a, sel_input[a], sel_sign[a]
+            for b in range(n_eta):
+                Gh[r, b] = sg * T[k, b]
+            hh[r] = row_bound[a] - sg * u_bar[k]
 
 
-@kernel
-def _pmax1(a):
-    """``max(1.0, a)``."""
-    return a if a > 1.0 else 1.0
+@template
+def no_jacobian(z, v, p, D):
+    """Stand in for a plant's ``fl_input_jacobian`` where the points are off (never called)."""
+    D[:, :] = 0.0
 
 
 @kernel
@@ -349,10 +340,10 @@ def check(data):
 
 def controller_kernel(ctrl) -> ControllerKernel:
     """Return the compiled form of an :class:`~bench.controllers.mpc_fl.MpcFl` after ``reset``."""
-    # the points' inverse of z, or fl_state in its place (the same signature, not called):
-    # a plant without fl_state_inverse keeps its compiled form for the paper's bounds
-    inverse = "fl_state_inverse" if getattr(ctrl, "_horizon", None) is not None else \
-        "fl_state"
+    # the points' inverse of z and du/dz, or stand-ins of the same signatures (not called):
+    # a plant without them keeps its compiled form for the paper's bounds
+    points = ("fl_state_inverse", "fl_input_jacobian") if getattr(
+        ctrl, "_horizon", None) is not None else ("fl_state", no_jacobian)
     return ControllerKernel(step, data(ctrl), ("fl_state", "linearizing_law", "fl_input",
-                                               inverse),
+                                               *points),
                             holds_v=True, check=check, failures=FAILURES)

@@ -73,6 +73,22 @@ def fl_state_inverse(z, p, x):
 
 
 @template
+def fl_input_jacobian(z, v, p, D):
+    """Write ``du/dz`` into ``D`` (:meth:`~bench.plants.twolink.TwoLink.fl_input_jacobian`)."""
+    w1, th2, w2, v1, v2 = z[1], z[2], z[3], v[0], v[1]
+    h, hc = p[1] * math.sin(th2), p[1] * math.cos(th2)
+    dm1, dm2 = -2.0 * h * v1 - h * v2, -h * v1
+    if p[3] != 0.0:
+        dt1, dt2 = -hc * (2.0 * w1 * w2 + w2 * w2), hc * w1 * w1
+        a1, a2, b1, b2 = -2.0 * h * w2, 2.0 * h * w1, -h * (2.0 * w1 + 2.0 * w2), 0.0
+    else:
+        dt1, dt2 = -hc * (2.0 * w1 * w2 + w1 * w1), -hc * w1 * w2
+        a1, a2, b1, b2 = -h * (2.0 * w2 + 2.0 * w1), -h * w2, -2.0 * h * w1, -h * w1
+    D[0, 0], D[0, 1], D[0, 2], D[0, 3] = 0.0, a1, dm1 + dt1, b1
+    D[1, 0], D[1, 1], D[1, 2], D[1, 3] = 0.0, a2, dm2 + dt2, b2
+
+
+@template
 def linearizing_law(x, p, alpha, beta):
     """``alpha = C(theta, theta')``, ``beta = M(theta)``."""
     c = math.cos(x[1])
@@ -156,4 +172,4 @@ def plant_kernel(plant) -> PlantKernel:
     """Return the compiled form of ``plant``."""
     return PlantKernel("twolink", params(plant), dynamics, output, fl_state,
                        linearizing_law, fl_input, sdc_error,
-                       ts_memberships, fl_state_inverse)
+                       ts_memberships, fl_state_inverse, fl_input_jacobian)

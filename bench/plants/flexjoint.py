@@ -219,6 +219,18 @@ class FlexJoint:
         return (q1, w1, q1 + (z3 + self._mgl_i * math.sin(q1)) / self._k_i,
                 w1 + (z4 + self._mgl_i * math.cos(q1) * w1) / self._k_i)
 
+    def fl_input_jacobian(self, z: Vector, v: Vector) -> np.ndarray:
+        """Return ``du/dz`` of ``u = alpha(x(z)) + beta v``, shape ``(1, 4)``.
+
+        In ``z``, ``a = c sin z1 z2^2 - (c cos z1 + K/I) z3 - (K/J)(z3 + c sin z1)`` with ``c =
+        MgL/I`` (``q1 - q2 = -(z3 + c sin z1) I/K``), and ``u = (v - a)/b``.
+        """
+        z1, z2, z3 = float(z[0]), float(z[1]), float(z[2])
+        c, s, cq = self._mgl_i, math.sin(z1), math.cos(z1)
+        da = (c * cq * z2 * z2 + c * s * z3 - self._k_j * c * cq, 2.0 * c * s * z2,
+              -(c * cq + self._k_i) - self._k_j, 0.0)
+        return np.array([[-d / self._b for d in da]])
+
     def _a(self, x: Vector) -> float:
         """Return ``L_f^4 z1``, the drift of ``z4' = a(x) + b u``."""
         q1, w1, q2, _ = x

@@ -181,6 +181,24 @@ class TwoLink:
         """Return the state ``x`` whose Brunovsky coordinates are ``z`` (a reordering)."""
         return (z[0], z[2], z[1], z[3])
 
+    def fl_input_jacobian(self, z: Vector, v: Vector) -> np.ndarray:
+        """Return ``du/dz`` of ``u = M(theta) v + C(theta, theta')``, shape ``(2, 4)``.
+
+        ``z = [theta1, theta1', theta2, theta2']``; ``u`` does not depend on ``theta1``.
+        """
+        _, w1, th2, w2 = (float(a) for a in z)
+        v1, v2 = float(v[0]), float(v[1])
+        b, s, c = self._b, math.sin(th2), math.cos(th2)
+        h, hc = b * s, b * c  # h = b sin(theta2) and its derivative
+        dm = (-2.0 * h * v1 - h * v2, -h * v1)  # (dM/dtheta2) v
+        if self._textbook:  # C = [-h (2 w1 w2 + w2^2), h w1^2]
+            dc_th = (-hc * (2.0 * w1 * w2 + w2 * w2), hc * w1 * w1)
+            dc_w1, dc_w2 = (-2.0 * h * w2, 2.0 * h * w1), (-h * (2.0 * w1 + 2.0 * w2), 0.0)
+        else:  # Eq. (48) as printed: C = [-h (2 w1 w2 + w1^2), -h w1 w2]
+            dc_th = (-hc * (2.0 * w1 * w2 + w1 * w1), -hc * w1 * w2)
+            dc_w1, dc_w2 = (-h * (2.0 * w2 + 2.0 * w1), -h * w2), (-2.0 * h * w1, -h * w1)
+        return np.array([[0.0, dc_w1[i], dm[i] + dc_th[i], dc_w2[i]] for i in range(2)])
+
     def linearizing_law(self, x: Vector) -> tuple[np.ndarray, np.ndarray]:
         """Return ``alpha = C(theta, theta')`` and ``beta = M(theta)``: ``u = M v + C``.
 
