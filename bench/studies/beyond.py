@@ -3,7 +3,8 @@
 :func:`beyond_table` gives, per case, level, controller and output, the tracking metrics and
 the time per sample of the beyond runs; :func:`beyond_timing` their times for the timing
 file. :mod:`bench.studies.compare` runs the beyond configs (``BEYOND`` there names them per
-study), draws their figures and writes the files.
+study: ``beyond_*``, NMPC and MPC-JL beside MPC-FL, and ``reachable_*``, MPC-FL's
+reachable target and bounds along the horizon), draws their figures and writes the files.
 """
 
 from __future__ import annotations
@@ -14,7 +15,10 @@ import pandas as pd
 
 #: Each beyond config's levels as the paper's cases: the unconstrained one and the others.
 BEYOND_CASES = {"beyond_flexjoint": {"none": "A", "other": "B"},
-                "beyond_twolink": {"none": "C", "other": "D"}}
+                "beyond_twolink": {"none": "C", "other": "D"},
+                "reachable_flexjoint": {"other": "B"},
+                "reachable_flexjoint_g1": {"other": "B, g = 1"},
+                "reachable_twolink": {"other": "D, binding"}}
 
 
 _BEYOND_NOTE = """# Beyond the paper: a true NMPC and MPC-JL beside MPC-FL
@@ -28,6 +32,23 @@ Runs are shorter than the paper's (`configs/beyond_flexjoint.toml`: 20 s,
 `configs/beyond_twolink.toml`: 10 s), so their RMSE is not that of Tables 3-7. Their time
 per sample is in `timing.md` (written by `nox -s speed`; each `bench compare` writes its
 own to `timing.local.md`). See docs/beyond.md."""
+
+
+_REACHABLE_NOTE = """## Where Case B puts MPC-FL: a reachable target and bounds along the horizon
+
+Not in the paper (issue 17). With the stated plant no Case B level holds q1 = 0.6 rad at
+rest (that takes 5.54 N m), and the paper's MPC-FL swings over the top.
+`mpc_fl[reachable]` tracks the steady-state target instead (`target = "reachable"`: the
+output nearest the reference that the bounds hold at rest with 5 % of their width to
+spare); `mpc_fl[reachable-points]` puts the target on the bound (`target_margin = 0`) and
+imposes the bounds at 3 points of the horizon too (`constraint_points = 3`, 0.5 s apart);
+`mpc_fl[points]` has the points without a target (g = 1 only: with the stated plant it
+swings over the top, docs/controllers.md). `nmpc[sqp-qrqp]` is beyond_flexjoint's
+NMPC (the same runs as its IPOPT). Case B's 100 s and five levels, with the stated plant
+(`configs/reachable_flexjoint.toml`) and the g = 1 variant, where every level but ±0.56
+holds the reference (`reachable_flexjoint_g1.toml`); the arm at levels where MPC-FL's
+coupled rows bind (`reachable_twolink.toml`, 10 s; the arm holds any reference, so its
+target is the reference). The time per sample is in `timing.md`. See docs/beyond.md."""
 
 
 def _have_casadi() -> bool:

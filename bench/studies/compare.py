@@ -54,6 +54,7 @@ from bench.studies.audits import (
 )
 from bench.studies.beyond import (
     _BEYOND_NOTE,
+    _REACHABLE_NOTE,
     BEYOND_TIMES,
     _have_casadi,
     beyond_table,
@@ -100,7 +101,8 @@ ARM = Study("two-link arm", {"C": "twolink_caseC", "D": "twolink_caseD"},
             {("C", "none"): 10, ("D", "±6.1"): 11, ("D", "±6"): 12, ("D", "±1.5/±0.3"): 13})
 STUDIES = (JOINT, ARM)
 #: Beyond the paper: NMPC and MPC-JL beside MPC-FL, per study (docs/beyond.md).
-BEYOND = {JOINT.title: "beyond_flexjoint", ARM.title: "beyond_twolink"}
+BEYOND = {JOINT.title: ("beyond_flexjoint", "reachable_flexjoint", "reachable_flexjoint_g1"),
+          ARM.title: ("beyond_twolink", "reachable_twolink")}
 
 
 #: The file of this run's compute times: not committed (see the module's docstring).
@@ -302,9 +304,9 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
             forms[f"{g['A']}_lqt_forms"] = _lqt_form_configs(cfgs[g["A"]])
     extra = {}
     if beyond and _have_casadi():
-        extra = {BEYOND[st.title]: dataclasses.replace(
-            load(config_dir / f"{BEYOND[st.title]}.toml"), timeseries=False, engine=engine)
-            for st in studies}
+        extra = {n: dataclasses.replace(load(config_dir / f"{n}.toml"), timeseries=False,
+                                        engine=engine)
+                 for st in studies for n in BEYOND[st.title]}
     # the unconstrained cases once more on the Python engine, for the timing: the first
     # PYTHON_TIMING_S of each (interpreted, SDRE's and MPC-TSF's steps take milliseconds)
     python = {} if engine == "python" or not python_timing else {
@@ -352,12 +354,15 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
             fig_tasks += figure_tasks(out, res, st, variant=True)
     if extra:
         fig_tasks += beyond_figure_tasks(out, {n: res[n] for n in extra})
-        bt = beyond_table({n: res[n].metrics for n in extra})
+        parts = [beyond_table({n: res[n].metrics for n in extra if n.startswith(start)})
+                 for start in ("beyond_", "reachable_")]
         timing_md.append("## Beyond the paper (beyond.md's runs)\n\nMedian and 90th "
                          "percentile time per sample; `x MPC-FL` is the ratio of medians at "
-                         "the same case and level.\n\n" + markdown(beyond_timing(bt)))
-        put("beyond.md", _BEYOND_NOTE + "\n\n"
-            + markdown(bt.drop(columns=list(BEYOND_TIMES)), 4) + "\n")
+                         "the same case and level.\n\n"
+                         + "\n".join(markdown(beyond_timing(bt)) for bt in parts if len(bt)))
+        put("beyond.md", "\n\n".join(
+            f"{note}\n\n{markdown(bt.drop(columns=list(BEYOND_TIMES)), 4)}"
+            for note, bt in zip((_BEYOND_NOTE, _REACHABLE_NOTE), parts) if len(bt)) + "\n")
     for p in write_figures(fig_tasks, jobs):
         written[p.name] = p
     if JOINT in studies:
