@@ -179,15 +179,17 @@ def test_case_b_at_4_5_on_the_bound_without_swinging_over_and_the_engines_agree(
         np.testing.assert_allclose(short.y, full.y[: len(short.y)], rtol=1e-9, atol=1e-9)
 
 
-def test_where_the_points_rows_never_act_the_run_is_the_paper_controllers():
-    """The g = 1 variant of Case B at +-1.9 holds the reference: with 3 points the run is the
-    first-sample-only run to 1e-9 wherever no point's row acts; here none does."""
+@pytest.mark.parametrize("g, bound", [(1.0, 1.9), (9.81, math.inf)])
+def test_where_the_bounds_hold_the_reference_the_options_are_the_paper_controller(g, bound):
+    """The g = 1 variant of Case B at +-1.9, and Case A (no bounds), hold the reference: with
+    the target on the bound and 3 points the run is the paper's MPC-FL's to 1e-9 (the target
+    is the reference, and no point's row acts)."""
     from bench.plants.flexjoint import FlexJointParams
 
-    plant, bounds = FlexJoint(FlexJointParams(g=1.0)), InputBounds((-1.9,), (1.9,))
-    runs = [engine.run(plant, MpcFl(MpcFlParams(constraint_points=P), qp_options=QP), bounds,
-                       [0.6], 0.01, 100.0, 0.0025, "v", switch_step=0.000625)
-            for P in (1, 3)]
+    plant, bounds = FlexJoint(FlexJointParams(g=g)), InputBounds((-bound,), (bound,))
+    opts = {"target": "reachable", "target_margin": 0.0, "constraint_points": 3}
+    runs = [engine.run(plant, MpcFl(MpcFlParams(**kw), qp_options=QP), bounds, [0.6], 0.01,
+                       100.0, 0.0025, "v", switch_step=0.000625) for kw in ({}, opts)]
     np.testing.assert_allclose(runs[1].y, runs[0].y, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(runs[1].u, runs[0].u, rtol=1e-9, atol=1e-9)
 
