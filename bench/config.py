@@ -570,7 +570,7 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
     _lookup(QP_BACKENDS, raw.qp.backend, path, "qp.backend", "QP back end")
     _check_options(raw.qp.backend, raw.qp.options, path, "qp.options")
 
-    controllers = []
+    controllers, unused = [], []
     for i, c in enumerate(raw.controller):
         key = f"controller[{i}]"
         cls = _component("controller", c.name, path, f"{key}.name")
@@ -590,6 +590,7 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
                                  what=f"controller {c.name!r}")
         controllers.append(ControllerConfig(c.name, c.label or registry.default_label(c.name, cls),
                                             params, qp, opts))
+        unused += _unused_settings(dict(c.model_extra or {}), params, key, path)
     labels = [c.label for c in controllers]
     for i, lab in enumerate(labels):
         if labels.index(lab) != i:
@@ -619,7 +620,8 @@ def resolve(data: dict, path: Path) -> ExperimentConfig:
         raise ConfigError(path, "experiment.output", "a folder path the file system can hold "
                           f"({why})", str(output))
     _check_name_lengths(path, e.name, controllers, levels, output)
-    notes = _unholdable(plant_cls, plant_params, x0, levels, raw.reference.y, path)
+    notes = tuple(unused) + _unholdable(plant_cls, plant_params, x0, levels, raw.reference.y,
+                                        path)
     return ExperimentConfig(
         source=path, name=e.name, dt=e.dt, t_final=e.t_final, max_step=max_step,
         clip_step=clip_step, switch_step=switch_step, state_limit=e.state_limit,
@@ -687,6 +689,22 @@ def require_members(path: Path, name: str, plant, needs) -> None:
         except (ValueError, TypeError) as exc:
             raise ConfigError(path, "plant.name", f"a plant whose {exc} (plant {name!r})",
                               show_got=False) from None
+
+
+#: Settings a controller takes only with another one: (setting, needs, needs' value that
+#: leaves it unused). A config that writes one where it is unused gets a warning.
+USED_ONLY_WITH = (("target_margin", "target", "reference"),
+                  ("constraint_spacing", "constraint_points", 1))
+
+
+def _unused_settings(given: dict, params, key: str, path: Path) -> list[str]:
+    """Say which settings written in a controller entry its other settings leave unused."""
+    out = []
+    for name, needs, off in USED_ONLY_WITH:
+        if name in given and getattr(params, needs, off) == off and hasattr(params, name):
+            out.append(f"{path}: {key}.{name}: unused with {needs} = {off!r} (the default); "
+                       f"it changes nothing")
+    return out
 
 
 def _unholdable(plant_cls, params, x0, levels, y_ref, path: Path) -> tuple[str, ...]:

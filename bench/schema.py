@@ -71,8 +71,10 @@ METRIC_FIELDS: dict[str, tuple[str, str]] = {
     "qp_max_iter_hits": ("", "samples where the QP back end stopped at its iteration cap"),
     "qp_inaccurate": ("", "samples where the QP solution missed the QP's KKT test (not "
                           "capped)"),
-    "fallbacks": ("", "samples where the controller's method failed and a slower one "
-                      "answered"),
+    "fallbacks": ("", "samples where the controller's own method failed and another "
+                      "answered: SDRE's Newton-Kleinman solve, replaced by scipy's Riccati "
+                      "solve; MPC-FL's QP with the bounds along the horizon, solved again "
+                      "with the first sample's rows alone"),
     "diverged_at_s": ("s", "when the state left the envelope (experiment.state_limit); "
                            "empty: it did not"),
     "status": ("", "the run's (this output's) status; its first word is one of failed, "

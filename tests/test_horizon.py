@@ -235,3 +235,51 @@ def test_the_run_key_has_the_points_only_when_they_are_used(tmp_path):
     three = keys("constraint_points = 3")
     assert not set(three) & set(plain)
     assert not set(keys("constraint_points = 3\nconstraint_spacing = 0.2")) & set(three)
+
+
+def test_recorded_qps_of_a_run_with_fallbacks_keep_both_kinds(tmp_path):
+    """A fallback sample solves two QPs (the points' rows, then the first sample's alone) and
+    records both: ``write_qps`` pads the shorter with rows ``0 <= inf`` and says each QP's
+    row count (the arm at its tighter binding level had 32 fallbacks; ``metrics.csv`` was lost
+    to a traceback when the G matrices of both kinds were stacked)."""
+    text = (ROOT / "configs" / "reachable_twolink.toml").read_text()
+    text = text[:text.index('[[controller]]\nname = "mpc_jl"')] + text[text.index(
+        "[constraints]"):]
+    text = text.replace('output = "results/reachable_twolink"',
+                        f'output = "{(tmp_path / "o").as_posix()}"').replace(
+        "levels = [{ pm = [0.6, 0.2] }, { pm = [0.3, 0.1] }]", "levels = [{ pm = [0.3, 0.1] }]")
+    path = tmp_path / "arm.toml"
+    path.write_text(text)
+    res = CliRunner().invoke(app, ["run", str(path), "-q", "--record-qp", "--jobs", "1"])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "o" / "metrics.csv").exists()
+    [f] = sorted((tmp_path / "o" / "qp").glob("mpc_fl[[]points[]]*.npz"))
+    with np.load(f) as z:
+        rows, G, h, lam = z["rows"], z["G"], z["h"], z["lam"]
+        assert set(rows) == {4, 12} and G.shape[1] == 12
+        short = rows == 4
+        assert set(z["family"][short]) == {"mimo_coupled"}
+        assert set(z["family"][~short]) == {"mimo_points"}
+        assert np.isinf(h[short][:, 4:]).all() and not G[short][:, 4:].any()
+        assert not lam[short][:, 4:].any() and np.isfinite(h[~short]).all()
+
+
+def test_points_beyond_the_horizon_and_unused_settings(tmp_path):
+    """Points past ``Tp`` are refused in one line (1e300 s apart made the prediction NaN);
+    a spacing without points, or a margin without a reachable target, is a warning."""
+    base = (ROOT / "configs" / "flexjoint_caseB.toml").read_text().replace(
+        'output = "results/flexjoint_caseB"', f'output = "{(tmp_path / "o").as_posix()}"')
+    path = tmp_path / "c.toml"
+    path.write_text(base.replace('R = 1.0             # r = 1',
+                                 'R = 1.0\nconstraint_points = 3\nconstraint_spacing = 60.0', 1))
+    res = CliRunner().invoke(app, ["run", str(path), "-q"])
+    assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 1
+    assert "controller[0].constraint_spacing: expected points within the prediction " \
+           "horizon" in res.stderr and not (tmp_path / "o").exists()
+    from bench import config
+
+    path.write_text(base.replace('R = 1.0             # r = 1',
+                                 'R = 1.0\nconstraint_spacing = 0.2\ntarget_margin = 0.1', 1))
+    said = [w for w in config.load(path).warnings if "unused" in w]
+    assert len(said) == 2 and "controller[0].target_margin" in said[0]
+    assert "controller[0].constraint_spacing" in said[1]

@@ -23,9 +23,11 @@ beta(x) v`` and ``x`` the state of ``z`` (the plant's ``fl_state_inverse``): non
 ``eta`` through ``z_j``. They are **linearized to first order** about the prediction of the
 previous sample's optimum ``eta_bar`` (``eta = 0``, the input held, at the first sample and
 after a failed solve), as a real-time iteration does: ``u(z_j, v_j) ~ u_bar_j + D_j (z_j -
-z_bar_j) + beta_bar_j (v_j - v_bar_j)``, ``D_j = du/dz`` by central differences, so with
-``T_j = D_j E_j + beta_bar_j F_j`` the rows are ``S T_j eta <= b - S (u_bar_j - T_j eta_bar)``
-(``S`` picks each finite bound, as in :meth:`~bench.controllers.mpc_fl.MpcFl.coupled_rows`).
+z_bar_j) + beta_bar_j (v_j - v_bar_j)``, ``D_j = du/dz`` the plant's ``fl_input_jacobian``
+(else forward differences, :func:`input_jacobian`), so with ``T_j = D_j E_j + beta_bar_j
+F_j`` the rows are ``S T_j eta <= b - S (u_bar_j - T_j eta_bar)`` (``S`` picks one input's
+finite bound, signed, per row, as in :meth:`~bench.controllers.mpc_fl.MpcFl.coupled_rows`;
+the compiled kernel picks the row by index).
 What stays exact: the first point's rows (the paper's, at the measured state), the
 predicted ``z`` and ``v`` for a given ``eta``, and each point's input at ``eta = eta_bar``;
 the error is second order in ``eta - eta_bar``. (Freezing ``alpha`` and ``beta`` at the
@@ -33,9 +35,11 @@ predicted state instead, the zeroth-order form, made the rows contradict on Case
 joint's ``alpha`` holds the stiff ``K (q1 - q2)``, which moves with ``z_3 = q1''``.)
 
 The predicted points' rows can contradict each other or the first point's (the state
-already carries the plant past where the bounds can stop it): Hildreth's procedure then
-returns its capped iterate, as for any infeasible QP, and the back ends report failure
-(the controller keeps its input, :mod:`bench.controllers.laguerre_mpc`).
+already carries the plant past where the bounds can stop it, or the plan aims at a set
+point no input within the bounds holds): when the QP with them is not solved (Hildreth
+stops at its cap, or a back end fails) the step is solved again with the first sample's
+rows alone (:meth:`~bench.controllers.mpc_fl.MpcFl.step`), and the sample counts as a
+``fallback`` of the run. The points lie within the prediction horizon: ``(P - 1) s <= Tp``.
 """
 
 from __future__ import annotations
@@ -59,6 +63,10 @@ def check_points(params) -> None:
     if isinstance(s, bool) or not isinstance(s, (int, float)) or not (
             s > 0 and math.isfinite(s)):
         raise ValueError("constraint_spacing", "a positive time between the points [s]", s)
+    if (n - 1) * s > params.Tp:
+        raise ValueError("constraint_spacing", f"points within the prediction horizon: "
+                         f"(constraint_points - 1) x constraint_spacing at most Tp = "
+                         f"{params.Tp:g} s", s)
 
 
 def points(ctrl) -> int:
@@ -95,6 +103,8 @@ def prepare(ctrl, plant, A: np.ndarray, B: np.ndarray) -> None:
     D[n_z + m:] = np.eye(n_eta)
     s = float(ctrl.params.constraint_spacing)
     Phis = [sla.expm(M * (j * s)) for j in range(1, P)]
+    if not all(np.isfinite(Ph).all() for Ph in Phis):  # cannot be, within the horizon
+        raise ValueError("constraint_spacing", "points whose prediction is finite", s)
     Z = np.array([Ph[:n_z] @ W for Ph in Phis])
     E = np.array([Ph[:n_z] @ D for Ph in Phis])
     V = np.array([Ph[n_z:n_z + m] @ W for Ph in Phis])

@@ -22,7 +22,11 @@ def write_qps(path: Path, qps: list[dict], cap: int = 2000) -> int:
     """Write recorded QPs to a compressed ``.npz``; at most ``cap`` of them, evenly spaced.
 
     ``Omega`` and its factor are stored once per distinct matrix (MPC-FL has one per run,
-    MPC-TSF one per sample) and referenced by index. Returns the number written.
+    MPC-TSF one per sample) and referenced by index. ``rows`` holds each QP's number of rows:
+    QPs with fewer rows than the most (MPC-FL's with bounds along the horizon solves the
+    first sample's rows alone when the points' contradict, and both are recorded) are padded
+    to it with rows ``0 <= inf`` (``lam = 0``), which leave the QP as it was. Returns the
+    number written.
     """
     from bench.results import atomic_write
 
@@ -38,12 +42,22 @@ def write_qps(path: Path, qps: list[dict], cap: int = 2000) -> int:
             mats.append(r["Omega"])
             facs.append(r["R11"])
         idx.append(index[k])
+    most = max(len(r["h"]) for r in keep)
+
+    def padded(key, fill):
+        out = []
+        for r in keep:
+            a = np.asarray(r[key], float)
+            pad = np.full((most - len(r["h"]),) + a.shape[1:], fill)
+            out.append(np.concatenate((a, pad)))
+        return np.array(out)
+
     arrays = {
         "family": np.array([r["family"] for r in keep]),
         "Omega": np.array(mats), "R11": np.array(facs), "omega_index": np.array(idx),
-        "q": np.array([r["q"] for r in keep]), "G": np.array([r["G"] for r in keep]),
-        "h": np.array([r["h"] for r in keep]), "x": np.array([r["x"] for r in keep]),
-        "lam": np.array([r["lam"] for r in keep]),
+        "q": np.array([r["q"] for r in keep]), "G": padded("G", 0.0),
+        "h": padded("h", np.inf), "x": np.array([r["x"] for r in keep]),
+        "lam": padded("lam", 0.0), "rows": np.array([len(r["h"]) for r in keep]),
         "n_active": np.array([r["n_active"] for r in keep]),
         "iterations": np.array([r["iterations"] for r in keep]),
     }

@@ -125,65 +125,37 @@ def step(fl_state, linearizing_law, fl_input, fl_state_inverse, fl_input_jacobia
                             Y0)
                 hz[1] = 0
                 stats[3] = 1
-            stats[0], stats[1], stats[2] = info[0], info[1], info[2]
             for j in range(n_eta):
                 eta_prev[j] = eta[j]
-            for k in range(m):  # v(t_i) = v(t_i - dt) + dt L0^T eta
-                s = 0.0
-                for j in range(n_eta):
-                    s += L0T[k, j] * eta[j]
-                v[k] = v[k] + dt * s
-            for k in range(m):  # u = alpha + beta v (Eq. 6)
-                s = 0.0
-                for j in range(m):
-                    s += beta[k, j] * v[j]
-                u_cmd[k] = alpha[k] + s
-            for k in range(m):
-                u_raw[k] = u_cmd[k]
-                v_out[k] = v[k]
-            return 0
-        if coupled != 0:  # the exact rows of MpcFl.coupled_rows: G = S T, h = b - S w
-            for a in range(rows):
-                for b in range(n_eta):
-                    s = 0.0
-                    for k in range(m):  # (S T)[a, b] with T = dt beta L0^T
-                        bl = 0.0
-                        for j in range(m):
-                            bl += beta[k, j] * L0T[j, b]
-                        s += S[a, k] * (dt * bl)
-                    G[a, b] = s
-                s = 0.0
-                for k in range(m):  # S w with w = alpha + beta v
-                    bv = 0.0
-                    for j in range(m):
-                        bv += beta[k, j] * v[j]
-                    s += S[a, k] * (alpha[k] + bv)
-                h[a] = row_bound[a] - s
         else:
-            for k in range(m):  # the v-bounds of Eq. (17), then gamma_bar (Eq. 31)
-                d = beta[k, k]
-                if d == 0.0:
-                    return 1
-                lo = (u_min[k] - alpha[k]) / d
-                hi = (u_max[k] - alpha[k]) / d
-                if d < 0.0:
-                    lo, hi = hi, lo
+            if coupled != 0:  # the exact rows of MpcFl.coupled_rows: G = S T, h = b - S w
+                _first_rows(S, row_bound, L0T, alpha, beta, v, dt, G, h)
+            else:
+                for k in range(m):  # the v-bounds of Eq. (17), then gamma_bar (Eq. 31)
+                    d = beta[k, k]
+                    if d == 0.0:
+                        return 1
+                    lo = (u_min[k] - alpha[k]) / d
+                    hi = (u_max[k] - alpha[k]) / d
+                    if d < 0.0:
+                        lo, hi = hi, lo
+                    for a in range(rows):
+                        if row_input[a] == k:
+                            h[a] = hi - v[k] if row_sign[a] > 0 else v[k] - lo
+            linear_terms(Psi, K_eta, chi, q, x_unc)
+            if coupled != 0 and not _feasible(G, h, x_unc):
+                # the rows changed with the state, and the sweeps need their dual matrices
+                Y = Rinv.T @ G.T
+                PG = Rinv @ Y
+                HH = Y.T @ Y
+                for a in range(n_eta):
+                    for b in range(rows):
+                        PinvGt[a, b] = PG[a, b]
                 for a in range(rows):
-                    if row_input[a] == k:
-                        h[a] = hi - v[k] if row_sign[a] > 0 else v[k] - lo
-        linear_terms(Psi, K_eta, chi, q, x_unc)
-        if coupled != 0 and not _feasible(G, h, x_unc):
-            # the rows changed with the state, and the sweeps need their dual matrices
-            Y = Rinv.T @ G.T
-            PG = Rinv @ Y
-            HH = Y.T @ Y
-            for a in range(n_eta):
-                for b in range(rows):
-                    PinvGt[a, b] = PG[a, b]
-            for a in range(rows):
-                for b in range(rows):
-                    H[a, b] = HH[a, b]
-        qp.hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info, K)
+                    for b in range(rows):
+                        H[a, b] = HH[a, b]
+            qp.hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info,
+                              K)
         stats[0], stats[1], stats[2] = info[0], info[1], info[2]
         for k in range(m):  # v(t_i) = v(t_i - dt) + dt L0^T eta
             s = 0.0

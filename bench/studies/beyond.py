@@ -37,18 +37,21 @@ own to `timing.local.md`). See docs/beyond.md."""
 _REACHABLE_NOTE = """## Where Case B puts MPC-FL: a reachable target and bounds along the horizon
 
 Not in the paper (issue 17). With the stated plant no Case B level holds q1 = 0.6 rad at
-rest (that takes 5.54 N m), and the paper's MPC-FL swings over the top.
+rest (that takes 5.54 N m): the paper's MPC-FL swings over the top from ±4.5 to ±1.8, and
+at ±0.59 and ±0.56 oscillates with a growing swing (to 1.3 rad in 100 s).
 `mpc_fl[reachable]` tracks the steady-state target instead (`target = "reachable"`: the
 output nearest the reference that the bounds hold at rest with 5 % of their width to
 spare); `mpc_fl[reachable-points]` puts the target on the bound (`target_margin = 0`) and
 imposes the bounds at 3 points of the horizon too (`constraint_points = 3`, 0.5 s apart);
-`mpc_fl[points]` has the points without a target (g = 1 only: with the stated plant it
-swings over the top, docs/controllers.md). `nmpc[sqp-qrqp]` is beyond_flexjoint's
+`mpc_fl[points]` has the points without a target (g = 1 only: with the stated plant the
+plan still aims at 0.6 rad, the points' rows contradict at most samples and it swings as
+the paper's, docs/controllers.md). `nmpc[sqp-qrqp]` is beyond_flexjoint's
 NMPC (the same runs as its IPOPT). Case B's 100 s and five levels, with the stated plant
 (`configs/reachable_flexjoint.toml`) and the g = 1 variant, where every level but ±0.56
-holds the reference (`reachable_flexjoint_g1.toml`); the arm at levels where MPC-FL's
-coupled rows bind (`reachable_twolink.toml`, 10 s; the arm holds any reference, so its
-target is the reference). The time per sample is in `timing.md`. See docs/beyond.md."""
+holds the reference (`reachable_flexjoint_g1.toml`); the arm, with the points only, at
+levels where MPC-FL's coupled rows bind (`reachable_twolink.toml`, 10 s; the arm holds any
+reference at rest, so its target is the reference). The time per sample is in
+`timing.md`. See docs/beyond.md."""
 
 
 def _have_casadi() -> bool:

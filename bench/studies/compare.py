@@ -263,7 +263,8 @@ def write_figures(tasks: list[tuple], jobs: int = 1) -> list[Path]:
 def beyond_figure_tasks(out: Path, case_results: dict[str, CaseResult]) -> list[tuple]:
     """Return figure tasks (``beyond_<config>__<level>.png``) for the beyond runs."""
     return [_level_task(out / f"{name}__{b.slug}.png", cr, b,
-                        f"Beyond the paper: {cr.cfg.plant}, {_what(b.label, cr.cfg.make_plant())}")
+                        f"Beyond the paper ({name}): {cr.cfg.plant}, "
+                        f"{_what(b.label, cr.cfg.make_plant())}")
             for name, cr in case_results.items() for b in cr.cfg.levels
             if cr.ran_now or not (out / f"{name}__{b.slug}.png").exists()]
 
@@ -359,7 +360,11 @@ def compare(config_dir: Path, out: Path, jobs: int = 2, reuse: bool = True,
         timing_md.append("## Beyond the paper (beyond.md's runs)\n\nMedian and 90th "
                          "percentile time per sample; `x MPC-FL` is the ratio of medians at "
                          "the same case and level.\n\n"
-                         + "\n".join(markdown(beyond_timing(bt)) for bt in parts if len(bt)))
+                         + "\n".join(f"{head}\n\n{markdown(beyond_timing(bt))}" for head, bt in
+                                     zip(("NMPC and MPC-JL beside MPC-FL (beyond.md's first "
+                                          "part):", "The reachable target and the bounds "
+                                          "along the horizon (its second part):"), parts)
+                                     if len(bt)))
         put("beyond.md", "\n\n".join(
             f"{note}\n\n{markdown(bt.drop(columns=list(BEYOND_TIMES)), 4)}"
             for note, bt in zip((_BEYOND_NOTE, _REACHABLE_NOTE), parts) if len(bt)) + "\n")
