@@ -50,8 +50,8 @@ NMPC (the same runs as its IPOPT). Case B's 100 s and five levels, with the stat
 (`configs/reachable_flexjoint.toml`) and the g = 1 variant, where every level but ±0.56
 holds the reference (`reachable_flexjoint_g1.toml`); the arm, with the points only, at
 levels where MPC-FL's coupled rows bind (`reachable_twolink.toml`, 10 s; the arm holds any
-reference at rest, so its target is the reference). The time per sample is in
-`timing.md`. See docs/beyond.md."""
+reference at rest, so its target is the reference). The time per sample is in the
+`timing.local.md` each `bench compare` writes. See docs/beyond.md."""
 
 
 def _have_casadi() -> bool:
