@@ -218,25 +218,6 @@ def test_points_for_mpc_jl_are_refused():
     assert e.value.args[0] == "constraint_points"
 
 
-def test_the_run_key_has_the_points_only_when_they_are_used(tmp_path):
-    from bench import config
-    from bench.experiments import plan_runs
-
-    base = (ROOT / "configs" / "flexjoint_caseB.toml").read_text().replace(
-        'output = "results/flexjoint_caseB"', f'output = "{(tmp_path / "o").as_posix()}"')
-
-    def keys(line):
-        path = tmp_path / "k.toml"
-        path.write_text(base.replace('R = 1.0             # r = 1', f'R = 1.0\n{line}', 1))
-        return [s.key for _, s in plan_runs(config.load(path)) if s.controller.name == "mpc_fl"]
-
-    plain = keys("")
-    assert keys("constraint_points = 1\nconstraint_spacing = 3.0") == plain
-    three = keys("constraint_points = 3")
-    assert not set(three) & set(plain)
-    assert not set(keys("constraint_points = 3\nconstraint_spacing = 0.2")) & set(three)
-
-
 def test_recorded_qps_of_a_run_with_fallbacks_keep_both_kinds(tmp_path):
     """A fallback sample solves two QPs (the points' rows, then the first sample's alone) and
     records both: ``write_qps`` pads the shorter with rows ``0 <= inf`` and says each QP's

@@ -70,9 +70,16 @@ def test_a_bad_target_is_one_line(tmp_path, line, word):
     assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
 
 
-def test_the_run_key_has_the_target_only_when_it_is_used(tmp_path):
-    """Runs of the paper's MPC-FL keep the keys they had before ``target`` existed (the
-    committed results name them); a reachable target, and its margin, are in the key."""
+@pytest.mark.parametrize("unused, used, other", [
+    ('target = "reference"\ntarget_margin = 0.3', 'target = "reachable"',
+     'target = "reachable"\ntarget_margin = 0.1'),
+    ("constraint_points = 1\nconstraint_spacing = 3.0", "constraint_points = 3",
+     "constraint_points = 3\nconstraint_spacing = 0.2"),
+])
+def test_the_run_key_has_a_later_setting_only_when_it_is_used(tmp_path, unused, used, other):
+    """Runs of the paper's MPC-FL keep the keys they had before ``target`` and
+    ``constraint_points`` existed (the committed results name them; ``sweep.LATER``): at
+    their defaults neither they nor the settings they bring are in the key; used, both are."""
     from bench import config
     from bench.experiments import plan_runs
 
@@ -85,10 +92,10 @@ def test_the_run_key_has_the_target_only_when_it_is_used(tmp_path):
         return [s.key for _, s in plan_runs(config.load(path)) if s.controller.name == "mpc_fl"]
 
     plain = keys("")
-    assert keys('target = "reference"\ntarget_margin = 0.3') == plain
-    aimed = keys('target = "reachable"')
-    assert not set(aimed) & set(plain)
-    assert not set(keys('target = "reachable"\ntarget_margin = 0.1')) & set(aimed)
+    assert keys(unused) == plain
+    with_it = keys(used)
+    assert not set(with_it) & set(plain)
+    assert not set(keys(other)) & set(with_it)
 
 
 @pytest.mark.parametrize("name", ["lqt_fl", "mpc_jl"])

@@ -151,15 +151,16 @@ def input_jacobian(plant, z, v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     def u_of(zz):
         return np.array(plant.fl_input(plant.fl_state_inverse(zz.tolist()), v), float)
 
-    u = u_of(z)
-    _, beta = plant.linearizing_law(plant.fl_state_inverse(z.tolist()))
+    alpha, beta = (np.asarray(a, float) for a in
+                   plant.linearizing_law(plant.fl_state_inverse(z.tolist())))
     if callable(getattr(plant, "fl_input_jacobian", None)):  # the plant's own, exact
-        return u, np.asarray(plant.fl_input_jacobian(z.tolist(), v), float), \
-            np.asarray(beta, float)
+        return alpha + beta @ np.array(v), np.asarray(plant.fl_input_jacobian(z.tolist(), v),
+                                                      float), beta
+    u = u_of(z)  # the differences' base, as they take it
     D = np.empty((len(v), len(z)))
     for k in range(len(z)):
         h = STEP * max(1.0, abs(z[k]))
         zp = z.copy()
         zp[k] += h
         D[:, k] = (u_of(zp) - u) / h
-    return u, D, np.asarray(beta, float)
+    return u, D, beta

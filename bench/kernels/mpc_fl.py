@@ -64,19 +64,20 @@ def _horizon_data(ctrl) -> tuple:
     n_eta, m = ctrl.mpc.pred.L0.shape
     n_z, rows0, S = len(ctrl._zdot_src), ctrl._row_select.shape[0], ctrl._row_select
     if hz is None or not ctrl._constrained:
-        Z, E, V, F = (np.zeros((0, 0, 0)),) * 4
+        ZV, EF = np.zeros((0, 0, 0)), np.zeros((0, 0, 0))
         rows_h = 0
-    else:
-        Z, E, V, F = (np.ascontiguousarray(a, dtype=float) for a in hz)
+    else:  # [z; v] at each point: [Z; V] w + [E; F] eta (horizon.prepare)
+        Z, E, V, F = hz
+        ZV = np.ascontiguousarray(np.concatenate((Z, V), axis=1), dtype=float)
+        EF = np.ascontiguousarray(np.concatenate((E, F), axis=1), dtype=float)
         rows_h = rows0 * (Z.shape[0] + 1)
     on = int(hz is not None and ctrl._constrained)
-    work = (np.zeros(n_z), np.zeros(n_z), np.zeros(m), np.zeros(m), np.zeros((m, n_z)),
+    work = (np.zeros(n_z + m), np.zeros(n_z), np.zeros(m), np.zeros((m, n_z)),
             np.zeros((m, n_eta)))
-    return (Z, E, V, F, ctrl._eta.astype(float).copy(), np.zeros((rows_h, n_eta)),
+    return (ZV, EF, ctrl._eta.astype(float).copy(), np.zeros((rows_h, n_eta)),
             np.zeros(rows_h), np.zeros((n_eta, rows_h)), np.zeros((rows_h, rows_h)),
             np.zeros(rows_h), np.zeros(rows_h), np.zeros(n_z + m), work, np.zeros(m),
-            np.zeros((m, m)), np.array([on, 0], dtype=np.int64), np.zeros((n_eta, rows_h)),
-            np.zeros((n_eta, rows0 if on else 0)),
+            np.zeros((m, m)), np.array([on, 0], dtype=np.int64),
             np.array([int(np.flatnonzero(r)[0]) for r in S], dtype=np.int64),
             np.array([r[np.flatnonzero(r)[0]] for r in S], dtype=float))
 
@@ -88,8 +89,8 @@ def step(fl_state, linearizing_law, fl_input, fl_state_inverse, fl_input_jacobia
     (Psi, K_eta, K_mpc, L0T, Rinv, G, PinvGt, H, row_input, row_sign, S, row_bound,
      zdot_src, y_src, v, f, i, u_min, u_max, z, chi, alpha, beta, h, q, x_unc, eta, lam,
      info, K) = data[:30]
-    (Zh, Eh, Vh, Fh, eta_prev, Gh, hh, PGh, Hh, lam_h, K_h, w, work, alpha_j, beta_j,
-     hz, Yh, Y0, sel_input, sel_sign) = data[30:]
+    (ZV, EF, eta_prev, Gh, hh, PGh, Hh, lam_h, K_h, w, work, alpha_j, beta_j, hz, sel_input,
+     sel_sign) = data[30:]
     dt, tol = f[0], f[1]
     max_iter, constrained, coupled = i[0], i[1], i[2]
     m, n_z, n_chi, n_eta, rows = v.shape[0], z.shape[0], chi.shape[0], eta.shape[0], h.shape[0]
@@ -113,16 +114,14 @@ def step(fl_state, linearizing_law, fl_input, fl_state_inverse, fl_input_jacobia
         linearizing_law(x, p, alpha, beta)
         if hz[0] != 0:  # the bounds at points of the prediction too (controllers.horizon)
             _first_rows(S, row_bound, L0T, alpha, beta, v, dt, G, h)
-            _point_rows(fl_state_inverse, linearizing_law, fl_input, fl_input_jacobian, p, z, v,
-                        sel_input, sel_sign, row_bound, Zh, Eh, Vh, Fh, eta_prev, G, h, Gh, hh,
-                        w, work, alpha_j, beta_j)
+            _point_rows(fl_state_inverse, linearizing_law, fl_input_jacobian, p, z, v, sel_input,
+                        sel_sign, row_bound, ZV, EF, eta_prev, G, h, Gh, hh, w, work, alpha_j,
+                        beta_j)
             linear_terms(Psi, K_eta, chi, q, x_unc)
-            _solve_rows(Rinv, Gh, PGh, Hh, q, hh, x_unc, max_iter, tol, eta, lam_h, info, K_h,
-                        Yh)
+            _solve_rows(Rinv, Gh, PGh, Hh, q, hh, x_unc, max_iter, tol, eta, lam_h, info, K_h)
             hz[1] = 1
             if info[1] == 0:  # the points' rows contradict: the first sample's alone
-                _solve_rows(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info, K,
-                            Y0)
+                _solve_rows(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info, K)
                 hz[1] = 0
                 stats[3] = 1
             for j in range(n_eta):
@@ -143,19 +142,11 @@ def step(fl_state, linearizing_law, fl_input, fl_state_inverse, fl_input_jacobia
                         if row_input[a] == k:
                             h[a] = hi - v[k] if row_sign[a] > 0 else v[k] - lo
             linear_terms(Psi, K_eta, chi, q, x_unc)
-            if coupled != 0 and not _feasible(G, h, x_unc):
-                # the rows changed with the state, and the sweeps need their dual matrices
-                Y = Rinv.T @ G.T
-                PG = Rinv @ Y
-                HH = Y.T @ Y
-                for a in range(n_eta):
-                    for b in range(rows):
-                        PinvGt[a, b] = PG[a, b]
-                for a in range(rows):
-                    for b in range(rows):
-                        H[a, b] = HH[a, b]
-            qp.hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info,
-                              K)
+            if coupled != 0:  # the rows changed with the state
+                _solve_rows(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info, K)
+            else:  # the box rows M_bar: their dual matrices made once per run
+                qp.hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam,
+                                  info, K)
         stats[0], stats[1], stats[2] = info[0], info[1], info[2]
         for k in range(m):  # v(t_i) = v(t_i - dt) + dt L0^T eta
             s = 0.0
@@ -196,17 +187,17 @@ def _first_rows(S, row_bound, L0T, alpha, beta, v, dt, G, h):
 
 
 @template
-def _point_rows(fl_state_inverse, linearizing_law, fl_input, fl_input_jacobian, p, z, v,
-                sel_input, sel_sign, row_bound, Zh, Eh, Vh, Fh, eta_prev, G, h, Gh, hh, w, work,
-                alpha_j, beta_j):
+def _point_rows(fl_state_inverse, linearizing_law, fl_input_jacobian, p, z, v, sel_input,
+                sel_sign, row_bound, ZV, EF, eta_prev, G, h, Gh, hh, w, work, alpha_j, beta_j):
     """Write the first rows and then each point's into ``(Gh, hh)`` (:func:`horizon.rows`).
 
-    ``work`` holds the scratch: ``z_bar, x, v_bar, u_bar`` (vectors) and ``D, T`` (matrices),
-    see :func:`_horizon_data`. ``D`` is the plant's
-    ``fl_input_jacobian`` (a compiled form of the points needs one).
+    ``work`` holds the scratch: ``[z_bar; v_bar], x, u_bar`` (vectors) and ``D, T``
+    (matrices), see :func:`_horizon_data`. ``D`` is the plant's ``fl_input_jacobian`` (a
+    compiled form of the points needs one).
     """
-    z_bar, xs, v_bar, u_bar, D, T = work
+    zv_bar, xs, u_bar, D, T = work
     n_z, m, rows0, n_eta = z.shape[0], v.shape[0], G.shape[0], G.shape[1]
+    z_bar, v_bar = zv_bar[:n_z], zv_bar[n_z:]
     for a in range(rows0):
         for b in range(n_eta):
             Gh[a, b] = G[a, b]
@@ -215,38 +206,32 @@ def _point_rows(fl_state_inverse, linearizing_law, fl_input, fl_input_jacobian, 
         w[k] = z[k]
     for k in range(m):
         w[n_z + k] = v[k]
-    for jp in range(Zh.shape[0]):
-        for a in range(n_z):  # the prediction of the previous optimum there
+    for jp in range(ZV.shape[0]):
+        for a in range(n_z + m):  # [z; v] that the previous optimum predicts there
             s = 0.0
             for b in range(n_z + m):
-                s += Zh[jp, a, b] * w[b]
+                s += ZV[jp, a, b] * w[b]
             for b in range(n_eta):
-                s += Eh[jp, a, b] * eta_prev[b]
-            z_bar[a] = s
-        for a in range(m):
-            s = 0.0
-            for b in range(n_z + m):
-                s += Vh[jp, a, b] * w[b]
-            for b in range(n_eta):
-                s += Fh[jp, a, b] * eta_prev[b]
-            v_bar[a] = s
+                s += EF[jp, a, b] * eta_prev[b]
+            zv_bar[a] = s
         fl_state_inverse(z_bar, p, xs)
         linearizing_law(xs, p, alpha_j, beta_j)
-        fl_input(xs, v_bar, p, u_bar)
         fl_input_jacobian(z_bar, v_bar, p, D)  # D = du/dz
         for k in range(m):  # T = D E_j + beta_bar F_j
             for b in range(n_eta):
                 s = 0.0
                 for c in range(n_z):
-                    s += D[k, c] * Eh[jp, c, b]
+                    s += D[k, c] * EF[jp, c, b]
                 for j in range(m):
-                    s += beta_j[k, j] * Fh[jp, j, b]
+                    s += beta_j[k, j] * EF[jp, n_z + j, b]
                 T[k, b] = s
-        for k in range(m):  # u_bar - T eta_bar, kept in u_bar
-            te = 0.0
+        for k in range(m):  # u_bar = alpha_bar + beta_bar v_bar, less T eta_bar
+            s = alpha_j[k]
+            for j in range(m):
+                s += beta_j[k, j] * v_bar[j]
             for b in range(n_eta):
-                te += T[k, b] * eta_prev[b]
-            u_bar[k] = u_bar[k] - te
+                s -= T[k, b] * eta_prev[b]
+            u_bar[k] = s
         for a in range(rows0):  # S picks one input's row, signed: S T and b - S (...)
             r, k, sg = rows0 * (jp + 1) + a, sel_input[a], sel_sign[a]
             for b in range(n_eta):
@@ -261,31 +246,22 @@ def no_jacobian(z, v, p, D):
 
 
 @kernel
-def _solve_rows(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info, K, Y):
+def _solve_rows(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info, K):
     """Hildreth's procedure on rows that change with the state (their dual matrices first).
 
-    ``P^-1 G^T = Rinv Y`` and ``H = Y^T Y`` with ``Y = Rinv^T G^T`` (``Y`` is scratch).
+    ``P^-1 G^T = Rinv Y`` and ``H = Y^T Y`` with ``Y = Rinv^T G^T``, made only when the
+    unconstrained optimum misses the rows (the sweeps need them then).
     """
-    n, rows = Rinv.shape[0], G.shape[0]
     if not _feasible(G, h, x_unc):
-        for a in range(n):
-            for b in range(rows):
-                s = 0.0
-                for k in range(a + 1):  # Rinv is upper triangular
-                    s += Rinv[k, a] * G[b, k]
-                Y[a, b] = s
-        for a in range(n):
-            for b in range(rows):
-                s = 0.0
-                for k in range(a, n):
-                    s += Rinv[a, k] * Y[k, b]
-                PinvGt[a, b] = s
-        for a in range(rows):
-            for b in range(rows):
-                s = 0.0
-                for k in range(n):
-                    s += Y[k, a] * Y[k, b]
-                H[a, b] = s
+        Y = Rinv.T @ G.T
+        PG = Rinv @ Y
+        HH = Y.T @ Y
+        for a in range(PinvGt.shape[0]):
+            for b in range(PinvGt.shape[1]):
+                PinvGt[a, b] = PG[a, b]
+        for a in range(H.shape[0]):
+            for b in range(H.shape[1]):
+                H[a, b] = HH[a, b]
     qp.hildreth_solve(Rinv, G, PinvGt, H, q, h, x_unc, max_iter, tol, eta, lam, info, K)
 
 
@@ -305,8 +281,8 @@ def _feasible(G, h, x):
 def check(data):
     """Whether the last step's QP (if it needed Hildreth's sweeps) missed its own tests."""
     G, h, q, eta, lam, info = data[5], data[23], data[24], data[26], data[27], data[28]
-    if data[45][1] != 0:  # the last QP had the points' rows
-        return qp.pending_inaccurate(info, q, data[35], data[36], eta, data[39])
+    if data[43][1] != 0:  # the last QP had the points' rows
+        return qp.pending_inaccurate(info, q, data[33], data[34], eta, data[37])
     return qp.pending_inaccurate(info, q, G, h, eta, lam)
 
 
