@@ -96,8 +96,6 @@ def prepare(ctrl, plant, A: np.ndarray, B: np.ndarray) -> None:
     M[:n_z, :n_z], M[:n_z, n_z:n_z + m] = A, B
     M[n_z:n_z + m, n_z + m:] = L0.T
     M[n_z + m:, n_z + m:] = Al.T
-    W = np.zeros((n, n_z + m))
-    W[:n_z + m] = np.eye(n_z + m)
     D = np.zeros((n, n_eta))
     D[n_z:n_z + m] = ctrl.dt * L0.T
     D[n_z + m:] = np.eye(n_eta)
@@ -105,9 +103,10 @@ def prepare(ctrl, plant, A: np.ndarray, B: np.ndarray) -> None:
     Phis = [sla.expm(M * (j * s)) for j in range(1, P)]
     if not all(np.isfinite(Ph).all() for Ph in Phis):  # cannot be, within the horizon
         raise ValueError("constraint_spacing", "points whose prediction is finite", s)
-    Z = np.array([Ph[:n_z] @ W for Ph in Phis])
+    # X(0) = [w; 0] + D eta: the columns of w are the first n_z + m of expm(M tau)
+    Z = np.array([Ph[:n_z, :n_z + m] for Ph in Phis])
     E = np.array([Ph[:n_z] @ D for Ph in Phis])
-    V = np.array([Ph[n_z:n_z + m] @ W for Ph in Phis])
+    V = np.array([Ph[n_z:n_z + m, :n_z + m] for Ph in Phis])
     F = np.array([Ph[n_z:n_z + m] @ D for Ph in Phis])
     ctrl._horizon = tuple(np.ascontiguousarray(a) for a in (Z, E, V, F))
 
