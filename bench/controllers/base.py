@@ -185,6 +185,10 @@ def weight_matrix(w: float | Sequence[float] | Sequence[Sequence[float]], n: int
     else:
         M = None
     if M is not None:
+        if a.ndim < 2 and np.isfinite(a).all():  # a multiple of the identity, or a
+            if not (a >= 0).all():  # diagonal: PSD when no entry is negative
+                raise ValueError(what, "a symmetric positive semidefinite weight", w)
+            return M
         if not np.allclose(M, M.T) or np.linalg.eigvalsh((M + M.T) / 2).min() < 0:
             raise ValueError(what, "a symmetric positive semidefinite weight", w)
         return M

@@ -12,7 +12,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-import scipy.linalg as sla
 
 
 def brunovsky(relative_degrees: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -32,16 +31,16 @@ def brunovsky(relative_degrees: Sequence[int]) -> tuple[np.ndarray, np.ndarray, 
     C : (m, n) array
         Row ``i`` picks the first state of chain ``i``.
     """
-    blocks_a, n = [], sum(relative_degrees)
-    m = len(relative_degrees)
-    B, C = np.zeros((n, m)), np.zeros((m, n))
+    n, m = sum(relative_degrees), len(relative_degrees)
+    A, B, C = np.zeros((n, n)), np.zeros((n, m)), np.zeros((m, n))
     start = 0
     for i, r in enumerate(relative_degrees):
-        blocks_a.append(np.eye(r, k=1))
+        for j in range(start, start + r - 1):
+            A[j, j + 1] = 1.0  # the shift within chain i
         C[i, start] = 1.0
         B[start + r - 1, i] = 1.0
         start += r
-    return sla.block_diag(*blocks_a), B, C
+    return A, B, C
 
 
 def v_bounds(alpha: Sequence[float], beta, u_min: Sequence[float],

@@ -97,8 +97,13 @@ def stack_networks(networks: Sequence[LaguerreNetwork]) -> tuple[np.ndarray, np.
     With several inputs (Eq. 27) each input has its own network; ``eta`` stacks
     the ``eta_i`` and ``v' = L0_block^T xi``.
     """
-    A = sla.block_diag(*[n.A_l for n in networks])
-    L0 = sla.block_diag(*[n.L0[:, None] for n in networks])
+    n_eta = sum(n.N for n in networks)
+    A, L0 = np.zeros((n_eta, n_eta)), np.zeros((n_eta, len(networks)))
+    start = 0
+    for i, net in enumerate(networks):  # block diagonal (scipy's block_diag: 0.1 ms a call)
+        A[start:start + net.N, start:start + net.N] = net.A_l
+        L0[start:start + net.N, i] = net.L0
+        start += net.N
     return A, L0
 
 
@@ -155,7 +160,10 @@ def gramian_factor(F: np.ndarray, Qh: np.ndarray, T: float) -> np.ndarray:
     """Return upper-triangular ``S`` with ``S^T S = int_0^T expm(F^T t) Qh^T Qh expm(F t) dt``.
 
     Square-root doubling from a 12-point Gauss-Legendre rule on ``[0, T/2^m]``, see the
-    module docstring.
+    module docstring. The exponentials at the nodes and at the doubling spans ``h 2^k``
+    come from one batched ``scipy.linalg.expm`` call: it runs the same algorithm on each
+    slice (the same numbers to the bit as one call each), without the wrapper's cost
+    paid 12 + m times (a sweep point's Gramian: 1.05 ms, then 0.69 ms).
     """
     n = F.shape[0]
     norm = max(np.linalg.norm(F, 2), 1.0 / T)
@@ -163,12 +171,12 @@ def gramian_factor(F: np.ndarray, Qh: np.ndarray, T: float) -> np.ndarray:
     h = T / 2**m
     xg, wg = _gauss_rule()
     tau, w = (xg + 1.0) * h / 2.0, wg * h / 2.0
-    rows = [math.sqrt(wi) * (Qh @ sla.expm(F * ti)) for ti, wi in zip(tau, w)]
+    spans = h * 2.0 ** np.arange(m)  # h, 2h, 4h, ...: the same floats as doubling h
+    E = sla.expm(F[None] * np.concatenate([tau, spans])[:, None, None])
+    rows = [math.sqrt(wi) * (Qh @ Ei) for Ei, wi in zip(E, w)]
     S = _triangularise(np.vstack(rows), n)
-    span = h
-    for _ in range(m):
-        S = _triangularise(np.vstack([S, S @ sla.expm(F * span)]), n)
-        span *= 2.0
+    for Ek in E[len(tau):]:
+        S = _triangularise(np.vstack([S, S @ Ek]), n)
     return S
 
 
@@ -196,11 +204,16 @@ def _triangularise(W: np.ndarray, n: int) -> np.ndarray:
     if not np.isfinite(W).all():
         raise ValueError("array must not contain infs or NaNs")
     W = np.asarray(W, dtype=float)
-    lwork = int(_geqrf(W, lwork=-1)[2][0])
-    qr, _, _, info = _geqrf(W, lwork=lwork)
+    qr, _, _, info = _geqrf(W, lwork=_geqrf_lwork(*W.shape))
     if info != 0:
         raise np.linalg.LinAlgError(f"geqrf failed (info = {info})")
-    return np.triu(qr)[:n]
+    return np.triu(qr[:n])
+
+
+@cache
+def _geqrf_lwork(rows: int, cols: int) -> int:
+    """Return the workspace ``geqrf`` asks for an array of this shape (its query's answer)."""
+    return int(_geqrf(np.zeros((rows, cols)), lwork=-1)[2][0])
 
 
 class PredictionBuilder:
