@@ -248,7 +248,8 @@ def run(config: ConfigArg,
             if scheduler is None:  # the workers' imports while this process reads, checks
                 experiments.start_workers_early(jobs or _cores())
             cfg = cfg_mod.load(config, qp, step("resolving sweep points"), budget, engine)
-            experiments.check(cfg, out_dir, step("checking sweep points"))
+            experiments.check(cfg, out_dir, step("checking sweep points"),
+                              1 if scheduler else jobs or _cores())
             if plots is not None:
                 import dataclasses
 
@@ -428,7 +429,7 @@ def robust(configs: Annotated[list[Path], typer.Argument(
             print(f"bench robust: {len(rb.pairs(studies)):,} runs (draws and nominal runs), "
                   f"about {workload._duration(seconds)} in one process", file=sys.stderr)
         out_path = Path(out_dir or rb.default_output(studies))
-        rb.check(studies, out_path, resume, overwrite)
+        rb.check(studies, out_path, resume, overwrite, 1 if scheduler else jobs or _cores())
         if scheduler is not None:  # there before anything is written
             from bench.distributed import connect
 

@@ -41,6 +41,15 @@ class ConfigError(BenchError, ValueError):
         what = f"unknown key{expected}" if unknown else f"expected {expected}{tail}"
         super().__init__(f"{where}{what}")
 
+    def __reduce__(self):
+        """Pickle it by its fields (a config checked in a worker process raises it here)."""
+        return _config_error, (self.file, self.key, self.expected, self.got, self.show_got,
+                               self.unknown)
+
+
+def _config_error(file, key, expected, got, show_got, unknown) -> ConfigError:
+    return ConfigError(file, key, expected, got, show_got=show_got, unknown=unknown)
+
 
 
 class DerivationError(ValueError):

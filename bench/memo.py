@@ -26,6 +26,8 @@ MAX_BYTES = 32 << 20
 _TABLES: dict[str, OrderedDict] = {}
 _BYTES: dict[str, int] = {}  # what each table holds, keys and values
 _LOCK = threading.Lock()  # one for all tables: a hit is a dict lookup and a copy
+#: While :func:`journal` collects: the ``(table, key)`` of each entry added since.
+_JOURNAL: list | None = None
 
 
 def _key(args, kwargs) -> tuple:
@@ -68,6 +70,8 @@ def _put(name: str, table: OrderedDict, key: tuple, value: np.ndarray) -> None:
         _BYTES[name] -= _nbytes(key, table.pop(key))
     table[key] = value
     _BYTES[name] = _BYTES.get(name, 0) + _nbytes(key, value)
+    if _JOURNAL is not None:
+        _JOURNAL.append((name, key))
     while len(table) > 1 and (len(table) > MAX_ENTRIES or _BYTES[name] > MAX_BYTES):
         old_key, old = table.popitem(last=False)
         _BYTES[name] -= _nbytes(old_key, old)
@@ -77,6 +81,30 @@ def snapshot() -> bytes:
     """Return every table, pickled, for :func:`seed` in another process."""
     with _LOCK:
         return pickle.dumps({k: list(v.items()) for k, v in _TABLES.items()})
+
+
+def journal() -> None:
+    """Start collecting the entries added from now on, for :func:`journaled`."""
+    global _JOURNAL
+    with _LOCK:
+        _JOURNAL = []
+
+
+def journaled() -> bytes:
+    """Return the entries added since :func:`journal` (as :func:`snapshot` does), and stop.
+
+    A sweep's check in worker processes hands back what it computed this way, for the
+    runs' workers to start with.
+    """
+    global _JOURNAL
+    with _LOCK:
+        added, _JOURNAL = _JOURNAL or [], None
+        out: dict[str, list] = {}
+        for name, key in added:
+            value = _TABLES[name].get(key)
+            if value is not None:  # not dropped since
+                out.setdefault(name, []).append((key, value))
+        return pickle.dumps(out)
 
 
 def seed(blob: bytes) -> None:

@@ -5,6 +5,7 @@ not a wait forever (issue 12, items 16 and 18)."""
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import re
 import threading
 import time
@@ -166,6 +167,40 @@ def test_load_and_check_report_progress_point_by_point(tmp_path):
     cfg = cfg_mod.load(path, progress=lambda i, n: loaded.append((i, n)))
     experiments.check(cfg, progress=lambda i, n: checked.append((i, n)))
     assert loaded == checked == [(1, 3), (2, 3), (3, 3)]
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_check_in_workers_raises_the_first_bad_points_error_and_keeps_the_gramians(
+        tmp_path, monkeypatch, jobs):
+    """Points checked in worker processes, a few a task: the error is the serial check's,
+    that of the first point in the config's order that fails, and the Gramians computed
+    there come back to this process (for the runs' workers to start with)."""
+    from bench import memo
+    from bench.controllers import laguerre
+    chk = importlib.import_module("bench.experiments.check")  # the module, not the function
+    monkeypatch.setattr(chk, "PARALLEL_POINTS", 4)
+    monkeypatch.setattr(chk, "CHUNK_POINTS", 3)
+    grid = '{ "mpc_fl.N" = [3, 4, 5], "mpc_fl.Q" = [1.0, 2.0, 3.0, [1.0, 2.0], 4.0, [1.0]] }'
+    path = write_config(tmp_path, sweep=f"[sweep]\ngrid = {grid}")
+    cfg = cfg_mod.load(path)
+    memo.clear()
+    seen, here = [], []
+    point = chk._check_point
+    monkeypatch.setattr(chk, "_check_point", lambda *a: here.append(1) or point(*a))
+    with pytest.raises(cfg_mod.ConfigError) as err:
+        experiments.check(cfg, progress=lambda i, n: seen.append((i, n)), jobs=jobs)
+    assert len(here) == (1 if jobs > 1 else 5)  # the config itself here; its points there
+    assert str(err.value) == f"{path}: sweep.grid.mpc_fl.Q: expected a scalar, 5 diagonal " \
+        "entries or an 5x5 matrix (the size of this controller's state), got [1.0, 2.0]"
+    assert seen == sorted(seen) and {n for _, n in seen} == {18}
+    assert seen[-1][0] == 3 if jobs == 1 else seen[-1][0] >= 4  # serial: stops at the 4th
+    good = [(p, c) for p, c in cfg.points if not isinstance(dict(p)["mpc_fl.Q"], list)]
+    cfg_ok = dataclasses.replace(cfg, points=tuple(good), point_keys=tuple(
+        k for (p, _), k in zip(cfg.points, cfg.point_keys) if (p, _) in good))
+    memo.clear()
+    experiments.check(cfg_ok, jobs=jobs)
+    table = memo._TABLES[f"{laguerre.gramian_factor.__module__}.gramian_factor"]
+    assert len(table) == len(good) == 12  # one Gramian a point (N and Q differ), here too
 
 
 def test_a_scheduler_without_workers_is_a_one_line_error(tmp_path, monkeypatch):

@@ -21,15 +21,23 @@ from bench.experiments.pool import _pin_blas_threads
 from bench.experiments.runs import model_of
 from bench.plants.base import RUN_NEEDS, lacking
 
+#: Fewest sweep points checked in worker processes (fewer: here, faster than a pool starts).
+PARALLEL_POINTS = 1000
+#: Most points in one task of a check in workers (the progress moves a task at a time).
+CHUNK_POINTS = 32
+
 
 @quiet_checks
 def check(cfg: ExperimentConfig, out: Path | None = None,
-          progress: Callable[[int, int], None] | None = None) -> None:
+          progress: Callable[[int, int], None] | None = None, jobs: int = 1) -> None:
     """Build every controller on the plant once, so that a bad setting fails before any run.
 
     With a sweep, every point's controllers are built too (each distinct one once), and a
     failure names the sweep key that set the value; ``progress(done, total)`` is called as
-    each point is checked.
+    each point is checked. With ``jobs > 1`` and at least :data:`PARALLEL_POINTS` points
+    that build a controller no earlier point builds, those are checked in that many worker
+    processes (:func:`_check_in_workers`); the error raised is the same, that of the first
+    point in the config's order that fails.
 
     Raises
     ------
@@ -49,10 +57,106 @@ def check(cfg: ExperimentConfig, out: Path | None = None,
         _check_name_lengths(cfg.source, cfg.name, cfg.controllers, cfg.levels, Path(out))
     seen: set[str] = set()
     _check_point(cfg, None, None, seen)
-    for j, ((_, c), (where, keys)) in enumerate(zip(cfg.points, cfg.point_keys)):
+    points = [(c, where, keys) for (_, c), (where, keys) in zip(cfg.points, cfg.point_keys)]
+    there = _new_builds(points, seen) if jobs > 1 and len(points) >= PARALLEL_POINTS else []
+    if len(there) >= PARALLEL_POINTS:
+        _check_in_workers(points, there, seen, jobs, progress)
+        return
+    for j, (c, where, keys) in enumerate(points):
         _check_point(c, where, keys, seen)
         if progress is not None:
-            progress(j + 1, len(cfg.points))
+            progress(j + 1, len(points))
+
+
+def _signatures(c: ExperimentConfig) -> list[str]:
+    """Return what tells a point's controllers apart: a controller built on that model."""
+    return [repr((c.model_params, cc)) for cc in c.controllers]
+
+
+def _new_builds(points: list, seen: set[str]) -> list[int]:
+    """Return the points that build a controller no point before them builds."""
+    known, out = set(seen), []
+    for j, (c, _, _) in enumerate(points):
+        new = set(_signatures(c)) - known
+        if new:
+            out.append(j)
+            known |= new
+    return out
+
+
+def _check_in_workers(points: list, there: list[int], seen: set[str], jobs: int,
+                      progress: Callable[[int, int], None] | None) -> None:
+    """Check sweep points in ``jobs`` worker processes; raise the first point's error.
+
+    The points that build a controller no earlier point builds (``there``) go to the
+    workers, :data:`CHUNK_POINTS` a task; the others (a board's draws, which perturb the
+    truth and not the model) are checked here, where their builds are skipped as in a
+    check in one process. The error raised is that of the first point in the config's
+    order that fails, wherever it was found. What the workers computed on the way (the
+    Laguerre Gramians, :mod:`bench.memo`) comes back to this process, whose pool of run
+    workers starts with it: a point's run does not compute it again. A task that could
+    not be done there is done here (:func:`~bench.experiments.pool.map_in_workers`).
+    """
+    import pickle
+
+    from bench import memo
+    from bench.experiments.pool import map_in_workers
+
+    chunks = [there[i:i + CHUNK_POINTS] for i in range(0, len(there), CHUNK_POINTS)]
+    calls = [(pickle.dumps([(j, *points[j]) for j in chunk]),) for chunk in chunks]
+    errors: dict[int, ConfigError] = {}
+    done = 0
+
+    def finished(k, got):
+        nonlocal done
+        failed, entries = got
+        memo.seed(entries)
+        done += len(chunks[k])
+        if failed is not None:
+            errors.setdefault(*failed)
+        if progress is not None:
+            progress(done, len(points))
+    map_in_workers(_check_chunk, calls, jobs, finished)
+    for j in there:
+        seen.update(_signatures(points[j][0]))  # built there: skipped here
+    at_workers = set(there)
+    for j, (c, where, keys) in enumerate(points):
+        if errors and j > min(errors):
+            break
+        if j in at_workers:
+            continue
+        try:
+            _check_point(c, where, keys, seen)
+        except ConfigError as exc:
+            errors[j] = exc
+            break
+        done += 1
+        if progress is not None:
+            progress(done, len(points))
+    if errors:
+        raise errors[min(errors)]
+
+
+@quiet_checks
+def _check_chunk(blob: bytes) -> tuple[tuple[int, ConfigError] | None, bytes]:
+    """Check pickled ``(index, config, where, keys)`` points in turn, up to the first error.
+
+    Returns ``(index, error)`` of that one (or ``None``) and the memo entries computed
+    meanwhile.
+    """
+    import pickle
+
+    from bench import memo
+
+    _pin_blas_threads()
+    memo.journal()
+    seen: set[str] = set()
+    for j, c, where, keys in pickle.loads(blob):
+        try:
+            _check_point(c, where, keys, seen)
+        except ConfigError as exc:
+            return (j, exc), memo.journaled()
+    return None, memo.journaled()
 
 
 def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,

@@ -288,27 +288,36 @@ def _ensure_forkserver() -> None:
         signal.signal(signal.SIGINT, old)
 
 
-def map_in_workers(fn: Callable, calls: Sequence[tuple], jobs: int) -> list:
+def map_in_workers(fn: Callable, calls: Sequence[tuple], jobs: int,
+                   done: Callable[[int, object], None] | None = None) -> list:
     """Return ``[fn(*args) for args in calls]``, computed in up to ``jobs`` worker processes.
 
-    For work after the runs that splits into a few independent pieces (``bench robust``'s
-    figures). A call that could not be made there (arguments that do not pickle, a worker
+    For work that splits into independent pieces (``bench robust``'s figures, a sweep's
+    check). A call that could not be made there (arguments that do not pickle, a worker
     that died, an error in ``fn``) is made in this process instead, so that it raises here
-    as it would without workers.
+    as it would without workers. ``done(k, result)`` is called here as each call's result
+    is taken, in the order of ``calls``.
     """
     if jobs <= 1 or len(calls) <= 1:
-        return [fn(*args) for args in calls]
+        out = []
+        for k, args in enumerate(calls):
+            out.append(fn(*args))
+            if done is not None:
+                done(k, out[-1])
+        return out
     pool = ProcessPoolExecutor(max_workers=min(jobs, len(calls)), mp_context=_context(),
                                initializer=_start_worker,
                                initargs=(os.getpid(), _registry_blob()))
     try:
         futures = [pool.submit(fn, *args) for args in calls]
         out = []
-        for fut, args in zip(futures, calls):
+        for k, (fut, args) in enumerate(zip(futures, calls)):
             try:
                 out.append(fut.result())
             except Exception:  # noqa: BLE001 - made again here, where it says what is wrong
                 out.append(fn(*args))
+            if done is not None:
+                done(k, out[-1])
         return out
     except BaseException:
         _stop_pool(pool)

@@ -299,8 +299,12 @@ def default_output(studies: Sequence[Study]) -> Path:
     return Path("results") / "robust" / first.name
 
 
-def check(studies: Sequence[Study], out: Path, resume: bool, overwrite: bool) -> None:
+def check(studies: Sequence[Study], out: Path, resume: bool, overwrite: bool,
+          jobs: int = 1) -> None:
     """Refuse, before any run, what the runs would refuse: bad settings, a taken folder.
+
+    ``jobs``: a study's draws are checked in that many worker processes (as a sweep's
+    points are, :func:`bench.experiments.check`).
 
     Raises
     ------
@@ -344,7 +348,7 @@ def check(studies: Sequence[Study], out: Path, resume: bool, overwrite: bool) ->
                               "--out)", show_got=False)
     for s in studies:
         for c, where in s.parts(out):
-            experiments.check(c, where)
+            experiments.check(c, where, jobs=jobs)
             experiments.guard_output(c, where, resume, overwrite,
                                      experiments.config_hash(c, experiments.plan_runs(c)))
             experiments.check_unlocked(where)
