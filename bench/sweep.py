@@ -162,10 +162,12 @@ def value_of(resolved: dict, key: str):
 #: Controller settings added after runs were first keyed: at their default (the first) they
 #: are left out of the key, with the settings they bring (the second), so that the keys of
 #: runs that do not use them stay as they were. MPC-FL's ``target`` ("reference": the
-#: paper's controller, whose ``target_margin`` is unused) and ``constraint_points`` (1: the
-#: paper's first-sample bounds, whose ``constraint_spacing`` is unused).
+#: paper's controller, whose ``target_margin`` is unused), ``constraint_points`` (1: the
+#: paper's first-sample bounds, whose ``constraint_spacing`` is unused) and ``observer``
+#: ("none": no observer, whose bandwidth and order are unused).
 LATER = {"target": ("reference", ("target", "target_margin")),
-         "constraint_points": (1, ("constraint_points", "constraint_spacing"))}
+         "constraint_points": (1, ("constraint_points", "constraint_spacing")),
+         "observer": ("none", ("observer", "observer_bandwidth", "observer_order"))}
 
 
 def run_key(resolved: dict, controller_label: str, bounds_label: str) -> str:

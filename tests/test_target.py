@@ -75,6 +75,8 @@ def test_a_bad_target_is_one_line(tmp_path, line, word):
      'target = "reachable"\ntarget_margin = 0.1'),
     ("constraint_points = 1\nconstraint_spacing = 3.0", "constraint_points = 3",
      "constraint_points = 3\nconstraint_spacing = 0.2"),
+    ('observer = "none"\nobserver_bandwidth = 10.0\nobserver_order = 2', 'observer = "eso"',
+     'observer = "eso"\nobserver_bandwidth = 20.0'),
 ])
 def test_the_run_key_has_a_later_setting_only_when_it_is_used(tmp_path, unused, used, other):
     """Runs of the paper's MPC-FL keep the keys they had before ``target`` and

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bench.controllers import horizon, target
+from bench.controllers import horizon, observer, target
 from bench.controllers.base import InputBounds, StepResult, later
 from bench.controllers.feedback_linearization import brunovsky, v_bounds
 from bench.controllers.laguerre_mpc import LaguerreMPC, check_settings
@@ -55,6 +55,14 @@ class MpcFlParams:
         ``constraint_spacing``, ``2 constraint_spacing``, ... ahead
         (:mod:`bench.controllers.horizon`)
     constraint_spacing : the time between those points [s]
+    observer : ``"none"`` (the paper's) or ``"eso"``: an extended-state observer of each
+        output's chain estimates its derivatives and the lumped disturbance the model's
+        law leaves, from the output alone; the MPC acts on the estimated chain and the
+        estimate is cancelled (:mod:`bench.controllers.observer`)
+    observer_bandwidth : the observer's bandwidth ``omega`` [rad/s]: its error poles at
+        ``exp(-omega dt (1 + 0.05 k))``
+    observer_order : the disturbance's order ``m`` in the observer's model: 1 a constant,
+        2 a ramp, 3 (the default) a parabola
     """
 
     p: float | list[float] = 0.5
@@ -66,11 +74,15 @@ class MpcFlParams:
     target_margin: float = 0.05
     constraint_points: int = 1
     constraint_spacing: float = 0.5
+    observer: str = "none"
+    observer_bandwidth: float = 40.0
+    observer_order: int = 3
 
     def __post_init__(self):
         check_settings(self)
         target.check_target(self)
         horizon.check_points(self)
+        observer.check_observer(self)
 
 
 @dataclass
@@ -129,10 +141,16 @@ class MpcFl:
         target.prepare(self, plant)
         horizon.prepare(self, plant, A, B)
         self._points_family = ("mimo" if n_in > 1 else "siso") + "_points"
+        self._obs = observer.observers(self.params, plant.relative_degrees, self.dt)
+        self._chain_start = np.cumsum([0, *plant.relative_degrees[:-1]]).astype(int)
+        self._v_app = np.zeros(n_in)  # the v applied over the last interval (the observer's)
 
-    def chi(self, x, r: np.ndarray) -> np.ndarray:
-        """Return ``chi = [z'; y - r]`` (Eq. 20), with ``z' = A z + B v(t_i - dt)``."""
-        zv = list(self.plant.fl_state(x))
+    def chi(self, x, r: np.ndarray, z=None) -> np.ndarray:
+        """Return ``chi = [z'; y - r]`` (Eq. 20), with ``z' = A z + B v(t_i - dt)``.
+
+        ``z``: the chain's state if not the model's ``fl_state(x)`` (the observer's).
+        """
+        zv = list(self.plant.fl_state(x) if z is None else z)
         zv += self.v.tolist()
         e = [zv[j] - ri for j, ri in zip(self._y_src, r.tolist())]
         return np.array([zv[j] for j in self._zdot_src] + e)
@@ -150,11 +168,40 @@ class MpcFl:
         S = self._row_select  # +e_i for an upper bound, -e_i for a lower one
         return S @ T, self._row_bound - S @ w
 
+    def observe(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """Update the observers from the measured output; return ``z_hat`` and ``sigma_bar``.
+
+        Each chain's output is its first Brunovsky state, ``fl_state(x)``'s there (the
+        measured output, which the model does not change).
+        """
+        z = np.asarray(self.plant.fl_state(x), float)
+        z_hat, sig = np.empty_like(z), np.empty(len(self._obs))
+        for i, (ob, a) in enumerate(zip(self._obs, self._chain_start)):
+            z_hat[a:a + ob.r] = ob.update(float(z[a]), float(self._v_app[i]))[:ob.r]
+            sig[i] = ob.sigma_bar()
+        return z_hat, sig
+
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
-        """Return ``u`` and ``v`` at this sample (tracking ``target.aim`` of ``r``)."""
-        chi = self.chi(x, target.aim(self, r))
+        """Return ``u`` and ``v`` at this sample (tracking ``target.aim`` of ``r``).
+
+        With an observer the MPC acts on its ``z_hat``, and ``v - sigma_bar`` is applied:
+        that is the law's ``alpha`` shifted by ``-beta sigma_bar`` in the bounds and in ``u``.
+        """
+        if self._obs is None:
+            return self._step(x, self.chi(x, target.aim(self, r)), None)
+        z_hat, sig = self.observe(x)
+        res = self._step(x, self.chi(x, target.aim(self, r), z_hat), sig)
+        self._v_app = res.v.copy()
+        return res
+
+    def _law(self, x, sig):
+        alpha, beta = self.plant.linearizing_law(x)
+        return (alpha, beta) if sig is None else (alpha - beta @ sig, beta)
+
+    def _step(self, x, chi: np.ndarray, sig) -> StepResult:
+        """:meth:`step` from ``chi``; ``sig``: the observers' ``sigma_bar``, or ``None``."""
         if self._constrained:
-            alpha, beta = self.plant.linearizing_law(x)
+            alpha, beta = self._law(x, sig)
             if self._horizon is not None:  # the bounds at points of the prediction too
                 G0, h0 = self.coupled_rows(alpha, beta)
                 G, h = horizon.rows(self, self.plant.fl_state(x), G0, h0)
@@ -169,18 +216,21 @@ class MpcFl:
                                   qp_inaccurate=later(res), fallback=relaxed)
             if self._coupled:
                 vdot, res = self.mpc.rate_rows(chi, *self.coupled_rows(alpha, beta))
-                self.v = self.v + self.dt * vdot
-                return StepResult(alpha + beta @ self.v, self.v, res.iterations, res.converged,
-                                  qp_failed=res.status == "failed",
-                                  qp_inaccurate=later(res))
-            v_min, v_max = v_bounds(alpha.tolist(), beta.tolist(), self.bounds.u_min,
-                                    self.bounds.u_max)
-            vdot, res = self.mpc.rate(chi, self.v.tolist(), v_min, v_max)
+            else:
+                v_min, v_max = v_bounds(alpha.tolist(), beta.tolist(), self.bounds.u_min,
+                                        self.bounds.u_max)
+                vdot, res = self.mpc.rate(chi, self.v.tolist(), v_min, v_max)
             self.v = self.v + self.dt * vdot
-            return StepResult(alpha + beta @ self.v, self.v, res.iterations, res.converged,
-                              qp_failed=res.status == "failed", qp_inaccurate=later(res))
+            return StepResult(alpha + beta @ self.v, self._applied(sig), res.iterations,
+                              res.converged, qp_failed=res.status == "failed",
+                              qp_inaccurate=later(res))
         self.v = self.v + self.dt * self.mpc.rate_unconstrained(chi)
-        return StepResult(np.array(self.plant.fl_input(x, self.v)), self.v)
+        v = self._applied(sig)
+        return StepResult(np.array(self.plant.fl_input(x, v)), v)
+
+    def _applied(self, sig) -> np.ndarray:
+        """Return the ``v`` the loop holds: the MPC's, less the observers' ``sigma_bar``."""
+        return self.v if sig is None else self.v - sig
 
     def hold_law(self):
         """Return the law that realises a held ``v`` between samples: ``u = alpha + beta v``.

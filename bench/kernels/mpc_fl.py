@@ -51,7 +51,20 @@ def data(ctrl) -> tuple:
             ctrl.v.astype(float).copy(), f, i, lo.copy(), hi.copy(),
             np.zeros(len(ctrl._zdot_src)), np.zeros(n_chi), np.zeros(m), np.zeros((m, m)),
             np.zeros(rows), np.zeros(n_eta), np.zeros(n_eta), np.zeros(n_eta),
-            np.zeros(rows), np.zeros(4, dtype=np.int64), np.zeros(rows)) + _horizon_data(ctrl)
+            np.zeros(rows), np.zeros(4, dtype=np.int64), np.zeros(rows)) + \
+        _horizon_data(ctrl) + _observer_data(ctrl, m)
+
+
+def _observer_data(ctrl, m: int) -> tuple:
+    """Return the observers' arrays (:func:`bench.controllers.observer.kernel_data`) and a
+    scratch vector, at data's entries 46 to 54 (``sizes[0, 0] == 0``: no observer)."""
+    from bench.controllers.observer import kernel_data
+
+    obs = getattr(ctrl, "_obs", None)
+    arrays = kernel_data(obs, m)
+    if obs is not None:
+        arrays[7][:] = ctrl._v_app
+    return arrays + (np.zeros(arrays[1].shape[1]),)
 
 
 def _horizon_data(ctrl) -> tuple:
@@ -90,11 +103,15 @@ def step(fl_state, linearizing_law, fl_input, fl_state_inverse, fl_input_jacobia
      zdot_src, y_src, v, f, i, u_min, u_max, z, chi, alpha, beta, h, q, x_unc, eta, lam,
      info, K) = data[:30]
     (ZV, EF, eta_prev, Gh, hh, PGh, Hh, lam_h, K_h, w, work, alpha_j, beta_j, hz, sel_input,
-     sel_sign) = data[30:]
+     sel_sign) = data[30:46]
+    o_sizes, o_Phi, o_Gam, o_L, o_mean, o_state, sig, v_app, o_pred = data[46:]
     dt, tol = f[0], f[1]
     max_iter, constrained, coupled = i[0], i[1], i[2]
     m, n_z, n_chi, n_eta, rows = v.shape[0], z.shape[0], chi.shape[0], eta.shape[0], h.shape[0]
+    observed = o_sizes[0, 0] != 0
     fl_state(x, p, z)
+    if observed:  # z <- the observers' z_hat, and their sigma_bar (controllers.observer)
+        _observe(z, o_sizes, o_Phi, o_Gam, o_L, o_mean, o_state, sig, v_app, o_pred)
     for j in range(n_z):  # z' = A z + B v, gathered by index from [z, v]
         s = zdot_src[j]
         chi[j] = z[s] if s < n_z else v[s - n_z]
@@ -109,9 +126,20 @@ def step(fl_state, linearizing_law, fl_input, fl_state_inverse, fl_input_jacobia
             for j in range(n_chi):
                 s += K_mpc[k, j] * chi[j]
             v[k] = v[k] + dt * -s
-        fl_input(x, v, p, u_cmd)
+        if observed:
+            for k in range(m):
+                v_app[k] = v[k] - sig[k]
+            fl_input(x, v_app, p, u_cmd)
+        else:
+            fl_input(x, v, p, u_cmd)
     else:
         linearizing_law(x, p, alpha, beta)
+        if observed:  # v - sigma_bar applied: alpha - beta sigma_bar in the bounds and in u
+            for k in range(m):
+                s = 0.0
+                for j in range(m):
+                    s += beta[k, j] * sig[j]
+                alpha[k] = alpha[k] - s
         if hz[0] != 0:  # the bounds at points of the prediction too (controllers.horizon)
             _first_rows(S, row_bound, L0T, alpha, beta, v, dt, G, h)
             _point_rows(fl_state_inverse, linearizing_law, fl_input_jacobian, p, z, v, sel_input,
@@ -161,7 +189,38 @@ def step(fl_state, linearizing_law, fl_input, fl_state_inverse, fl_input_jacobia
     for k in range(m):
         u_raw[k] = u_cmd[k]
         v_out[k] = v[k]
+    if observed:
+        for k in range(m):
+            v_out[k] = v[k] - sig[k]
+            v_app[k] = v_out[k]
     return 0
+
+
+@kernel
+def _observe(z, sizes, Phi, Gam, L, mean, state, sig, v_app, pred):
+    """Update each chain's observer from its output ``z[start]``; write ``z_hat`` into ``z``.
+
+    As :meth:`bench.controllers.observer.ChainObserver.update` and ``sigma_bar``.
+    """
+    start = 0
+    for c in range(sizes.shape[0]):
+        r, mm = sizes[c, 0], sizes[c, 1]
+        n = r + mm
+        for a in range(n):  # Phi s + Gam v, the applied v held over the last interval
+            s = 0.0
+            for b in range(n):
+                s += Phi[c, a, b] * state[c, b]
+            pred[a] = s + Gam[c, a] * v_app[c]
+        innovation = z[start] - pred[0]
+        for a in range(n):
+            state[c, a] = pred[a] + L[c, a] * innovation
+        for a in range(r):
+            z[start + a] = state[c, a]
+        s = 0.0
+        for k in range(mm):
+            s += mean[c, k] * state[c, r + k]
+        sig[c] = s
+        start += r
 
 
 @kernel

@@ -1,0 +1,174 @@
+"""MPC-FL with an extended-state observer (issue 18): the observer against an analytic
+disturbance, its poles as placed, nominal runs that are plain MPC-FL's, the engines'
+agreement under mismatch, the recovery itself, and bad settings in one line."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from typer.testing import CliRunner
+
+from bench import engine
+from bench import simulate as sim
+from bench.cli import app
+from bench.controllers.base import InputBounds
+from bench.controllers.mpc_fl import MpcFl, MpcFlParams
+from bench.controllers.observer import ChainObserver
+from bench.plants import FlexJoint, TwoLink
+from tests.conftest import ROOT
+
+QP = {"max_iter": 38, "tol": 1e-10}
+
+
+@pytest.mark.parametrize("r, m", [(4, 3), (2, 3), (4, 4), (2, 1)])
+def test_the_observer_finds_a_polynomial_disturbance_and_the_chains_derivatives(r, m):
+    """``y^(r) = v + sigma(t)``, sigma a polynomial of degree m - 1, v held random over each
+    interval: integrated by scipy's solve_ivp (not by the observer's discretization), the
+    observer's sigma and derivatives of y converge to the analytic ones."""
+    dt, omega = 0.01, 40.0
+    coef = [0.7, -1.3, 2.1, -0.4][:m]  # sigma(t) = sum c_k t^k
+
+    def sigma(t, d=0):
+        return sum(c * math.perm(k, d) * t ** (k - d) for k, c in enumerate(coef) if k >= d)
+
+    rng = np.random.default_rng(7)
+    ob = ChainObserver(r, m, omega, dt)
+    s = np.zeros(r)
+    for k in range(300):
+        v = float(rng.uniform(-1, 1))
+        est = ob.update(s[0], ob_v if k else 0.0)
+        ob_v = v
+        sol = solve_ivp(lambda t, q: np.r_[q[1:], v + sigma(t)], (k * dt, (k + 1) * dt), s,
+                        rtol=1e-12, atol=1e-13)
+        s = sol.y[:, -1]
+    est = ob.update(s[0], ob_v)  # at t = 300 dt, after the last interval
+    t = 300 * dt
+    np.testing.assert_allclose(est[:r], s, rtol=1e-7, atol=1e-8)
+    for d in range(m):
+        assert abs(est[r + d] - sigma(t, d)) < 1e-4 * (1 + abs(sigma(t, d)))  # y^(r + d)
+
+
+@pytest.mark.parametrize("r, m, omega", [(4, 3, 40.0), (4, 1, 150.0), (2, 3, 5.0),
+                                         (2, 6, 80.0), (4, 4, 20.0)])
+def test_the_error_poles_are_where_they_are_asked(r, m, omega):
+    ob = ChainObserver(r, m, omega, 0.01)
+    got = np.sort(ob.error_poles().real)
+    want = np.sort(np.exp(-omega * 0.01 * (1 + 0.05 * np.arange(r + m))))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    assert np.abs(ob.error_poles().imag).max() < 1e-6
+
+
+def _objects(monkeypatch):
+    """Make engine.run take the loop over the objects' methods (MpcFl.step)."""
+    from bench.kernels.base import NoCompiledForm
+
+    def none(*args, **kwargs):
+        raise NoCompiledForm("the objects' path, for the test")
+    monkeypatch.setattr(engine, "compiled_form", none)
+
+
+@pytest.mark.parametrize("plant, bound, ref, t_final", [
+    (FlexJoint(), None, [0.6], 8.0),
+    (FlexJoint(), 1.9, [0.6], 8.0),
+    (TwoLink(), None, [0.5, 0.5], 4.0),
+    (TwoLink(), 6.1, [0.5, 0.5], 4.0),
+])
+def test_on_the_exact_model_it_is_plain_mpc_fl(plant, bound, ref, t_final, monkeypatch):
+    """The prediction of the observer is then exact, its innovation zero: the runs are
+    plain MPC-FL's to rounding, on both engines (the compiled one and the objects'), up to
+    the first interval in which the FL law's input is clipped (the joint at +-1.9 from
+    6.5 s). There the truth does not follow ``y^(r) = v`` and the observer takes the
+    clipping for a disturbance (README "An observer for model mismatch")."""
+    b = InputBounds((-bound,) * plant.n_u, (bound,) * plant.n_u) if bound else \
+        InputBounds((-math.inf,) * plant.n_u, (math.inf,) * plant.n_u)
+    prm = {"p": 0.9, "N": 7, "Tp": 15.0, "Q": 150.0} if plant.n_u == 2 else {}
+
+    def run(obs, **kw):
+        return engine.run(plant, MpcFl(MpcFlParams(**prm, observer=obs), qp_options=QP), b,
+                          ref, 0.01, t_final, 0.0025, "v", **kw)
+    plain, eso = run("none"), run("eso")
+    assert eso.engine == "compiled" and eso.status == "ok"
+    clipped = np.flatnonzero((plain.clip_share > 0).any(axis=1))
+    n = clipped[0] if len(clipped) else len(plain.u)
+    assert (n < len(plain.u)) == (bound == 1.9)  # the joint's +-1.9 clips in 8 s, no other
+    np.testing.assert_allclose(eso.y[:n + 1], plain.y[:n + 1], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(eso.u[:n], plain.u[:n], rtol=0, atol=1e-7)
+    if bound:
+        assert np.abs(eso.u).max() <= bound + 1e-9 and (eso.bound_share > 0).any() == (
+            bound == 1.9)
+    _objects(monkeypatch)
+    objects = run("eso")
+    assert objects.engine == "python-objects"
+    np.testing.assert_allclose(objects.y, eso.y, rtol=0, atol=1e-8)
+
+
+def _mismatch(M: float = 1.2):
+    truth = FlexJoint(FlexJoint.Params(M=M))
+    return truth, FlexJoint()
+
+
+def test_under_mismatch_the_engines_agree(monkeypatch):
+    truth, model = _mismatch()
+    b = InputBounds((-4.5,), (4.5,))
+
+    def run():
+        return engine.run(truth, MpcFl(MpcFlParams(observer="eso"), qp_options=QP), b, [0.6],
+                          0.01, 10.0, 0.0025, "v", model=model)
+    compiled = run()
+    _objects(monkeypatch)
+    objects = run()
+    assert (compiled.engine, objects.engine) == ("compiled", "python-objects")
+    np.testing.assert_allclose(objects.y, compiled.y, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(objects.u, compiled.u, rtol=0, atol=1e-6)
+    assert np.abs(compiled.u).max() <= 4.5 + 1e-9  # the bounds hold with the cancellation
+
+
+def test_it_recovers_the_nominal_response_where_plain_mpc_fl_diverges():
+    """The link 20 % heavier than the model, Case A's reference, 40 s: plain MPC-FL swings
+    away by hundreds of radians; with the observer the run settles in the 2 % band, its
+    RMSE within 2 % of the nominal run's."""
+    truth, model = _mismatch()
+    none = InputBounds((-math.inf,), (math.inf,))
+
+    def run(obs, plant):
+        return engine.run(plant, MpcFl(MpcFlParams(observer=obs), qp_options=QP), none, [0.6],
+                          0.01, 40.0, 0.0025, "v", model=model)
+    plain, eso, nominal = run("none", truth), run("eso", truth), run("none", model)
+
+    def rmse(tr):
+        return float(np.sqrt(np.mean((tr.y[:, 0] - 0.6) ** 2)))
+    assert np.abs(plain.y[:, 0]).max() > 10.0
+    assert abs(rmse(eso) / rmse(nominal) - 1) < 0.02
+    late = eso.t >= 25.0
+    assert np.abs(eso.y[late, 0] - 0.6).max() < 0.02 * 0.6
+
+
+@pytest.mark.parametrize("line, word", [
+    ('observer = "kalman"', "controller[0].observer: expected 'none' or 'eso'"),
+    ("observer_bandwidth = -5.0", "controller[0].observer_bandwidth: expected a positive"),
+    ("observer_order = 0", "controller[0].observer_order: expected a disturbance order"),
+    ('observer = "eso"\nobserver_bandwidth = 1000.0',
+     "controller[0].observer_bandwidth: expected a bandwidth whose observer"),
+    ('observer = "eso"\nconstraint_points = 3', "controller[0].observer: expected 'none' with"),
+])
+def test_a_bad_observer_is_one_line(tmp_path, line, word):
+    text = (ROOT / "configs" / "flexjoint_caseB.toml").read_text().replace(
+        'R = 1.0             # r = 1', f'R = 1.0\n{line}', 1).replace(
+        'output = "results/flexjoint_caseB"', f'output = "{(tmp_path / "o").as_posix()}"')
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    res = CliRunner().invoke(app, ["run", str(path), "-q"])
+    assert res.exit_code == 2 and word in res.stderr, res.output
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
+def test_the_objects_path_is_what_the_loop_runs_without_a_compiled_form():
+    """sim.simulate (the loop over the objects) with the observer: u within the bounds."""
+    truth, model = _mismatch(0.8)
+    b = InputBounds((-1.9,), (1.9,))
+    tr = sim.simulate(truth, MpcFl(MpcFlParams(observer="eso"), qp_options=QP), b, [0.6], 0.01,
+                      3.0, 0.0025, "v", model=model)
+    assert tr.status == "ok" and np.abs(tr.u).max() <= 1.9 + 1e-9
