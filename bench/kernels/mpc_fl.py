@@ -57,7 +57,8 @@ def data(ctrl) -> tuple:
 
 def _observer_data(ctrl, m: int) -> tuple:
     """Return the observers' arrays (:func:`bench.controllers.observer.kernel_data`) and a
-    scratch vector, at data's entries 46 to 54 (``sizes[0, 0] == 0``: no observer)."""
+    scratch vector, at data's entries 46 to 54 (``sizes[0, 0] == 0``: no observer).
+    """
     from bench.controllers.observer import kernel_data
 
     obs = getattr(ctrl, "_obs", None)
