@@ -36,10 +36,10 @@ def test_the_observer_finds_a_polynomial_disturbance_and_the_chains_derivatives(
 
     rng = np.random.default_rng(7)
     ob = ChainObserver(r, m, omega, dt)
-    s = np.zeros(r)
+    s, ob_v = np.zeros(r), 0.0
     for k in range(300):
         v = float(rng.uniform(-1, 1))
-        est = ob.update(s[0], ob_v if k else 0.0)
+        ob.update(s[0], ob_v)  # the v applied over the interval before (none at first)
         ob_v = v
         sol = solve_ivp(lambda t, q: np.r_[q[1:], v + sigma(t)], (k * dt, (k + 1) * dt), s,
                         rtol=1e-12, atol=1e-13)

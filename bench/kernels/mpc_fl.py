@@ -56,8 +56,9 @@ def data(ctrl) -> tuple:
 
 
 def _observer_data(ctrl, m: int) -> tuple:
-    """Return the observers' arrays (:func:`bench.controllers.observer.kernel_data`) and a
-    scratch vector, at data's entries 46 to 54 (``sizes[0, 0] == 0``: no observer).
+    """Return the observers' arrays and a scratch vector: data's entries 46 to 54.
+
+    See :func:`bench.controllers.observer.kernel_data` (``sizes[0, 0] == 0``: none).
     """
     from bench.controllers.observer import kernel_data
 
