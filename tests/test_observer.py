@@ -172,3 +172,30 @@ def test_the_objects_path_is_what_the_loop_runs_without_a_compiled_form():
     tr = sim.simulate(truth, MpcFl(MpcFlParams(observer="eso"), qp_options=QP), b, [0.6], 0.01,
                       3.0, 0.0025, "v", model=model)
     assert tr.status == "ok" and np.abs(tr.u).max() <= 1.9 + 1e-9
+
+
+@pytest.mark.parametrize("form", ["error", "integral", "augmented"])
+def test_lqt_fl_takes_the_observer_too(form, monkeypatch):
+    """LQT-FL's three forms with the observer: on the exact model its runs are plain
+    LQT-FL's; with the link 20 % heavier, where plain LQT-FL ends far off (or swings away), the run ends on
+    the reference, its RMSE within 2 % of the nominal run's; the engines agree."""
+    from bench.controllers.lqt_fl import LqtFl, LqtFlParams
+
+    truth, model = _mismatch()
+    none = InputBounds((-math.inf,), (math.inf,))
+
+    def run(obs, plant, t_final=30.0):
+        return engine.run(plant, LqtFl(LqtFlParams(form=form, observer=obs)), none, [0.6],
+                          0.01, t_final, 0.0025, "v", model=model)
+    nominal, exact = run("none", model), run("eso", model)
+    np.testing.assert_allclose(exact.y, nominal.y, rtol=0, atol=1e-9)
+    plain, eso = run("none", truth), run("eso", truth)
+
+    def rmse(tr):
+        return float(np.sqrt(np.mean((tr.y[:, 0] - 0.6) ** 2)))
+    assert abs(plain.y[-1, 0] - 0.6) > 0.1  # far outside the 2 % band (0.012)
+    assert abs(eso.y[-1, 0] - 0.6) < 0.02 * 0.6 and abs(rmse(eso) / rmse(nominal) - 1) < 0.02
+    _objects(monkeypatch)
+    objects = run("eso", truth, 5.0)
+    assert objects.engine == "python-objects"
+    np.testing.assert_allclose(objects.y, eso.y[:len(objects.y)], rtol=0, atol=1e-8)

@@ -476,20 +476,25 @@ def test_a_killed_study_resumes_to_the_same_board(tmp_path):
 
 
 @pytest.mark.parametrize("board", ["robust_flexjoint_caseA", "robust_flexjoint_caseB_g1",
-                                   "robust_twolink_caseC", "robust_twolink_caseD"])
+                                   "robust_twolink_caseC", "robust_twolink_caseD",
+                                   "robust_flexjoint_observer", "robust_twolink_observer"])
 def test_a_committed_boards_summary_and_table_are_its_robustness_csv(board):
-    """The committed boards (results/robustness/, 4,460-5,268 runs each: too long to run here):
-    their summary.csv and robustness.md's table recomputed from their robustness.csv, and
-    the draws those of the shipped config."""
+    """The committed boards (results/robustness/, 3,000-9,000 runs each: too long to run
+    here): their summary.csv and robustness.md's table recomputed from their
+    robustness.csv, and the draws those of the shipped config."""
+    import tomllib
+
     from tests.conftest import ROOT
 
     where = ROOT / "results" / "robustness" / board
     rob = pd.read_csv(where / "robustness.csv", keep_default_na=False, na_values=[""])
     summ = pd.read_csv(where / "summary.csv")
-    studies = robust.prepare(ROOT / "configs" / f"{board}.toml", draws=1)
+    config = ROOT / "configs" / f"{board}.toml"
+    studies = robust.prepare(config, draws=1)
+    draws = tomllib.loads(config.read_text())["robustness"]["draws"]
     assert list(dict.fromkeys(rob.perturbation)) == [s.name for s in studies]
     n_out = rob.output.nunique()
-    assert len(summ) == len(studies) * 4 * n_out
+    assert len(summ) == len(studies) * len(studies[0].cfg.controllers) * n_out
     word = rob.status.str.split(":").str[0]
     rob = rob.assign(ok=word == "ok", kept=~word.isin(["diverged", "failed"]))
     md = (where / "robustness.md").read_text()
@@ -497,7 +502,7 @@ def test_a_committed_boards_summary_and_table_are_its_robustness_csv(board):
                                            sort=False):
         row = summ[(summ.perturbation == per) & (summ.controller == ctrl) &
                    (summ.output == out)].iloc[0]
-        assert row.draws == len(g) == (1 if per in ("delay_1", "disturbance") else 100)
+        assert row.draws == len(g) == (1 if per in ("delay_1", "disturbance") else draws)
         assert row.success_rate == pytest.approx(g.ok.mean())
         assert row.rmse_median == pytest.approx(g.rmse[g.kept].median(), nan_ok=True)
         assert row.n_diverged == (word[g.index] == "diverged").sum()

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg as sla
 
-from bench.controllers import target
+from bench.controllers import observer, target
 from bench.controllers.base import (
     InputBounds,
     StepResult,
@@ -54,6 +54,9 @@ class LqtFlParams:
     form : ``"error"``, ``"integral"`` or ``"augmented"`` (see the module docstring)
     target, target_margin : as MPC-FL's (:mod:`bench.controllers.target`): ``"reachable"``
         tracks the steady-state target nearest the reference
+    observer, observer_bandwidth, observer_order : as MPC-FL's
+        (:mod:`bench.controllers.observer`): ``"eso"`` puts the gain on the estimated
+        chain and applies ``v`` less the estimated disturbance
     """
 
     Q: float | list[float] | list[list[float]] = 1.0
@@ -61,6 +64,9 @@ class LqtFlParams:
     form: str = "error"
     target: str = "reference"
     target_margin: float = 0.05
+    observer: str = "none"
+    observer_bandwidth: float = 40.0
+    observer_order: int = 3
 
     def __post_init__(self):
         if self.form not in FORMS:
@@ -68,6 +74,7 @@ class LqtFlParams:
         check_weight(self.Q, "Q")
         check_weight(self.R, "R", positive=True)
         target.check_target(self)
+        observer.check_observer(self)
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -112,11 +119,15 @@ class LqtFl:
         self.v = np.zeros(n_in)
         self.xi = np.zeros(n_y)  # integral of the tracking error
         target.prepare(self, plant)
+        observer.prepare(self, plant, n_in)
 
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
         """Return the saturated ``u`` and the ``v`` it came from (tracking ``aim(r)``)."""
         r = target.aim(self, r)
-        z = np.array(self.plant.fl_state(x))
+        if self._obs is None:
+            z, sig = np.array(self.plant.fl_state(x)), None
+        else:  # the gain on the observers' chain, v - sigma_bar applied
+            z, sig = observer.observe(self, x)
         e = self._C @ z - r
         form = self.params.form
         if form == "augmented":
@@ -129,8 +140,11 @@ class LqtFl:
                 self.xi = self.xi + self.dt * e
             self.v = -(self.K @ dz)
         alpha, beta = self.plant.linearizing_law(x)
-        u = alpha + beta @ self.v
-        return StepResult(saturate(u, self.bounds), self.v, u_raw=u)
+        v = self.v if sig is None else self.v - sig
+        u = alpha + beta @ v
+        if sig is not None:
+            self._v_app = v
+        return StepResult(saturate(u, self.bounds), v, u_raw=u)
 
     def hold_law(self):
         """Return the law that realises a held ``v`` between samples: ``u = alpha + beta v``.
@@ -152,6 +166,6 @@ class LqtFl:
             plant_kernel.function(name)
         self.reset(plant, dt, bounds)
         data = lqt_fl.pack(self.K, self._A, self._B, self._C, bounds, self.dt,
-                           FORMS.index(self.params.form))
+                           FORMS.index(self.params.form), self._obs)
         return target.aimed(self, ControllerKernel(lqt_fl.step, data, names, holds_v=True),
                             reference)

@@ -141,9 +141,7 @@ class MpcFl:
         target.prepare(self, plant)
         horizon.prepare(self, plant, A, B)
         self._points_family = ("mimo" if n_in > 1 else "siso") + "_points"
-        self._obs = observer.observers(self.params, plant.relative_degrees, self.dt)
-        self._chain_start = np.cumsum([0, *plant.relative_degrees[:-1]]).astype(int)
-        self._v_app = np.zeros(n_in)  # the v applied over the last interval (the observer's)
+        observer.prepare(self, plant, n_in)
 
     def chi(self, x, r: np.ndarray, z=None) -> np.ndarray:
         """Return ``chi = [z'; y - r]`` (Eq. 20), with ``z' = A z + B v(t_i - dt)``.
@@ -168,19 +166,6 @@ class MpcFl:
         S = self._row_select  # +e_i for an upper bound, -e_i for a lower one
         return S @ T, self._row_bound - S @ w
 
-    def observe(self, x) -> tuple[np.ndarray, np.ndarray]:
-        """Update the observers from the measured output; return ``z_hat`` and ``sigma_bar``.
-
-        Each chain's output is its first Brunovsky state, ``fl_state(x)``'s there (the
-        measured output, which the model does not change).
-        """
-        z = np.asarray(self.plant.fl_state(x), float)
-        z_hat, sig = np.empty_like(z), np.empty(len(self._obs))
-        for i, (ob, a) in enumerate(zip(self._obs, self._chain_start)):
-            z_hat[a:a + ob.r] = ob.update(float(z[a]), float(self._v_app[i]))[:ob.r]
-            sig[i] = ob.sigma_bar()
-        return z_hat, sig
-
     def step(self, t: float, x, r: np.ndarray) -> StepResult:
         """Return ``u`` and ``v`` at this sample (tracking ``target.aim`` of ``r``).
 
@@ -189,7 +174,7 @@ class MpcFl:
         """
         if self._obs is None:
             return self._step(x, self.chi(x, target.aim(self, r)), None)
-        z_hat, sig = self.observe(x)
+        z_hat, sig = observer.observe(self, x)
         res = self._step(x, self.chi(x, target.aim(self, r), z_hat), sig)
         self._v_app = res.v.copy()
         return res

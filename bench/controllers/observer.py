@@ -69,7 +69,7 @@ def check_observer(params) -> None:
     if isinstance(m, bool) or not isinstance(m, int) or not 1 <= m <= MAX_ORDER:
         raise ValueError("observer_order", f"a disturbance order from 1 (a constant) to "
                          f"{MAX_ORDER}", m)
-    if params.observer != "none" and params.constraint_points != 1:
+    if params.observer != "none" and getattr(params, "constraint_points", 1) != 1:
         raise ValueError("observer", "'none' with constraint_points > 1 (the bounds along the "
                          "horizon are not shifted by the estimated disturbance)",
                          params.observer)
@@ -153,17 +153,18 @@ def observers(params, relative_degrees, dt: float) -> list[ChainObserver] | None
                           float(dt)) for r in relative_degrees]
 
 
-def kernel_data(obs: list[ChainObserver] | None, n_out: int) -> tuple:
-    """Return the observers as arrays for the compiled step (:mod:`bench.kernels.mpc_fl`).
+def kernel_data(obs: list[ChainObserver] | None, n_out: int, v_app=None) -> tuple:
+    """Return the observers as arrays for a compiled step (:mod:`bench.kernels.observer`).
 
-    ``(sizes, Phi, Gam, L, mean, state, sig, v_app)``: ``sizes[i] = [r_i, m]`` (a row of
-    zeros without observers), the matrices padded to the longest chain, ``sig`` the
-    ``sigma_bar`` of each chain and ``v_app`` the ``v`` applied over the last interval.
+    ``(sizes, Phi, Gam, L, mean, state, sig, v_app, pred)``: ``sizes[i] = [r_i, m]`` (a row
+    of zeros without observers), the matrices padded to the longest chain, ``sig`` each
+    chain's ``sigma_bar``, ``v_app`` the ``v`` applied over the last interval and ``pred``
+    scratch.
     """
     if obs is None:
         z = np.zeros
         return (np.zeros((n_out, 2), dtype=np.int64), z((n_out, 0, 0)), z((n_out, 0)),
-                z((n_out, 0)), z((n_out, 0)), z((n_out, 0)), z(n_out), z(n_out))
+                z((n_out, 0)), z((n_out, 0)), z((n_out, 0)), z(n_out), z(n_out), z(0))
     n = max(o.r + o.m for o in obs)
     m = max(o.m for o in obs)
     sizes = np.array([[o.r, o.m] for o in obs], dtype=np.int64)
@@ -173,4 +174,29 @@ def kernel_data(obs: list[ChainObserver] | None, n_out: int) -> tuple:
         k = o.r + o.m
         Phi[i, :k, :k], Gam[i, :k], L[i, :k] = o.Phi, o.Gam, o.L
         mean[i, :o.m], state[i, :k] = o.mean, o.state
-    return sizes, Phi, Gam, L, mean, state, np.zeros(n_out), np.zeros(n_out)
+    applied = np.zeros(n_out) if v_app is None else np.array(v_app, float)
+    return sizes, Phi, Gam, L, mean, state, np.zeros(n_out), applied, np.zeros(n)
+
+
+def prepare(ctrl, plant, n_in: int) -> None:
+    """Set a controller up with its observers (its ``reset``): ``ctrl._obs`` and the rest.
+
+    ``ctrl.params`` has ``observer``, ``observer_bandwidth`` and ``observer_order``.
+    """
+    ctrl._obs = observers(ctrl.params, plant.relative_degrees, ctrl.dt)
+    ctrl._chain_start = np.cumsum([0, *plant.relative_degrees[:-1]]).astype(int)
+    ctrl._v_app = np.zeros(n_in)  # the v applied over the last interval
+
+
+def observe(ctrl, x) -> tuple[np.ndarray, np.ndarray]:
+    """Update ``ctrl``'s observers from the measured output; return ``z_hat``, ``sigma_bar``.
+
+    Each chain's output is its first Brunovsky state, ``fl_state(x)``'s there (the
+    measured output, which the model does not change).
+    """
+    z = np.asarray(ctrl.plant.fl_state(x), float)
+    z_hat, sig = np.empty_like(z), np.empty(len(ctrl._obs))
+    for i, (ob, a) in enumerate(zip(ctrl._obs, ctrl._chain_start)):
+        z_hat[a:a + ob.r] = ob.update(float(z[a]), float(ctrl._v_app[i]))[:ob.r]
+        sig[i] = ob.sigma_bar()
+    return z_hat, sig

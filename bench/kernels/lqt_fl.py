@@ -18,13 +18,19 @@ from __future__ import annotations
 
 import numpy as np
 
+from bench.kernels import observer
 from bench.kernels.base import template
 
 ERROR, INTEGRAL, AUGMENTED = 0, 1, 2
 
 
-def pack(K, A, B, C, bounds, dt: float, form: int) -> tuple:
-    """Return the ``data`` tuple: gains, the chain, bounds, the state ``v``, ``xi``, scratch."""
+def pack(K, A, B, C, bounds, dt: float, form: int, observers=None) -> tuple:
+    """Return the ``data`` tuple: gains, the chain, bounds, ``v``, ``xi``, scratch, observers.
+
+    The observers' arrays are :func:`bench.controllers.observer.kernel_data`'s.
+    """
+    from bench.controllers.observer import kernel_data
+
     f = np.ascontiguousarray
     lo, hi = bounds.arrays
     n_z, n_u, n_y = A.shape[0], B.shape[1], C.shape[0]
@@ -32,15 +38,22 @@ def pack(K, A, B, C, bounds, dt: float, form: int) -> tuple:
             np.zeros(n_u), np.zeros(n_y),  # v(t_i - dt) and xi, the integral of y - r
             np.zeros(n_z), np.zeros(K.shape[1]),  # z and the gain's argument
             np.zeros(n_u), np.zeros((n_u, n_u)),  # alpha(x), beta(x)
-            np.array([float(dt), float(form)]))
+            np.array([float(dt), float(form)])) + kernel_data(observers, n_u)
 
 
 @template
 def step(fl_state, linearizing_law, t, x, r, p, data, u_cmd, u_raw, v, stats):
-    """LQT-FL at one sample: ``v`` of the chosen form, ``u = alpha + beta v``, saturated."""
-    K, A, B, C, lo, hi, vs, xi, z, w, alpha, beta, consts = data
+    """LQT-FL at one sample: ``v`` of the chosen form, ``u = alpha + beta v``, saturated.
+
+    With observers, the gain acts on their ``z_hat`` and ``v - sigma_bar`` is applied.
+    """
+    K, A, B, C, lo, hi, vs, xi, z, w, alpha, beta, consts = data[:13]
+    o_sizes, o_Phi, o_Gam, o_L, o_mean, o_state, sig, v_app, o_pred = data[13:]
     dt, form = consts[0], int(consts[1])
+    observed = o_sizes[0, 0] != 0
     fl_state(x, p, z)
+    if observed:
+        observer.observe(z, o_sizes, o_Phi, o_Gam, o_L, o_mean, o_state, sig, v_app, o_pred)
     n_z, n_y, n_u = z.shape[0], C.shape[0], vs.shape[0]
     if form == AUGMENTED:
         for i in range(n_z):  # z' = A z + B v
@@ -80,14 +93,17 @@ def step(fl_state, linearizing_law, t, x, r, p, data, u_cmd, u_raw, v, stats):
                 s += K[k, j] * w[j]
             vs[k] = -s
     linearizing_law(x, p, alpha, beta)
+    if observed:  # the v applied: v - sigma_bar
+        for k in range(n_u):
+            v_app[k] = vs[k] - sig[k]
     for i in range(n_u):  # u = alpha + beta v (Eq. 6), then the shared saturation
         s = 0.0
         for k in range(n_u):
-            s += beta[i, k] * vs[k]
+            s += beta[i, k] * (v_app[k] if observed else vs[k])
         u = alpha[i] + s
         u_raw[i] = u
         c = u if u > lo[i] or u != u else lo[i]
         u_cmd[i] = c if c < hi[i] or c != c else hi[i]
-        v[i] = vs[i]
+        v[i] = v_app[i] if observed else vs[i]
     stats[0], stats[1], stats[2], stats[3] = 0, 1, 0, 0
     return 0

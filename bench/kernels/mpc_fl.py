@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.kernels import qp
+from bench.kernels import observer, qp
 from bench.kernels.base import ControllerKernel, kernel, template
 from bench.kernels.laguerre_mpc import linear_terms
 
@@ -56,17 +56,10 @@ def data(ctrl) -> tuple:
 
 
 def _observer_data(ctrl, m: int) -> tuple:
-    """Return the observers' arrays and a scratch vector: data's entries 46 to 54.
-
-    See :func:`bench.controllers.observer.kernel_data` (``sizes[0, 0] == 0``: none).
-    """
+    """Return the observers' arrays: data's entries 46 to 54 (``observer.kernel_data``)."""
     from bench.controllers.observer import kernel_data
 
-    obs = getattr(ctrl, "_obs", None)
-    arrays = kernel_data(obs, m)
-    if obs is not None:
-        arrays[7][:] = ctrl._v_app
-    return arrays + (np.zeros(arrays[1].shape[1]),)
+    return kernel_data(getattr(ctrl, "_obs", None), m, getattr(ctrl, "_v_app", None))
 
 
 def _horizon_data(ctrl) -> tuple:
@@ -113,7 +106,7 @@ def step(fl_state, linearizing_law, fl_input, fl_state_inverse, fl_input_jacobia
     observed = o_sizes[0, 0] != 0
     fl_state(x, p, z)
     if observed:  # z <- the observers' z_hat, and their sigma_bar (controllers.observer)
-        _observe(z, o_sizes, o_Phi, o_Gam, o_L, o_mean, o_state, sig, v_app, o_pred)
+        observer.observe(z, o_sizes, o_Phi, o_Gam, o_L, o_mean, o_state, sig, v_app, o_pred)
     for j in range(n_z):  # z' = A z + B v, gathered by index from [z, v]
         s = zdot_src[j]
         chi[j] = z[s] if s < n_z else v[s - n_z]
@@ -196,33 +189,6 @@ def step(fl_state, linearizing_law, fl_input, fl_state_inverse, fl_input_jacobia
             v_out[k] = v[k] - sig[k]
             v_app[k] = v_out[k]
     return 0
-
-
-@kernel
-def _observe(z, sizes, Phi, Gam, L, mean, state, sig, v_app, pred):
-    """Update each chain's observer from its output ``z[start]``; write ``z_hat`` into ``z``.
-
-    As :meth:`bench.controllers.observer.ChainObserver.update` and ``sigma_bar``.
-    """
-    start = 0
-    for c in range(sizes.shape[0]):
-        r, mm = sizes[c, 0], sizes[c, 1]
-        n = r + mm
-        for a in range(n):  # Phi s + Gam v, the applied v held over the last interval
-            s = 0.0
-            for b in range(n):
-                s += Phi[c, a, b] * state[c, b]
-            pred[a] = s + Gam[c, a] * v_app[c]
-        innovation = z[start] - pred[0]
-        for a in range(n):
-            state[c, a] = pred[a] + L[c, a] * innovation
-        for a in range(r):
-            z[start + a] = state[c, a]
-        s = 0.0
-        for k in range(mm):
-            s += mean[c, k] * state[c, r + k]
-        sig[c] = s
-        start += r
 
 
 @kernel
