@@ -15,6 +15,29 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
 
 
+def case_b_with(tmp_path: Path, line: str):
+    """Run ``bench run`` on Case B with ``line`` added to MPC-FL's settings; return the result.
+
+    The output goes under ``tmp_path / "o"``.
+    """
+    from typer.testing import CliRunner
+
+    from bench.cli import app
+
+    text = (CONFIGS / "flexjoint_caseB.toml").read_text().replace(
+        'R = 1.0             # r = 1', f'R = 1.0\n{line}', 1).replace(
+        'output = "results/flexjoint_caseB"', f'output = "{(tmp_path / "o").as_posix()}"')
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    return CliRunner().invoke(app, ["run", str(path), "-q"])
+
+
+def assert_one_line(res, tmp_path: Path, word: str) -> None:
+    """Exit 2, ``word`` in a one-line stderr, and nothing written under ``tmp_path / "o"``."""
+    assert res.exit_code == 2 and word in res.stderr, res.output
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
 @pytest.fixture(autouse=True)
 def _close_figures():
     yield

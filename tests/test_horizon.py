@@ -19,7 +19,7 @@ from bench.controllers.base import InputBounds
 from bench.controllers.mpc_fl import MpcFl, MpcFlParams
 from bench.plants import FlexJoint, TwoLink
 from bench.plants.twolink import TwoLinkParams
-from tests.conftest import ROOT
+from tests.conftest import ROOT, assert_one_line, case_b_with
 
 QP = {"max_iter": 38, "tol": 1e-10}
 
@@ -200,14 +200,7 @@ def test_where_the_bounds_hold_the_reference_the_options_are_the_paper_controlle
     ("constraint_spacing = -1.0", "controller[0].constraint_spacing: expected a positive"),
 ])
 def test_bad_points_are_one_line(tmp_path, line, word):
-    text = (ROOT / "configs" / "flexjoint_caseB.toml").read_text().replace(
-        'R = 1.0             # r = 1', f'R = 1.0\n{line}', 1).replace(
-        'output = "results/flexjoint_caseB"', f'output = "{(tmp_path / "o").as_posix()}"')
-    path = tmp_path / "bad.toml"
-    path.write_text(text)
-    res = CliRunner().invoke(app, ["run", str(path), "-q"])
-    assert res.exit_code == 2 and word in res.stderr, res.output
-    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+    assert_one_line(case_b_with(tmp_path, line), tmp_path, word)
 
 
 def test_points_for_mpc_jl_are_refused():

@@ -9,16 +9,14 @@ import math
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
-from typer.testing import CliRunner
 
 from bench import engine
 from bench import simulate as sim
-from bench.cli import app
 from bench.controllers.base import InputBounds
 from bench.controllers.mpc_fl import MpcFl, MpcFlParams
 from bench.controllers.observer import ChainObserver
 from bench.plants import FlexJoint, TwoLink
-from tests.conftest import ROOT
+from tests.conftest import assert_one_line, case_b_with
 
 QP = {"max_iter": 38, "tol": 1e-10}
 
@@ -155,14 +153,7 @@ def test_it_recovers_the_nominal_response_where_plain_mpc_fl_diverges():
     ('observer = "eso"\nconstraint_points = 3', "controller[0].observer: expected 'none' with"),
 ])
 def test_a_bad_observer_is_one_line(tmp_path, line, word):
-    text = (ROOT / "configs" / "flexjoint_caseB.toml").read_text().replace(
-        'R = 1.0             # r = 1', f'R = 1.0\n{line}', 1).replace(
-        'output = "results/flexjoint_caseB"', f'output = "{(tmp_path / "o").as_posix()}"')
-    path = tmp_path / "bad.toml"
-    path.write_text(text)
-    res = CliRunner().invoke(app, ["run", str(path), "-q"])
-    assert res.exit_code == 2 and word in res.stderr, res.output
-    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+    assert_one_line(case_b_with(tmp_path, line), tmp_path, word)
 
 
 def test_the_objects_path_is_what_the_loop_runs_without_a_compiled_form():
@@ -177,8 +168,9 @@ def test_the_objects_path_is_what_the_loop_runs_without_a_compiled_form():
 @pytest.mark.parametrize("form", ["error", "integral", "augmented"])
 def test_lqt_fl_takes_the_observer_too(form, monkeypatch):
     """LQT-FL's three forms with the observer: on the exact model its runs are plain
-    LQT-FL's; with the link 20 % heavier, where plain LQT-FL ends far off (or swings away), the run ends on
-    the reference, its RMSE within 2 % of the nominal run's; the engines agree."""
+    LQT-FL's; with the link 20 % heavier, where plain LQT-FL ends far off (or swings away),
+    the run ends on the reference, its RMSE within 2 % of the nominal run's; the engines
+    agree."""
     from bench.controllers.lqt_fl import LqtFl, LqtFlParams
 
     truth, model = _mismatch()

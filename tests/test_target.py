@@ -8,15 +8,13 @@ import math
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
 from bench import engine
-from bench.cli import app
 from bench.controllers.base import InputBounds
 from bench.controllers.mpc_fl import MpcFl, MpcFlParams
 from bench.controllers.target import reachable
 from bench.plants import FlexJoint, TwoLink
-from tests.conftest import ROOT
+from tests.conftest import ROOT, assert_one_line, case_b_with
 
 
 @pytest.mark.parametrize("bound", [4.5, 1.8, 0.56])
@@ -60,14 +58,7 @@ def test_case_b_at_4_5_holds_its_target_without_swinging_over():
     ("target_margin = 0.7", "controller[0].target_margin: expected a share"),
 ])
 def test_a_bad_target_is_one_line(tmp_path, line, word):
-    text = (ROOT / "configs" / "flexjoint_caseB.toml").read_text().replace(
-        'R = 1.0             # r = 1', f'R = 1.0\n{line}', 1).replace(
-        'output = "results/flexjoint_caseB"', f'output = "{(tmp_path / "o").as_posix()}"')
-    path = tmp_path / "bad.toml"
-    path.write_text(text)
-    res = CliRunner().invoke(app, ["run", str(path), "-q"])
-    assert res.exit_code == 2 and word in res.stderr, res.output
-    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+    assert_one_line(case_b_with(tmp_path, line), tmp_path, word)
 
 
 @pytest.mark.parametrize("unused, used, other", [
