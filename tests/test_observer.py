@@ -191,3 +191,30 @@ def test_lqt_fl_takes_the_observer_too(form, monkeypatch):
     objects = run("eso", truth, 5.0)
     assert objects.engine == "python-objects"
     np.testing.assert_allclose(objects.y, eso.y[:len(objects.y)], rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("plant, bound, ref, Q", [(FlexJoint(), 7.0, [0.6], 1.0),
+                                                  (TwoLink(), 6.0, [0.5, 0.5], 150.0)])
+def test_lqt_fl_with_the_observer_does_not_wind_up_on_its_saturation(plant, bound, ref, Q,
+                                                                    monkeypatch):
+    """LQT-FL saturates its input at the sample. Fed the v it asked for, the observer took
+    the saturation for a disturbance and wound up (the joint at +-7 on the exact model
+    ended at -7,133 rad); fed the v the saturated input realises, its runs are plain
+    LQT-FL's within 1 % of RMSE, on both engines."""
+    from bench.controllers.lqt_fl import LqtFl, LqtFlParams
+
+    b = InputBounds((-bound,) * plant.n_u, (bound,) * plant.n_u)
+
+    def run(obs, t_final=30.0):
+        return engine.run(plant, LqtFl(LqtFlParams(Q=Q, form="integral", observer=obs)), b,
+                          ref, 0.01, t_final, 0.0025, "v")
+    plain, eso = run("none"), run("eso")
+    assert (plain.clip_share > 0).any() and eso.status == "ok"
+
+    def rmse(tr):
+        return np.sqrt(np.mean((tr.y - np.array(ref)) ** 2, axis=0))
+    np.testing.assert_allclose(rmse(eso), rmse(plain), rtol=0.01)
+    assert np.abs(eso.y[-1] - ref).max() < 0.02 * 0.5
+    _objects(monkeypatch)
+    objects = run("eso", 5.0)
+    np.testing.assert_allclose(objects.y, eso.y[:len(objects.y)], rtol=0, atol=1e-8)

@@ -142,9 +142,12 @@ class LqtFl:
         alpha, beta = self.plant.linearizing_law(x)
         v = self.v if sig is None else self.v - sig
         u = alpha + beta @ v
-        if sig is not None:
-            self._v_app = v
-        return StepResult(saturate(u, self.bounds), v, u_raw=u)
+        u_sat = saturate(u, self.bounds)
+        if sig is not None:  # the observer's input: the v the saturated u realises (its
+            # anti-windup: else it takes the saturation for a disturbance and winds up)
+            self._v_app = v if np.array_equal(u_sat, u) else np.linalg.solve(
+                beta, u_sat - alpha)
+        return StepResult(u_sat, v, u_raw=u)
 
     def hold_law(self):
         """Return the law that realises a held ``v`` between samples: ``u = alpha + beta v``.

@@ -54,6 +54,10 @@ MAX_ORDER = 6
 POLE_TOL = 1e-3
 
 
+_RANGE = ("the range that places scales as 1/dt: about 2 to 200 rad/s at dt = 0.01 s with "
+          "the default order")
+
+
 def check_observer(params) -> None:
     """Check ``observer``, ``observer_bandwidth`` and ``observer_order``.
 
@@ -109,9 +113,11 @@ class ChainObserver:
         self.poles = np.exp(-self.omega * self.dt * (1.0 + 0.05 * np.arange(n)))
         try:
             L_s = place_poles(Phi_s.T, (c @ Phi_s).T, self.poles).gain_matrix.T[:, 0]
-        except (ValueError, np.linalg.LinAlgError) as exc:
+        except (ValueError, np.linalg.LinAlgError):
             raise ValueError("observer_bandwidth", f"a bandwidth whose observer poles can be "
-                             f"placed ({exc})", self.omega) from None
+                             f"placed (at dt = {self.dt:g} s the poles asked for, "
+                             f"exp(-omega dt (1 + 0.05 k)), are too close to 0 or to each "
+                             f"other); {_RANGE}", self.omega) from None
         self.L = L_s / T
         # the sigma_bar of the coming interval from [sigma, sigma', ...]: its mean
         self.mean = np.array([self.dt ** k / math.factorial(k + 1) for k in range(self.m)])
@@ -130,9 +136,9 @@ class ChainObserver:
         off = float(np.max(np.abs(np.sort(got.real) - np.sort(self.poles))))
         if not (worst < 1.0 - 1e-12 and off <= POLE_TOL * max(1.0, float(self.poles.max()))):
             raise ValueError("observer_bandwidth", f"a bandwidth whose observer error dynamics "
-                             f"are stable as placed (poles asked at "
-                             f"exp(-omega dt (1 + 0.05 k)); got largest |pole| {worst:.6g}, "
-                             f"{off:.2g} off)", self.omega)
+                             f"come out as placed (asked at exp(-omega dt (1 + 0.05 k)), "
+                             f"placed up to {off:.2g} off them, the largest |pole| "
+                             f"{worst:.6g}); {_RANGE}", self.omega)
 
     def update(self, y: float, v_applied: float) -> np.ndarray:
         """Predict over the last interval (``v_applied`` held), correct by ``y``; return it."""

@@ -105,5 +105,14 @@ def step(fl_state, linearizing_law, t, x, r, p, data, u_cmd, u_raw, v, stats):
         c = u if u > lo[i] or u != u else lo[i]
         u_cmd[i] = c if c < hi[i] or c != c else hi[i]
         v[i] = v_app[i] if observed else vs[i]
+    if observed:  # the observer's input: the v the saturated u realises (its anti-windup)
+        clipped = False
+        for i in range(n_u):
+            if u_cmd[i] != u_raw[i]:
+                clipped = True
+        if clipped:
+            v_eff = np.linalg.solve(beta, u_cmd - alpha)
+            for k in range(n_u):
+                v_app[k] = v_eff[k]
     stats[0], stats[1], stats[2], stats[3] = 0, 1, 0, 0
     return 0
