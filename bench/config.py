@@ -942,6 +942,15 @@ def _plural(words: str) -> str:
     return words
 
 
+def _optional_section(tp):
+    """Return the section of ``Section | None`` (``[model]``: a key in it is the section's)."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1 and isinstance(args[0], type) and issubclass(args[0], BaseModel):
+            return args[0]
+    return tp
+
+
 def _annotation_at(model, loc):
     """Return the annotation and the field names at ``loc`` of a pydantic model, if known."""
     tp, names = model, list(model.model_fields)
@@ -949,7 +958,7 @@ def _annotation_at(model, loc):
         if isinstance(tp, type) and issubclass(tp, BaseModel):
             if part not in tp.model_fields:
                 return None, names
-            tp = tp.model_fields[part].annotation
+            tp = _optional_section(tp.model_fields[part].annotation)
             if isinstance(tp, type) and issubclass(tp, BaseModel):
                 names = list(tp.model_fields)
             continue

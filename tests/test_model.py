@@ -155,6 +155,8 @@ def test_a_model_sweep_key_runs_each_model_once(tmp_path):
     ("{ KK = 80.0 }", "model.params.KK", "did you mean 'K'"),
     ("{ K = -1.0 }", "model.params.K", "positive"),
     ('{ K = "stiff" }', "model.params.K", "a number"),
+    ("{ K = 80.0 }\nx0 = [0.0, 0.0, 0.0, 0.0]", "model.x0", "unknown key; known keys here: "
+     "params"),  # was "model: unknown key (did you mean 'model'?)", the top level's keys
 ])
 def test_bad_model_params_are_one_line_exit_2_and_write_nothing(tmp_path, params, key, word):
     path = tmp_path / "bad.toml"
