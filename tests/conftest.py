@@ -33,9 +33,8 @@ def case_b_with(tmp_path: Path, line: str):
 
 
 def assert_one_line(res, tmp_path: Path, word: str) -> None:
-    """Exit 2, ``word`` in a one-line stderr, and nothing written under ``tmp_path / "o"``."""
-    assert res.exit_code == 2 and word in res.stderr, res.output
-    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+    """:func:`assert_refused` for :func:`case_b_with`'s run: ``word`` names the key too."""
+    assert_refused(res, tmp_path / "bad.toml", "", word, tmp_path / "o")
 
 
 @pytest.fixture(autouse=True)
