@@ -218,3 +218,26 @@ def test_lqt_fl_with_the_observer_does_not_wind_up_on_its_saturation(plant, boun
     _objects(monkeypatch)
     objects = run("eso", 5.0)
     np.testing.assert_allclose(objects.y, eso.y[:len(objects.y)], rtol=0, atol=1e-8)
+
+
+def test_it_starts_at_the_measured_chain_so_a_plant_at_rest_off_zero_stays_put():
+    """The joint at rest at its set point from t = 0: started at zero, the observer's first
+    samples swung the input to +-60 kN m and the run ended off the reference; started at
+    the chain the first measurement gives, the run is plain MPC-FL's."""
+    x_s, _ = FlexJoint().equilibrium([0.6])
+    plant = FlexJoint(x0=list(x_s))
+    none = InputBounds((-math.inf,), (math.inf,))
+    runs = [engine.run(plant, MpcFl(MpcFlParams(observer=o), qp_options=QP), none, [0.6],
+                       0.01, 5.0, 0.0025, "v") for o in ("none", "eso")]
+    np.testing.assert_allclose(runs[1].y, runs[0].y, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(runs[1].u, runs[0].u, rtol=0, atol=1e-6)
+    assert abs(runs[1].y[-1, 0] - 0.6) < 1e-6
+
+
+def test_mpc_jl_refuses_the_observer():
+    from bench.controllers.mpc_jl import MpcJlParams
+
+    with pytest.raises(ValueError) as e:
+        MpcJlParams(observer="eso")
+    assert e.value.args[0] == "observer" and "mpc_jl" in e.value.args[1]
+    MpcJlParams(observer="none")

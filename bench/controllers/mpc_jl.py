@@ -35,7 +35,7 @@ class MpcJlParams(MpcFlParams):
     (Eqs. 43 and 45 agree on them). With ``target = "reachable"`` the model is linearized
     at the target's equilibrium, and the target is tracked. MPC-FL's
     ``constraint_points`` is not built for it: its bounds, on ``u`` itself, stay on the
-    first sample.
+    first sample; nor is its ``observer``, of the Brunovsky chains MPC-JL does not use.
     """
 
     def __post_init__(self):
@@ -43,6 +43,9 @@ class MpcJlParams(MpcFlParams):
         if self.constraint_points != 1:
             raise ValueError("constraint_points", "1 for mpc_jl (the bounds along the horizon "
                              "are built for mpc_fl only)", self.constraint_points)
+        if self.observer != "none":
+            raise ValueError("observer", "'none' for mpc_jl (the observer is of the Brunovsky "
+                             "chains: mpc_fl and lqt_fl)", self.observer)
 
 
 @dataclass

@@ -19,7 +19,8 @@ measured output as a current estimator: ``s_pred = Phi s + Gam v_applied``, then
 (``c`` picks ``y``), their poles placed at ``exp(-omega dt (1 + 0.05 k))``, ``k = 0 ..
 r + m - 1`` (distinct, about ``omega``: the observer's bandwidth). The gain is placed on
 the states scaled by ``dt^k``, where ``Phi`` holds ``1/k!``; placed on the raw states,
-whose ``Phi`` spans ``dt^-7 .. 1``, the poles came out 0.3-0.8 off. Where the model is
+whose ``Phi`` holds ``dt^k / k!`` (1 down to 1e-15 for seven states at ``dt = 0.01``), the
+poles came out 0.3-0.8 off. Where the model is
 exact the prediction is exact, the innovation zero and ``sigma_hat`` zero: MPC-FL with an
 observer is then plain MPC-FL to rounding.
 
@@ -115,13 +116,15 @@ class ChainObserver:
             L_s = place_poles(Phi_s.T, (c @ Phi_s).T, self.poles).gain_matrix.T[:, 0]
         except (ValueError, np.linalg.LinAlgError):
             raise ValueError("observer_bandwidth", f"a bandwidth whose observer poles can be "
-                             f"placed (at dt = {self.dt:g} s the poles asked for, "
+                             f"placed with observer_order = {self.m} (at dt = {self.dt:g} s "
+                             f"the poles asked for, "
                              f"exp(-omega dt (1 + 0.05 k)), are too close to 0 or to each "
                              f"other); {_RANGE}", self.omega) from None
         self.L = L_s / T
         # the sigma_bar of the coming interval from [sigma, sigma', ...]: its mean
         self.mean = np.array([self.dt ** k / math.factorial(k + 1) for k in range(self.m)])
         self.state = np.zeros(n)
+        self.started = False  # the first update takes the chain as measured (see update)
         self._check()
 
     def error_poles(self) -> np.ndarray:
@@ -136,12 +139,24 @@ class ChainObserver:
         off = float(np.max(np.abs(np.sort(got.real) - np.sort(self.poles))))
         if not (worst < 1.0 - 1e-12 and off <= POLE_TOL * max(1.0, float(self.poles.max()))):
             raise ValueError("observer_bandwidth", f"a bandwidth whose observer error dynamics "
-                             f"come out as placed (asked at exp(-omega dt (1 + 0.05 k)), "
+                             f"come out as placed with observer_order = {self.m} at dt = "
+                             f"{self.dt:g} s (asked at exp(-omega dt (1 + 0.05 k)), "
                              f"placed up to {off:.2g} off them, the largest |pole| "
                              f"{worst:.6g}); {_RANGE}", self.omega)
 
-    def update(self, y: float, v_applied: float) -> np.ndarray:
-        """Predict over the last interval (``v_applied`` held), correct by ``y``; return it."""
+    def update(self, y: float, v_applied: float, z0=None) -> np.ndarray:
+        """Predict over the last interval (``v_applied`` held), correct by ``y``; return it.
+
+        At the first sample there is no last interval: the state starts at the chain as
+        the model computes it from the measured state, ``z0`` (its first entry ``y``), and
+        ``sigma = 0``. On the exact model that is the chain itself; started at zero, a
+        plant at rest away from 0 (the maglev at 0.03 m) saw a transient that diverged.
+        """
+        if not self.started:
+            self.started = True
+            self.state[:] = 0.0
+            self.state[:self.r] = [y] + [0.0] * (self.r - 1) if z0 is None else z0
+            return self.state
         pred = self.Phi @ self.state + self.Gam * v_applied
         self.state = pred + self.L * (y - pred[0])
         return self.state
@@ -162,18 +177,18 @@ def observers(params, relative_degrees, dt: float) -> list[ChainObserver] | None
 def kernel_data(obs: list[ChainObserver] | None, n_out: int, v_app=None) -> tuple:
     """Return the observers as arrays for a compiled step (:mod:`bench.kernels.observer`).
 
-    ``(sizes, Phi, Gam, L, mean, state, sig, v_app, pred)``: ``sizes[i] = [r_i, m]`` (a row
-    of zeros without observers), the matrices padded to the longest chain, ``sig`` each
-    chain's ``sigma_bar``, ``v_app`` the ``v`` applied over the last interval and ``pred``
-    scratch.
+    ``(sizes, Phi, Gam, L, mean, state, sig, v_app, pred)``: ``sizes[i] = [r_i, m,
+    started]`` (a row of zeros without observers), the matrices padded to the longest
+    chain, ``sig`` each chain's ``sigma_bar``, ``v_app`` the ``v`` applied over the last
+    interval and ``pred`` scratch.
     """
     if obs is None:
         z = np.zeros
-        return (np.zeros((n_out, 2), dtype=np.int64), z((n_out, 0, 0)), z((n_out, 0)),
+        return (np.zeros((n_out, 3), dtype=np.int64), z((n_out, 0, 0)), z((n_out, 0)),
                 z((n_out, 0)), z((n_out, 0)), z((n_out, 0)), z(n_out), z(n_out), z(0))
     n = max(o.r + o.m for o in obs)
     m = max(o.m for o in obs)
-    sizes = np.array([[o.r, o.m] for o in obs], dtype=np.int64)
+    sizes = np.array([[o.r, o.m, int(o.started)] for o in obs], dtype=np.int64)
     Phi, Gam, L = np.zeros((n_out, n, n)), np.zeros((n_out, n)), np.zeros((n_out, n))
     mean, state = np.zeros((n_out, m)), np.zeros((n_out, n))
     for i, o in enumerate(obs):
@@ -203,6 +218,6 @@ def observe(ctrl, x) -> tuple[np.ndarray, np.ndarray]:
     z = np.asarray(ctrl.plant.fl_state(x), float)
     z_hat, sig = np.empty_like(z), np.empty(len(ctrl._obs))
     for i, (ob, a) in enumerate(zip(ctrl._obs, ctrl._chain_start)):
-        z_hat[a:a + ob.r] = ob.update(float(z[a]), float(ctrl._v_app[i]))[:ob.r]
+        z_hat[a:a + ob.r] = ob.update(float(z[a]), float(ctrl._v_app[i]), z[a:a + ob.r])[:ob.r]
         sig[i] = ob.sigma_bar()
     return z_hat, sig

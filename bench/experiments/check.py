@@ -22,7 +22,8 @@ from bench.experiments.runs import model_of
 from bench.plants.base import RUN_NEEDS, lacking
 
 #: Fewest sweep points checked in worker processes (fewer: here, faster than a pool starts).
-PARALLEL_POINTS = 1000
+#: 2,016 points: 2.5 s here, 1.6 s in two workers; 1,100 points: 2.9 s here, 3.5 s there.
+PARALLEL_POINTS = 2000
 #: Most points in one task of a check in workers (the progress moves a task at a time).
 CHUNK_POINTS = 32
 
@@ -108,6 +109,7 @@ def _check_in_workers(points: list, there: list[int], seen: set[str], jobs: int,
     done = 0
 
     def finished(k, got):
+        """Take task ``k``'s result; stop at its error: the tasks come in the points' order."""
         nonlocal done
         failed, entries = got
         memo.seed(entries)
@@ -116,6 +118,7 @@ def _check_in_workers(points: list, there: list[int], seen: set[str], jobs: int,
             errors.setdefault(*failed)
         if progress is not None:
             progress(done, len(points))
+        return failed is not None
     map_in_workers(_check_chunk, calls, jobs, finished)
     for j in there:
         seen.update(_signatures(points[j][0]))  # built there: skipped here

@@ -296,14 +296,15 @@ def map_in_workers(fn: Callable, calls: Sequence[tuple], jobs: int,
     check). A call that could not be made there (arguments that do not pickle, a worker
     that died, an error in ``fn``) is made in this process instead, so that it raises here
     as it would without workers. ``done(k, result)`` is called here as each call's result
-    is taken, in the order of ``calls``.
+    is taken, in the order of ``calls``; when it returns true the rest are not waited for
+    (the workers are stopped) and the results so far are returned.
     """
     if jobs <= 1 or len(calls) <= 1:
         out = []
         for k, args in enumerate(calls):
             out.append(fn(*args))
-            if done is not None:
-                done(k, out[-1])
+            if done is not None and done(k, out[-1]):
+                break
         return out
     pool = ProcessPoolExecutor(max_workers=min(jobs, len(calls)), mp_context=_context(),
                                initializer=_start_worker,
@@ -316,8 +317,9 @@ def map_in_workers(fn: Callable, calls: Sequence[tuple], jobs: int,
                 out.append(fut.result())
             except Exception:  # noqa: BLE001 - made again here, where it says what is wrong
                 out.append(fn(*args))
-            if done is not None:
-                done(k, out[-1])
+            if done is not None and done(k, out[-1]):
+                _stop_pool(pool)  # the rest are not wanted
+                break
         return out
     except BaseException:
         _stop_pool(pool)

@@ -14,13 +14,21 @@ from bench.kernels.base import kernel
 def observe(z, sizes, Phi, Gam, L, mean, state, sig, v_app, pred):
     """Update each chain's observer from its output ``z[start]``; write ``z_hat`` into ``z``.
 
-    As :meth:`bench.controllers.observer.ChainObserver.update`, then each chain's
+    As :meth:`bench.controllers.observer.ChainObserver.update` (at the first sample,
+    ``sizes[c, 2] == 0``, the chain as the model's ``z`` has it), then each chain's
     ``sigma_bar`` into ``sig``.
     """
     start = 0
     for c in range(sizes.shape[0]):
         r, mm = sizes[c, 0], sizes[c, 1]
         n = r + mm
+        if sizes[c, 2] == 0:  # the first sample: the chain as measured, sigma = 0
+            sizes[c, 2] = 1
+            for a in range(n):
+                state[c, a] = z[start + a] if a < r else 0.0
+            sig[c] = 0.0
+            start += r
+            continue
         for a in range(n):  # Phi s + Gam v, the applied v held over the last interval
             s = 0.0
             for b in range(n):
