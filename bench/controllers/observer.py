@@ -144,18 +144,20 @@ class ChainObserver:
                              f"placed up to {off:.2g} off them, the largest |pole| "
                              f"{worst:.6g}); {_RANGE}", self.omega)
 
-    def update(self, y: float, v_applied: float, z0=None) -> np.ndarray:
+    def update(self, y: float, v_applied: float) -> np.ndarray:
         """Predict over the last interval (``v_applied`` held), correct by ``y``; return it.
 
-        At the first sample there is no last interval: the state starts at the chain as
-        the model computes it from the measured state, ``z0`` (its first entry ``y``), and
-        ``sigma = 0``. On the exact model that is the chain itself; started at zero, a
-        plant at rest away from 0 (the maglev at 0.03 m) saw a transient that diverged.
+        At the first sample there is no last interval: the state starts at rest at the
+        measured output, ``[y, 0, ..., 0]`` and ``sigma = 0``, as MPC-FL assumes the plant
+        starts (``v(t_0 - dt) = 0``). Started at zero, a plant at rest away from 0 (the
+        maglev at 0.03 m) saw a transient that diverged; started at the chain the model
+        computes from the measured state, sensor noise reached its derivatives multiplied
+        by ``K/I = 100`` on the joint, and the first seconds swung.
         """
         if not self.started:
             self.started = True
             self.state[:] = 0.0
-            self.state[:self.r] = [y] + [0.0] * (self.r - 1) if z0 is None else z0
+            self.state[0] = y
             return self.state
         pred = self.Phi @ self.state + self.Gam * v_applied
         self.state = pred + self.L * (y - pred[0])
@@ -218,6 +220,6 @@ def observe(ctrl, x) -> tuple[np.ndarray, np.ndarray]:
     z = np.asarray(ctrl.plant.fl_state(x), float)
     z_hat, sig = np.empty_like(z), np.empty(len(ctrl._obs))
     for i, (ob, a) in enumerate(zip(ctrl._obs, ctrl._chain_start)):
-        z_hat[a:a + ob.r] = ob.update(float(z[a]), float(ctrl._v_app[i]), z[a:a + ob.r])[:ob.r]
+        z_hat[a:a + ob.r] = ob.update(float(z[a]), float(ctrl._v_app[i]))[:ob.r]
         sig[i] = ob.sigma_bar()
     return z_hat, sig

@@ -15,17 +15,19 @@ def observe(z, sizes, Phi, Gam, L, mean, state, sig, v_app, pred):
     """Update each chain's observer from its output ``z[start]``; write ``z_hat`` into ``z``.
 
     As :meth:`bench.controllers.observer.ChainObserver.update` (at the first sample,
-    ``sizes[c, 2] == 0``, the chain as the model's ``z`` has it), then each chain's
-    ``sigma_bar`` into ``sig``.
+    ``sizes[c, 2] == 0``, at rest at the measured output), then each chain's ``sigma_bar``
+    into ``sig``.
     """
     start = 0
     for c in range(sizes.shape[0]):
         r, mm = sizes[c, 0], sizes[c, 1]
         n = r + mm
-        if sizes[c, 2] == 0:  # the first sample: the chain as measured, sigma = 0
+        if sizes[c, 2] == 0:  # the first sample: at rest at the measured output
             sizes[c, 2] = 1
             for a in range(n):
-                state[c, a] = z[start + a] if a < r else 0.0
+                state[c, a] = z[start] if a == 0 else 0.0
+            for a in range(1, r):
+                z[start + a] = 0.0
             sig[c] = 0.0
             start += r
             continue
