@@ -216,16 +216,18 @@ def _bench(*args, cwd):
 
 
 def test_warnings_while_checking_do_not_come_before_the_error(tmp_path):
-    # Q = 1e308 overflows in the weight's symmetry check (a RuntimeWarning), then the
-    # controller cannot be built on the plant: a config error, found by experiments.check
+    # Q = 1e308 overflows when the Gramian is built (RuntimeWarnings), and the controller
+    # cannot be built on the plant: a config error, found by experiments.check, its one line
+    # alone on stderr (a scalar weight is no longer checked by an eigensolve, which failed
+    # first with "Eigenvalues did not converge")
     text = BASE.format(t_final=0.2, out=(tmp_path / "out").as_posix()).replace(
         "Tp = 100.0", "Tp = 100.0\nQ = 1e308")
     path = write(tmp_path, text=text)
     res = _bench("run", str(path), cwd=tmp_path)
     assert res.returncode == 2
     assert res.stderr.splitlines() == [
-        f"{path}: controller[0]: expected settings that fit plant 'flexjoint' (Eigenvalues did "
-        "not converge)"], res.stderr
+        f"{path}: controller[0]: expected settings that fit plant 'flexjoint' (array must not "
+        "contain infs or NaNs)"], res.stderr
 
 
 def test_an_error_after_the_progress_bar_is_the_first_line(tmp_path):
