@@ -25,7 +25,7 @@ exact the prediction is exact, the innovation zero and ``sigma_hat`` zero: MPC-F
 observer is then plain MPC-FL to rounding.
 
 **The cancellation is held as v is.** ``sigma`` changes within an interval (on the joint
-under a 20 % mass error ``sigma`` reaches 190 and changes by about 1 per interval), while
+under a 20 % mass error ``sigma`` reaches 120 and changes by up to 0.15 an interval), while
 the applied ``v`` is held; ``sigma_bar`` is therefore ``sigma``'s mean over the coming
 interval from its estimated derivatives, ``sum_k sigma^(k) dt^k / (k + 1)!``, not its
 value at the sample (which left a bias of half a change an interval, enough to swing
