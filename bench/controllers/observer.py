@@ -20,9 +20,9 @@ measured output as a current estimator: ``s_pred = Phi s + Gam v_applied``, then
 r + m - 1`` (distinct, about ``omega``: the observer's bandwidth). The gain is placed on
 the states scaled by ``dt^k``, where ``Phi`` holds ``1/k!``; placed on the raw states,
 whose ``Phi`` holds ``dt^k / k!`` (1 down to 1e-15 for seven states at ``dt = 0.01``), the
-poles came out 0.3-0.8 off. Where the model is
-exact the prediction is exact, the innovation zero and ``sigma_hat`` zero: MPC-FL with an
-observer is then plain MPC-FL to rounding.
+poles came out 0.3-0.8 off. Where the model is exact the prediction is exact, the
+innovation zero and ``sigma_hat`` zero: MPC-FL with an observer is then plain MPC-FL to
+rounding.
 
 **The cancellation is held as v is.** ``sigma`` changes within an interval (on the joint
 under a 20 % mass error ``sigma`` reaches 120 and changes by up to 0.15 an interval), while
@@ -124,7 +124,7 @@ class ChainObserver:
         # the sigma_bar of the coming interval from [sigma, sigma', ...]: its mean
         self.mean = np.array([self.dt ** k / math.factorial(k + 1) for k in range(self.m)])
         self.state = np.zeros(n)
-        self.started = False  # the first update takes the chain as measured (see update)
+        self.started = False  # the first update starts it at rest at y (see update)
         self._check()
 
     def error_poles(self) -> np.ndarray:

@@ -69,9 +69,14 @@ def check(cfg: ExperimentConfig, out: Path | None = None,
             progress(j + 1, len(points))
 
 
+def _signature(c: ExperimentConfig, cc: ControllerConfig) -> str:
+    """Return what tells a built controller apart: its settings and the model it is on."""
+    return repr((c.model_params, cc))
+
+
 def _signatures(c: ExperimentConfig) -> list[str]:
-    """Return what tells a point's controllers apart: a controller built on that model."""
-    return [repr((c.model_params, cc)) for cc in c.controllers]
+    """Return the signatures of a point's controllers (:func:`_signature`)."""
+    return [_signature(c, cc) for cc in c.controllers]
 
 
 def _new_builds(points: list, seen: set[str]) -> list[int]:
@@ -176,7 +181,7 @@ def _check_point(cfg: ExperimentConfig, where: str | None, keys: dict | None,
                           show_got=False) from None
     require_members(cfg.source, cfg.plant, plant, RUN_NEEDS)
     for i, cc in enumerate(cfg.controllers):
-        sig = repr((cfg.model_params, cc))
+        sig = _signature(cfg, cc)
         if sig in seen:
             continue
         seen.add(sig)
