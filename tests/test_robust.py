@@ -478,7 +478,8 @@ def test_a_killed_study_resumes_to_the_same_board(tmp_path):
 @pytest.mark.parametrize("board", ["robust_flexjoint_caseA", "robust_flexjoint_caseB_g1",
                                    "robust_twolink_caseC", "robust_twolink_caseD",
                                    "robust_flexjoint_observer", "robust_twolink_observer",
-                                   "robust_flexjoint_observer_nmpc"])
+                                   "robust_flexjoint_observer_nmpc",
+                                   "robust_twolink_observer_nmpc"])
 def test_a_committed_boards_summary_and_table_are_its_robustness_csv(board):
     """The committed boards (results/robustness/, 3,000-9,000 runs each: too long to run
     here): their summary.csv and robustness.md's table recomputed from their
