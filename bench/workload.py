@@ -34,17 +34,33 @@ MAX_RUNS = 100_000
 MAX_SAMPLES = 200_000_000
 #: Ceiling on the RK4 sub-steps of all runs together, at the upper bound (about 3 h).
 MAX_SUBSTEPS = 2_000_000_000
-#: Rough cost of one RK4 sub-step [s]. Measured on this 2-core machine, one process,
-#: 10 s runs of configs/flexjoint_caseA.toml at max_step = dt and dt / 32: 3.0-3.3 us for
-#: mpc_fl, lqt_fl and sdre, 9.5 us for mpc_tsf (whose law is evaluated at every stage).
+#: Rough cost of one RK4 sub-step [s], in Python (the loop over the objects' methods).
+#: Measured on this 2-core machine, one process, 10 s runs of configs/flexjoint_caseA.toml
+#: at max_step = dt and dt / 32: 3.0-3.3 us for mpc_fl, lqt_fl and sdre, 9.5 us for
+#: mpc_tsf (whose law is evaluated at every stage).
 SUBSTEP_S = 5e-6
 #: Rough cost of one sample besides the sub-steps, the controller's step and the loop's
-#: bookkeeping [s]. Measured as above: 17 us mpc_fl, 22 us lqt_fl, 54 us sdre, 79 us mpc_tsf.
+#: bookkeeping [s], in Python. Measured as above: 17 us mpc_fl, 22 us lqt_fl, 54 us sdre,
+#: 79 us mpc_tsf; each controller's is this times its :data:`STEP_COST`.
 SAMPLE_S = 40e-6
-#: Rough cost of one run besides its samples [s]: resolving and checking its point, building
-#: it, writing its files (the 504 runs of configs/sweep_flexjoint_mpcfl.toml took 25.7 s
-#: with --jobs 1, about 20 ms a run beyond its samples).
+#: Rough cost of one run besides its samples [s], in Python: resolving and checking its
+#: point, building it, writing its files (the 504 runs of configs/sweep_flexjoint_mpcfl.toml
+#: took 25.7 s with --jobs 1 before the compiled engine, about 20 ms a run beyond its samples).
 RUN_S = 0.02
+#: A sample's cost against :data:`SAMPLE_S`, in Python (NMPC's CasADi SQP, which has no
+#: compiled form: 1.6-12 ms a step, ``results/paper/timing.md``). Not named: 1. Also what
+#: orders a pool's runs, the costliest first (:mod:`bench.experiments.runner`).
+STEP_COST = {"mpc_tsf": 4.0, "sdre": 2.0, "nmpc": 100.0}
+#: The same on the compiled engine, where a run has a compiled form (bench's plants and
+#: controllers but NMPC) [s]: a sample, step and bookkeeping, by controller (the compiled
+#: medians of ``results/paper/timing.md``: MPC-FL 0.54 us a step, SDRE 2.4-4.0, MPC-TSF
+#: 38.7 on the joint and 120.5 on the arm); an RK4 sub-step (its four evaluations of the
+#: plant and the law at 73 ns); a run besides its samples (the 504-run sweep: 5.5 ms a run
+#: beyond its loop, and 2 ms checking its point).
+COMPILED_SAMPLE_S = {"mpc_fl": 1e-6, "lqt_fl": 1e-6, "mpc_jl": 1.5e-6, "sdre": 4e-6,
+                     "mpc_tsf": 80e-6}
+COMPILED_SUBSTEP_S = 0.3e-6
+COMPILED_RUN_S = 0.008
 #: ``bench run`` notes the estimate on stderr when it is longer than this [s].
 NOTE_S = 60.0
 
@@ -55,7 +71,7 @@ class Workload:
 
     ``substeps`` is the estimate (every interval at ``max_step``), ``substeps_max`` the
     upper bound (every interval refined); ``seconds`` is the estimate's time in one
-    process at :data:`SUBSTEP_S`, :data:`SAMPLE_S` and :data:`RUN_S`.
+    process at ``run_s``, ``sample_s`` and ``substep_s`` (:func:`costs`).
     """
 
     points: int
@@ -66,6 +82,11 @@ class Workload:
     #: The config's key for each factor: runs, samples per run, sub-steps per sample
     #: (at the estimate and at the upper bound).
     keys: tuple[str, str, str, str]
+    #: A run's rough cost besides its samples, a sample's and a sub-step's [s], means over
+    #: the config's runs (each on the engine it takes; :func:`estimate`).
+    run_s: float = RUN_S
+    sample_s: float = SAMPLE_S
+    substep_s: float = SUBSTEP_S
 
     @property
     def samples(self) -> int:
@@ -85,7 +106,8 @@ class Workload:
     @property
     def seconds(self) -> float:
         """Rough time of the estimate in one process [s]."""
-        return self.runs * RUN_S + self.samples * SAMPLE_S + self.substeps * SUBSTEP_S
+        return self.runs * self.run_s + self.samples * self.sample_s + \
+            self.substeps * self.substep_s
 
     def describe(self) -> str:
         """Return the estimate in one line."""
@@ -133,8 +155,34 @@ def estimate(cfg) -> Workload:
         if switch > nsub:  # as simulate: the refinement happens only then
             nsub_max = nsub + (clip if clip > nsub else 0) + switch
             finest_key = "experiment.switch_step" if switch > clip else "experiment.clip_step"
+    each = [costs(cfg, c.name) for c in cfg.controllers]
+    total = sum(per_ctrl)
+    mean = [sum(n * c[k] for n, c in zip(per_ctrl, each)) / total if total else RUN_S
+            for k in range(3)]
     return Workload(sw.count(section, cfg.source) * draws, runs, samples, nsub, nsub_max,
-                    (runs_key, samples_key, "experiment.max_step", finest_key))
+                    (runs_key, samples_key, "experiment.max_step", finest_key), *mean)
+
+
+def costs(cfg, controller: str) -> tuple[float, float, float]:
+    """Return a rough ``(run, sample, sub-step)`` cost [s] of one controller's runs of ``cfg``.
+
+    On the compiled engine (:data:`COMPILED_SAMPLE_S`) when the config's engine is not
+    ``"python"`` and the plant's and the controller's classes have compiled forms (a
+    ``kernel``), else in Python (:data:`SAMPLE_S` times :data:`STEP_COST`). Rough: within a
+    few times of a run's time on this machine, to say minutes from hours.
+    """
+    from bench import registry
+
+    def compiled(kind, name) -> bool:
+        try:
+            return "kernel" in vars(registry.find(kind, name))
+        except Exception:  # noqa: BLE001 - not registered (yet): the Python estimate
+            return False
+
+    if cfg.engine != "python" and controller in COMPILED_SAMPLE_S and \
+            compiled("plant", cfg.plant) and compiled("controller", controller):
+        return COMPILED_RUN_S, COMPILED_SAMPLE_S[controller], COMPILED_SUBSTEP_S
+    return RUN_S, SAMPLE_S * STEP_COST.get(controller, 1.0), SUBSTEP_S
 
 
 def refuse(work: Workload, path, past: str = "`bench run --yes` runs past it") -> None:

@@ -303,3 +303,25 @@ def test_messages_name_things_as_the_config_does_and_stay_short(tmp_path):
     res = runner.invoke(app, ["run", str(path), "-q"])
     assert res.exit_code == 2 and "1e+302 samples" in res.stderr
     assert not re.search(r"\d{16}", res.stderr), res.stderr
+
+
+def test_the_estimate_takes_each_runs_engine_and_controller(tmp_path):
+    """A compiled run is timed at the compiled engine's costs, NMPC's at its CasADi solve's:
+    a board of NMPC runs was announced as "about 4 min" and took an hour."""
+    path = write_config(tmp_path, controllers=("mpc_fl", "nmpc"))
+    cfg = cfg_mod.load(path)
+    auto, python = (workload.estimate(dataclasses.replace(cfg, engine=e))
+                    for e in ("auto", "python"))
+    run, sample, sub = workload.costs(cfg, "mpc_fl")
+    assert (run, sample, sub) == (workload.COMPILED_RUN_S, workload.COMPILED_SAMPLE_S[
+        "mpc_fl"], workload.COMPILED_SUBSTEP_S)
+    assert workload.costs(dataclasses.replace(cfg, engine="python"), "mpc_fl")[1] > 10 * sample
+    nmpc = workload.costs(cfg, "nmpc")  # no compiled form: on any engine, its own cost
+    assert nmpc == workload.costs(dataclasses.replace(cfg, engine="python"), "nmpc")
+    assert nmpc[1] >= 1e-3  # 1.6-12 ms a step (results/paper/timing.md)
+    # the mean of the two controllers' runs, one each
+    assert auto.sample_s == pytest.approx((sample + nmpc[1]) / 2)
+    assert python.seconds > auto.seconds
+    # a plant bench does not know has no compiled form here: the Python costs
+    assert workload.costs(dataclasses.replace(cfg, plant="no_such_plant"), "mpc_fl") == \
+        (workload.RUN_S, workload.SAMPLE_S, workload.SUBSTEP_S)

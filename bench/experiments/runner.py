@@ -128,15 +128,17 @@ def run_sweeps(work: Sequence[tuple[ExperimentConfig, Path]], jobs: int = 1,
             client.close()  # closed already when the runs went to it; closing twice is fine
 
 
-#: Rough cost of a run's sample against MPC-FL's, to hand out the costliest runs first.
-_STEP_COST = {"mpc_tsf": 4.0, "sdre": 2.0, "nmpc": 60.0}
-#: The same for the engines: the kernels interpreted (SDRE's step 2 ms against 10 µs).
+#: A run's cost on each engine against the compiled one's, to order a pool's runs beside
+#: each controller's :data:`bench.workload.STEP_COST` (the kernels interpreted: SDRE's step
+#: 2 ms against 10 µs).
 _ENGINE_COST = {"python": 50.0}
 
 
 def _cost(cfg: ExperimentConfig, spec: RunSpec) -> float:
     """Return a rough cost of a run, to order a pool's runs (:func:`run_sweeps`)."""
-    return _STEP_COST.get(spec.controller.name, 1.0) * cfg.t_final / cfg.dt * \
+    from bench.workload import STEP_COST
+
+    return STEP_COST.get(spec.controller.name, 1.0) * cfg.t_final / cfg.dt * \
         _ENGINE_COST.get(cfg.engine, 1.0)
 
 
