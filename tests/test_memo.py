@@ -41,6 +41,30 @@ def test_the_key_is_every_byte_of_the_arguments():
     assert np.array_equal(laguerre.kept_gramian_factor(F, Qh, T), S)
 
 
+def test_another_weight_takes_the_kept_exponentials_and_gives_a_fresh_gramians_bits(
+        monkeypatch):
+    """A sweep over the weights (``Q``, ``R``: ``Qh``) changes the Gramian but not its
+    exponentials, which are computed once; each Gramian is a fresh one's to the bit, and one
+    ulp of ``F`` or ``T`` is another entry."""
+    memo.clear()
+    F, Qh, T = _factor_inputs()
+    calls = []
+    expm = laguerre.sla.expm
+    monkeypatch.setattr(laguerre.sla, "expm", lambda A: calls.append(1) or expm(A))
+    weights = [Qh, 10 * Qh, Qh[:2], np.vstack([Qh, Qh[:1]])]
+    kept = [laguerre.kept_gramian_factor(F, W, T) for W in weights]
+    assert len(calls) == 1  # one batched call for the four Gramians
+    fresh = [laguerre.gramian_factor(F, W, T) for W in weights]
+    assert len(calls) == 5 and all(np.array_equal(a, b) for a, b in zip(kept, fresh))
+    G = F.copy()
+    G[1, 0] = np.nextafter(G[1, 0], -np.inf)
+    assert np.array_equal(laguerre.kept_gramian_factor(G, Qh, T),
+                          laguerre.gramian_factor(G, Qh, T))
+    laguerre.kept_gramian_factor(F, 2 * Qh, np.nextafter(T, np.inf))
+    assert len(calls) == 5 + 2 + 1  # G kept and fresh, then the new T
+    memo.clear()
+
+
 def test_snapshot_and_seed_carry_the_entries():
     """A worker seeded with the parent's tables answers without computing."""
     calls = []

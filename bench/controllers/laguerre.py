@@ -37,7 +37,7 @@ solve, with an error near ``cond(R11) eps = sqrt(cond(Omega)) eps`` instead of
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cache, cached_property
 
@@ -156,28 +156,55 @@ def _psd_sqrt(M: np.ndarray) -> np.ndarray:
     return (V * np.sqrt(np.clip(w, 0.0, None))).T
 
 
-def gramian_factor(F: np.ndarray, Qh: np.ndarray, T: float) -> np.ndarray:
+def gramian_factor(F: np.ndarray, Qh: np.ndarray, T: float,
+                   exponentials: Callable[[np.ndarray, float], np.ndarray] | None = None
+                   ) -> np.ndarray:
     """Return upper-triangular ``S`` with ``S^T S = int_0^T expm(F^T t) Qh^T Qh expm(F t) dt``.
 
     Square-root doubling from a 12-point Gauss-Legendre rule on ``[0, T/2^m]``, see the
     module docstring. The exponentials at the nodes and at the doubling spans ``h 2^k``
-    come from one batched ``scipy.linalg.expm`` call: it runs the same algorithm on each
-    slice (the same numbers to the bit as one call each), without the wrapper's cost
-    paid 12 + m times (a sweep point's Gramian: 1.05 ms, then 0.69 ms).
+    come from ``exponentials(F, T)`` (default :func:`node_exponentials`; they do not
+    depend on the weight ``Qh``).
     """
     n = F.shape[0]
+    m, _, _, w = _doubling(F, T)
+    E = (exponentials or node_exponentials)(F, T)
+    rows = [math.sqrt(wi) * (Qh @ Ei) for Ei, wi in zip(E, w)]
+    S = _triangularise(np.vstack(rows), n)
+    for Ek in E[len(w):]:
+        S = _triangularise(np.vstack([S, S @ Ek]), n)
+    return S
+
+
+def _doubling(F: np.ndarray, T: float) -> tuple[int, float, np.ndarray, np.ndarray]:
+    """Return the doublings ``m``, the span ``h = T/2^m``, and the rule's nodes and weights."""
     norm = max(np.linalg.norm(F, 2), 1.0 / T)
     m = max(2, math.ceil(math.log2(T * norm / _STEP_NORM)))
     h = T / 2**m
     xg, wg = _gauss_rule()
-    tau, w = (xg + 1.0) * h / 2.0, wg * h / 2.0
+    return m, h, (xg + 1.0) * h / 2.0, wg * h / 2.0
+
+
+def node_exponentials(F: np.ndarray, T: float) -> np.ndarray:
+    """Return ``expm(F t)`` at :func:`gramian_factor`'s nodes, then at its spans ``h 2^k``.
+
+    One batched ``scipy.linalg.expm`` call: it runs the same algorithm on each slice (the
+    same numbers to the bit as one call each), without the wrapper's cost paid 12 + m
+    times (a sweep point's Gramian: 1.05 ms, then 0.69 ms).
+    """
+    m, h, tau, _ = _doubling(F, T)
     spans = h * 2.0 ** np.arange(m)  # h, 2h, 4h, ...: the same floats as doubling h
-    E = sla.expm(F[None] * np.concatenate([tau, spans])[:, None, None])
-    rows = [math.sqrt(wi) * (Qh @ Ei) for Ei, wi in zip(E, w)]
-    S = _triangularise(np.vstack(rows), n)
-    for Ek in E[len(tau):]:
-        S = _triangularise(np.vstack([S, S @ Ek]), n)
-    return S
+    return sla.expm(F[None] * np.concatenate([tau, spans])[:, None, None])
+
+
+#: :func:`node_exponentials` kept by its arguments' bytes (:mod:`bench.memo`): the weights
+#: of a sweep (``Q``, ``R``) change the Gramian but not these, 0.55 ms of its 0.7.
+kept_node_exponentials = memoized(node_exponentials)
+
+
+def _kept_gramian_factor(F: np.ndarray, Qh: np.ndarray, T: float) -> np.ndarray:
+    """:func:`gramian_factor` from the kept exponentials (:data:`kept_node_exponentials`)."""
+    return gramian_factor(F, Qh, T, kept_node_exponentials)
 
 
 @cache
@@ -190,7 +217,7 @@ def _gauss_rule() -> tuple[np.ndarray, np.ndarray]:
 
 #: :func:`gramian_factor` kept by its arguments' bytes (:mod:`bench.memo`), for the models
 #: fixed over a run: a sweep's check and its run build the same controller.
-kept_gramian_factor = memoized(gramian_factor)
+kept_gramian_factor = memoized(_kept_gramian_factor)
 
 
 def _triangularise(W: np.ndarray, n: int) -> np.ndarray:
