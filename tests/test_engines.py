@@ -365,6 +365,56 @@ def test_a_pool_compiles_the_loops_missing_from_the_cache_in_its_workers(tmp_pat
                                   "True", "[False,", "True]"], out.stdout
 
 
+@pytest.mark.skipif(pool.START_METHOD != "forkserver", reason="a fork server's preload")
+def test_the_fork_server_loads_the_cached_loops_before_it_forks_the_workers(tmp_path):
+    """``preload_loops`` names the runs to come to the fork server started before the config
+    was read: it loads their cached loop once, and every worker forked from it has the loop
+    before its first run (without it, each worker loaded it, 0.3-0.4 s). Not named (a pool
+    asked first): the server goes on without, and the workers load their own. The file it
+    was named in is gone either way, with its folder."""
+    import subprocess
+    import sys
+
+    code = textwrap.dedent(f"""
+        import dataclasses, glob, os, sys
+        from bench import config, experiments
+        from bench.experiments import pool
+
+        def loaded():
+            return sorted(m for m in sys.modules if m.startswith("bench_loop_"))
+
+        if __name__ == "__main__":
+            preload = sys.argv[1] == "preload"
+            experiments.start_workers_early(2)  # before the config is read, as bench run
+            cfg = config.load({str(CONFIGS / "flexjoint_caseA.toml")!r})
+            cfg = dataclasses.replace(cfg, controllers=[c for c in cfg.controllers
+                                                        if c.name == "mpc_fl"])
+            pairs = experiments.plan_runs(cfg)
+            if sys.argv[2] == "compile":
+                experiments.warm(pairs)  # into the disk cache, in this process
+            elif preload:
+                experiments.preload_loops(pairs)
+            got = experiments.map_in_workers(loaded, [(), ()], 2)
+            left = glob.glob(os.path.join(os.environ["TMPDIR"], "bench-preload-*"))
+            print(len(loaded()), [len(g) for g in got], len(left))
+        """)
+    script = tmp_path / "preload.py"
+    script.write_text(code)
+    (tmp_path / "tmp").mkdir()
+    env = {**os.environ, "BENCH_CACHE_DIR": str(tmp_path / "cache"),
+           "TMPDIR": str(tmp_path / "tmp")}
+
+    def run(*args):
+        out = subprocess.run([sys.executable, str(script), *args], capture_output=True,
+                             text=True, env=env, timeout=600, cwd=tmp_path)
+        assert out.returncode == 0, out.stderr
+        return out.stdout.split()
+
+    assert run("none", "compile") == ["1", "[0,", "0]", "0"]  # the parent's own, compiled
+    assert run("preload", "-") == ["0", "[1,", "1]", "0"]  # the server's, in both workers
+    assert run("none", "-") == ["0", "[0,", "0]", "0"]
+
+
 def test_a_kind_tried_for_a_pool_is_not_tried_again(monkeypatch):
     """A loop numba will not cache (``NUMBA_OPT=0``) stays out of the cache after its
     compile: a second ``warm`` in the same process (``bench run``'s, then ``run_many``'s)

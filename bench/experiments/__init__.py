@@ -51,6 +51,7 @@ from bench.experiments.plan import (
 )
 from bench.experiments.pool import (
     map_in_workers,
+    preload_loops,
     run_experiment,
     run_many,
     start_workers_early,
@@ -77,9 +78,9 @@ __all__ = [
     "CURVES", "RUNS_DIR", "STAMP", "STATUS_RULES", "STATUS_WORDS", "RunResult", "RunSpec",
     "build_controller", "check", "check_unlocked", "config_hash", "figure_keys",
     "guard_output", "lock_output", "lost_run", "model_of", "most_serious",
-    "perturbation_of", "plan", "plan_runs", "run_experiment", "run_many", "run_one",
-    "run_status", "run_sweep", "run_sweeps", "simulate_config", "start_workers_early",
-    "map_in_workers", "uncached",
+    "perturbation_of", "plan", "plan_runs", "preload_loops", "run_experiment", "run_many",
+    "run_one", "run_status", "run_sweep", "run_sweeps", "simulate_config",
+    "start_workers_early", "map_in_workers", "uncached",
     "status_of", "status_summary", "status_word", "sweep_keys", "warm", "write_outputs",
     "write_qps",
 ]

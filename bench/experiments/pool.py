@@ -235,14 +235,19 @@ def _stop_pool(pool) -> None:
             pass
 
 
-def _context():
-    """Return the multiprocessing context of the pools (:data:`START_METHOD`)."""
+def _context(pool: bool = True):
+    """Return the multiprocessing context of the pools (:data:`START_METHOD`).
+
+    For a ``pool`` to start now: the fork server waits for :func:`preload_loops` no longer.
+    """
     import multiprocessing
 
     ctx = multiprocessing.get_context(START_METHOD)
     if START_METHOD == "forkserver":
         ctx.set_forkserver_preload(list(PRELOAD))
         _ensure_forkserver()
+        if pool:
+            preload_loops()
     return ctx
 
 
@@ -250,20 +255,89 @@ def _context():
 #: numba besides the modules a run unpickles (numba's import is 0.3 s a worker). No more:
 #: the first pool waits for the server's imports, which the parent's reading and checking
 #: of the config (0.8-1.1 s) barely hide; matplotlib (0.7 s) or numba's CPU target (0.4 s)
-#: there made every run start later by as much as each worker saved.
+#: there made every run start later by as much as each worker saved. Last, the compiled
+#: loops of the runs to come, once the parent has named them (:mod:`bench.experiments.preload`,
+#: :func:`preload_loops`): ``bench run`` names them before its check, which hides their
+#: loading (0.25 s a loop) on a sweep.
 PRELOAD = ("__main__", "bench.experiments", "bench.engine.build", "bench.kernels.flexjoint",
-           "bench.kernels.twolink", "bench.kernels.mpc_fl")
+           "bench.kernels.twolink", "bench.kernels.mpc_fl", "bench.experiments.preload")
 
 
 def start_workers_early(jobs: int) -> None:
     """Start the fork server now, so that its imports overlap this process's reading and check.
 
     :func:`run_many`'s pools fork their workers from it; started at the first pool
-    instead, its 0.8 s of imports came after the check, before any run. Does nothing for
-    one job or without a fork server.
+    instead, its 0.8 s of imports came after the check, before any run. The server then
+    waits for :func:`preload_loops` to name the runs to come (or for the first pool), and
+    loads their compiled loops (:mod:`bench.experiments.preload`). Does nothing for one job
+    or without a fork server.
     """
-    if jobs > 1 and START_METHOD == "forkserver":
-        _context()
+    global _PRELOAD_PATH
+    if jobs <= 1 or START_METHOD != "forkserver":
+        return
+    import atexit
+    import tempfile
+    from multiprocessing import forkserver
+
+    from bench.experiments import preload
+
+    path = None
+    if getattr(forkserver._forkserver, "_forkserver_pid", None) is None:  # not running yet
+        try:  # a folder of this user's alone: the server unpickles what it finds there
+            path = os.path.join(tempfile.mkdtemp(prefix="bench-preload-"), "runs.pkl")
+        except OSError:
+            path = None
+    if path:  # the server removes it once read; if it never reads it, this process does
+        atexit.register(_remove, path)
+        os.environ[preload.ENV] = path
+        _PRELOAD_PATH = path
+    try:
+        _context(pool=False)
+    finally:
+        os.environ.pop(preload.ENV, None)
+
+
+#: The file the fork server waits for (:func:`preload_loops`), until it is written.
+_PRELOAD_PATH: str | None = None
+
+
+def preload_loops(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]] = ()) -> None:
+    """Name the runs to come to the fork server, which loads their cached compiled loops.
+
+    One run of each kind (:func:`_kinds`): the server loads those whose loop is in the disk
+    cache, once, before it forks any worker, so that no worker loads it again (a worker's
+    first run started 0.3-0.4 s later when it loaded its loop itself, in every pool).
+    Nothing to name (or no server waiting): the server goes on at once. Written once.
+    """
+    global _PRELOAD_PATH
+    path, _PRELOAD_PATH = _PRELOAD_PATH, None
+    if path is None:
+        return
+    import pickle
+
+    try:
+        blob = pickle.dumps(list(_kinds(jobs_list).values()))
+    except Exception:  # noqa: BLE001 - a plugin's run that does not pickle: no preload
+        blob = pickle.dumps([])
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "wb") as f:
+            f.write(blob)
+        os.replace(tmp, path)  # whole or not there: the server waits for the name
+    except OSError:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+
+
+def _remove(path: str) -> None:
+    """Remove a preload file (:func:`preload_loops`) and its folder, if they are still there."""
+    for gone in (os.unlink, lambda p: os.rmdir(os.path.dirname(p))):
+        try:
+            gone(path)
+        except OSError:
+            pass
 
 
 def _ensure_forkserver() -> None:

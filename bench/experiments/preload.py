@@ -1,0 +1,59 @@
+"""Imported by the fork server (:data:`bench.experiments.pool.PRELOAD`): the cached loops.
+
+The parent names, in the environment variable :data:`ENV`, a file in a folder of its own
+(the user's alone) that it writes once it has read its config: pickled ``(config, run)``
+pairs, one of each kind of compiled run it is about to hand to a pool
+(:func:`bench.experiments.pool.preload_loops`). The server waits for it after its
+imports, and loads the loops that are in the disk cache. Loaded here once, the loops are
+in every worker forked from the server: a worker's first run started 0.3-0.4 s later when
+the worker loaded its loop itself, each worker of each pool. Nothing here
+raises: a loop not loaded is loaded by the run that needs it, as without this module.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+
+#: The environment variable that names the file (removed here once it is read).
+ENV = "BENCH_PRELOAD_LOOPS"
+
+
+#: How long the server waits for the file [s], its parent alive (it is written before the
+#: parent's first pool, which waits for the server).
+WAIT_S = 600.0
+
+
+def _load() -> None:
+    path = os.environ.pop(ENV, None)
+    if not path:
+        return
+    import time
+
+    parent, t0 = os.getppid(), time.monotonic()
+    while not os.path.exists(path):  # the parent reads its config meanwhile
+        if os.getppid() != parent or time.monotonic() - t0 > WAIT_S:
+            return
+        time.sleep(0.005)
+    try:
+        with open(path, "rb") as f:
+            pairs = pickle.load(f)
+    except Exception:  # noqa: BLE001 - a cache: the runs load their loops
+        return
+    finally:
+        from bench.experiments.pool import _remove
+
+        _remove(path)
+    if not pairs:
+        return
+    from bench.experiments.pool import _cached, _compile_pair, _pin_blas_threads
+
+    # one BLAS thread, as in every worker: a BLAS thread pool started here would be forked
+    # into each worker without its threads
+    _pin_blas_threads()
+    for cfg, spec in pairs:
+        if _cached(cfg, spec):  # the others are compiled before the runs (pool.warm)
+            _compile_pair(cfg, spec)
+
+
+_load()
