@@ -199,8 +199,9 @@ def test_a_check_in_workers_raises_the_first_bad_points_error_and_keeps_the_gram
         k for (p, _), k in zip(cfg.points, cfg.point_keys) if (p, _) in good))
     memo.clear()
     experiments.check(cfg_ok, jobs=jobs)
-    table = memo._TABLES[f"{laguerre.gramian_factor.__module__}.gramian_factor"]
+    table = memo._TABLES[f"{laguerre.__name__}._kept_gramian_factor"]
     assert len(table) == len(good) == 12  # one Gramian a point (N and Q differ), here too
+    assert len(memo._TABLES[f"{laguerre.__name__}.node_exponentials"]) == 3  # one an N
 
 
 def test_a_scheduler_without_workers_is_a_one_line_error(tmp_path, monkeypatch):
