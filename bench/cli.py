@@ -248,7 +248,7 @@ def run(config: ConfigArg,
             if scheduler is None:  # the workers' imports while this process reads, checks
                 experiments.start_workers_early(jobs or _cores())
             cfg = cfg_mod.load(config, qp, step("resolving sweep points"), budget, engine)
-            experiments.preload_loops(experiments.plan_runs(cfg))
+            experiments.preload_loops([cfg])
             experiments.check(cfg, out_dir, step("checking sweep points"),
                               1 if scheduler else jobs or _cores())
             if plots is not None:

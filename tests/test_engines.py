@@ -393,7 +393,7 @@ def test_the_fork_server_loads_the_cached_loops_before_it_forks_the_workers(tmp_
             if sys.argv[2] == "compile":
                 experiments.warm(pairs)  # into the disk cache, in this process
             elif preload:
-                experiments.preload_loops(pairs)
+                experiments.preload_loops([cfg])
             got = experiments.map_in_workers(loaded, [(), ()], 2)
             left = glob.glob(os.path.join(os.environ["TMPDIR"], "bench-preload-*"))
             print(len(loaded()), [len(g) for g in got], len(left))
@@ -413,6 +413,28 @@ def test_the_fork_server_loads_the_cached_loops_before_it_forks_the_workers(tmp_
     assert run("none", "compile") == ["1", "[0,", "0]", "0"]  # the parent's own, compiled
     assert run("preload", "-") == ["0", "[1,", "1]", "0"]  # the server's, in both workers
     assert run("none", "-") == ["0", "[0,", "0]", "0"]
+
+
+@pytest.mark.skipif(pool.START_METHOD != "forkserver", reason="a fork server's preload")
+def test_a_config_refused_at_once_does_not_keep_the_waiting_fork_server(tmp_path):
+    """The fork server starts before the config is read and waits for the runs to load. A
+    config refused before that (here a missing key's value) ended its process before the
+    server's imports did: the server waited on for its parent, holding the terminal's pipes,
+    and ``bench run`` seemed to hang for minutes after its one-line error. It exits with
+    its parent, and removes the folder it was to read from."""
+    import subprocess
+    import sys
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[experiment]\nname = "x"\ndt = "fast"\n')
+    (tmp_path / "tmp").mkdir()
+    env = {**os.environ, "TMPDIR": str(tmp_path / "tmp")}
+    for args in (["run", str(bad)], ["run", str(tmp_path / "missing.toml")]):
+        out = subprocess.run([sys.executable, "-m", "bench.cli", *args, "--jobs", "2"],
+                             capture_output=True, text=True, env=env, timeout=60)
+        # run() returns once the pipes are closed: the server is gone too
+        assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert list((tmp_path / "tmp").iterdir()) == []
 
 
 def test_a_kind_tried_for_a_pool_is_not_tried_again(monkeypatch):

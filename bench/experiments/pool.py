@@ -283,13 +283,18 @@ def start_workers_early(jobs: int) -> None:
 
     path = None
     if getattr(forkserver._forkserver, "_forkserver_pid", None) is None:  # not running yet
-        try:  # a folder of this user's alone: the server unpickles what it finds there
-            path = os.path.join(tempfile.mkdtemp(prefix="bench-preload-"), "runs.pkl")
-        except OSError:
-            path = None
+        import secrets
+
+        # a folder made only when the runs are named (nothing is left if this process is
+        # killed before), of a name nobody can guess, this user's alone: the server
+        # unpickles what it finds there
+        path = os.path.join(tempfile.gettempdir(), f"bench-preload-{secrets.token_hex(8)}",
+                            "runs.pkl")
     if path:  # the server removes it once read; if it never reads it, this process does
         atexit.register(_remove, path)
-        os.environ[preload.ENV] = path
+        # this process's id: the server waits for the file while it lives (it may end
+        # before the server's imports do, a config refused at once)
+        os.environ[preload.ENV] = f"{os.getpid()}:{path}"
         _PRELOAD_PATH = path
     try:
         _context(pool=False)
@@ -301,13 +306,15 @@ def start_workers_early(jobs: int) -> None:
 _PRELOAD_PATH: str | None = None
 
 
-def preload_loops(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]] = ()) -> None:
-    """Name the runs to come to the fork server, which loads their cached compiled loops.
+def preload_loops(configs: Sequence[ExperimentConfig] = ()) -> None:
+    """Name the runs of ``configs`` to the fork server, which loads their cached loops.
 
     One run of each kind (:func:`_kinds`): the server loads those whose loop is in the disk
     cache, once, before it forks any worker, so that no worker loads it again (a worker's
     first run started 0.3-0.4 s later when it loaded its loop itself, in every pool).
-    Nothing to name (or no server waiting): the server goes on at once. Written once.
+    Called before the configs are checked: a config whose runs cannot be planned names
+    none (the check says why). Nothing to name (or no server waiting): the server goes on
+    at once. Written once.
     """
     global _PRELOAD_PATH
     path, _PRELOAD_PATH = _PRELOAD_PATH, None
@@ -315,11 +322,17 @@ def preload_loops(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]] = ()) ->
         return
     import pickle
 
+    from bench.experiments.plan import plan_runs
+
     try:
-        blob = pickle.dumps(list(_kinds(jobs_list).values()))
-    except Exception:  # noqa: BLE001 - a plugin's run that does not pickle: no preload
-        blob = pickle.dumps([])
+        blob = pickle.dumps(list(_kinds([p for c in configs for p in plan_runs(c)]).values()))
+    except Exception:  # noqa: BLE001 - not checked yet, or a plugin's run that does not
+        blob = pickle.dumps([])  # pickle: no preload
     tmp = f"{path}.tmp"
+    try:
+        os.mkdir(os.path.dirname(path), 0o700)  # not there before: else it is not ours
+    except OSError:
+        return
     try:
         with open(tmp, "wb") as f:
             f.write(blob)

@@ -1,7 +1,7 @@
 """Imported by the fork server (:data:`bench.experiments.pool.PRELOAD`): the cached loops.
 
 The parent names, in the environment variable :data:`ENV`, a file in a folder of its own
-(the user's alone) that it writes once it has read its config: pickled ``(config, run)``
+(made then, the user's alone) that it writes once it has read its config: pickled ``(config, run)``
 pairs, one of each kind of compiled run it is about to hand to a pool
 (:func:`bench.experiments.pool.preload_loops`). The server waits for it after its
 imports, and loads the loops that are in the disk cache. Loaded here once, the loops are
@@ -15,7 +15,8 @@ from __future__ import annotations
 import os
 import pickle
 
-#: The environment variable that names the file (removed here once it is read).
+#: The environment variable that names the parent and the file, ``<pid>:<path>`` (removed
+#: here once it is read).
 ENV = "BENCH_PRELOAD_LOOPS"
 
 
@@ -25,14 +26,18 @@ WAIT_S = 600.0
 
 
 def _load() -> None:
-    path = os.environ.pop(ENV, None)
-    if not path:
+    named = os.environ.pop(ENV, None)
+    if not named:
         return
     import time
 
-    parent, t0 = os.getppid(), time.monotonic()
+    from bench.experiments.pool import _remove
+
+    pid, _, path = named.partition(":")
+    t0 = time.monotonic()
     while not os.path.exists(path):  # the parent reads its config meanwhile
-        if os.getppid() != parent or time.monotonic() - t0 > WAIT_S:
+        if not pid.isdigit() or os.getppid() != int(pid) or time.monotonic() - t0 > WAIT_S:
+            _remove(path)  # its folder: the parent is gone (a SIGKILL), or never wrote it
             return
         time.sleep(0.005)
     try:
@@ -41,8 +46,6 @@ def _load() -> None:
     except Exception:  # noqa: BLE001 - a cache: the runs load their loops
         return
     finally:
-        from bench.experiments.pool import _remove
-
         _remove(path)
     if not pairs:
         return
