@@ -371,7 +371,8 @@ def test_the_fork_server_loads_the_cached_loops_before_it_forks_the_workers(tmp_
     was read: it loads their cached loop once, and every worker forked from it has the loop
     before its first run (without it, each worker loaded it, 0.3-0.4 s). Not named (a pool
     asked first): the server goes on without, and the workers load their own. The file it
-    was named in is gone either way, with its folder."""
+    was named in is gone either way, with its folder; a file that cannot be written does not
+    keep the pool waiting."""
     import subprocess
     import sys
 
@@ -392,6 +393,9 @@ def test_the_fork_server_loads_the_cached_loops_before_it_forks_the_workers(tmp_
             pairs = experiments.plan_runs(cfg)
             if sys.argv[2] == "compile":
                 experiments.warm(pairs)  # into the disk cache, in this process
+            elif sys.argv[2] == "taken":  # its folder made by another: not written there
+                os.mkdir(os.path.dirname(pool._PRELOAD_PATH))
+                experiments.preload_loops([cfg])
             elif preload:
                 experiments.preload_loops([cfg])
             got = experiments.map_in_workers(loaded, [(), ()], 2)
@@ -413,6 +417,9 @@ def test_the_fork_server_loads_the_cached_loops_before_it_forks_the_workers(tmp_
     assert run("none", "compile") == ["1", "[0,", "0]", "0"]  # the parent's own, compiled
     assert run("preload", "-") == ["0", "[1,", "1]", "0"]  # the server's, in both workers
     assert run("none", "-") == ["0", "[0,", "0]", "0"]
+    # the file cannot be written: the waiting server is stopped, the pool starts another
+    # (it waited 600 s), without the loops; the folder that was not bench's is left
+    assert run("preload", "taken") == ["0", "[0,", "0]", "1"]
 
 
 @pytest.mark.skipif(pool.START_METHOD != "forkserver", reason="a fork server's preload")

@@ -312,9 +312,12 @@ def preload_loops(configs: Sequence[ExperimentConfig] = ()) -> None:
     One run of each kind (:func:`_kinds`): the server loads those whose loop is in the disk
     cache, once, before it forks any worker, so that no worker loads it again (a worker's
     first run started 0.3-0.4 s later when it loaded its loop itself, in every pool).
+    The kinds are those of each config's own runs (:func:`~bench.experiments.plan.plan`,
+    its controllers at its levels: a sweep's points share them, and are not planned twice).
     Called before the configs are checked: a config whose runs cannot be planned names
     none (the check says why). Nothing to name (or no server waiting): the server goes on
-    at once. Written once.
+    at once. Written once. A file that cannot be written (a full disk, a cleaner that
+    removed the folder) stops the waiting server; the first pool starts another.
     """
     global _PRELOAD_PATH
     path, _PRELOAD_PATH = _PRELOAD_PATH, None
@@ -322,30 +325,54 @@ def preload_loops(configs: Sequence[ExperimentConfig] = ()) -> None:
         return
     import pickle
 
-    from bench.experiments.plan import plan_runs
+    from bench.experiments.plan import plan
 
     try:
-        blob = pickle.dumps(list(_kinds([p for c in configs for p in plan_runs(c)]).values()))
+        blob = pickle.dumps(list(_kinds([(c, s) for c in configs for s in plan(c)]).values()))
     except Exception:  # noqa: BLE001 - not checked yet, or a plugin's run that does not
         blob = pickle.dumps([])  # pickle: no preload
     tmp = f"{path}.tmp"
     try:
         os.mkdir(os.path.dirname(path), 0o700)  # not there before: else it is not ours
     except OSError:
+        _stop_waiting_server()
         return
     try:
         with open(tmp, "wb") as f:
             f.write(blob)
         os.replace(tmp, path)  # whole or not there: the server waits for the name
     except OSError:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
+        _remove(tmp)
+        _remove(path)
+        _stop_waiting_server()
+
+
+def _stop_waiting_server() -> None:
+    """Stop the fork server waiting for a file that will not come (:func:`preload_loops`).
+
+    It has forked nothing yet; the next pool starts a new one, without the preload.
+    """
+    import signal
+    from multiprocessing import forkserver
+
+    server = forkserver._forkserver
+    pid = getattr(server, "_forkserver_pid", None)
+    if pid is None:
+        return
+    try:
+        os.kill(pid, signal.SIGKILL)
+        server._stop()  # reaps it and forgets it (multiprocessing's own, used by its tests)
+    except Exception:  # noqa: BLE001 - another Python: the server ends its wait by itself
+        pass
 
 
 def _remove(path: str) -> None:
-    """Remove a preload file (:func:`preload_loops`) and its folder, if they are still there."""
+    """Remove a preload file (:func:`preload_loops`) and its folder, if they are still there.
+
+    Only a folder named as bench names them (``bench-preload-*``), with what is in it.
+    """
+    if not os.path.basename(os.path.dirname(path)).startswith("bench-preload-"):
+        return
     for gone in (os.unlink, lambda p: os.rmdir(os.path.dirname(p))):
         try:
             gone(path)

@@ -34,6 +34,8 @@ def _load() -> None:
     from bench.experiments.pool import _remove
 
     pid, _, path = named.partition(":")
+    if not os.path.basename(os.path.dirname(path)).startswith("bench-preload-"):
+        return  # not a name bench gave
     t0 = time.monotonic()
     while not os.path.exists(path):  # the parent reads its config meanwhile
         if not pid.isdigit() or os.getppid() != int(pid) or time.monotonic() - t0 > WAIT_S:
