@@ -255,6 +255,10 @@ def run(config: ConfigArg,
                 import dataclasses
 
                 cfg = dataclasses.replace(cfg, plots=plots)
+    except KeyboardInterrupt:  # reading or checking: nothing written yet
+        print(f"interrupted before any run ({config} was being read and checked); nothing "
+              "was written", file=sys.stderr)
+        raise typer.Exit(code=130) from None
     except BenchError as exc:
         if engine is not None and getattr(exc, "key", None) == "experiment.engine":
             print(f"--engine: expected {exc.expected} (in {config}), got {engine!r}",
@@ -435,6 +439,10 @@ def robust(configs: Annotated[list[Path], typer.Argument(
             from bench.distributed import connect
 
             connect(scheduler).close()
+    except KeyboardInterrupt:  # reading or checking: nothing written yet
+        print("interrupted before any run (the boards were being read and checked); "
+              "nothing was written", file=sys.stderr)
+        raise typer.Exit(code=130) from None
     except BenchError as exc:
         _fail(exc)
     _warn(*(s.cfg for s in studies))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -354,6 +355,31 @@ def test_warnings_come_when_the_config_is_read_and_the_hint_keeps_yes(tmp_path, 
     lines = res.stderr.splitlines()
     assert lines[0].startswith(f"warning: {path}: constraints.levels[0]: ±4.5 cannot hold")
     assert lines[-1].startswith("interrupted: ") and "--yes --resume`" in lines[-1]
+
+
+@pytest.mark.parametrize("verb", ["run", "robust"])
+def test_ctrl_c_while_the_config_is_checked_is_one_line_and_writes_nothing(
+        tmp_path, monkeypatch, verb):
+    # a Ctrl-C before the first run (a big sweep's points being checked) ended bench with
+    # exit 130 and not a word
+    from bench import experiments
+    from bench.studies import robust
+
+    def interrupted(*args, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(experiments, "check", interrupted)
+    monkeypatch.setattr(robust, "check", interrupted)
+    path = _small(tmp_path, levels="[4.5]")
+    if verb == "robust":
+        path = Path(path)
+        path.write_text(path.read_text() + "\n[robustness]\ndraws = 2\nseed = 1\n"
+                        "[robustness.perturbations]\nK_10 = { params = { K = 0.1 } }\n")
+    res = _invoke(verb, path, "-q", "--out", tmp_path / "out")
+    assert res.exit_code == 130
+    assert res.stderr.strip().startswith("interrupted before any run") and \
+        len(res.stderr.strip().splitlines()) == 1 and "nothing was written" in res.stderr
+    assert not (tmp_path / "out").exists()
 
 
 def test_hold_study_csv_in_a_missing_or_read_only_folder_is_refused_before_any_run(tmp_path):
