@@ -156,9 +156,9 @@ def estimate(cfg) -> Workload:
             nsub_max = nsub + (clip if clip > nsub else 0) + switch
             finest_key = "experiment.switch_step" if switch > clip else "experiment.clip_step"
     each = [costs(cfg, c.name) for c in cfg.controllers]
-    total = sum(per_ctrl)
-    mean = [sum(n * c[k] for n, c in zip(per_ctrl, each)) / total if total else RUN_S
-            for k in range(3)]
+    total = sum(per_ctrl)  # no runs: no cost to weigh, the Python figures stand
+    mean = [sum(n * c[k] for n, c in zip(per_ctrl, each)) / total for k in range(3)] \
+        if total else [RUN_S, SAMPLE_S, SUBSTEP_S]
     return Workload(sw.count(section, cfg.source) * draws, runs, samples, nsub, nsub_max,
                     (runs_key, samples_key, "experiment.max_step", finest_key), *mean)
 

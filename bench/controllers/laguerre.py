@@ -167,8 +167,8 @@ def gramian_factor(F: np.ndarray, Qh: np.ndarray, T: float,
     depend on the weight ``Qh``).
     """
     n = F.shape[0]
-    m, _, _, w = _doubling(F, T)
     E = (exponentials or node_exponentials)(F, T)
+    _, _, w = _rule(T, len(E) - _GAUSS_NODES)  # m from E: F's norm is not taken twice
     rows = [math.sqrt(wi) * (Qh @ Ei) for Ei, wi in zip(E, w)]
     S = _triangularise(np.vstack(rows), n)
     for Ek in E[len(w):]:
@@ -176,13 +176,11 @@ def gramian_factor(F: np.ndarray, Qh: np.ndarray, T: float,
     return S
 
 
-def _doubling(F: np.ndarray, T: float) -> tuple[int, float, np.ndarray, np.ndarray]:
-    """Return the doublings ``m``, the span ``h = T/2^m``, and the rule's nodes and weights."""
-    norm = max(np.linalg.norm(F, 2), 1.0 / T)
-    m = max(2, math.ceil(math.log2(T * norm / _STEP_NORM)))
+def _rule(T: float, m: int) -> tuple[float, np.ndarray, np.ndarray]:
+    """Return the span ``h = T/2^m`` and the Gauss rule's nodes and weights on ``[0, h]``."""
     h = T / 2**m
     xg, wg = _gauss_rule()
-    return m, h, (xg + 1.0) * h / 2.0, wg * h / 2.0
+    return h, (xg + 1.0) * h / 2.0, wg * h / 2.0
 
 
 def node_exponentials(F: np.ndarray, T: float) -> np.ndarray:
@@ -192,7 +190,9 @@ def node_exponentials(F: np.ndarray, T: float) -> np.ndarray:
     same numbers to the bit as one call each), without the wrapper's cost paid 12 + m
     times (a sweep point's Gramian: 1.05 ms, then 0.69 ms).
     """
-    m, h, tau, _ = _doubling(F, T)
+    norm = max(np.linalg.norm(F, 2), 1.0 / T)
+    m = max(2, math.ceil(math.log2(T * norm / _STEP_NORM)))  # doublings: ||F|| h <= 1/2
+    h, tau, _ = _rule(T, m)
     spans = h * 2.0 ** np.arange(m)  # h, 2h, 4h, ...: the same floats as doubling h
     return sla.expm(F[None] * np.concatenate([tau, spans])[:, None, None])
 

@@ -281,7 +281,6 @@ def start_workers_early(jobs: int) -> None:
 
     from bench.experiments import preload
 
-    path = None
     if getattr(forkserver._forkserver, "_forkserver_pid", None) is None:  # not running yet
         import secrets
 
@@ -290,7 +289,7 @@ def start_workers_early(jobs: int) -> None:
         # unpickles what it finds there
         path = os.path.join(tempfile.gettempdir(), f"bench-preload-{secrets.token_hex(8)}",
                             "runs.pkl")
-    if path:  # the server removes it once read; if it never reads it, this process does
+        # the server removes it once read; if it never reads it, this process does
         atexit.register(_remove, path)
         # this process's id: the server waits for the file while it lives (it may end
         # before the server's imports do, a config refused at once)
@@ -342,8 +341,7 @@ def preload_loops(configs: Sequence[ExperimentConfig] = ()) -> None:
             f.write(blob)
         os.replace(tmp, path)  # whole or not there: the server waits for the name
     except OSError:
-        _remove(tmp)
-        _remove(path)
+        _remove(tmp)  # and the folder: the file was not moved into place
         _stop_waiting_server()
 
 
