@@ -271,7 +271,7 @@ def run(config: ConfigArg,
               f"{said} is 'compiled' (use --engine auto or python)", file=sys.stderr)
         raise typer.Exit(code=2)
     if cfg.engine != "python" and not record_qp:
-        from bench.kernels.base import cache_problem
+        from bench.codekey import cache_problem
 
         why = cache_problem()
         if why:

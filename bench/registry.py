@@ -172,11 +172,11 @@ def plugins_key(names=None) -> str:
 def runs_code_key(names=None) -> str:
     """Return the key of the code that makes a run: bench's and its plugins'.
 
-    Bench's sources (:func:`bench.kernels.base.code_key`) and the plugins' found here
+    Bench's sources (:func:`bench.codekey.code_key`) and the plugins' found here
     (:func:`plugins_key`). A saved run names it; ``bench compare`` reuses a run only when
     it is the current one.
     """
-    from bench.kernels.base import code_key
+    from bench.codekey import code_key
 
     plugins = plugins_key(names)
     return code_key() + (f"+{plugins}" if plugins else "")

@@ -316,11 +316,11 @@ def test_a_damaged_saved_run_is_a_miss_and_only_that_run_is_redone(cache, damage
 def test_runs_saved_by_other_code_or_another_engine_are_not_reused(cache, monkeypatch):
     import dataclasses
 
-    from bench.kernels import base
+    from bench import codekey
     from bench.studies import compare as cmp
 
     cfgs, where, first = cache
-    monkeypatch.setattr(base, "code_key", lambda: "0123456789abcdef")
+    monkeypatch.setattr(codekey, "code_key", lambda: "0123456789abcdef")
     redone = cmp.run_cases(cfgs, where, jobs=1)["small"]
     assert redone.reused == 0 and len(redone.runs) == 2
     pd.testing.assert_frame_equal(redone.metrics[_COLS], first[_COLS])

@@ -215,9 +215,11 @@ def _compile_s_of(r: RunResult) -> float | None:
 
 def _compiler() -> str:
     """Return the compiler of the compiled engine and its version."""
-    import numba
+    from importlib import metadata
 
-    return f"numba {numba.__version__}"
+    # its installed version, as numba.__version__ says it, without numba's import (0.25 s
+    # in a sweep's parent, which runs nothing compiled)
+    return f"numba {metadata.version('numba')}"
 
 
 def _curves(r: RunResult, out: Path, plant):

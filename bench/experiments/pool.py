@@ -99,7 +99,7 @@ def warm(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]], record_qp: bool 
         # a kind tried before in this process is not tried again: a loop numba will not
         # cache (NUMBA_OPT=0: "dynamic globals") would be compiled once more for nothing
         todo = [pair for kind, pair in kinds.items()
-                if kind not in _WARMED and not _cached(*pair)]
+                if kind not in _WARMED and not _is_cached(kind, pair)]
         _WARMED.update(kinds)
         names = {spec.controller.name for _, spec in todo}
         if len(names) > 1:  # else this process compiles them as well as several would
@@ -128,7 +128,7 @@ def _kinds(jobs_list) -> dict:
 def uncached(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]]) -> int:
     """Return how many kinds of compiled run (see :func:`warm`) are not in the disk cache."""
     kinds = _kinds(jobs_list)
-    return sum(not _cached(*pair) for pair in kinds.values())
+    return sum(not _is_cached(kind, pair) for kind, pair in kinds.items())
 
 
 def _compile_pair(cfg: ExperimentConfig, spec: RunSpec) -> None:
@@ -238,7 +238,8 @@ def _stop_pool(pool) -> None:
 def _context(pool: bool = True):
     """Return the multiprocessing context of the pools (:data:`START_METHOD`).
 
-    For a ``pool`` to start now: the fork server waits for :func:`preload_loops` no longer.
+    For a ``pool`` to start now: the fork server waits for :func:`preload_loops` no longer,
+    and its answer is taken (:func:`_take_answer`).
     """
     import multiprocessing
 
@@ -248,6 +249,7 @@ def _context(pool: bool = True):
         _ensure_forkserver()
         if pool:
             preload_loops()
+            _take_answer()  # the server answers before it forks: its folder goes now
     return ctx
 
 
@@ -318,18 +320,20 @@ def preload_loops(configs: Sequence[ExperimentConfig] = ()) -> None:
     at once. Written once. A file that cannot be written (a full disk, a cleaner that
     removed the folder) stops the waiting server; the first pool starts another.
     """
-    global _PRELOAD_PATH
+    global _PRELOAD_PATH, _ANSWER
     path, _PRELOAD_PATH = _PRELOAD_PATH, None
     if path is None:
         return
     import pickle
 
+    from bench.experiments import preload
     from bench.experiments.plan import plan
 
     try:
-        blob = pickle.dumps(list(_kinds([(c, s) for c in configs for s in plan(c)]).values()))
+        kinds = _kinds([(c, s) for c in configs for s in plan(c)])
+        blob = pickle.dumps(list(kinds.values()))
     except Exception:  # noqa: BLE001 - not checked yet, or a plugin's run that does not
-        blob = pickle.dumps([])  # pickle: no preload
+        kinds, blob = {}, pickle.dumps([])  # pickle: no preload
     tmp = f"{path}.tmp"
     try:
         os.mkdir(os.path.dirname(path), 0o700)  # not there before: else it is not ours
@@ -343,6 +347,72 @@ def preload_loops(configs: Sequence[ExperimentConfig] = ()) -> None:
     except OSError:
         _remove(tmp)  # and the folder: the file was not moved into place
         _stop_waiting_server()
+        return
+    if kinds:  # the server says which of them it found in the disk cache
+        from multiprocessing import forkserver
+
+        _ANSWER = (os.path.join(os.path.dirname(path), preload.ANSWER), list(kinds),
+                   getattr(forkserver._forkserver, "_forkserver_pid", None))
+
+
+#: The fork server's answer to :func:`preload_loops` while it is not read: ``(path, kinds,
+#: the server's pid)``. Read, it goes into :data:`_SERVER_CACHED`.
+_ANSWER: tuple | None = None
+#: Whether the fork server found each kind's loop in the disk cache (its answer).
+_SERVER_CACHED: dict = {}
+#: The longest wait for the server's answer [s] (it answers once its imports are done, as
+#: the first pool waits for them anyway); none comes if it died or its folder went.
+ANSWER_WAIT_S = 30.0
+
+
+def _is_cached(kind, pair) -> bool:
+    """Whether the loop of this kind of run is in the disk cache: the server's word, if any.
+
+    The fork server that :func:`preload_loops` named the runs to looks before it loads
+    them, with numba imported; asked here, the look imported numba and the loops' modules in
+    this process (0.2 s of a sweep's 3), which runs nothing compiled.
+    """
+    _take_answer()
+    said = _SERVER_CACHED.get(kind)
+    return _cached(*pair) if said is None else said
+
+
+def _take_answer() -> None:
+    """Read the fork server's answer (see :data:`_ANSWER`), waiting for it; then remove it."""
+    import pickle
+
+    global _ANSWER
+    if _ANSWER is None:
+        return
+    (path, kinds, pid), _ANSWER = _ANSWER, None
+    t0 = time.monotonic()
+    while not os.path.exists(path) and os.path.isdir(os.path.dirname(path)) and \
+            _alive(pid) and time.monotonic() - t0 < ANSWER_WAIT_S:
+        time.sleep(0.002)
+    try:
+        with open(path, "rb") as f:
+            said = pickle.load(f)
+        if isinstance(said, list) and len(said) == len(kinds):
+            _SERVER_CACHED.update(zip(kinds, (x is True for x in said)))
+    except Exception:  # noqa: BLE001 - no answer (or not whole): this process looks
+        pass
+    finally:
+        _remove(path)
+
+
+def _alive(pid) -> bool:
+    """Whether process ``pid`` runs (not ended, nor a zombie not reaped yet)."""
+    if not isinstance(pid, int):
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rpartition(")")[2].split()[0] != "Z"
+    except (OSError, IndexError):
+        try:
+            os.kill(pid, 0)
+        except OSError:
+            return False
+        return True
 
 
 def _stop_waiting_server() -> None:
@@ -367,13 +437,18 @@ def _stop_waiting_server() -> None:
 def _remove(path: str) -> None:
     """Remove a preload file (:func:`preload_loops`) and its folder, if they are still there.
 
-    Only a folder named as bench names them (``bench-preload-*``), with what is in it.
+    Only a folder named as bench names them (``bench-preload-*``), with the files bench
+    writes in it (the server's answer too, :data:`bench.experiments.preload.ANSWER`).
     """
-    if not os.path.basename(os.path.dirname(path)).startswith("bench-preload-"):
+    from bench.experiments.preload import ANSWER
+
+    folder = os.path.dirname(path)
+    if not os.path.basename(folder).startswith("bench-preload-"):
         return
-    for gone in (os.unlink, lambda p: os.rmdir(os.path.dirname(p))):
+    names = (os.path.basename(path), "runs.pkl", "runs.pkl.tmp", ANSWER, f"{ANSWER}.tmp")
+    for gone in [*(os.path.join(folder, n) for n in names), None]:
         try:
-            gone(path)
+            os.unlink(gone) if gone is not None else os.rmdir(folder)
         except OSError:
             pass
 

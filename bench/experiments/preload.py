@@ -20,6 +20,12 @@ import pickle
 ENV = "BENCH_PRELOAD_LOOPS"
 
 
+#: The server's answer, beside the file it read: whether each kind's loop was in the disk
+#: cache (a pickled list of bools, in the file's order), so that the parent need not look
+#: itself (that imports numba; :func:`bench.experiments.pool._is_cached`). The parent
+#: removes it, with the folder, once read.
+ANSWER = "cached.pkl"
+
 #: How long the server waits for the file [s], its parent alive (it is written before the
 #: parent's first pool, which waits for the server).
 WAIT_S = 600.0
@@ -45,19 +51,28 @@ def _load() -> None:
     try:
         with open(path, "rb") as f:
             pairs = pickle.load(f)
+        os.unlink(path)
     except Exception:  # noqa: BLE001 - a cache: the runs load their loops
+        _remove(path)  # and the folder: the parent then looks itself
         return
-    finally:
-        _remove(path)
     if not pairs:
+        _remove(path)
         return
     from bench.experiments.pool import _cached, _compile_pair, _pin_blas_threads
 
     # one BLAS thread, as in every worker: a BLAS thread pool started here would be forked
     # into each worker without its threads
     _pin_blas_threads()
-    for cfg, spec in pairs:
-        if _cached(cfg, spec):  # the others are compiled before the runs (pool.warm)
+    cached = [_cached(cfg, spec) for cfg, spec in pairs]
+    answer = os.path.join(os.path.dirname(path), ANSWER)
+    try:
+        with open(f"{answer}.tmp", "wb") as f:
+            pickle.dump(cached, f)
+        os.replace(f"{answer}.tmp", answer)  # whole or not there
+    except Exception:  # noqa: BLE001 - no answer: the folder goes, and the parent looks
+        _remove(path)
+    for (cfg, spec), there in zip(pairs, cached):
+        if there:  # the others are compiled before the runs (pool.warm)
             _compile_pair(cfg, spec)
 
 

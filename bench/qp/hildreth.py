@@ -54,6 +54,14 @@ def _module():
 
 
 @cache
+def _numba_installed() -> bool:
+    """Whether numba can be found (not imported: :func:`_module` imports it when solving)."""
+    from importlib.util import find_spec
+
+    return find_spec("numba") is not None
+
+
+@cache
 def _compiled():
     """Return the compiled solve, loaded and warmed up (:func:`_warm_up`), or ``None``.
 
@@ -172,8 +180,11 @@ class HildrethWorkspace:
                  max_iter: int = MAX_ITER, tol: float = TOL, impl: str = "auto"):
         if impl not in IMPLS:
             raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
-        # the compiled solve, loaded at the first solve that needs it (see _compiled)
-        self._fast = impl in ("auto", "numba") and _module() is not None
+        # the compiled solve, loaded at the first solve that needs it (see _compiled); for
+        # "auto" not even imported here: a sweep's check builds every point's controller in
+        # a process that solves no QP, and numba's import cost it 0.25 s
+        self._fast = impl == "numba" and _module() is not None or \
+            impl == "auto" and _numba_installed()
         if impl == "numba" and not self._fast:
             raise ImportError("impl = 'numba' needs numba: pip install 'bench[fast]'")
         if R is None:
@@ -217,9 +228,10 @@ class HildrethWorkspace:
             if K.min() >= 0.0:  # the unconstrained optimum is feasible: one sweep, lam = 0
                 return QPResult(x_unc.copy(), np.zeros(m), True, 1, "solved")
         self._prepare_rows()
-        if self._fast:
+        solve = _compiled() if self._fast else None  # None: numba found, not importable
+        if solve is not None:
             has = x_unc is not None
-            x, lam, it, ok = _compiled()(self._Rinv, self.G, self._PinvGt, self._Ha,
+            x, lam, it, ok = solve(self._Rinv, self.G, self._PinvGt, self._Ha,
                                         np.asarray(q, float), np.asarray(h, float),
                                         x_unc if has else self._empty(q), has,
                                         self.max_iter, self.tol)
