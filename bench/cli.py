@@ -221,12 +221,15 @@ def run(config: ConfigArg,
                          "figures, or not, overriding experiment.plots (a sweep's: each "
                          "metric against each swept key, under <output>/figures).")] = None):
     """Run every controller at every constraint level (and sweep point) of CONFIG."""
-    from bench import config as cfg_mod
-    from bench import experiments, workload
-
     if engine not in (None, "auto", "compiled", "python"):
         print(f"--engine: expected auto, compiled or python, got {engine!r}", file=sys.stderr)
         raise typer.Exit(code=2)
+    if scheduler is None:  # the workers' imports while this process imports, reads, checks
+        from bench.forkserver import start_workers_early
+
+        start_workers_early(jobs or _cores())
+    from bench import config as cfg_mod
+    from bench import experiments, workload
 
     def budget(c):  # before any sweep point is resolved
         work = workload.estimate(c)
@@ -245,8 +248,6 @@ def run(config: ConfigArg,
             def step(what):
                 return lambda i, n: bar.update(task, description=f"{config}: {what}",
                                                completed=i, total=n)
-            if scheduler is None:  # the workers' imports while this process reads, checks
-                experiments.start_workers_early(jobs or _cores())
             cfg = cfg_mod.load(config, qp, step("resolving sweep points"), budget, engine)
             experiments.preload_loops([cfg])
             experiments.check(cfg, out_dir, step("checking sweep points"),
@@ -406,6 +407,10 @@ def robust(configs: Annotated[list[Path], typer.Argument(
     """Run each config's draws and nominal run; write robustness.csv, a summary, figures."""
     import dataclasses
 
+    if scheduler is None:  # the workers' imports while this process imports, reads, checks
+        from bench.forkserver import start_workers_early
+
+        start_workers_early(jobs or _cores())
     from bench import experiments, workload
     from bench.studies import robust as rb
 
@@ -425,8 +430,6 @@ def robust(configs: Annotated[list[Path], typer.Argument(
             raise
         works.append(work)
 
-    if scheduler is None:  # the workers' imports while this process reads and checks
-        experiments.start_workers_early(jobs or _cores())
     try:
         studies = [s for c in configs for s in rb.prepare(c, draws, budget)]
         seconds = sum(w.seconds for w in works)  # the draws' (the nominal runs are few)

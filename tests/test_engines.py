@@ -378,8 +378,7 @@ def test_the_fork_server_loads_the_cached_loops_before_it_forks_the_workers(tmp_
 
     code = textwrap.dedent(f"""
         import dataclasses, glob, os, sys
-        from bench import config, experiments
-        from bench.experiments import pool
+        from bench import config, experiments, forkserver
 
         def loaded():
             return sorted(m for m in sys.modules if m.startswith("bench_loop_"))
@@ -394,7 +393,7 @@ def test_the_fork_server_loads_the_cached_loops_before_it_forks_the_workers(tmp_
             if sys.argv[2] == "compile":
                 experiments.warm(pairs)  # into the disk cache, in this process
             elif sys.argv[2] == "taken":  # its folder made by another: not written there
-                os.mkdir(os.path.dirname(pool._PRELOAD_PATH))
+                os.mkdir(os.path.dirname(forkserver._PRELOAD_PATH))
                 experiments.preload_loops([cfg])
             elif preload:
                 experiments.preload_loops([cfg])

@@ -1,9 +1,9 @@
-"""Imported by the fork server (:data:`bench.experiments.pool.PRELOAD`): the cached loops.
+"""Imported by the fork server (:data:`bench.forkserver.PRELOAD`): the cached loops.
 
 The parent names, in the environment variable :data:`ENV`, a file in a folder of its own
 (made then, the user's alone) that it writes once it has read its config: pickled ``(config, run)``
 pairs, one of each kind of compiled run it is about to hand to a pool
-(:func:`bench.experiments.pool.preload_loops`). The server waits for it after its
+(:func:`bench.forkserver.preload_loops`). The server waits for it after its
 imports, and loads the loops that are in the disk cache. Loaded here once, the loops are
 in every worker forked from the server: a worker's first run started 0.3-0.4 s later when
 the worker loaded its loop itself, each worker of each pool. Nothing here
@@ -15,16 +15,7 @@ from __future__ import annotations
 import os
 import pickle
 
-#: The environment variable that names the parent and the file, ``<pid>:<path>`` (removed
-#: here once it is read).
-ENV = "BENCH_PRELOAD_LOOPS"
-
-
-#: The server's answer, beside the file it read: whether each kind's loop was in the disk
-#: cache (a pickled list of bools, in the file's order), so that the parent need not look
-#: itself (that imports numba; :func:`bench.experiments.pool._is_cached`). The parent
-#: removes it, with the folder, once read.
-ANSWER = "cached.pkl"
+from bench.forkserver import ANSWER, ENV, _remove
 
 #: How long the server waits for the file [s], its parent alive (it is written before the
 #: parent's first pool, which waits for the server).
@@ -36,8 +27,6 @@ def _load() -> None:
     if not named:
         return
     import time
-
-    from bench.experiments.pool import _remove
 
     pid, _, path = named.partition(":")
     if not os.path.basename(os.path.dirname(path)).startswith("bench-preload-"):
