@@ -130,7 +130,7 @@ def derive(model: SymbolicModel) -> Derived:
     """Derive the relative degrees, ``z``, ``alpha``, ``beta`` and the Jacobians of ``model``.
 
     Cached on disk, by the model's expressions (``srepr``) under bench's cache folder
-    (:func:`bench.kernels.base.cache_dir`, which bench's own sources key): each worker
+    (:func:`bench.codekey.cache_dir`, which bench's own sources key): each worker
     process of a pool, and the next run, reads it instead of deriving again. A failure is
     not cached.
 

@@ -4,7 +4,7 @@ numba caches a compiled function on disk only if what it calls is fixed when it 
 compiled: a loop handed its kernels as arguments is compiled anew in every process
 (numba issues #6264, #9237). So for each pair of kernels a small module is written that
 imports them by name and binds them into the loop (:func:`source`), under a name that
-hashes its text, in :func:`bench.kernels.base.cache_dir`, and imported from there.
+hashes its text, in :func:`bench.codekey.cache_dir`, and imported from there.
 """
 
 from __future__ import annotations

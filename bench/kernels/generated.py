@@ -7,7 +7,7 @@ functions of :mod:`bench.kernels.base` (``dynamics``, ``output``, ``fl_state``,
 ``linearizing_law``, ``fl_input``, ``sdc_error``), with common subexpressions shared
 (sympy's ``cse``) and the parameters read from ``p``: the model's values, one array, so
 that every draw of a robustness board runs the one compiled loop. The module is written
-once, under the compile cache (:func:`bench.kernels.base.cache_dir`), named by a hash of
+once, under the compile cache (:func:`bench.codekey.cache_dir`), named by a hash of
 the model, and imported from there; the engine binds its functions into the loop like a
 hand-written plant's (:mod:`bench.engine.build`).
 

@@ -8,19 +8,66 @@ keyword arguments, checked when the workspace is built.
 from __future__ import annotations
 
 import inspect
+from collections.abc import MutableMapping
 from functools import cache, partial
 
 import numpy as np
 
 from bench.qp.hildreth import HildrethWorkspace
 from bench.qp.problem import QP, QPResult, Workspace
-from bench.qp.qpsolvers_backend import QpsolversWorkspace, installed
+
+
+class _Backends(MutableMapping):
+    """The back ends by name: ``hildreth``, and the qpsolvers ones once they are asked for.
+
+    qpsolvers (with OSQP's and jinja2's imports, 70 ms) is imported when a name other
+    than ``hildreth`` is looked up, or the names are listed, not before: a sweep of
+    Hildreth's runs, its parent and its fork server, never needs it.
+    """
+
+    def __init__(self):
+        self._table: dict[str, object] = {"hildreth": HildrethWorkspace}
+        self._all = False
+
+    def _every(self) -> dict[str, object]:
+        if not self._all:
+            from bench.qp.qpsolvers_backend import QpsolversWorkspace, installed
+
+            for name in installed():
+                self._table.setdefault(name, partial(QpsolversWorkspace, solver=name))
+            self._all = True
+        return self._table
+
+    def __getitem__(self, name):
+        return self._table[name] if name == "hildreth" else self._every()[name]
+
+    def __contains__(self, name):
+        return name == "hildreth" or name in self._every()
+
+    def __iter__(self):
+        return iter(self._every())
+
+    def __len__(self):
+        return len(self._every())
+
+    def __setitem__(self, name, backend):
+        self._every()[name] = backend
+
+    def __delitem__(self, name):
+        del self._every()[name]
+
 
 #: ``hildreth`` (ours) and every qpsolvers back end installed here, through one adapter.
-QP_BACKENDS: dict[str, object] = {
-    "hildreth": HildrethWorkspace,
-    **{name: partial(QpsolversWorkspace, solver=name) for name in installed()},
-}
+QP_BACKENDS: MutableMapping[str, object] = _Backends()
+
+
+def __getattr__(name: str):
+    """``QpsolversWorkspace`` and ``installed``, from the qpsolvers adapter when first asked."""
+    if name in ("QpsolversWorkspace", "installed"):
+        from bench.qp import qpsolvers_backend
+
+        return getattr(qpsolvers_backend, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @cache
