@@ -110,8 +110,11 @@ def test_a_big_estimate_is_noted_on_stderr_before_the_runs(tmp_path, monkeypatch
     path = write_config(tmp_path)
     res = runner.invoke(app, ["run", str(path), "-q"])
     assert res.exit_code == 0, res.output
-    assert res.stderr.strip() == (f"{path}: 1 run(s) of 20 samples, 20 samples and 80 RK4 "
-                                  "sub-steps in all, about under 1 s in one process")
+    first, *rest = res.stderr.strip().splitlines()
+    assert first == (f"{path}: 1 run(s) of 20 samples, 20 samples and 80 RK4 sub-steps in "
+                     "all, about under 1 s in one process")
+    # then, on an empty compile cache (this test alone), the compile's own note, no other
+    assert all(" compiled loops ready in " in line for line in rest), rest
 
 
 def test_the_estimate_counts_the_runs_as_plan_runs_and_the_steps_by_hand(tmp_path):
