@@ -457,3 +457,54 @@ def test_a_kind_tried_for_a_pool_is_not_tried_again(monkeypatch):
     experiments.warm(pairs, jobs=2)
     experiments.warm(pairs, jobs=2)
     assert calls == [len({s.controller.name for _, s in pairs})]
+
+
+def test_a_worker_forked_after_its_pool_went_is_quiet_and_other_errors_are_not(capsys):
+    """A Ctrl-C while a pool starts: the parent unlinks the pool's semaphores while the fork
+    server forks a worker for it, which then cannot open them and printed a traceback under
+    bench's one-line message. The server's children stay quiet on exactly that error
+    (a semaphore's ``__setstate__`` raising ``FileNotFoundError``), and print any other."""
+    import sys
+    from multiprocessing import synchronize
+
+    from bench.experiments import preload
+
+    lock = synchronize.Lock.__new__(synchronize.Lock)
+    try:  # a semaphore of a pool that is gone: its name unlinked
+        lock.__setstate__((0, 1, 1, "/bench-test-no-such-semaphore"))
+    except FileNotFoundError:
+        preload._quiet_late_worker(*sys.exc_info())
+    else:
+        pytest.skip("this platform opens semaphores by handle")
+    assert capsys.readouterr().err == ""
+    try:
+        open("/no/such/file/for/bench")
+    except FileNotFoundError:
+        preload._quiet_late_worker(*sys.exc_info())
+    err = capsys.readouterr().err
+    assert err.startswith("Traceback") and "/no/such/file/for/bench" in err, err
+    assert sys.excepthook is not preload._quiet_late_worker  # only the server's
+
+
+@pytest.mark.skipif(pool.START_METHOD != "forkserver", reason="a fork server's children")
+def test_the_fork_servers_children_have_the_quiet_hook(tmp_path):
+    import subprocess
+    import sys
+
+    code = textwrap.dedent("""
+        import multiprocessing, sys
+
+        def hook():
+            return getattr(sys.excepthook, "__name__", "")
+
+        if __name__ == "__main__":
+            ctx = multiprocessing.get_context("forkserver")
+            ctx.set_forkserver_preload(["bench.experiments.preload"])
+            with ctx.Pool(1) as p:
+                print(p.apply(hook))
+        """)
+    script = tmp_path / "hook.py"
+    script.write_text(code)
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path)
+    assert out.stdout.split() == ["_quiet_late_worker"], out.stderr

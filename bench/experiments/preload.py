@@ -8,12 +8,16 @@ imports, and loads the loops that are in the disk cache. Loaded here once, the l
 in every worker forked from the server: a worker's first run started 0.3-0.4 s later when
 the worker loaded its loop itself, each worker of each pool. Nothing here
 raises: a loop not loaded is loaded by the run that needs it, as without this module.
+
+It also keeps a worker quiet that is forked after its pool was taken down
+(:func:`_quiet_late_worker`).
 """
 
 from __future__ import annotations
 
 import os
 import pickle
+import sys
 
 from bench.forkserver import ANSWER, ENV, _remove
 
@@ -65,4 +69,40 @@ def _load() -> None:
             _compile_pair(cfg, spec)
 
 
+def _quiet_late_worker(kind, value, tb) -> None:
+    """``sys.excepthook`` of the server's children: silent on a worker forked too late.
+
+    A Ctrl-C while a pool starts its workers: the parent takes the pool down, which
+    unlinks the pool's semaphores, while the server is still forking a worker for it. That
+    worker cannot open them (``SemLock._rebuild``, ``FileNotFoundError``), and the server's
+    child printed the traceback under bench's one-line message (6 times in 12 Ctrl-C 2.2 s
+    into ``bench run configs/flexjoint_caseB.toml``). Such a worker never ran anything,
+    and a pool that still wanted it finds it dead and says so in its runs' status; every
+    other error is printed as before.
+    """
+    last, t = None, tb
+    while t is not None:
+        last, t = t, t.tb_next
+    late = issubclass(kind, FileNotFoundError) and last is not None and \
+        last.tb_frame.f_code.co_name == "__setstate__" and \
+        last.tb_frame.f_code.co_filename.endswith(os.path.join("multiprocessing",
+                                                                "synchronize.py"))
+    if not late:
+        sys.__excepthook__(kind, value, tb)
+
+
+def _in_fork_server() -> bool:
+    """Whether this module is being imported by multiprocessing's fork server (its preload)."""
+    frame = sys._getframe()
+    while frame is not None:
+        code = frame.f_code
+        if code.co_name == "main" and code.co_filename.endswith(
+                os.path.join("multiprocessing", "forkserver.py")):
+            return True
+        frame = frame.f_back
+    return False
+
+
 _load()
+if _in_fork_server():  # not in a process that imports this module for its functions
+    sys.excepthook = _quiet_late_worker  # the server's, so every child's it forks
