@@ -175,7 +175,13 @@ def _is_cached(kind, pair) -> bool:
 
 
 def _take_answer() -> None:
-    """Read the fork server's answer (see :data:`_ANSWER`), waiting for it; then remove it."""
+    """Read the fork server's answer (see :data:`_ANSWER`), waiting for it; then remove it.
+
+    Only the answer, and the folder if that leaves it empty: with no answer (the server
+    stalled past :data:`ANSWER_WAIT_S`, or died), the file the server is to read stays
+    for it (removing it kept a stalled server waiting 600 s once it woke, and the pool with
+    it); this process's exit, or the server's, removes the folder.
+    """
     import pickle
 
     global _ANSWER
@@ -189,12 +195,15 @@ def _take_answer() -> None:
     try:
         with open(path, "rb") as f:
             said = pickle.load(f)
-        if isinstance(said, list) and len(said) == len(kinds):
-            _SERVER_CACHED.update(zip(kinds, (x is True for x in said)))
     except Exception:  # noqa: BLE001 - no answer (or not whole): this process looks
-        pass
-    finally:
-        _remove(path)
+        return
+    if isinstance(said, list) and len(said) == len(kinds):
+        _SERVER_CACHED.update(zip(kinds, (x is True for x in said)))
+    for gone in (os.unlink, lambda p: os.rmdir(os.path.dirname(p))):
+        try:
+            gone(path)
+        except OSError:
+            pass
 
 
 def _alive(pid) -> bool:

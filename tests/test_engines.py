@@ -17,6 +17,7 @@ import dataclasses
 import math
 import os
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -397,6 +398,12 @@ def test_the_fork_server_loads_the_cached_loops_before_it_forks_the_workers(tmp_
                 experiments.preload_loops([cfg])
             elif preload:
                 experiments.preload_loops([cfg])
+            if sys.argv[2] == "killed":  # once the server answered, before it is read
+                import signal, time
+                answer = forkserver._ANSWER[0]
+                while not os.path.exists(answer):
+                    time.sleep(0.01)
+                os.kill(os.getpid(), signal.SIGKILL)
             got = experiments.map_in_workers(loaded, [(), ()], 2)
             left = glob.glob(os.path.join(os.environ["TMPDIR"], "bench-preload-*"))
             print(len(loaded()), [len(g) for g in got], len(left))
@@ -419,6 +426,44 @@ def test_the_fork_server_loads_the_cached_loops_before_it_forks_the_workers(tmp_
     # the file cannot be written: the waiting server is stopped, the pool starts another
     # (it waited 600 s), without the loops; the folder that was not bench's is left
     assert run("preload", "taken") == ["0", "[0,", "0]", "1"]
+    for left in (tmp_path / "tmp").glob("bench-preload-*"):
+        left.rmdir()
+    # killed once the server answered, before the answer was read: the server's exit (it
+    # ends with its parent) removes the folder
+    out = subprocess.run([sys.executable, str(script), "preload", "killed"],
+                         capture_output=True, text=True, env=env, timeout=600, cwd=tmp_path)
+    assert out.returncode == -9, out.stderr
+    for _ in range(200):  # the server ends within a moment of its parent
+        if not list((tmp_path / "tmp").glob("bench-preload-*")):
+            break
+        time.sleep(0.05)
+    assert not list((tmp_path / "tmp").glob("bench-preload-*"))
+
+
+def test_no_answer_from_the_fork_server_leaves_it_the_file_it_is_to_read(tmp_path,
+                                                                           monkeypatch):
+    """The parent waits :data:`bench.forkserver.ANSWER_WAIT_S` for the server's answer; a
+    server stalled longer (stopped, swapping) must still find the runs it is to load when
+    it goes on: removing them kept it waiting 600 s, and the first pool with it. An answer
+    read is removed, and the folder with it once the server has taken its file."""
+    import pickle
+
+    from bench import forkserver
+
+    folder = tmp_path / "bench-preload-0123456789abcdef"
+    folder.mkdir()
+    runs, answer = folder / "runs.pkl", folder / forkserver.ANSWER
+    runs.write_bytes(pickle.dumps([]))
+    monkeypatch.setattr(forkserver, "ANSWER_WAIT_S", 0.2)
+    monkeypatch.setattr(forkserver, "_ANSWER", (str(answer), ["a", "b"], os.getpid()))
+    forkserver._take_answer()
+    assert runs.exists() and forkserver._ANSWER is None  # left for the server; not waited again
+    runs.unlink()  # the server took it, and answered
+    answer.write_bytes(pickle.dumps([True, False]))
+    monkeypatch.setattr(forkserver, "_SERVER_CACHED", {})
+    monkeypatch.setattr(forkserver, "_ANSWER", (str(answer), ["a", "b"], os.getpid()))
+    forkserver._take_answer()
+    assert forkserver._SERVER_CACHED == {"a": True, "b": False} and not folder.exists()
 
 
 @pytest.mark.skipif(pool.START_METHOD != "forkserver", reason="a fork server's preload")

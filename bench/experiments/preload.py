@@ -58,6 +58,11 @@ def _load() -> None:
     _pin_blas_threads()
     cached = [_cached(cfg, spec) for cfg, spec in pairs]
     answer = os.path.join(os.path.dirname(path), ANSWER)
+    import atexit
+
+    # the parent removes the answer once read; killed before (a SIGKILL, a crash), it
+    # cannot: the server's own exit (it ends with its parent) removes what is left
+    atexit.register(_remove, path)
     try:
         with open(f"{answer}.tmp", "wb") as f:
             pickle.dump(cached, f)
