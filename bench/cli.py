@@ -179,6 +179,13 @@ EngineOpt = Annotated[str | None, typer.Option(
     "the config's experiment.engine (auto: compiled where every part has a compiled form).")]
 
 
+def _interrupted_at_start():
+    """Say that a Ctrl-C came while bench started (its imports), and exit 130."""
+    print("interrupted before any run (bench was starting); nothing was written",
+          file=sys.stderr)
+    raise typer.Exit(code=130) from None
+
+
 def _cores() -> int:
     try:
         return len(os.sched_getaffinity(0))
@@ -224,12 +231,15 @@ def run(config: ConfigArg,
     if engine not in (None, "auto", "compiled", "python"):
         print(f"--engine: expected auto, compiled or python, got {engine!r}", file=sys.stderr)
         raise typer.Exit(code=2)
-    if scheduler is None:  # the workers' imports while this process imports, reads, checks
-        from bench.forkserver import start_workers_early
+    try:  # a Ctrl-C while bench starts is one line too
+        if scheduler is None:  # the workers' imports while this process imports, reads, checks
+            from bench.forkserver import start_workers_early
 
-        start_workers_early(jobs or _cores())
-    from bench import config as cfg_mod
-    from bench import experiments, workload
+            start_workers_early(jobs or _cores())
+        from bench import config as cfg_mod
+        from bench import experiments, workload
+    except KeyboardInterrupt:
+        _interrupted_at_start()
 
     def budget(c):  # before any sweep point is resolved
         work = workload.estimate(c)
@@ -407,12 +417,15 @@ def robust(configs: Annotated[list[Path], typer.Argument(
     """Run each config's draws and nominal run; write robustness.csv, a summary, figures."""
     import dataclasses
 
-    if scheduler is None:  # the workers' imports while this process imports, reads, checks
-        from bench.forkserver import start_workers_early
+    try:  # a Ctrl-C while bench starts is one line too
+        if scheduler is None:  # the workers' imports while this process imports, reads, checks
+            from bench.forkserver import start_workers_early
 
-        start_workers_early(jobs or _cores())
-    from bench import experiments, workload
-    from bench.studies import robust as rb
+            start_workers_early(jobs or _cores())
+        from bench import experiments, workload
+        from bench.studies import robust as rb
+    except KeyboardInterrupt:
+        _interrupted_at_start()
 
     works: list = []
 

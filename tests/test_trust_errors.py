@@ -382,6 +382,24 @@ def test_ctrl_c_while_the_config_is_checked_is_one_line_and_writes_nothing(
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("verb", ["run", "robust"])
+def test_ctrl_c_while_bench_starts_is_one_line_too(tmp_path, monkeypatch, verb):
+    # the fork server and bench's imports come first, before the config is read: a
+    # Ctrl-C there ended bench with exit 130 and not a word
+    from bench import forkserver
+
+    def interrupted(*args, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(forkserver, "start_workers_early", interrupted)
+    path = _small(tmp_path, levels="[4.5]")
+    res = _invoke(verb, path, "-q", "--out", tmp_path / "out", "--jobs", "2")
+    assert res.exit_code == 130
+    assert res.stderr.strip() == "interrupted before any run (bench was starting); nothing " \
+        "was written"
+    assert not (tmp_path / "out").exists()
+
+
 def test_hold_study_csv_in_a_missing_or_read_only_folder_is_refused_before_any_run(tmp_path):
     # --csv /nonexistent/dir/x.csv made /nonexistent/dir; a read-only folder was a
     # traceback after the whole study
