@@ -1,8 +1,9 @@
 """The fork server the pools' workers come from: started early, told the runs to come.
 
 Kept out of :mod:`bench.experiments` (its imports of the configs, controllers and SciPy
-take 0.45 s): ``bench run`` starts the server first thing, so that the server's imports
-(0.9 s) run beside this process's own, its reading and its check, and not after them.
+take 0.45 s): ``bench run`` and ``bench robust`` start the server first thing, so that
+the server's imports (0.9 s) run beside this process's own, its reading and its check,
+and not after them.
 The server then waits for :func:`preload_loops` to name the runs to come, says which of
 their compiled loops are in the disk cache (:func:`_is_cached`) and loads those
 (:mod:`bench.experiments.preload`), before it forks any worker. The pools
@@ -21,7 +22,7 @@ ENV = "BENCH_PRELOAD_LOOPS"
 #: The server's answer, beside the file it read: whether each kind's loop was in the disk
 #: cache (a pickled list of bools, in the file's order), so that the parent need not look
 #: itself (that imports numba; :func:`_is_cached`). The parent removes it, with the
-#: folder, once read.
+#: folder, once read; if the parent was killed before, the server's exit does.
 ANSWER = "cached.pkl"
 
 
@@ -65,11 +66,11 @@ PRELOAD = ("__main__", "bench.experiments", "bench.engine.build", "bench.kernels
 def start_workers_early(jobs: int) -> None:
     """Start the fork server now, so that its imports overlap this process's reading and check.
 
-    :func:`run_many`'s pools fork their workers from it; started at the first pool
-    instead, its 0.8 s of imports came after the check, before any run. The server then
-    waits for :func:`preload_loops` to name the runs to come (or for the first pool), and
-    loads their compiled loops (:mod:`bench.experiments.preload`). Does nothing for one job
-    or without a fork server.
+    :func:`bench.experiments.pool.run_many`'s pools fork their workers from it; started
+    at the first pool instead, its 0.8 s of imports came after the check, before any run.
+    The server then waits for :func:`preload_loops` to name the runs to come (or for the
+    first pool), and loads their compiled loops (:mod:`bench.experiments.preload`). Does
+    nothing for one job or without a fork server.
     """
     global _PRELOAD_PATH
     if jobs <= 1 or START_METHOD != "forkserver":
@@ -105,9 +106,10 @@ _PRELOAD_PATH: str | None = None
 def preload_loops(configs: Sequence = ()) -> None:
     """Name the runs of ``configs`` to the fork server, which loads their cached loops.
 
-    One run of each kind (:func:`_kinds`): the server loads those whose loop is in the disk
-    cache, once, before it forks any worker, so that no worker loads it again (a worker's
-    first run started 0.3-0.4 s later when it loaded its loop itself, in every pool).
+    One run of each kind (:func:`bench.experiments.pool._kinds`): the server loads those
+    whose loop is in the disk cache, once, before it forks any worker, so that no worker
+    loads it again (a worker's first run started 0.3-0.4 s later when it loaded its loop
+    itself, in every pool).
     The kinds are those of each config's own runs (:func:`~bench.experiments.plan.plan`,
     its controllers at its levels: a sweep's points share them, and are not planned twice).
     Called before the configs are checked: a config whose runs cannot be planned names
