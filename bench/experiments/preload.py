@@ -15,6 +15,7 @@ It also keeps a worker quiet that is forked after its pool was taken down
 
 from __future__ import annotations
 
+import atexit
 import os
 import pickle
 import sys
@@ -58,8 +59,6 @@ def _load() -> None:
     _pin_blas_threads()
     cached = [_cached(cfg, spec) for cfg, spec in pairs]
     answer = os.path.join(os.path.dirname(path), ANSWER)
-    import atexit
-
     # the parent removes the answer once read; killed before (a SIGKILL, a crash), it
     # cannot: the server's own exit (it ends with its parent) removes what is left
     atexit.register(_remove, path)
