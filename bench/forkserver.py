@@ -89,6 +89,10 @@ def start_workers_early(jobs: int) -> None:
                             "runs.pkl")
         # the server removes it once read; if it never reads it, this process does
         atexit.register(_remove, path)
+        # a config refused before its runs were named: the server, still in its imports,
+        # held the terminal's pipes 0.9 s after this process's one-line error (`bench run
+        # bad.toml --jobs 2 | cat` took 1.6 s, against 0.65 s with --jobs 1)
+        atexit.register(_stop_if_waiting)
         # this process's id: the server waits for the file while it lives (it may end
         # before the server's imports do, a config refused at once)
         os.environ[ENV] = f"{os.getpid()}:{path}"
@@ -221,6 +225,12 @@ def _alive(pid) -> bool:
         except OSError:
             return False
         return True
+
+
+def _stop_if_waiting() -> None:
+    """At exit: stop the fork server if it still waits for runs this process never named."""
+    if _PRELOAD_PATH is not None:
+        _stop_waiting_server()
 
 
 def _stop_waiting_server() -> None:

@@ -488,6 +488,43 @@ def test_a_config_refused_at_once_does_not_keep_the_waiting_fork_server(tmp_path
     assert list((tmp_path / "tmp").iterdir()) == []
 
 
+@pytest.mark.skipif(pool.START_METHOD != "forkserver", reason="a fork server's preload")
+def test_at_exit_a_server_still_waiting_for_runs_is_stopped_and_a_named_one_is_not(tmp_path):
+    """A config refused before its runs were named: the server, still in its imports, held
+    the terminal's pipes after bench's one-line error (``bench run bad.toml --jobs 2 |
+    cat`` took 1.6 s, 0.65 s with one job). At exit bench stops a server that still waits;
+    one told the runs (here none) goes on serving the pools."""
+    import subprocess
+    import sys
+
+    code = textwrap.dedent("""
+        import os, sys
+        from multiprocessing import forkserver as mp_forkserver
+        from bench import forkserver
+
+        if __name__ == "__main__":
+            forkserver.start_workers_early(2)
+            pid = mp_forkserver._forkserver._forkserver_pid
+            if sys.argv[1] == "named":
+                forkserver.preload_loops([])
+            forkserver._stop_if_waiting()  # what bench's exit does
+            try:
+                os.kill(pid, 0)
+                print("running")
+            except ProcessLookupError:
+                print("stopped")
+        """)
+    script = tmp_path / "stop.py"
+    script.write_text(code)
+    (tmp_path / "tmp").mkdir()
+    env = {**os.environ, "TMPDIR": str(tmp_path / "tmp")}
+    for mode, want in (("waiting", "stopped"), ("named", "running")):
+        out = subprocess.run([sys.executable, str(script), mode], capture_output=True,
+                             text=True, env=env, timeout=120, cwd=tmp_path)
+        assert out.stdout.split() == [want], out.stderr
+    assert list((tmp_path / "tmp").iterdir()) == []
+
+
 def test_a_kind_tried_for_a_pool_is_not_tried_again(monkeypatch):
     """A loop numba will not cache (``NUMBA_OPT=0``) stays out of the cache after its
     compile: a second ``warm`` in the same process (``bench run``'s, then ``run_many``'s)
