@@ -566,6 +566,41 @@ def test_a_worker_forked_after_its_pool_went_is_quiet_and_other_errors_are_not(c
     err = capsys.readouterr().err
     assert err.startswith("Traceback") and "/no/such/file/for/bench" in err, err
     assert sys.excepthook is not preload._quiet_late_worker  # only the server's
+    # the other kind: the parent stopped writing the worker's process object
+    import pickle
+    from multiprocessing import spawn
+
+    r, w = os.pipe()
+    os.write(w, pickle.dumps({"a": list(range(100))})[:-20])
+    os.close(w)
+    try:
+        spawn._main(r, os.open(os.devnull, os.O_RDONLY))
+    except pickle.UnpicklingError:
+        preload._quiet_late_worker(*sys.exc_info())
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/stat"), reason="Linux's /proc")
+def test_a_zombie_is_not_alive():
+    """A parent killed and not yet reaped (a caller that reads bench's output to its end
+    before it waits) is a zombie: the workers' watchdog took it for alive, and the workers
+    and the fork server kept the caller's pipe open for ever."""
+    import subprocess
+    import sys
+
+    from bench.forkserver import _alive
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    for _ in range(400):  # until it has ended, not reaped
+        with open(f"/proc/{p.pid}/stat") as f:
+            if f.read().rpartition(")")[2].split()[0] == "Z":
+                break
+        time.sleep(0.01)
+    try:
+        assert _alive(p.pid) is False and _alive(os.getpid()) is True
+    finally:
+        p.wait()
+    assert _alive(p.pid) is False
 
 
 @pytest.mark.skipif(pool.START_METHOD != "forkserver", reason="a fork server's children")

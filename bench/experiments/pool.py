@@ -450,14 +450,9 @@ def _start_worker(parent: int, registry: bytes, memos: bytes = b"") -> None:
     except (OSError, AttributeError):  # not Linux
         pass
 
-    def alive(pid: int) -> bool:
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return False
-        except OSError:
-            return True
-        return True
+    from bench.forkserver import _alive as alive  # a zombie parent (killed, not reaped) too:
+    # the workers held the fork server's pipe, and a caller reading bench's output to its
+    # end waited for ever
 
     def watch():
         while os.getppid() == ppid and alive(parent):

@@ -76,21 +76,32 @@ def _load() -> None:
 def _quiet_late_worker(kind, value, tb) -> None:
     """``sys.excepthook`` of the server's children: silent on a worker forked too late.
 
-    A Ctrl-C while a pool starts its workers: the parent takes the pool down, which
-    unlinks the pool's semaphores, while the server is still forking a worker for it. That
-    worker cannot open them (``SemLock._rebuild``, ``FileNotFoundError``), and the server's
-    child printed the traceback under bench's one-line message (6 times in 12 Ctrl-C 2.2 s
-    into ``bench run configs/flexjoint_caseB.toml``). Such a worker never ran anything,
-    and a pool that still wanted it finds it dead and says so in its runs' status; every
-    other error is printed as before.
+    A Ctrl-C while a pool starts its workers: the parent takes the pool down while the
+    server is still forking a worker for it. That worker cannot read what it was to run:
+    the pool's semaphores are unlinked (``SemLock._rebuild``, ``FileNotFoundError``), or
+    the parent stopped writing its process object (``UnpicklingError: pickle data was
+    truncated``, or ``EOFError``), and the server's child printed the traceback under
+    bench's one-line message (6 times in 12 Ctrl-C 2.2 s into ``bench run
+    configs/flexjoint_caseB.toml``; the second kind 2 in 25 into the sweep). Such a worker
+    never ran anything, and a pool that still wanted it finds it dead and says so in its
+    runs' status. Every other error is printed as before, one raised while the process
+    object is read too (a module that does not import: ``ModuleNotFoundError``).
     """
-    last, t = None, tb
+    import pickle
+
+    frames, t = [], tb
     while t is not None:
-        last, t = t, t.tb_next
-    late = issubclass(kind, FileNotFoundError) and last is not None and \
-        last.tb_frame.f_code.co_name == "__setstate__" and \
-        last.tb_frame.f_code.co_filename.endswith(os.path.join("multiprocessing",
-                                                                "synchronize.py"))
+        frames.append(t.tb_frame.f_code)
+        t = t.tb_next
+
+    def at(code, name, module):
+        return code.co_name == name and code.co_filename.endswith(
+            os.path.join("multiprocessing", module))
+
+    late = bool(frames) and (
+        issubclass(kind, FileNotFoundError) and at(frames[-1], "__setstate__", "synchronize.py")
+        or issubclass(kind, (pickle.UnpicklingError, EOFError))
+        and at(frames[-1], "_main", "spawn.py"))
     if not late:
         sys.__excepthook__(kind, value, tb)
 
