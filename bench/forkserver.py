@@ -5,7 +5,7 @@ take 0.45 s): ``bench run`` and ``bench robust`` start the server first thing, s
 the server's imports (0.9 s) run beside this process's own, its reading and its check,
 and not after them.
 The server then waits for :func:`preload_loops` to name the runs to come, says which of
-their compiled loops are in the disk cache (:func:`_is_cached`) and loads those
+their compiled loops are in the disk cache (:func:`_take_answer`) and loads those
 (:mod:`bench.experiments.preload`), before it forks any worker. The pools
 (:mod:`bench.experiments.pool`) take their context from :func:`_context`.
 """
@@ -21,8 +21,9 @@ from collections.abc import Sequence
 ENV = "BENCH_PRELOAD_LOOPS"
 #: The server's answer, beside the file it read: whether each kind's loop was in the disk
 #: cache (a pickled list of bools, in the file's order), so that the parent need not look
-#: itself (that imports numba; :func:`_is_cached`). The parent removes it, with the
-#: folder, once read; if the parent was killed before, the server's exit does.
+#: itself (that imports numba; :func:`bench.experiments.pool._is_cached`). The parent
+#: removes it, with the folder, once read; if the parent was killed before, the
+#: server's exit does.
 ANSWER = "cached.pkl"
 
 
@@ -164,20 +165,6 @@ _SERVER_CACHED: dict = {}
 #: The longest wait for the server's answer [s] (it answers once its imports are done, as
 #: the first pool waits for them anyway); none comes if it died or its folder went.
 ANSWER_WAIT_S = 30.0
-
-
-def _is_cached(kind, pair) -> bool:
-    """Whether the loop of this kind of run is in the disk cache: the server's word, if any.
-
-    The fork server that :func:`preload_loops` named the runs to looks before it loads
-    them, with numba imported; asked here, the look imported numba and the loops' modules in
-    this process (0.2 s of a sweep's 3), which runs nothing compiled.
-    """
-    from bench.experiments.pool import _cached
-
-    _take_answer()
-    said = _SERVER_CACHED.get(kind)
-    return _cached(*pair) if said is None else said
 
 
 def _take_answer() -> None:

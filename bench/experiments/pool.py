@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
-from bench import engine
+from bench import engine, forkserver
 from bench.config import ExperimentConfig
 from bench.controllers import CONTROLLERS
 from bench.experiments.plan import RunResult, RunSpec, build_controller, plan
@@ -24,7 +24,6 @@ from bench.forkserver import (  # noqa: F401 - the pools' context, named here to
     PRELOAD,
     START_METHOD,
     _context,
-    _is_cached,
     _remove,
     preload_loops,
     start_workers_early,
@@ -138,6 +137,19 @@ def uncached(jobs_list: Sequence[tuple[ExperimentConfig, RunSpec]]) -> int:
     """Return how many kinds of compiled run (see :func:`warm`) are not in the disk cache."""
     kinds = _kinds(jobs_list)
     return sum(not _is_cached(kind, pair) for kind, pair in kinds.items())
+
+
+def _is_cached(kind, pair) -> bool:
+    """Whether the loop of this kind of run is in the disk cache: the server's word, if any.
+
+    The fork server that :func:`~bench.forkserver.preload_loops` named the runs to looks
+    before it loads them, with numba imported (:func:`~bench.forkserver._take_answer`);
+    asked here, the look imported numba and the loops' modules in this process (0.2 s of
+    a sweep's 3), which runs nothing compiled.
+    """
+    forkserver._take_answer()
+    said = forkserver._SERVER_CACHED.get(kind)
+    return _cached(*pair) if said is None else said
 
 
 def _compile_pair(cfg: ExperimentConfig, spec: RunSpec) -> None:
