@@ -87,8 +87,6 @@ def _quiet_late_worker(kind, value, tb) -> None:
     runs' status. Every other error is printed as before, one raised while the process
     object is read too (a module that does not import: ``ModuleNotFoundError``).
     """
-    import pickle
-
     frames, t = [], tb
     while t is not None:
         frames.append(t.tb_frame.f_code)
